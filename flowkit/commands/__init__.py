@@ -1,0 +1,1 @@
+"""Subcommands of the ``flowkit`` console script (one module each; see flowkit/cli.py)."""

@@ -1,0 +1,100 @@
+"""Input validation and rigid transforms.
+
+Every public entry point validates user arrays here, so error messages are the
+same everywhere and name the argument, its shape and its dtype.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_ACCEPTED_KINDS = "fiu"  # float, signed int, unsigned int
+
+
+def describe(a) -> str:
+    """Short 'shape=(..), dtype=..' text for error messages."""
+    arr = np.asarray(a) if not isinstance(a, np.ndarray) else a
+    return f"shape={tuple(arr.shape)}, dtype={arr.dtype}"
+
+
+def as_points(x, name: str = "points", *, min_cols: int = 3) -> np.ndarray:
+    """Validate an (N, >=3) numeric array-like and return it as an ndarray.
+
+    The array is returned without copying when it already is an ndarray.
+    Non-finite values are allowed here; callers decide what to do with them
+    (see :func:`finite_rows`).
+    """
+    try:
+        arr = np.asarray(x)
+    except Exception as exc:  # ragged lists and similar
+        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}: {exc}") from None
+    if arr.dtype.kind not in _ACCEPTED_KINDS:
+        raise TypeError(
+            f"{name} must hold numbers (float16/32/64 or integers), got {describe(arr)}"
+        )
+    if arr.ndim != 2 or arr.shape[1] < min_cols:
+        raise ValueError(f"{name} must have shape (N, {min_cols}) or (N, >{min_cols}), got {describe(arr)}")
+    return arr
+
+
+def xyz32(points: np.ndarray) -> np.ndarray:
+    """First three columns as a C-contiguous float32 (N, 3) array."""
+    return np.ascontiguousarray(points[:, :3], dtype=np.float32)
+
+
+def finite_rows(xyz: np.ndarray) -> np.ndarray:
+    """Boolean mask of rows whose x, y and z are all finite."""
+    return np.isfinite(xyz).all(axis=1)
+
+
+def as_rigid(T, name: str = "ego_motion", *, tol: float = 1e-3) -> np.ndarray:
+    """Validate a 4x4 rigid transform and return it as float64.
+
+    The rotation block must be orthonormal with determinant +1 (within ``tol``,
+    loose enough for poses stored in float32) and the last row must be 0 0 0 1.
+    """
+    try:
+        arr = np.asarray(T)
+    except Exception:
+        raise TypeError(f"{name} must be a 4x4 array, got {type(T).__name__}") from None
+    if arr.dtype.kind not in _ACCEPTED_KINDS:
+        raise TypeError(f"{name} must be a numeric 4x4 array, got {describe(arr)}")
+    if arr.shape != (4, 4):
+        raise ValueError(f"{name} must be a 4x4 rigid transform, got {describe(arr)}")
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
+    R = arr[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1.0) > tol:
+        raise ValueError(f"{name} rotation block is not orthonormal with det +1 (not a rigid transform)")
+    return arr
+
+
+def transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points; returns float32 when given float32."""
+    out = xyz @ T[:3, :3].T.astype(xyz.dtype) + T[:3, 3].astype(xyz.dtype)
+    return out
+
+
+def rigid_flow(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Flow that a rigid motion T gives each point: ``T p - p``."""
+    return transform(T, xyz) - xyz
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform without a general matrix inverse."""
+    out = np.eye(4, dtype=np.float64)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def yaw_transform(yaw: float, tx: float = 0.0, ty: float = 0.0, tz: float = 0.0) -> np.ndarray:
+    """4x4 transform rotating by ``yaw`` about z, then translating."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [tx, ty, tz]
+    return T
