@@ -1,0 +1,215 @@
+"""Metric semantics: hand-computed cells, the reference's invariants, bad input."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flowkit import metrics as M
+
+NAMES = M.AV2_CATEGORIES
+CAR = NAMES.index("REGULAR_VEHICLE")
+PED = NAMES.index("PEDESTRIAN")
+BUS = NAMES.index("BUS")
+SIGN = NAMES.index("STOP_SIGN")
+DOG = NAMES.index("DOG")
+
+
+def _scene(seed=0, n=4000):
+    """Random points in the 35 m box with static background and moving objects."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-34, 34, size=(n, 3)).astype(np.float32)
+    cls = rng.choice([-1, CAR, PED, BUS], size=n, p=[0.6, 0.2, 0.1, 0.1]).astype(np.int16)
+    gt = np.zeros((n, 3), np.float32)
+    obj = cls >= 0
+    # Speeds from 0 to 3 m/frame so every bucket, including the open last one, is used.
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    gt[obj] = (direction[obj] * rng.uniform(0, 3, size=(obj.sum(), 1))).astype(np.float32)
+    return pts, gt, cls
+
+
+def _bucketed(pts, gt, pred, cls, **kw):
+    m = M.BucketedEPE(NAMES, **kw)
+    m.update(pts, gt, pred, cls)
+    return m.result()
+
+
+def test_perfect_prediction_scores_zero():
+    pts, gt, cls = _scene()
+    r = _bucketed(pts, gt, gt.copy(), cls)
+    assert r.mean_static_epe == 0.0
+    assert r.mean_dynamic_norm_epe == 0.0
+    for name in ("CAR", "PEDESTRIAN", "OTHER_VEHICLES"):
+        assert r.per_class[name] == (0.0, 0.0)
+
+
+def test_zero_flow_scores_exactly_one_dynamic():
+    pts, gt, cls = _scene()
+    r = _bucketed(pts, gt, np.zeros_like(gt), cls)
+    for name in ("CAR", "PEDESTRIAN", "OTHER_VEHICLES"):
+        assert r.per_class[name][1] == 1.0
+    # BACKGROUND has no movers (NaN) and WHEELED_VRU no points: nanmean skips both.
+    assert np.isnan(r.per_class["BACKGROUND"][1]) and np.isnan(r.per_class["WHEELED_VRU"][1])
+    assert r.mean_dynamic_norm_epe == 1.0
+    assert r.per_class["BACKGROUND"][0] == 0.0
+
+
+def test_negated_ground_truth_scores_exactly_two_dynamic():
+    pts, gt, cls = _scene(1)
+    r = _bucketed(pts, gt, -gt, cls)
+    for name in ("CAR", "PEDESTRIAN", "OTHER_VEHICLES"):
+        assert r.per_class[name][1] == 2.0
+    assert r.mean_dynamic_norm_epe == 2.0
+
+
+def test_hand_computed_cells():
+    # Two CAR points in the static bucket, two in bucket [0.04, 0.08), one in the open last bucket.
+    pts = np.zeros((5, 3), np.float32)
+    gt = np.array([[0, 0, 0], [0.01, 0, 0], [0.05, 0, 0], [0.07, 0, 0], [3.0, 0, 0]], np.float64)
+    pred = gt + np.array([[0.1, 0, 0], [0, 0.3, 0], [0.02, 0, 0], [0, 0, 0.04], [0, 0, 0.6]])
+    cls = np.full(5, CAR)
+    r = _bucketed(pts, gt, pred, cls)
+    static, dynamic = r.per_class["CAR"]
+    assert static == pytest.approx(0.2)                      # mean(0.1, 0.3)
+    bucket1 = (0.02 + 0.04) / 2 / ((0.05 + 0.07) / 2)       # mean EPE / mean speed = 0.5
+    last = 0.6 / 3.0
+    assert dynamic == pytest.approx((bucket1 + last) / 2)
+    assert r.counts[r.class_names.index("CAR")].sum() == 5
+    assert r.counts[r.class_names.index("CAR"), 1] == 2 and r.counts[r.class_names.index("CAR"), -1] == 1
+
+
+def test_bucket_edges_and_frame_rate():
+    e10 = M.speed_bucket_edges(10.0)
+    assert len(e10) == 52 and e10[0] == 0.0 and e10[-2] == 2.0 and np.isinf(e10[-1])
+    assert e10[1] == pytest.approx(0.04)
+    np.testing.assert_allclose(M.speed_bucket_edges(20.0)[:-1], e10[:-1] / 2)
+    # A speed exactly on an edge belongs to the bucket above it ([lo, hi)).
+    pts = np.zeros((1, 3))
+    r = _bucketed(pts, np.array([[e10[1], 0, 0]]), np.zeros((1, 3)), np.array([CAR]))
+    assert r.counts[r.class_names.index("CAR"), 1] == 1
+    with pytest.raises(ValueError, match="frame_rate_hz"):
+        M.BucketedEPE(NAMES, frame_rate_hz=0)
+
+
+def test_distance_box_is_strict_linf_on_xy():
+    pts = np.array([[34.99, 0, 0], [35.0, 0, 0], [0, -35.0, 0], [20, 20, 100.0], [-34.9, 34.9, 0]])
+    gt = np.zeros((5, 3))
+    r = _bucketed(pts, gt, gt, np.full(5, -1))
+    assert r.counts.sum() == 3  # z does not matter; |x| or |y| == 35 is outside
+    r = _bucketed(pts, gt, gt, np.full(5, -1), max_distance_m=np.inf)
+    assert r.counts.sum() == 5
+
+
+def test_ignored_and_unmapped_classes_are_not_counted():
+    pts = np.zeros((3, 3))
+    gt = np.array([[1.0, 0, 0]] * 3)
+    r = _bucketed(pts, gt, np.zeros_like(gt), np.array([SIGN, DOG, CAR]))
+    assert r.counts.sum() == 1
+    assert set(r.per_class) == {"BACKGROUND", "CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU"}
+
+
+def test_mask_restricts_points():
+    pts, gt, cls = _scene(2)
+    keep = np.arange(len(pts)) % 2 == 0
+    a = M.BucketedEPE(NAMES)
+    a.update(pts, gt, np.zeros_like(gt), cls, mask=keep)
+    b = M.BucketedEPE(NAMES)
+    b.update(pts[keep], gt[keep], np.zeros_like(gt[keep]), cls[keep])
+    np.testing.assert_array_equal(a.result().counts, b.result().counts)
+
+
+def test_accumulation_is_count_weighted():
+    # Two frames accumulate exactly like one frame holding both.
+    p1, g1, c1 = _scene(3, 3000)
+    p2, g2, c2 = _scene(4, 500)
+    rng = np.random.default_rng(0)
+    q1 = g1 + rng.normal(scale=0.1, size=g1.shape)
+    q2 = g2 + rng.normal(scale=0.3, size=g2.shape)
+    two = M.BucketedEPE(NAMES)
+    two.update(p1, g1, q1, c1)
+    two.update(p2, g2, q2, c2)
+    one = _bucketed(np.concatenate([p1, p2]), np.concatenate([g1, g2]), np.concatenate([q1, q2]),
+                    np.concatenate([c1, c2]))
+    r = two.result()
+    for name in r.per_class:
+        np.testing.assert_allclose(r.per_class[name], one.per_class[name], rtol=1e-12, equal_nan=True)
+    # merge() is the same as updating one accumulator.
+    a, b = M.BucketedEPE(NAMES), M.BucketedEPE(NAMES)
+    a.update(p1, g1, q1, c1)
+    b.update(p2, g2, q2, c2)
+    np.testing.assert_allclose(a.merge(b).result().mean_dynamic_norm_epe, r.mean_dynamic_norm_epe, rtol=1e-12)
+
+
+def test_custom_meta_classes_and_size_variant():
+    cls = np.array([-1, 0, 1, 2, 3])
+    vol = np.array([np.nan, 2.0, 9.5, 39.9, 40.0])
+    ids = M.size_class_ids(cls, vol)
+    np.testing.assert_array_equal(ids, [-1, 0, 1, 1, 2])
+    assert M.size_class_ids([5], [np.nan])[0] == -2  # unknown volume: not evaluated
+    m = M.BucketedEPE.size_based()
+    gt = np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0]])
+    m.update(np.zeros((5, 3)), gt, np.zeros_like(gt), ids)
+    r = m.result()
+    assert r.class_names == ("BACKGROUND", "SMALL", "MEDIUM", "LARGE")
+    assert r.per_class["MEDIUM"][1] == 1.0 and r.counts[2, 1:].sum() == 2
+    with pytest.raises(ValueError, match="two meta-classes"):
+        M.BucketedEPE(["A"], {"X": ["A"], "Y": ["A"]})
+
+
+def test_threeway_epe():
+    pts = np.zeros((4, 3))
+    gt = np.array([[0, 0, 0], [0.0, 0, 0], [0.04, 0, 0], [1.0, 0, 0]])
+    pred = gt + np.array([[0.1, 0, 0], [0.2, 0, 0], [0, 0.3, 0], [0, 0, 0.4]])
+    m = M.ThreewayEPE(NAMES)
+    m.update(pts, gt, pred, np.array([-1, CAR, PED, BUS]))
+    r = m.result()
+    assert r.background_epe == pytest.approx(0.1)
+    assert r.foreground_static_epe == pytest.approx(0.25)   # 0.04 m/frame < 0.05: static
+    assert r.foreground_dynamic_epe == pytest.approx(0.4)
+    assert r.threeway_epe == pytest.approx((0.1 + 0.25 + 0.4) / 3)
+    assert np.isnan(r.per_class["BACKGROUND"][1])
+    json.dumps(r.to_json(), allow_nan=False)
+    assert "Threeway EPE" in r.to_markdown()
+    with pytest.raises(ValueError, match="BACKGROUND"):
+        M.ThreewayEPE(NAMES, {"A": ["CAR"], "B": ["BUS"]})
+
+
+def test_report_formats_are_strict_json_and_markdown():
+    pts, gt, cls = _scene(5)
+    r = _bucketed(pts, gt, np.zeros_like(gt), cls)
+    text = json.dumps(r.to_json(), allow_nan=False)  # NaN cells become null
+    back = json.loads(text)
+    assert back["mean_dynamic_norm_epe"] == 1.0
+    assert back["per_class"]["WHEELED_VRU"]["dynamic_norm_epe"] is None
+    md = r.to_markdown()
+    assert md.splitlines()[0].startswith("| class |") and "| PEDESTRIAN |" in md and "| WHEELED_VRU | - | - |" in md
+
+
+def test_plain_epe():
+    assert M.epe([[3.0, 4.0, 0.0]], [[0, 0, 0]])[0] == 5.0
+    assert M.average_epe(np.ones((2, 3)), np.zeros((2, 3))) == pytest.approx(np.sqrt(3))
+    with pytest.raises(ValueError, match="same shape"):
+        M.epe(np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+def test_bad_input_is_named():
+    m = M.BucketedEPE(NAMES)
+    pts = np.zeros((3, 3))
+    with pytest.raises(ValueError, match=r"gt_flow must have shape \(3, 3\)"):
+        m.update(pts, np.zeros((2, 3)), np.zeros((3, 3)), np.zeros(3, int))
+    with pytest.raises(ValueError, match="class_ids must lie in"):
+        m.update(pts, np.zeros((3, 3)), np.zeros((3, 3)), np.array([0, 1, 30]))
+    with pytest.raises(ValueError, match="class_ids must be an integer"):
+        m.update(pts, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="mask must be a bool"):
+        m.update(pts, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3, int), mask=np.ones(3))
+    with pytest.raises(TypeError, match="pred_flow"):
+        m.update(pts, np.zeros((3, 3)), np.full((3, 3), "a"), np.zeros(3, int))
+    bad = np.zeros((3, 3))
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match="pred_flow has 1 non-finite rows"):
+        m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int))
+    # A masked-out NaN row is fine: it is not evaluated.
+    assert m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int) - 1, mask=np.array([True, False, True])) == 2
