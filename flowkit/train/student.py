@@ -1,0 +1,242 @@
+"""FastFlow3D, the ZeroFlow student, in torch.
+
+Architecture (facts from the ZeroFlow/FastFlow3D papers and reference code):
+a pillar encoder (Linear without bias -> BatchNorm1d -> ReLU, then the per-pillar
+AVERAGE of its points' features), a BEV pseudo-image per frame, a U-Net whose
+encoder weights are shared by both frames and whose scales are joined by
+channel concatenation, and a per-point head on [joined pseudo-image feature,
+U-Net output, offset from the pillar centre].
+
+Input contract (the same tensors, names and order as the ONNX graph; build
+them with :func:`flowkit.preprocess.prepare_pair` and ``.arrays()``, then
+``torch.from_numpy`` each one):
+
+==================  ===========  =======  ================================================
+name                shape        dtype    meaning
+==================  ===========  =======  ================================================
+points_t            (N, 9)       float32  point features of kept pc_t points, sorted by pillar
+pillar_offsets_t    (P + 1,)     int64    CSR offsets: pillar k owns rows offsets[k]:offsets[k+1]
+pillar_cells_t      (P,)         int64    flat BEV cell (iy * nx + ix) of each pillar, unique
+point_cells_t       (N,)         int64    flat BEV cell of each row of points_t
+points_t1           (M, 9)       float32  same for pc_t1
+pillar_offsets_t1   (Q + 1,)     int64
+pillar_cells_t1     (Q,)         int64
+==================  ===========  =======  ================================================
+
+Output: (N, 3) float32 flow for the rows of ``points_t`` (metres per frame, in
+the common frame), i.e. for input rows ``pair.t.point_index`` of pc_t.
+
+Batching: :func:`flowkit.preprocess.collate` concatenates several pairs (cell
+indices shifted by ``b * grid.num_cells``); call ``model(**batch,
+batch_size=B)``. The ONNX export always has ``batch_size=1``. BatchNorm sees all
+points / pixels of the batch, so batches of several pairs train best.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from flowkit.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
+
+
+@dataclass(frozen=True)
+class FastFlow3DConfig:
+    """Size of a FastFlow3D student.
+
+    ``encoder_channels[k]`` / ``encoder_blocks[k]``: channels of U-Net encoder
+    stage k and the number of stride-1 conv blocks after its stride-2 block.
+    Decoder widths follow from these (each step's width is that of the skip it
+    joins), as in the reference design.
+    """
+
+    name: str = "paper"
+    grid: Grid = field(default_factory=Grid)
+    pillar_channels: int = 32
+    encoder_channels: tuple = (64, 128, 256)
+    encoder_blocks: tuple = (3, 5, 5)
+    head_hidden: int = 32
+
+    def __post_init__(self):
+        if len(self.encoder_channels) != len(self.encoder_blocks):
+            raise ValueError("encoder_channels and encoder_blocks must have the same length")
+        factor = 2 ** len(self.encoder_channels)
+        if self.grid.nx % factor or self.grid.ny % factor:
+            raise ValueError(
+                f"grid of {self.grid.nx}x{self.grid.ny} pillars must be divisible by {factor} "
+                f"for a {len(self.encoder_channels)}-stage U-Net"
+            )
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = self.grid.to_dict()
+        d["encoder_channels"] = list(self.encoder_channels)
+        d["encoder_blocks"] = list(self.encoder_blocks)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FastFlow3DConfig":
+        d = dict(d)
+        d["grid"] = Grid.from_dict(d["grid"])
+        d["encoder_channels"] = tuple(d["encoder_channels"])
+        d["encoder_blocks"] = tuple(d["encoder_blocks"])
+        return cls(**d)
+
+
+CONFIGS = {
+    # REFERENCE: 0.2 m pillars on a 102.4 m square (512^2), 32 pillar channels, 6,815,619 parameters.
+    "paper": FastFlow3DConfig(),
+    # CPU class: 0.4 m pillars (256^2) and a quarter of the channels. Cars stay ~11x5 pillars.
+    "cpu": FastFlow3DConfig(
+        name="cpu",
+        grid=Grid(pillar_size=(0.4, 0.4)),
+        pillar_channels=16,
+        encoder_channels=(32, 48, 64),
+        encoder_blocks=(1, 2, 2),
+        head_hidden=32,
+    ),
+}
+
+
+def conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.BatchNorm2d(cout), nn.GELU())
+
+
+class UpStep(nn.Module):
+    """Decoder step: 1x1 conv on the coarse map, bilinear x2, 1x1 conv on the skip, concat, two 3x3 convs."""
+
+    def __init__(self, coarse: int, skip: int, out: int):
+        super().__init__()
+        self.coarse = nn.Conv2d(coarse, skip, 1)
+        self.skip = nn.Conv2d(skip, skip, 1)
+        self.fuse = nn.Sequential(nn.Conv2d(2 * skip, out, 3, 1, 1), nn.Conv2d(out, out, 3, 1, 1))
+
+    def forward(self, coarse, skip):
+        up = F.interpolate(self.coarse(coarse), scale_factor=2.0, mode="bilinear", align_corners=False)
+        return self.fuse(torch.cat([up, self.skip(skip)], dim=1))
+
+
+class UNet(nn.Module):
+    def __init__(self, cfg: FastFlow3DConfig):
+        super().__init__()
+        stages, cin = [], cfg.pillar_channels
+        for cout, blocks in zip(cfg.encoder_channels, cfg.encoder_blocks):
+            stages.append(nn.Sequential(conv_block(cin, cout, 2), *[conv_block(cout, cout) for _ in range(blocks)]))
+            cin = cout
+        self.encoder = nn.ModuleList(stages)
+        # Joined widths per scale, fine to coarse: both frames concatenated.
+        joined = [2 * cfg.pillar_channels] + [2 * c for c in cfg.encoder_channels]
+        steps, coarse = [], joined[-1]
+        for skip in reversed(joined[:-1]):
+            steps.append(UpStep(coarse, skip, skip))
+            coarse = skip
+        self.decoder = nn.ModuleList(steps)
+        self.final = nn.Conv2d(joined[0], joined[0], 3, 1, 1)
+
+    def forward(self, img_t, img_t1):
+        joined = [torch.cat([img_t, img_t1], dim=1)]
+        a, b = img_t, img_t1
+        for stage in self.encoder:  # the same weights for both frames
+            a, b = stage(a), stage(b)
+            joined.append(torch.cat([a, b], dim=1))
+        x = joined[-1]
+        for step, skip in zip(self.decoder, reversed(joined[:-1])):
+            x = step(x, skip)
+        return self.final(x), joined[0]
+
+
+class FastFlow3D(nn.Module):
+    """FastFlow3D student; see the module docstring for the input contract."""
+
+    input_names = INPUT_NAMES
+
+    def __init__(self, cfg: FastFlow3DConfig | str = "paper"):
+        super().__init__()
+        if isinstance(cfg, str):
+            cfg = CONFIGS[cfg]
+        self.cfg = cfg
+        c = cfg.pillar_channels
+        self.pillar_net = nn.Sequential(nn.Linear(NUM_FEATURES, c, bias=False), nn.BatchNorm1d(c), nn.ReLU())
+        self.unet = UNet(cfg)
+        self.head = nn.Sequential(nn.Linear(4 * c + 3, cfg.head_hidden), nn.GELU(), nn.Linear(cfg.head_hidden, 3))
+
+    def pillar_average(self, points, offsets):
+        """Mean of the encoded point features per pillar (rows sorted by pillar, CSR offsets).
+
+        Segment sums come from a float64 cumulative sum: float32 would lose
+        ~1e-3 of precision over 10^5 rows, float64 keeps it below 1e-9.
+        """
+        x = self.pillar_net(points).double()
+        csum = torch.cat([x.new_zeros(1, x.shape[1]), torch.cumsum(x, dim=0)], dim=0)
+        sums = csum[offsets[1:]] - csum[offsets[:-1]]
+        counts = (offsets[1:] - offsets[:-1]).to(torch.float64).unsqueeze(1)
+        return (sums / counts).float()
+
+    def pseudo_image(self, pillars, cells, batch_size: int):
+        g = self.cfg.grid
+        canvas = pillars.new_zeros(batch_size * g.num_cells, pillars.shape[1])
+        canvas = canvas.index_put((cells,), pillars)  # unique cells: a plain ScatterND, no reduction
+        return canvas.reshape(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+
+    @staticmethod
+    def gather_cells(image, cells):
+        """Per-point rows (N, C) of a (B, C, H, W) map at flat cells ``b * H * W + iy * W + ix``."""
+        flat = image.transpose(0, 1).reshape(image.shape[1], -1)
+        return flat[:, cells].transpose(0, 1)
+
+    def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_cells_t,
+                points_t1, pillar_offsets_t1, pillar_cells_t1, batch_size: int = 1):
+        img_t = self.pseudo_image(self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t, batch_size)
+        img_t1 = self.pseudo_image(self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size)
+        out, joined = self.unet(img_t, img_t1)
+        feats = torch.cat(
+            [self.gather_cells(joined, point_cells_t), self.gather_cells(out, point_cells_t), points_t[:, 6:9]],
+            dim=1,
+        )
+        return self.head(feats)
+
+
+def to_tensors(arrays: dict) -> dict:
+    """numpy network inputs (``PairInputs.arrays()`` or ``collate``) -> torch tensors."""
+    return {name: torch.from_numpy(arrays[name]) for name in INPUT_NAMES}
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(model: FastFlow3D, inputs: dict) -> dict:
+    """Multiply-accumulates of one forward pass, measured with hooks on every Conv2d and Linear.
+
+    Returns ``{"total": ..., "conv": ..., "linear": ...}``. Element-wise ops
+    (norms, activations, averaging, gathers) are not counted; they are small
+    next to the convolutions.
+    """
+    counts = {"conv": 0, "linear": 0}
+
+    def conv_hook(mod, inp, out):
+        k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
+        counts["conv"] += out.numel() * k
+
+    def linear_hook(mod, inp, out):
+        counts["linear"] += out.numel() * mod.in_features
+
+    handles = []
+    for mod in model.modules():
+        if isinstance(mod, nn.Conv2d):
+            handles.append(mod.register_forward_hook(conv_hook))
+        elif isinstance(mod, nn.Linear):
+            handles.append(mod.register_forward_hook(linear_hook))
+    try:
+        with torch.no_grad():
+            was_training = model.training
+            model.eval()
+            model(**inputs)
+            model.train(was_training)
+    finally:
+        for h in handles:
+            h.remove()
+    counts["total"] = counts["conv"] + counts["linear"]
+    return counts
