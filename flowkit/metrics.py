@@ -9,8 +9,9 @@ checked to 1e-6 by ``scripts/compare_reference.py``):
 - Speed buckets are given in meters per second and applied in meters per frame:
   51 edges from 0 to 20 m/s (0.4 m/s wide) plus a last bucket up to infinity; a
   point with speed ``s`` lies in the bucket ``[lo, hi)`` with ``lo <= s < hi``.
-- Only points strictly inside a ``max_distance_m`` box (L-infinity norm of x, y,
-  in the ego frame of the first cloud) count.
+- Only points strictly inside a ``max_distance_m`` box (L-infinity norm of x, y)
+  count. The reference measures this on the first cloud brought into the second
+  cloud's ego frame; :mod:`flowkit.evaluation` passes points that way.
 - Per meta-class: Static EPE = mean EPE of the first bucket; Dynamic Normalized
   EPE = nanmean over the other non-empty buckets of ``mean EPE / mean speed``.
   The summary means are nanmeans over meta-classes, so an empty class does not
@@ -332,8 +333,8 @@ class BucketedEPE:
     def update(self, points, gt_flow, pred_flow, class_ids, mask=None) -> int:
         """Add one frame; returns how many points were counted.
 
-        ``points`` (N, >=3) are the first cloud in its own ego frame (for the
-        distance box); ``gt_flow`` and ``pred_flow`` (N, 3) are motion-compensated,
+        ``points`` (N, >=3) are the first cloud, ego-compensated into the second
+        cloud's frame (only used for the distance box); ``gt_flow`` and ``pred_flow`` (N, 3) are motion-compensated,
         m/frame; ``class_ids`` (N,) int index ``class_names`` (-1 = BACKGROUND);
         ``mask`` (N,) bool optionally restricts the points. Non-finite rows among
         the evaluated points raise ``ValueError``.
