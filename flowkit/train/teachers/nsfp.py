@@ -1,0 +1,120 @@
+"""Neural Scene Flow Prior (NSFP): test-time optimization for one pair of clouds.
+
+Two ReLU MLPs are fitted from scratch to each pair: a forward field
+``f(p)`` that moves ``P_t`` onto ``P_t+1`` and a reverse field ``g`` that moves
+``P_t + f`` back onto ``P_t``. The reverse Chamfer term acts as a smoothness
+regularizer: a shattered forward flow cannot be undone by a smooth reverse
+one. Hyper-parameters follow the published defaults (8 x 128 layers, Adam
+8e-3, truncation 2 m, early stopping with patience and min_delta).
+
+CPU changes: KD-tree Chamfer, a random subsample of both clouds per
+iteration for the losses (a fresh one each iteration, so every point is seen),
+and one batched pass over the full-resolution cloud at the end. Because the
+loss is noisy under subsampling, early stopping watches an exponential moving
+average of it and the best-scoring weights are the ones returned.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from flowkit.geometry import as_points, describe, finite_rows
+
+from .chamfer import TRUNCATE, Target, truncated_chamfer
+from .prior import BestKeeper, batched, mlp, progress, seeded, torch_threads
+
+
+@dataclass(frozen=True)
+class NSFPConfig:
+    width: int = 128
+    depth: int = 8
+    lr: float = 8e-3
+    max_iters: int = 600          # budget; see docs/teachers.md for the measured convergence
+    patience: int = 100           # iterations without EMA improvement before stopping
+    min_delta: float = 5e-5
+    ema: float = 0.9              # smoothing of the subsampled loss for early stopping
+    sample: int = 8192            # points per cloud per iteration for the losses
+    truncate: float = TRUNCATE
+    seed: int = 0
+    num_threads: int | None = None  # torch intra-op threads; None = all CPUs this process may use
+    progress: bool = False
+
+
+class NSFP:
+    """``NSFP(**config).fit(pc_t, pc_t1) -> (N, 3) float32 flow``.
+
+    Both clouds must be in one coordinate frame (ego motion removed) with the
+    ground already removed. Rows of ``pc_t`` with NaN/inf coordinates get NaN
+    flow; non-finite rows of ``pc_t1`` are ignored. After ``fit``,
+    ``history_`` holds the per-iteration loss and ``stats_`` the timings.
+    """
+
+    name = "nsfp"
+
+    def __init__(self, **config):
+        self.config = NSFPConfig(**config)
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)
+
+    def fit(self, pc_t, pc_t1) -> np.ndarray:
+        cfg = self.config
+        src_all = as_points(pc_t, "pc_t")[:, :3].astype(np.float32)
+        dst_all = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
+        keep = finite_rows(src_all)
+        dst = dst_all[finite_rows(dst_all)]
+        if len(dst) == 0:
+            raise ValueError(f"pc_t1 has no finite points ({describe(dst_all)})")
+        flow = np.full(src_all.shape, np.nan, dtype=np.float32)
+        if not keep.any():
+            return flow
+        src = src_all[keep]
+        with torch_threads(cfg.num_threads):
+            flow[keep] = self._fit(src, dst)
+        return flow
+
+    def _fit(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        t0 = time.perf_counter()
+        rng = seeded(cfg.seed)
+        fwd = mlp(3, cfg.width, cfg.depth)
+        rev = mlp(3, cfg.width, cfg.depth)
+        params = list(fwd.parameters()) + list(rev.parameters())
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+        source, target = Target(src), Target(dst)  # trees built once
+        both = torch.nn.ModuleList([fwd, rev])
+        keeper = BestKeeper(both, cfg.patience, cfg.min_delta)
+        self.history_ = []
+        ema = None
+        bar = progress(cfg.max_iters, "NSFP", cfg.progress)
+        t_setup = time.perf_counter() - t0
+        for _ in range(cfg.max_iters):
+            x = source.sample(cfg.sample, rng)
+            moved = x + fwd(x)
+            back = moved + rev(moved)
+            loss = truncated_chamfer(moved, target, target.sample(cfg.sample, rng), cfg.truncate) \
+                + truncated_chamfer(back, source, x, cfg.truncate)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            value = float(loss.detach())
+            self.history_.append(value)
+            ema = value if ema is None else cfg.ema * ema + (1 - cfg.ema) * value
+            bar.update(1)
+            if keeper.update(ema):
+                break
+        bar.close()
+        keeper.restore()
+        t_opt = time.perf_counter() - t0 - t_setup
+        out = batched(fwd, torch.from_numpy(src)).numpy()
+        self.stats_ = {
+            "iterations": len(self.history_), "best_iteration": keeper.best_step,
+            "setup_s": t_setup, "optimize_s": t_opt,
+            "inference_s": time.perf_counter() - t0 - t_setup - t_opt,
+            "points": len(src), "target_points": len(dst),
+        }
+        return out
+

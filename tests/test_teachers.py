@@ -1,0 +1,223 @@
+"""Teachers: KD-tree Chamfer, NSFP, EulerFlow (fit, Euler stepping, tracking), frame conversion."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("scipy")
+
+from flowkit.geometry import invert_rigid, rigid_flow, transform, yaw_transform  # noqa: E402
+from flowkit.train.teachers import NSFP, EulerFlow, label_frames  # noqa: E402
+from flowkit.train.teachers.chamfer import Target, truncated_chamfer  # noqa: E402
+from flowkit.train.teachers.prior import BestKeeper, mlp  # noqa: E402
+
+torch.set_num_threads(1)
+SMALL = dict(width=32, depth=3, num_threads=1)
+BOX_V = np.array([0.5, 0.2, 0.0])
+
+
+def box_scene(n_frames, seed=0, n_bg=900, n_box=220):
+    """Static walls and poles plus one box moving at BOX_V per frame (world frame, no ground)."""
+    rng = np.random.default_rng(seed)
+    wall = np.c_[rng.uniform(-12, 12, n_bg // 2), np.full(n_bg // 2, 8.0), rng.uniform(0.2, 3, n_bg // 2)]
+    poles = np.c_[rng.uniform(-12, 12, n_bg // 2), rng.uniform(-8, 6, n_bg // 2), rng.uniform(0.2, 3, n_bg // 2)]
+    poles[:, :2] = np.round(poles[:, :2] / 3) * 3 + rng.normal(0, 0.15, (n_bg // 2, 2))
+    bg = np.r_[wall, poles]
+    box = rng.uniform(-1, 1, (n_box, 3)) * [1.5, 0.8, 0.6] + [-4, -2, 1.0]
+    clouds, gts = [], []
+    for t in range(n_frames):
+        b = bg[rng.random(len(bg)) < 0.9]
+        x = box[rng.random(len(box)) < 0.9] + BOX_V * t
+        clouds.append(np.r_[b, x].astype(np.float32))
+        gts.append(np.r_[np.zeros_like(b), np.tile(BOX_V, (len(x), 1))].astype(np.float32))
+    return clouds, gts
+
+
+def dynamic_epe(flow, gt):
+    moving = np.linalg.norm(gt, axis=1) > 0.05
+    return float(np.linalg.norm(flow - gt, axis=1)[moving].mean())
+
+
+# -- Chamfer ----------------------------------------------------------------------
+def test_kdtree_chamfer_matches_all_pairs_value_and_gradient():
+    rng = np.random.default_rng(1)
+    a = torch.tensor(rng.normal(size=(300, 3)), dtype=torch.float32, requires_grad=True)
+    b_np = (rng.normal(size=(280, 3)) * 1.2).astype(np.float32)
+    b = torch.from_numpy(b_np)
+    loss = truncated_chamfer(a, Target(b_np), truncate=1.0)
+    loss.backward()
+    grad = a.grad.clone()
+
+    a2 = a.detach().clone().requires_grad_(True)
+    d2 = torch.cdist(a2, b) ** 2
+    fwd, bwd = d2.min(dim=1).values, d2.min(dim=0).values
+    ref = torch.where(fwd > 1.0, 0 * fwd, fwd).mean() + torch.where(bwd > 1.0, 0 * bwd, bwd).mean()
+    ref.backward()
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-4)
+    assert torch.allclose(grad, a2.grad, atol=1e-5)
+
+
+def test_chamfer_truncates_far_points():
+    a = torch.tensor([[0.0, 0, 0], [10.0, 0, 0]], requires_grad=True)
+    tgt = Target(np.array([[0.5, 0, 0]], dtype=np.float32))
+    loss = truncated_chamfer(a, tgt)  # forward: 0.25 and (9.5^2 -> 0); reverse: 0.25
+    assert float(loss) == pytest.approx(0.25 / 2 + 0.25)
+
+
+# -- NSFP ---------------------------------------------------------------------------
+def test_nsfp_recovers_rigid_translation():
+    clouds, gts = box_scene(2)
+    flow = NSFP(**SMALL, max_iters=250, sample=1024, lr=8e-3).fit(clouds[0], clouds[1])
+    assert flow.shape == clouds[0].shape and flow.dtype == np.float32
+    moving = np.linalg.norm(gts[0], axis=1) > 0
+    assert dynamic_epe(flow, gts[0]) < 0.15  # the box moves 0.54 m
+    assert np.median(np.linalg.norm(flow[~moving], axis=1)) < 0.05
+    assert np.linalg.norm(np.median(flow[moving], axis=0) - BOX_V) < 0.1
+
+
+def test_nsfp_nan_rows_and_bad_input():
+    clouds, _ = box_scene(2, n_bg=200, n_box=50)
+    pc0 = clouds[0].copy()
+    pc0[3] = np.nan
+    flow = NSFP(**SMALL, max_iters=5, sample=256).fit(pc0, clouds[1])
+    assert np.isnan(flow[3]).all() and np.isfinite(np.delete(flow, 3, axis=0)).all()
+    with pytest.raises(ValueError, match=r"pc_t1.*\(5, 2\)"):
+        NSFP(**SMALL).fit(pc0, np.zeros((5, 2)))
+    with pytest.raises(TypeError, match="pc_t"):
+        NSFP(**SMALL).fit(np.array([["a", "b", "c"]]), clouds[1])
+    with pytest.raises(ValueError, match="no finite points"):
+        NSFP(**SMALL).fit(pc0, np.full((4, 3), np.nan))
+
+
+def test_best_keeper_restores_best_weights_and_stops():
+    net = mlp(3, 4, 1)
+    keeper = BestKeeper(net, patience=2, min_delta=0.0)
+    assert not keeper.update(1.0)
+    best = {k: v.clone() for k, v in net.state_dict().items()}
+    for p in net.parameters():
+        p.data += 1.0
+    assert not keeper.update(2.0)
+    assert keeper.update(3.0)  # two updates without improvement
+    keeper.restore()
+    assert all(torch.equal(best[k], v) for k, v in net.state_dict().items())
+
+
+# -- EulerFlow ---------------------------------------------------------------------
+def test_euler_steps_advance_time():
+    ef = EulerFlow(**SMALL)
+    ef.times_ = np.linspace(-1, 1, 5, dtype=np.float32)
+    seen = []
+
+    def field(inp):
+        seen.append((float(inp[0, 3]), float(inp[0, 4])))
+        return torch.ones(len(inp), 3)
+
+    ef.net_ = field
+    tr = ef.track(np.zeros((2, 3), np.float32), 1, 4)
+    assert tr.shape == (4, 2, 3) and np.allclose(tr[-1], 3.0)
+    assert seen == [(pytest.approx(-0.5), 1.0), (pytest.approx(0.0), 1.0), (pytest.approx(0.5), 1.0)]
+    seen.clear()
+    ef.track(np.zeros((2, 3), np.float32), 2, 0)
+    assert seen == [(pytest.approx(0.0), -1.0), (pytest.approx(-0.5), -1.0)]
+
+
+@pytest.fixture(scope="module")
+def fitted_eulerflow():
+    clouds, gts = box_scene(6, seed=2)
+    ef = EulerFlow(**SMALL, max_epochs=40, patience=40, sample=512, lr=3e-3, seed=0)
+    flows = ef.fit(clouds)
+    return ef, clouds, gts, flows
+
+
+def test_eulerflow_fits_moving_box(fitted_eulerflow):
+    ef, clouds, gts, flows = fitted_eulerflow
+    assert len(flows) == len(clouds) - 1
+    assert all(f.shape == c.shape and f.dtype == np.float32 for f, c in zip(flows, clouds))
+    epe = np.mean([dynamic_epe(f, g) for f, g in zip(flows, gts)])
+    assert epe < 0.2, epe  # zero flow scores 0.54
+    static = np.concatenate([np.linalg.norm(f, axis=1)[np.linalg.norm(g, axis=1) == 0] for f, g in zip(flows, gts)])
+    assert np.median(static) < 0.1
+    assert ef.stats_["epochs"] == len(ef.history_) and ef.history_[-1] < ef.history_[0]
+
+
+def test_eulerflow_tracks_box_over_sequence(fitted_eulerflow):
+    ef, clouds, gts, _ = fitted_eulerflow
+    moving = np.linalg.norm(gts[0], axis=1) > 0
+    start = clouds[0][moving][:40]
+    tr = ef.track(start, 0, 5)
+    drift = np.linalg.norm(tr[-1] - (start + 5 * BOX_V), axis=1)
+    assert np.median(drift) < 0.6, drift  # the box travels 2.7 m
+    back = ef.track(tr[-1], 5, 0)[-1]
+    assert np.median(np.linalg.norm(back - start, axis=1)) < 0.6
+
+
+def test_eulerflow_deterministic_and_validates():
+    clouds, _ = box_scene(3, n_bg=200, n_box=50)
+    cfg = dict(**SMALL, max_epochs=3, sample=128)
+    a, b = EulerFlow(**cfg).fit(clouds), EulerFlow(**cfg).fit(clouds)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    with pytest.raises(ValueError, match="at least two"):
+        EulerFlow(**cfg).fit(clouds[:1])
+    with pytest.raises(ValueError, match="timestamps"):
+        EulerFlow(**cfg).fit(clouds, timestamps=[0.0, 0.1])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        EulerFlow(**cfg).fit(clouds, timestamps=[0.0, 0.2, 0.1])
+    with pytest.raises(ValueError, match=r"clouds\[1\]"):
+        EulerFlow(**cfg).fit([clouds[0], np.zeros((4, 2))])
+    with pytest.raises(RuntimeError, match="fit"):
+        EulerFlow(**cfg).track(clouds[0], 0, 1)
+
+
+# -- frames in, AV2-convention labels out ------------------------------------------
+class ConstantTeacher:
+    """Stands in for a pair teacher: every kept point moves by ``motion`` (common frame)."""
+
+    name = "nsfp"
+
+    def __init__(self, motion):
+        self.motion = np.asarray(motion, dtype=np.float32)
+
+    def config_dict(self):
+        return {"motion": self.motion.tolist()}
+
+    def fit(self, pc_t, pc_t1):
+        return np.tile(self.motion, (len(pc_t), 1))
+
+
+def ego_frames(n=3, seed=0):
+    """Frames in ego coordinates with a ground plane, a driving and turning ego."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-15, 15, (3000, 2)), rng.normal(0, 0.02, 3000)]
+    objects = np.c_[rng.uniform(-10, 10, (200, 2)), rng.uniform(0.8, 2.0, 200)]
+    world = np.r_[ground, objects].astype(np.float32)
+    frames = []
+    for t in range(n):
+        pose = yaw_transform(0.05 * t, tx=1.0 * t, ty=0.2 * t)
+        frames.append(SimpleNamespace(points=transform(invert_rigid(pose), world).astype(np.float32), pose=pose))
+    return frames, len(ground)
+
+
+def test_label_frames_converts_to_next_ego_frame():
+    frames, n_ground = ego_frames()
+    frames[0].points[5] = np.nan
+    motion = np.array([0.3, -0.1, 0.0])
+    labels = label_frames(frames, ConstantTeacher(motion))
+    assert len(labels) == 2
+    for t, lab in enumerate(labels):
+        p = frames[t].points
+        step = invert_rigid(frames[t + 1].pose) @ frames[t].pose
+        ego_only = rigid_flow(step, p.astype(np.float64))
+        g = lab["ground"]
+        assert g[:n_ground].mean() > 0.9 and g[n_ground:].mean() < 0.1  # estimated, not given
+        ok = lab["valid"]
+        assert np.allclose(lab["flow"][g & ok], ego_only[g & ok], atol=1e-4)
+        # Non-ground points: the common-frame motion, seen from frame t+1's ego axes.
+        anchor = invert_rigid(frames[1].pose)
+        R_t = (anchor @ frames[t].pose)[:3, :3]
+        expected = transform(step, p + motion @ R_t) - p
+        moving = ~g & ok
+        assert np.allclose(lab["flow"][moving], expected[moving], atol=1e-4)
+    assert not labels[0]["valid"][5] and np.isnan(labels[0]["flow"][5]).all()
