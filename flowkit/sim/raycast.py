@@ -1,0 +1,269 @@
+"""Vectorized ray casting against boxes, vertical cylinders, spheres and a height field.
+
+Every primitive is stored in its own local frame (rotation ``R`` world <- local,
+centre ``c``). A ray is moved into that frame once and tested against an
+axis-aligned shape there, so tilted objects cost nothing extra.
+
+Why azimuth culling: a spinning lidar's rays are sorted by world azimuth once
+per sweep; a primitive can only be hit by rays whose azimuth falls inside the
+angle its bounding circle subtends at the sensor, which is a contiguous slice
+of the sorted rays. Each primitive then tests only a few hundred rays instead
+of all of them, which keeps a 57k-ray sweep against hundreds of primitives in
+tens of milliseconds with plain numpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BOX, CYLINDER, SPHERE = 0, 1, 2
+GROUND = -1   # primitive index reported for height-field hits
+MISS = -2     # primitive index reported for rays that hit nothing
+
+
+@dataclass
+class Primitives:
+    """Struct of arrays, one row per primitive."""
+    kind: np.ndarray      # (P,) int8: BOX, CYLINDER or SPHERE
+    R: np.ndarray         # (P, 3, 3) world <- local rotation
+    c: np.ndarray         # (P, 3) centre in world
+    size: np.ndarray      # (P, 3): box half extents; cylinder (r, r, half height); sphere (r, r, r)
+    owner: np.ndarray     # (P,) int32: index of the object it belongs to, -1 for static structure
+    reflect: np.ndarray   # (P,) reflectivity in [0, 1] (drives intensity)
+    porosity: np.ndarray  # (P,) chance that a ray passes through (vegetation)
+
+    @staticmethod
+    def empty() -> "Primitives":
+        return Primitives(np.zeros(0, np.int8), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
+                          np.zeros(0, np.int32), np.zeros(0), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    @staticmethod
+    def concat(parts: list) -> "Primitives":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Primitives.empty()
+        return Primitives(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                            ("kind", "R", "c", "size", "owner", "reflect", "porosity")))
+
+    def take(self, idx) -> "Primitives":
+        return Primitives(self.kind[idx], self.R[idx], self.c[idx], self.size[idx], self.owner[idx],
+                          self.reflect[idx], self.porosity[idx])
+
+    def moved(self, pose: np.ndarray) -> "Primitives":
+        """These primitives (given in an object's frame) placed by a 4x4 world <- object pose."""
+        Rp = pose[:3, :3]
+        return Primitives(self.kind, Rp @ self.R, self.c @ Rp.T + pose[:3, 3], self.size, self.owner,
+                          self.reflect, self.porosity)
+
+    def bounding_radius_xy(self) -> np.ndarray:
+        # Conservative: the full 3D half-diagonal covers any tilt.
+        return np.linalg.norm(self.size, axis=1)
+
+
+def make_part(kind: int, center, half, yaw: float = 0.0, reflect: float = 0.5, porosity: float = 0.0,
+              owner: int = -1) -> Primitives:
+    """One primitive with a yaw-only orientation."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return Primitives(np.array([kind], np.int8), R[None], np.asarray(center, float)[None],
+                      np.asarray(half, float)[None], np.array([owner], np.int32),
+                      np.array([reflect], float), np.array([porosity], float))
+
+
+def signed_distance(prims: Primitives, xyz: np.ndarray) -> np.ndarray:
+    """(N, P) signed distance of world points to each primitive's surface (negative inside)."""
+    q = np.einsum("npk,pkj->npj", xyz[:, None, :] - prims.c[None], prims.R)  # local coords
+    h = prims.size[None]
+    out = np.empty(q.shape[:2])
+    box = prims.kind == BOX
+    if box.any():
+        d = np.abs(q[:, box]) - h[:, box]
+        out[:, box] = np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+    cyl = prims.kind == CYLINDER
+    if cyl.any():
+        d = np.stack([np.linalg.norm(q[:, cyl, :2], axis=-1) - h[:, cyl, 0],
+                      np.abs(q[:, cyl, 2]) - h[:, cyl, 2]], axis=-1)
+        out[:, cyl] = np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+    sph = prims.kind == SPHERE
+    if sph.any():
+        out[:, sph] = np.linalg.norm(q[:, sph], axis=-1) - h[:, sph, 0]
+    return out
+
+
+def _hit_box(o, d, half):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (-half - o) * inv
+        t2 = (half - o) * inv
+    tmin = np.minimum(t1, t2)
+    tmax = np.maximum(t1, t2)
+    tmin = np.where(np.isnan(tmin), -np.inf, tmin)
+    tmax = np.where(np.isnan(tmax), np.inf, tmax)
+    near = tmin.max(axis=1)
+    far = tmax.min(axis=1)
+    hit = (near <= far) & (near > 0)
+    axis = tmin.argmax(axis=1)
+    n = np.zeros_like(d)
+    rows = np.arange(len(d))
+    n[rows, axis] = -np.sign(d[rows, axis])
+    return np.where(hit, near, np.inf), n
+
+
+def _hit_cylinder(o, d, half):
+    r, hz = half[0], half[2]
+    a = d[:, 0] ** 2 + d[:, 1] ** 2
+    b = 2 * (o[0] * d[:, 0] + o[1] * d[:, 1])
+    c = o[0] ** 2 + o[1] ** 2 - r * r
+    disc = b * b - 4 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ts = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+    zs = o[2] + ts * d[:, 2]
+    ts = np.where((disc > 0) & (a > 1e-12) & (ts > 0) & (np.abs(zs) <= hz), ts, np.inf)
+    # End caps (seen from above or below).
+    cap_z = np.where(d[:, 2] < 0, hz, -hz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tc = (cap_z - o[2]) / d[:, 2]
+    xc = o[0] + tc * d[:, 0]
+    yc = o[1] + tc * d[:, 1]
+    tc = np.where((tc > 0) & (xc * xc + yc * yc <= r * r), tc, np.inf)
+    t = np.minimum(ts, tc)
+    p = o + t[:, None] * d
+    n = np.zeros_like(d)
+    side = ts <= tc
+    n[side, 0] = p[side, 0] / r
+    n[side, 1] = p[side, 1] / r
+    n[~side, 2] = np.sign(-d[~side, 2])
+    return t, n
+
+
+def _hit_sphere(o, d, half):
+    r = half[0]
+    b = 2 * (d @ o)
+    c = o @ o - r * r
+    disc = b * b - 4 * c
+    t = (-b - np.sqrt(np.maximum(disc, 0))) / 2
+    t = np.where((disc > 0) & (t > 0), t, np.inf)
+    p = o + np.where(np.isfinite(t), t, 0)[:, None] * d
+    return t, p / r
+
+
+_HIT = {BOX: _hit_box, CYLINDER: _hit_cylinder, SPHERE: _hit_sphere}
+
+
+def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, max_range: float, rng: np.random.Generator,
+         height_fn=None):
+    """Closest hit along each ray.
+
+    Returns ``(t, index, normal)``: range (inf on a miss), the index of the
+    primitive hit (``GROUND`` for the height field, ``MISS`` for nothing) and
+    the world-frame surface normal (used for intensity).
+    """
+    n = len(dirs)
+    best = np.full(n, np.inf)
+    index = np.full(n, MISS, np.int32)
+    normal = np.zeros((n, 3))
+    if height_fn is not None:
+        tg = ground_hit(origin, dirs, height_fn, max_range)
+        hit = np.isfinite(tg)
+        best[hit] = tg[hit]
+        index[hit] = GROUND
+    if len(prims) == 0:
+        return _finish(origin, dirs, best, index, normal, height_fn)
+    az = np.arctan2(dirs[:, 1], dirs[:, 0])
+    order = np.argsort(az, kind="stable")
+    az_sorted = az[order]
+    rel = prims.c[:, :2] - origin[:2]
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    rad = prims.bounding_radius_xy()
+    center_az = np.arctan2(rel[:, 1], rel[:, 0])
+    for p in np.flatnonzero(dist - rad < max_range):
+        if dist[p] <= rad[p] + 1e-6:
+            sel = order
+        else:
+            half = np.arcsin(min(1.0, rad[p] / dist[p])) + 1e-3
+            sel = _azimuth_slice(order, az_sorted, center_az[p] - half, center_az[p] + half)
+        if len(sel) == 0:
+            continue
+        R = prims.R[p]
+        o_local = (origin - prims.c[p]) @ R
+        d_local = dirs[sel] @ R
+        t, n_local = _HIT[int(prims.kind[p])](o_local, d_local, prims.size[p])
+        if prims.porosity[p] > 0:
+            t = np.where(rng.random(len(t)) < prims.porosity[p], np.inf, t)
+        closer = t < best[sel]
+        if not closer.any():
+            continue
+        idx = sel[closer]
+        best[idx] = t[closer]
+        index[idx] = p
+        normal[idx] = n_local[closer] @ R.T
+    return _finish(origin, dirs, best, index, normal, height_fn)
+
+
+def _finish(origin, dirs, best, index, normal, height_fn):
+    g = index == GROUND
+    if g.any():
+        p = origin + best[g, None] * dirs[g]
+        eps = 0.05
+        gx = (height_fn(p[:, 0] + eps, p[:, 1]) - height_fn(p[:, 0] - eps, p[:, 1])) / (2 * eps)
+        gy = (height_fn(p[:, 0], p[:, 1] + eps) - height_fn(p[:, 0], p[:, 1] - eps)) / (2 * eps)
+        nrm = np.stack([-gx, -gy, np.ones_like(gx)], axis=1)
+        normal[g] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    return best, index, normal
+
+
+def _azimuth_slice(order, az_sorted, lo, hi):
+    """Indices of rays with azimuth in [lo, hi], handling the wrap at +-pi."""
+    if hi - lo >= 2 * np.pi:
+        return order
+    lo = (lo + np.pi) % (2 * np.pi) - np.pi
+    hi = (hi + np.pi) % (2 * np.pi) - np.pi
+    i0 = np.searchsorted(az_sorted, lo, "left")
+    i1 = np.searchsorted(az_sorted, hi, "right")
+    if lo <= hi:
+        return order[i0:i1]
+    return np.concatenate([order[i0:], order[:i1]])
+
+
+def ground_hit(origin, dirs, height_fn, max_range, samples: int = 20, refine: int = 8):
+    """First crossing of each ray with the surface ``z = height_fn(x, y)``.
+
+    Samples the range geometrically (ground features are larger far away, and
+    the kerb step is found wherever it is), then refines the bracket with
+    bisection; only rays pointing down are tested.
+    """
+    t_out = np.full(len(dirs), np.inf)
+    down = np.flatnonzero(dirs[:, 2] < -1e-3)
+    if len(down) == 0:
+        return t_out
+    d = dirs[down]
+    ts = np.geomspace(0.3, max_range, samples)
+
+    def gap(t, rows=slice(None)):
+        p = origin + t[:, None] * d[rows]
+        return p[:, 2] - height_fn(p[:, 0], p[:, 1])
+
+    # (n, samples) heights above ground along each ray.
+    p = origin + ts[None, :, None] * d[:, None, :]
+    h = p[..., 2] - height_fn(p[..., 0], p[..., 1])
+    below = h <= 0
+    first = below.argmax(axis=1)
+    ok = below[np.arange(len(d)), first] & (first > 0)
+    rows = np.flatnonzero(ok)
+    lo = ts[first[rows] - 1]
+    hi = ts[first[rows]]
+    for _ in range(refine):
+        mid = 0.5 * (lo + hi)
+        above = gap(mid, rows) > 0
+        lo = np.where(above, mid, lo)
+        hi = np.where(above, hi, mid)
+    # Final secant step inside the small bracket: exact on locally planar ground.
+    glo, ghi = gap(lo, rows), gap(hi, rows)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(glo - ghi > 1e-12, lo + (hi - lo) * glo / (glo - ghi), hi)
+    t_out[down[rows]] = t
+    return t_out

@@ -1,0 +1,99 @@
+"""Sensor models: a spinning lidar and a pinhole depth camera.
+
+Both produce unit ray directions in the sensor frame (x forward, y left, z up)
+and carry the noise model applied to the returned ranges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    kind: str = "lidar"               # "lidar" (spinning) or "depth_camera" (pinhole)
+    beams: int = 32                   # lidar: number of lasers
+    fov: tuple = (-25.0, 15.0)        # lidar: vertical field of view, degrees (min, max elevation)
+    azimuth_step: float = 0.2         # lidar: degrees between firings
+    rate_hz: float = 10.0             # sweeps (frames) per second
+    range_noise: float = 0.02         # sigma of Gaussian range noise, m (depth camera: at 1 m, grows with z^2)
+    dropout: float = 0.02             # probability that a return is lost
+    max_range: float = 120.0          # m
+    min_range: float = 1.5            # m; closer returns (the ego vehicle itself) are discarded
+    mount_height: float = 1.8         # sensor height above the ego frame origin, m
+    width: int = 160                  # depth camera: pixels
+    height: int = 120                 # depth camera: pixels
+    hfov: float = 70.0                # depth camera: horizontal field of view, degrees
+
+    def __post_init__(self):
+        if self.kind not in ("lidar", "depth_camera"):
+            raise ValueError(f"sensor kind must be 'lidar' or 'depth_camera', got {self.kind!r}")
+        if int(self.beams) < 1 or self.azimuth_step <= 0 or self.rate_hz <= 0:
+            raise ValueError("sensor beams must be >= 1, azimuth_step and rate_hz > 0")
+        if not 0.0 <= self.dropout < 1.0 or self.range_noise < 0:
+            raise ValueError("sensor dropout must be in [0, 1) and range_noise >= 0")
+        if not self.fov[0] < self.fov[1]:
+            raise ValueError(f"sensor fov must be (min_deg, max_deg) with min < max, got {self.fov}")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError("sensor needs 0 <= min_range < max_range")
+
+    @property
+    def n_rays(self) -> int:
+        if self.kind == "depth_camera":
+            return self.width * self.height
+        return self.beams * int(round(360.0 / self.azimuth_step))
+
+    def directions(self) -> np.ndarray:
+        """(n_rays, 3) float64 unit directions in the sensor frame."""
+        if self.kind == "depth_camera":
+            return _pinhole_directions(self.width, self.height, self.hfov)
+        elev = np.deg2rad(np.linspace(self.fov[0], self.fov[1], int(self.beams)))
+        n_az = int(round(360.0 / self.azimuth_step))
+        az = np.deg2rad(np.arange(n_az) * (360.0 / n_az) - 180.0)
+        el, a = np.meshgrid(elev, az, indexing="ij")
+        ce = np.cos(el)
+        return np.stack([ce * np.cos(a), ce * np.sin(a), np.sin(el)], axis=-1).reshape(-1, 3)
+
+
+def _pinhole_directions(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    # Camera looks along +x with image u -> -y and v -> -z, so the frame stays z-up
+    # and the same ground and flow code applies to both sensors.
+    f = 0.5 * width / np.tan(np.deg2rad(hfov_deg) / 2)
+    u = np.arange(width) + 0.5 - width / 2
+    v = np.arange(height) + 0.5 - height / 2
+    uu, vv = np.meshgrid(u, v)
+    d = np.stack([np.full_like(uu, f), -uu, -vv], axis=-1).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+PRESETS = {
+    # Velodyne VLP-16: +-15 deg, 16 beams; cheap, for unit tests.
+    "vlp16": SensorConfig(beams=16, fov=(-15.0, 15.0), azimuth_step=0.4, max_range=100.0),
+    # VLP-32C-like (each of AV2's two lidars): the default.
+    "vlp32": SensorConfig(),
+    # HDL-64E-like (KITTI): 64 beams, about -24.8 to +2 deg.
+    "hdl64": SensorConfig(beams=64, fov=(-24.8, 2.0), azimuth_step=0.17, max_range=120.0),
+    # VLS-128-like: 128 beams, -25 to +15 deg.
+    "vls128": SensorConfig(beams=128, fov=(-25.0, 15.0), azimuth_step=0.2, max_range=200.0),
+    # Small RGB-D style depth camera for tabletop scenes (noise grows with depth squared).
+    "depth_camera": SensorConfig(kind="depth_camera", range_noise=0.002, dropout=0.01, max_range=4.0,
+                                 min_range=0.2, mount_height=0.0, rate_hz=15.0),
+}
+
+SENSOR_OPTIONS = {f.name for f in fields(SensorConfig)}
+
+
+def make_sensor(sensor="vlp32", **overrides) -> SensorConfig:
+    """A preset name or a SensorConfig, with field overrides (e.g. ``beams=64``)."""
+    if isinstance(sensor, SensorConfig):
+        base = sensor
+    elif isinstance(sensor, str):
+        if sensor not in PRESETS:
+            raise ValueError(f"unknown sensor preset {sensor!r}; choose one of {sorted(PRESETS)} or pass a SensorConfig")
+        base = PRESETS[sensor]
+    else:
+        raise TypeError(f"sensor must be a preset name or a SensorConfig, got {type(sensor).__name__}")
+    if "fov" in overrides:
+        overrides["fov"] = tuple(float(v) for v in overrides["fov"])
+    return replace(base, **overrides) if overrides else base

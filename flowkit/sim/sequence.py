@@ -1,0 +1,134 @@
+"""Render labelled sweeps from a world: points, classes, instances, boxes, exact flow."""
+from __future__ import annotations
+
+import numpy as np
+
+from flowkit.frame import Frame
+from flowkit.geometry import invert_rigid
+from flowkit.sim.classes import CLASS_NAMES
+from flowkit.sim.raycast import GROUND, MISS, cast
+from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
+from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
+
+
+def _split_options(options: dict):
+    sensor_opts = {k: v for k, v in options.items() if k in SENSOR_OPTIONS and k != "kind"}
+    world_opts = {k: v for k, v in options.items() if k in STREET_OPTIONS}
+    unknown = set(options) - set(sensor_opts) - set(world_opts) - {"noise"}
+    if unknown:
+        raise TypeError(f"unknown world option(s) {sorted(unknown)}; sensor options: {sorted(SENSOR_OPTIONS)}, "
+                        f"scene options: {sorted(STREET_OPTIONS)}")
+    if options.get("noise") is False:  # shorthand for an ideal sensor
+        sensor_opts.update(range_noise=0.0, dropout=0.0)
+    return sensor_opts, world_opts
+
+
+def make_sequence(seed: int, frames: int = 10, sensor="vlp32", scene: str = "street", **options) -> list[Frame]:
+    """A labelled synthetic sequence, deterministic from ``seed``.
+
+    ``sensor`` is a preset name ("vlp16", "vlp32", "hdl64", "vls128",
+    "depth_camera") or a :class:`SensorConfig`; sensor fields (beams, fov,
+    azimuth_step, rate_hz, range_noise, dropout, max_range, ...) and scene
+    density fields (moving_cars, trucks, pedestrians, cyclists, parked_cars,
+    trees, ego_speed, ...) can be overridden as keywords. ``noise=False``
+    turns off range noise and dropouts. ``scene="tabletop"`` renders small
+    moving objects on a table for the depth camera.
+
+    Every returned frame has flow: the world is simulated one step past the
+    last frame.
+    """
+    if int(frames) < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    world, cfg = build_world(seed, int(frames), sensor, scene, **options)
+    return render(world, cfg, int(frames), seed)
+
+
+def build_world(seed: int, frames: int, sensor="vlp32", scene: str = "street", **options):
+    """The world and sensor that :func:`make_sequence` renders (tests query the world's true surfaces)."""
+    sensor_opts, world_opts = _split_options(options)
+    if scene == "tabletop":
+        from flowkit.sim.tabletop import TabletopWorld, make_tabletop_config
+        if sensor == "vlp32" and "sensor" not in options:
+            sensor = "depth_camera"
+        cfg = make_sensor(sensor, **sensor_opts)
+        rng = np.random.default_rng([int(seed), 1])
+        world = TabletopWorld(rng, (frames + 1) / cfg.rate_hz, make_tabletop_config(world_opts))
+    elif scene == "street":
+        cfg = make_sensor(sensor, **sensor_opts)
+        rng = np.random.default_rng([int(seed), 0])
+        world = StreetWorld(rng, (frames + 1) / cfg.rate_hz, StreetConfig(**world_opts), horizon=cfg.max_range)
+    else:
+        raise ValueError(f"scene must be 'street' or 'tabletop', got {scene!r}")
+    return world, cfg
+
+
+def render(world, cfg: SensorConfig, frames: int, seed: int) -> list[Frame]:
+    dirs_sensor = cfg.directions()
+    dt = 1.0 / cfg.rate_hz
+    ego = [world.ego_pose(k * dt) for k in range(frames + 1)]
+    actor = [world.actor_poses(k * dt) for k in range(frames + 1)]
+    out = []
+    for k in range(frames):
+        rng = np.random.default_rng([int(seed), 2, k])
+        out.append(_render_frame(world, cfg, dirs_sensor, ego[k], ego[k + 1], actor[k], actor[k + 1], k * dt, rng))
+    return out
+
+
+def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng) -> Frame:
+    R = E0[:3, :3]
+    origin = E0[:3, 3] + R[:, 2] * cfg.mount_height
+    dirs = dirs_sensor @ R.T
+    prims = world.scene(A0, E0[:2, 3], cfg.max_range)
+    rng_t, index, normal = cast(origin, dirs, prims, cfg.max_range, rng, world.terrain)
+    keep = np.isfinite(rng_t) & (rng_t >= cfg.min_range) & (rng_t <= cfg.max_range) & (index != MISS)
+    if cfg.dropout > 0:
+        keep &= rng.random(len(keep)) >= cfg.dropout
+    idx = np.flatnonzero(keep)
+    r = rng_t[idx]
+    if cfg.range_noise > 0:
+        # Depth cameras: error grows with depth squared; lidar: constant sigma.
+        sigma = cfg.range_noise * (r * r if cfg.kind == "depth_camera" else 1.0)
+        r = r + rng.normal(0.0, 1.0, len(r)) * sigma
+    pw = origin + r[:, None] * dirs[idx]
+    prim = index[idx]
+    owner = np.where(prim >= 0, prims.owner[np.maximum(prim, 0)], -1)
+
+    # Ground truth: move each actor point with its actor's rigid motion t -> t+1.
+    qw = pw.copy()
+    for a in np.unique(owner[owner >= 0]):
+        sel = owner == a
+        M = A1[a] @ invert_rigid(A0[a])
+        qw[sel] = pw[sel] @ M[:3, :3].T + M[:3, 3]
+    inv0, inv1 = invert_rigid(E0), invert_rigid(E1)
+    p_ego = pw @ inv0[:3, :3].T + inv0[:3, 3]
+    flow = (qw @ inv1[:3, :3].T + inv1[:3, 3]) - p_ego
+    flow_comp = (qw - pw) @ inv0[:3, :3].T
+
+    n_cls = len(world.class_names)
+    classes = np.full(len(idx), -1, np.int16)
+    instance = np.zeros(len(idx), np.int32)
+    labelled = owner >= 0
+    actors = world.actors
+    cls_of = np.array([a.class_index for a in actors], np.int16)
+    tid_of = np.array([a.track_id for a in actors], np.int32)
+    if labelled.any():
+        classes[labelled] = cls_of[owner[labelled]]
+        instance[labelled] = tid_of[owner[labelled]]
+    assert n_cls == 0 or classes.max(initial=-1) < n_cls
+
+    # Intensity (0-255 like AV2): reflectivity times incidence, with speckle.
+    refl = np.where(prim >= 0, prims.reflect[np.maximum(prim, 0)], world.ground_reflect)
+    cosi = np.abs(np.einsum("ij,ij->i", normal[idx], dirs[idx]))
+    intensity = np.clip(255 * refl * (0.2 + 0.8 * cosi) * rng.uniform(0.8, 1.2, len(idx)), 0, 255)
+
+    boxes = []
+    for a in np.unique(owner[labelled]):
+        P = inv0 @ A0[a]
+        l, w, h = actors[a].size
+        c = P[:3, :3] @ np.array([0.0, 0.0, h / 2]) + P[:3, 3]
+        yaw = np.arctan2(P[1, 0], P[0, 0])
+        boxes.append([c[0], c[1], c[2], l, w, h, yaw, actors[a].class_index, actors[a].track_id])
+    points = np.column_stack([p_ego, intensity]).astype(np.float32)
+    return Frame(points=points, pose=E0, timestamp=t, classes=classes, class_names=world.class_names,
+                 instance=instance, boxes=np.array(boxes, float).reshape(-1, 9), is_ground=prim == GROUND,
+                 flow=flow.astype(np.float32), flow_compensated=flow_comp.astype(np.float32))

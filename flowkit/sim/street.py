@@ -1,0 +1,340 @@
+"""A procedural street: terrain, buildings, vegetation, parked and moving actors.
+
+Layout (world frame, the road runs along +x):
+
+    |y| <  3.5   two inner lanes (centres +-1.75), the ego drives at y = -1.75
+    |y| <  7.0   two outer lanes (centres +-5.25), cars, trucks, buses
+    |y| <  8.4   bike lanes (centres +-7.6)
+    |y| < 10.4   parking lanes (centres +-9.3)
+    10.4..14.5   sidewalks, 15 cm kerb; poles and trees on the road side
+    > 15         building frontage with gaps (alleys), walls, hedges
+A cross street at ``x = cross_x`` interrupts the buildings and kerbs; some
+pedestrians cross the road near it. Traffic drives on the right: +x on y < 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from flowkit.geometry import yaw_transform
+from flowkit.sim.classes import CLASS_NAMES, class_index
+from flowkit.sim.motion import FixedMotion, PathMotion
+from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
+
+ROAD_HALF = 10.4
+SIDEWALK_OUT = 14.5
+KERB = 0.15
+CROSS_HALF = 10.4
+
+
+@dataclass(frozen=True)
+class StreetConfig:
+    moving_cars: int = 12
+    trucks: int = 2            # box trucks, trucks and buses
+    pedestrians: int = 24
+    cyclists: int = 6
+    parked_cars: int = 16
+    trees: int = 20
+    ego_speed: float | None = None   # m/s; None draws 5-11 m/s from the seed
+    pedestrian_speed: tuple = (0.5, 2.0)
+    cyclist_speed: tuple = (3.0, 7.0)
+    standing_share: float = 0.15     # pedestrians who stand still (foreground static)
+    group_share: float = 0.4         # pedestrians walking in groups of 2-3
+    crossing_share: float = 0.2      # pedestrians who cross the road
+
+
+STREET_OPTIONS = {f.name for f in fields(StreetConfig)}
+
+
+def _smoothstep(x, width=0.06):
+    u = np.clip(x / width + 0.5, 0.0, 1.0)
+    return u * u * (3 - 2 * u)
+
+
+class Terrain:
+    """Height field: slope + undulation + road camber + raised sidewalks."""
+
+    def __init__(self, rng, cross_x: float):
+        self.sx = rng.uniform(-0.03, 0.03)
+        self.sy = rng.uniform(-0.008, 0.008)
+        self.a1, self.k1, self.p1 = rng.uniform(0.15, 0.4), 2 * np.pi / rng.uniform(80, 160), rng.uniform(0, 6.3)
+        self.a2, self.k2, self.p2 = rng.uniform(0.03, 0.1), 2 * np.pi / rng.uniform(20, 40), rng.uniform(0, 6.3)
+        self.k3, self.p3 = 2 * np.pi / rng.uniform(20, 40), rng.uniform(0, 6.3)
+        self.cross_x = cross_x
+
+    def height(self, x, y):
+        ay = np.abs(y)
+        z = (self.sx * x + self.sy * y + self.a1 * np.sin(self.k1 * x + self.p1)
+             + self.a2 * np.sin(self.k2 * x + self.p2) * np.sin(self.k3 * y + self.p3))
+        z = z - 0.015 * np.minimum(ay, ROAD_HALF)  # camber: the road crown drains to the kerbs
+        side = _smoothstep(ay - ROAD_HALF) * _smoothstep(np.abs(x - self.cross_x) - CROSS_HALF)
+        return z + KERB * side
+
+    def __call__(self, x, y):
+        return self.height(x, y)
+
+
+@dataclass
+class Actor:
+    track_id: int
+    class_index: int
+    parts: Primitives           # in the actor's frame (origin on the ground, under the box centre)
+    size: np.ndarray            # l, w, h of the labelled box
+    motion: object              # PathMotion or FixedMotion
+
+    def pose(self, t: float, terrain: Terrain) -> np.ndarray:
+        p, yaw = self.motion.xy_yaw(t)
+        return yaw_transform(yaw, p[0], p[1], float(terrain(p[0], p[1])))
+
+
+def _car_parts(rng, owner):
+    l, w = rng.uniform(4.0, 5.0), rng.uniform(1.75, 1.95)
+    hb = rng.uniform(0.7, 0.9)
+    hc = rng.uniform(0.45, 0.6)
+    refl = rng.uniform(0.3, 0.9)
+    parts = [make_part(BOX, (0, 0, 0.2 + hb / 2), (l / 2, w / 2, hb / 2), reflect=refl, owner=owner),
+             make_part(BOX, (-0.15 * l, 0, 0.2 + hb + hc / 2), (0.27 * l, w / 2 - 0.12, hc / 2), reflect=refl * 0.6,
+                       owner=owner)]
+    # Wheels make the low side of the car visible below the body, as in real sweeps.
+    for sx in (-0.33 * l, 0.33 * l):
+        for sy in (-w / 2 + 0.15, w / 2 - 0.15):
+            wheel = make_part(CYLINDER, (0, 0, 0), (0.33, 0.33, 0.11), reflect=0.1, owner=owner)
+            wheel.R = np.array([[[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]])  # axle along y
+            wheel.c = np.array([[sx, sy, 0.33]])
+            parts.append(wheel)
+    return Primitives.concat(parts), np.array([l, w, 0.2 + hb + hc])
+
+
+def _truck_parts(rng, owner):
+    kind = rng.choice(["BOX_TRUCK", "TRUCK", "BUS"])
+    refl = rng.uniform(0.3, 0.8)
+    if kind == "BUS":
+        l, w, h = rng.uniform(10.5, 12.5), 2.55, rng.uniform(3.0, 3.3)
+        parts = [make_part(BOX, (0, 0, 0.3 + (h - 0.3) / 2), (l / 2, w / 2, (h - 0.3) / 2), reflect=refl, owner=owner)]
+    else:
+        l, w, h = rng.uniform(6.5, 9.0), rng.uniform(2.3, 2.5), rng.uniform(3.0, 3.8)
+        cab = 2.0
+        parts = [make_part(BOX, (l / 2 - cab / 2, 0, 0.4 + (h * 0.75 - 0.4) / 2), (cab / 2, w / 2 - 0.05, (h * 0.75 - 0.4) / 2),
+                           reflect=refl, owner=owner),
+                 make_part(BOX, (-cab / 2 - 0.1, 0, 0.8 + (h - 0.8) / 2), ((l - cab - 0.2) / 2, w / 2, (h - 0.8) / 2),
+                           reflect=rng.uniform(0.4, 0.9), owner=owner)]
+    return Primitives.concat(parts), np.array([l, w, h]), kind
+
+
+def _pedestrian_parts(rng, owner):
+    s = rng.uniform(0.85, 1.1)
+    parts = [make_part(BOX, (0, 0, 0.43 * s), (0.13, 0.18, 0.43 * s), reflect=0.3, owner=owner),       # legs
+             make_part(CYLINDER, (0, 0, 1.15 * s), (0.19, 0.19, 0.3 * s), reflect=0.4, owner=owner),   # torso
+             make_part(SPHERE, (0, 0, 1.58 * s), (0.12 * s,) * 3, reflect=0.35, owner=owner)]          # head
+    return Primitives.concat(parts), np.array([0.5, 0.6, 1.72 * s])
+
+
+def _cyclist_parts(rng, owner):
+    # Bike and rider are one instance, as AV2 labels BICYCLIST.
+    parts = [make_part(BOX, (0, 0, 0.5), (0.85, 0.12, 0.38), reflect=0.35, owner=owner),             # bicycle
+             make_part(CYLINDER, (-0.1, 0, 1.25), (0.2, 0.2, 0.32), reflect=0.4, owner=owner),        # rider
+             make_part(SPHERE, (0.0, 0, 1.72), (0.13,) * 3, reflect=0.4, owner=owner)]                # head
+    return Primitives.concat(parts), np.array([1.8, 0.6, 1.85])
+
+
+class StreetWorld:
+    """Everything needed to render sweeps at any time ``t`` in ``[0, duration]``."""
+
+    class_names = CLASS_NAMES
+    ground_reflect = 0.15
+
+    def __init__(self, rng: np.random.Generator, duration: float, cfg: StreetConfig = StreetConfig(),
+                 horizon: float = 120.0):
+        self.cfg = cfg
+        ego_speed = rng.uniform(5.0, 11.0) if cfg.ego_speed is None else float(cfg.ego_speed)
+        travel = ego_speed * duration
+        self.x_lo, self.x_hi = -20.0, travel + 40.0  # where actors are spawned (around the ego's route)
+        cross_x = rng.uniform(self.x_lo + 25, self.x_hi + 10)
+        self.terrain = Terrain(rng, cross_x)
+        self.ego = PathMotion([(0.0, -1.75), (travel + 1.0, -1.75)], ego_speed, wobble=0.05,
+                              phase=rng.uniform(0, 6.3), smooth=0)
+        self.ego_speed = ego_speed
+        self.static = self._static_structure(rng, -horizon - 10, travel + horizon + 10, cross_x)
+        self.actors: list[Actor] = []
+        self._spawn(rng, duration, cross_x)
+
+    # --- static structure -------------------------------------------------------------
+    def _static_structure(self, rng, x0, x1, cross_x):
+        parts = []
+        for side in (-1.0, 1.0):
+            x = x0
+            while x < x1:
+                length = rng.uniform(8, 35)
+                if abs(x + length / 2 - cross_x) < CROSS_HALF + length / 2 + 4:
+                    x = cross_x + CROSS_HALF + 4.5  # the cross street leaves an opening
+                    continue
+                front = SIDEWALK_OUT + rng.uniform(0.5, 3.5)
+                if rng.random() < 0.15:  # a wall or fence instead of a building
+                    h, depth = rng.uniform(1.2, 2.5), 0.3
+                else:
+                    h, depth = rng.uniform(4, 25), rng.uniform(8, 20)
+                yc = side * (front + depth / 2)
+                parts.append(make_part(BOX, (x + length / 2, yc, h / 2 - 0.5), (length / 2, depth / 2, h / 2 + 0.5),
+                                       reflect=rng.uniform(0.15, 0.6)))
+                if rng.random() < 0.3:  # hedge in front
+                    hh = rng.uniform(0.6, 1.3)
+                    parts.append(make_part(BOX, (x + length / 2, side * (front - 0.5), hh / 2), (length / 2 - 0.5, 0.4, hh / 2 + 0.2),
+                                           reflect=0.25, porosity=0.35))
+                x += length + (rng.uniform(1.5, 6) if rng.random() < 0.4 else 0.0)
+            # Poles (street lights, signs) near the kerb.
+            x = x0 + rng.uniform(0, 20)
+            while x < x1:
+                if abs(x - cross_x) > CROSS_HALF:
+                    h = rng.uniform(4, 8)
+                    parts.append(make_part(CYLINDER, (x, side * 10.9, h / 2), (0.12, 0.12, h / 2 + 0.3), reflect=0.5))
+                x += rng.uniform(15, 35)
+        # Trees: trunk + porous canopy, along the sidewalk.
+        n_trees = int(self.cfg.trees * (x1 - x0) / 300.0)
+        for _ in range(n_trees):
+            x = rng.uniform(x0, x1)
+            if abs(x - cross_x) < CROSS_HALF + 2:
+                continue
+            y = rng.choice([-1, 1]) * rng.uniform(11.2, 14.0)
+            trunk, r = rng.uniform(2.0, 3.5), rng.uniform(1.3, 2.8)
+            parts.append(make_part(CYLINDER, (x, y, trunk / 2), (0.18, 0.18, trunk / 2 + 0.3), reflect=0.3))
+            parts.append(make_part(SPHERE, (x, y, trunk + 0.8 * r), (r, r, r), reflect=0.35, porosity=0.4))
+        prims = Primitives.concat(parts)
+        # Rest the structure on the terrain.
+        prims.c[:, 2] += self.terrain(prims.c[:, 0], prims.c[:, 1])
+        return prims
+
+    # --- actors ---------------------------------------------------------------------------
+    def _add(self, class_name, parts_fn, motion, rng):
+        owner = len(self.actors)
+        out = parts_fn(rng, owner)
+        parts, size = out[0], out[1]
+        name = out[2] if len(out) > 2 else class_name
+        self.actors.append(Actor(owner + 1, class_index(name), parts, size, motion))
+
+    def _lane_slots(self, rng, n, lo, hi, spacing):
+        """Up to n positions in [lo, hi] at least ``spacing`` apart."""
+        xs = []
+        for _ in range(20 * n):
+            if len(xs) == n:
+                break
+            x = rng.uniform(lo, hi)
+            if all(abs(x - o) >= spacing for o in xs):
+                xs.append(x)
+        return xs
+
+    def _spawn(self, rng, duration, cross_x):
+        cfg, ego_v = self.cfg, self.ego_speed
+        lo, hi = self.x_lo, self.x_hi
+        # Lanes: (centre y, direction, lane speed). Cars in the ego's lane match its speed.
+        lanes = [(-1.75, 1, ego_v), (-5.25, 1, rng.uniform(6, 13)),
+                 (1.75, -1, rng.uniform(8, 14)), (5.25, -1, rng.uniform(6, 12))]
+        n_cars = cfg.moving_cars
+        per_lane = np.bincount(rng.integers(0, 4, n_cars), minlength=4)
+        trucks = np.bincount(rng.choice([1, 3], cfg.trucks), minlength=4) if cfg.trucks else np.zeros(4, int)
+        for li, (y, direction, v) in enumerate(lanes):
+            # Oncoming traffic is spawned further ahead so that it passes the ego during the sequence.
+            span = (lo - 30, hi + 60) if direction > 0 else (lo, hi + v * duration + 40)
+            slots = self._lane_slots(rng, per_lane[li] + trucks[li], *span, spacing=14.0)
+            if li == 0:
+                slots = [x for x in slots if abs(x) > 12.0]  # keep clear of the ego itself
+            kinds = ["truck"] * min(trucks[li], len(slots)) + ["car"] * len(slots)
+            for x, kind in zip(slots, kinds):
+                speed = max(0.0, v + rng.uniform(-0.4, 0.4)) if li else v
+                path = [(x, y), (x + direction * 50.0, y)]
+                motion = PathMotion(path, speed, wobble=0.04, phase=rng.uniform(0, 6.3), smooth=0)
+                if kind == "truck":
+                    self._add("TRUCK", _truck_parts, motion, rng)
+                else:
+                    self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
+        # Parked cars in the parking lanes.
+        for x, side in zip(self._lane_slots(rng, cfg.parked_cars, lo - 30, hi + 50, 6.0),
+                           rng.choice([-1.0, 1.0], cfg.parked_cars)):
+            if abs(x - cross_x) < CROSS_HALF + 3:
+                continue
+            yaw = 0.0 if side < 0 else np.pi
+            self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
+        # Cyclists in the bike lanes.
+        for _ in range(cfg.cyclists):
+            side = rng.choice([-1.0, 1.0])
+            direction = -side  # right-hand traffic
+            v = rng.uniform(*cfg.cyclist_speed)
+            x = rng.uniform(lo, hi) if direction > 0 else rng.uniform(lo, hi + v * duration)
+            path = [(x, side * 7.6 + rng.normal(0, 0.2)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.2)),
+                    (x + direction * 50, side * 7.6 + rng.normal(0, 0.2))]
+            self._add("BICYCLIST", _cyclist_parts, PathMotion(path, v, wobble=0.05, phase=rng.uniform(0, 6.3)), rng)
+        # Pedestrians: wandering walkers on the sidewalks, groups, standers and road crossers.
+        remaining = cfg.pedestrians
+        while remaining > 0:
+            group = 1
+            if rng.random() < cfg.group_share and remaining >= 2:
+                group = int(min(remaining, rng.integers(2, 4)))
+            remaining -= group
+            speed = 0.0 if rng.random() < cfg.standing_share else rng.uniform(*cfg.pedestrian_speed)
+            crossing = speed > 0 and rng.random() < cfg.crossing_share
+            path = self._walk_path(rng, crossing, cross_x, speed * duration + 10)
+            for g in range(group):
+                offset = np.array([0.0, 0.0]) if g == 0 else rng.normal(0, 0.25, 2) + [0.0, 0.65 * g]
+                motion = PathMotion(path + offset, speed, s0=-0.6 * g * rng.random(), wobble=0.1 if speed else 0.0,
+                                    wobble_period=rng.uniform(1.0, 2.0), phase=rng.uniform(0, 6.3), smooth=3)
+                self._add("PEDESTRIAN", _pedestrian_parts, motion, rng)
+
+    def _walk_path(self, rng, crossing, cross_x, length):
+        """A wandering path: heading drifts at random, the walker stays on the sidewalk band."""
+        side = rng.choice([-1.0, 1.0])
+        if crossing:
+            x = cross_x + rng.choice([-1, 1]) * rng.uniform(CROSS_HALF + 1, CROSS_HALF + 6)
+            y0 = side * rng.uniform(11, 13.5)
+            pts = [(x, y0), (x + rng.normal(0, 0.5), y0 - side * 5), (x + rng.normal(0, 1.0), 0.0),
+                   (x + rng.normal(0, 1.0), -y0 + side * 2), (x + rng.normal(0, 1.0), -y0)]
+            heading = rng.choice([0.0, np.pi])
+            p = np.array(pts[-1], float)
+            for _ in range(int(length / 2) + 2):
+                heading += rng.normal(0, 0.3)
+                step = 2.0 * np.array([np.cos(heading), 0.4 * np.sin(heading)])
+                p = p + step
+                p[1] = np.clip(p[1], -14.0 if -side < 0 else 11.0, -11.0 if -side < 0 else 14.0)
+                pts.append(tuple(p))
+            return np.array(pts)
+        x = rng.uniform(self.x_lo - 10, self.x_hi + 10)
+        y = side * rng.uniform(11.2, 14.0)
+        heading = rng.choice([0.0, np.pi]) + rng.normal(0, 0.2)
+        pts = [(x, y)]
+        for _ in range(int(length / 2) + 2):
+            heading += rng.normal(0, 0.35)
+            x += 2.0 * np.cos(heading)
+            y += 2.0 * 0.5 * np.sin(heading)
+            ay = np.clip(abs(y), 11.0, 14.2)
+            y = side * ay
+            pts.append((x, y))
+        return np.array(pts)
+
+    # --- queries --------------------------------------------------------------------------
+    def ego_pose(self, t: float) -> np.ndarray:
+        """world <- ego: on the terrain, pitched and rolled by its slope."""
+        p, yaw = self.ego.xy_yaw(t)
+        z = float(self.terrain(p[0], p[1]))
+        e = 0.5
+        c, s = np.cos(yaw), np.sin(yaw)
+        fwd = (self.terrain(p[0] + e * c, p[1] + e * s) - self.terrain(p[0] - e * c, p[1] - e * s)) / (2 * e)
+        left = (self.terrain(p[0] - e * s, p[1] + e * c) - self.terrain(p[0] + e * s, p[1] - e * c)) / (2 * e)
+        pitch, roll = -np.arctan(fwd), np.arctan(left)
+        Ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+        Rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+        T = yaw_transform(yaw, p[0], p[1], z)
+        T[:3, :3] = T[:3, :3] @ Ry @ Rx
+        return T
+
+    def actor_poses(self, t: float) -> np.ndarray:
+        return np.stack([a.pose(t, self.terrain) for a in self.actors]) if self.actors else np.zeros((0, 4, 4))
+
+    def scene(self, poses: np.ndarray, center_xy, radius: float) -> Primitives:
+        """Static structure plus actors placed by ``poses``, within ``radius`` of a point."""
+        near = [a.parts.moved(P) for a, P in zip(self.actors, poses)
+                if np.hypot(*(P[:2, 3] - center_xy)) < radius + 15]
+        return Primitives.concat([self.static] + near)
+
+    def actor_surface_distance(self, index: int, pose: np.ndarray, xyz_world: np.ndarray) -> np.ndarray:
+        """Unsigned distance of world points to actor ``index``'s surface when placed at ``pose``."""
+        from flowkit.sim.raycast import signed_distance
+        return np.abs(signed_distance(self.actors[index].parts.moved(pose), xyz_world)).min(axis=1)

@@ -1,0 +1,167 @@
+"""Ground-truth correctness, label consistency and determinism of the synthetic world."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit.frame import Frame, ego_motion
+from flowkit.geometry import rigid_flow, transform
+from flowkit.sim import CLASS_NAMES, make_sequence, make_split, split_seeds
+from flowkit.sim.sequence import build_world, render
+
+MOVING = 0.05  # m per frame (0.5 m/s at 10 Hz), the AV2 dynamic threshold
+
+
+@pytest.fixture(scope="module")
+def clean():
+    """Four noise-free VLP-32 sweeps with the world that made them."""
+    world, cfg = build_world(3, 4, noise=False)
+    return world, cfg, render(world, cfg, 4, 3)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return make_sequence(5, frames=4)
+
+
+def test_class_names_match_real_labels(real_pair_a):
+    assert CLASS_NAMES == tuple(str(c) for c in real_pair_a["category_names"])
+
+
+def test_class_names_are_the_av2_alphabetical_list():
+    assert len(CLASS_NAMES) == 30 and list(CLASS_NAMES) == sorted(CLASS_NAMES)
+
+
+def test_frames_have_the_documented_fields(noisy):
+    for f in noisy:
+        n = len(f.points)
+        assert 20_000 < n < 60_000
+        assert f.points.dtype == np.float32 and f.points.shape[1] == 4
+        assert f.pose.shape == (4, 4) and f.pose.dtype == np.float64
+        assert f.classes.shape == (n,) and f.classes.dtype == np.int16
+        assert f.instance.shape == (n,) and f.instance.dtype == np.int32
+        assert f.is_ground.dtype == bool and 0.2 < f.is_ground.mean() < 0.8
+        assert f.flow.shape == (n, 3) and f.flow.dtype == np.float32
+        assert f.flow_compensated.shape == (n, 3) and f.flow_compensated.dtype == np.float32
+        assert f.boxes.shape[1] == 9 and len(f.boxes) > 5
+        assert f.class_names == CLASS_NAMES
+        assert np.isfinite(f.points).all() and np.isfinite(f.flow).all()
+        assert (f.points[:, 3] >= 0).all() and (f.points[:, 3] <= 255).all()
+    assert np.allclose(np.diff([f.timestamp for f in noisy]), 0.1)
+
+
+def test_flow_is_ego_flow_plus_rotated_object_motion(noisy):
+    for f, g in zip(noisy, noisy[1:]):
+        T = ego_motion(f, g)
+        expected = rigid_flow(T, f.xyz.astype(np.float64)) + f.flow_compensated @ T[:3, :3].T
+        assert np.abs(expected - f.flow).max() < 1e-4
+        assert not np.allclose(T, np.eye(4))  # the ego really moves
+
+
+def test_moving_points_land_on_the_true_surface_without_noise(clean):
+    world, cfg, frames = clean
+    checked = 0
+    for k in range(len(frames) - 1):
+        f, g = frames[k], frames[k + 1]
+        poses = world.actor_poses((k + 1) / cfg.rate_hz)
+        moving = np.linalg.norm(f.flow_compensated, axis=1) > MOVING
+        world_next = transform(g.pose, (f.xyz + f.flow).astype(np.float64))
+        for tid in np.unique(f.instance[moving]):
+            sel = moving & (f.instance == tid)
+            d = world.actor_surface_distance(tid - 1, poses[tid - 1], world_next[sel])
+            assert d.max() < 1e-3, (tid, d.max())
+            checked += 1
+    assert checked > 20
+
+
+def test_moving_points_land_on_the_objects_next_points_with_noise(noisy):
+    medians = []
+    for f, g in zip(noisy, noisy[1:]):
+        moving = np.linalg.norm(f.flow_compensated, axis=1) > MOVING
+        q = f.xyz + f.flow
+        for tid in np.unique(f.instance[moving]):
+            src = q[moving & (f.instance == tid)]
+            dst = g.xyz[g.instance == tid]
+            if len(src) < 10 or len(dst) < 10:
+                continue
+            d = np.sqrt(((src[:, None, :] - dst[None, :, :]) ** 2).sum(-1)).min(axis=1)
+            medians.append(np.median(d))
+    assert len(medians) > 10
+    assert np.median(medians) < 0.15 and np.percentile(medians, 90) < 0.3
+
+
+def test_static_points_have_zero_object_motion(noisy):
+    for f in noisy:
+        static = f.instance == 0
+        assert np.abs(f.flow_compensated[static]).max() == 0.0
+        assert (f.classes[static] == -1).all() and (f.classes[~static] >= 0).all()
+        assert not f.is_ground[~static].any()
+
+
+def test_parked_cars_are_labelled_and_still(noisy):
+    f = noisy[0]
+    car = CLASS_NAMES.index("REGULAR_VEHICLE")
+    speeds = {}
+    for tid in np.unique(f.instance[f.classes == car]):
+        speeds[tid] = np.linalg.norm(f.flow_compensated[f.instance == tid], axis=1).max()
+    assert any(v == 0.0 for v in speeds.values()) and any(v > MOVING for v in speeds.values())
+
+
+def test_instances_have_one_class_and_sit_in_their_box(noisy):
+    seen = {}
+    for f in noisy:
+        box_of = {int(b[8]): b for b in f.boxes}
+        assert set(np.unique(f.instance[f.instance > 0])) == set(box_of)
+        for tid in box_of:
+            sel = f.instance == tid
+            cls = np.unique(f.classes[sel])
+            assert len(cls) == 1 and cls[0] == int(box_of[tid][7])
+            assert seen.setdefault(tid, cls[0]) == cls[0]  # the class never changes over time
+            x, y, z, l, w, h, yaw = box_of[tid][:7]
+            p = f.xyz[sel].astype(np.float64) - [x, y, z]
+            c, s = np.cos(yaw), np.sin(yaw)
+            local = np.column_stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1], p[:, 2]])
+            # 10 cm covers range noise and the box being yaw-only while the ego pitches.
+            assert (np.abs(local) <= np.array([l, w, h]) / 2 + 0.1).all(), tid
+
+
+def test_vulnerable_road_users_are_seen_near_the_ego():
+    frames = make_sequence(11, frames=3)
+    ped, cyc = CLASS_NAMES.index("PEDESTRIAN"), CLASS_NAMES.index("BICYCLIST")
+    near = [np.abs(f.xyz[:, :2]).max(axis=1) <= 35.0 for f in frames]
+    assert sum(((f.classes == ped) & m).sum() for f, m in zip(frames, near)) > 100
+    assert sum(((f.classes == cyc) & m).sum() for f, m in zip(frames, near)) > 50
+
+
+def test_deterministic_by_seed():
+    a = make_sequence(7, frames=2, sensor="vlp16")
+    b = make_sequence(7, frames=2, sensor="vlp16")
+    c = make_sequence(8, frames=2, sensor="vlp16")
+    for x, y in zip(a, b):
+        for name in ("points", "pose", "classes", "instance", "boxes", "is_ground", "flow", "flow_compensated"):
+            assert np.array_equal(getattr(x, name), getattr(y, name)), name
+    assert a[0].points.shape != c[0].points.shape or not np.array_equal(a[0].points, c[0].points)
+
+
+def test_sensor_options_change_the_sweep():
+    base = make_sequence(2, frames=1, sensor="vlp16")[0]
+    more = make_sequence(2, frames=1, sensor="vlp16", beams=32)[0]
+    short = make_sequence(2, frames=1, sensor="vlp16", max_range=30.0)[0]
+    assert len(more.points) > 1.6 * len(base.points)
+    # Range is measured from the sensor, mounted 1.8 m above the ego origin; + range noise.
+    assert np.linalg.norm(short.xyz - [0, 0, 1.8], axis=1).max() <= 30.0 + 0.15
+    with pytest.raises(TypeError, match="unknown world option"):
+        make_sequence(2, frames=1, beems=3)
+    with pytest.raises(ValueError, match="frames"):
+        make_sequence(2, frames=0)
+
+
+def test_split_seeds_are_disjoint_and_stable():
+    sets = {s: set(split_seeds(s, 1000)) for s in ("train", "val", "test")}
+    assert not (sets["train"] & sets["val"]) and not (sets["train"] & sets["test"]) and not (sets["val"] & sets["test"])
+    assert split_seeds("val", 3) == split_seeds("val", 3)
+    assert split_seeds("train", 2, start=5) == split_seeds("train", 7)[5:]
+    with pytest.raises(ValueError, match="split"):
+        split_seeds("dev", 3)
+    seed, seq = next(make_split("test", 1, frames=1, sensor="vlp16"))
+    assert seed == split_seeds("test", 1)[0] and isinstance(seq[0], Frame)
