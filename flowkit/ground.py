@@ -1,15 +1,37 @@
-"""Map-free ground removal (numpy only).
+"""Map-free ground removal (numpy only; it runs inside every ``predict``).
 
-Method: a progressive morphological filter (Zhang et al., 2003) on a BEV
-raster of the lowest point per cell. Opening the raster with windows that grow
-past the size of the largest object removes objects (cars, buses, walls) while
-following the terrain; a height threshold that grows with the window lets the
-filter follow slopes. A point is ground when it lies within ``max_height`` of
-the estimated ground surface at its cell.
+Method, on a bird's-eye-view raster of ``cell``-sized columns:
 
-Why this method: it needs no sensor model (works for any lidar or depth
-camera whose z axis points up), no training, and runs in a few milliseconds
-with separable min/max filters on a coarse raster.
+1. Per column, the *bottom layer* is the set of points within ``layer`` of
+   the column's lowest point. A column is a ground candidate only when that
+   layer is thin (z standard deviation <= ``flat_std``) and few of the
+   column's points stand on it (fraction of points between ``layer`` and
+   ``stack_height`` above the lowest point <= ``max_stack``). This rejects
+   walls, car sides, trunks and vegetation, whose lowest points are the
+   bottom of a vertical surface rather than a horizontal one.
+2. A candidate must also be locally low: its layer height may rise at most
+   ``rise + slope * distance`` above the morphological opening of the
+   lowest-point raster (on a 2x coarser raster, window ``2*reach+1``). This
+   rejects flat tops of objects (car roofs, shelter roofs) wherever anything
+   lower was seen around them. The opening rather than a plain minimum keeps
+   isolated low outliers (multipath returns) from pulling the surface down.
+3. Columns that are not accepted (mixed columns where an object stands on
+   the road, or empty ones) take the mean height of accepted neighbours
+   within ``fill`` cells; columns with no accepted neighbour have no ground.
+4. A point is ground when it lies at most ``max_height`` above its column's
+   ground height.
+
+Why not a plain lowest-point or morphological filter: on clouds whose ground
+was already removed (common in published scene-flow data, such as both real
+Argoverse 2 pairs used in this project), the lowest point of every column is
+the bottom of an object, so such filters label the lower 0.3 m of every car
+and wall as ground and the model then gives those points no object motion.
+Requiring an observed horizontal surface makes the filter remove (almost)
+nothing from such clouds while still removing a raw sweep's road.
+
+The z axis must point up; the ground need not be at z = 0 (any sensor height
+works) and may slope gently. Non-finite rows and points farther than
+``max_range`` (in x or y) from the origin are never ground.
 """
 from __future__ import annotations
 
@@ -20,84 +42,199 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GroundConfig:
-    cell: float = 1.0            # raster cell size, m
-    windows: tuple = (3, 5, 9, 17)  # opening window sizes, cells (largest > biggest object)
-    slope: float = 0.15          # terrain slope the filter tolerates (rise over run)
-    base_threshold: float = 0.3  # object height threshold at the smallest window, m
-    max_threshold: float = 2.5   # threshold cap, m
-    max_height: float = 0.3      # a point this close above the surface is ground, m
+    cell: float = 1.0          # raster column size, m
+    layer: float = 0.25        # thickness of a column's bottom layer, m
+    flat_std: float = 0.07     # max z standard deviation of a ground column's bottom layer, m
+    stack_height: float = 2.0  # points up to this height above the bottom count as standing on it, m
+    max_stack: float = 0.3     # max fraction of a ground column's points standing on the bottom layer
+    reach: int = 3             # half window of the lowness test, in coarse (2 * cell) columns
+    rise: float = 0.3          # a ground column may be this much above the local low surface, m ...
+    slope: float = 0.1         # ... plus this rise per metre of distance (terrain slope)
+    step: float = 0.5          # max height step between neighbouring coarse cells of one ground surface, m
+    min_area: int = 8          # a ground surface must span this many coarse (2 * cell)^2 cells
+    fill: int = 1              # columns up to this many cells from accepted ground borrow its height
+    max_height: float = 0.2    # a point this close above the ground height is ground, m
+    max_range: float = 300.0   # points beyond this |x| or |y| (m) are never ground; bounds the raster
 
 
-def _min_filter(a: np.ndarray, w: int) -> np.ndarray:
-    """Separable square min filter with window w (odd) and +inf padding."""
-    r = w // 2
-    for axis in (0, 1):
-        pad = [(0, 0), (0, 0)]
-        pad[axis] = (r, r)
-        p = np.pad(a, pad, constant_values=np.inf)
-        win = np.lib.stride_tricks.sliding_window_view(p, w, axis=axis)
-        a = win.min(axis=-1)
-    return a
+def _shift_min(a: np.ndarray, r: int, axis: int) -> np.ndarray:
+    """Running minimum over a window of 2r+1 along one axis (+inf outside)."""
+    out = a.copy()
+    n = a.shape[axis]
+    for k in range(1, min(r, n - 1) + 1):
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(0, n - k), slice(k, n)
+        np.minimum(out[tuple(lo)], a[tuple(hi)], out=out[tuple(lo)])
+        np.minimum(out[tuple(hi)], a[tuple(lo)], out=out[tuple(hi)])
+    return out
 
 
-def _max_filter(a: np.ndarray, w: int) -> np.ndarray:
-    return -_min_filter(-a, w)
+def _erode(a: np.ndarray, r: int) -> np.ndarray:
+    return _shift_min(_shift_min(a, r, 0), r, 1)
 
 
-def ground_surface(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
-    """Estimate the ground height per raster cell.
+def _dilate(a: np.ndarray, r: int) -> np.ndarray:
+    return -_erode(-a, r)
 
-    Returns ``(surface, cell_index)``: a 2D array of ground heights and the flat
-    raster index of each input point (``-1`` for non-finite points).
+
+def _components(ok: np.ndarray, h: np.ndarray, step: float) -> np.ndarray:
+    """Connected-component labels of the True cells of a 2D mask (8-connected).
+
+    Neighbours join only when their heights ``h`` differ by at most ``step``.
+    Returns one label per cell (-1 where ``ok`` is False). Labels are found by
+    min-label hooking with pointer jumping, which needs a few dozen vectorized
+    rounds at most instead of one round per cell of component diameter.
+    """
+    Hc, Wc = ok.shape
+    ids = np.flatnonzero(ok.reshape(-1))
+    lab = np.full(Hc * Wc, -1, dtype=np.int64)
+    if len(ids) == 0:
+        return lab
+    lab[ids] = ids
+    hf = h.reshape(-1)
+    a_list, b_list = [], []
+    r, c = np.divmod(ids, Wc)
+    for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each undirected neighbour pair once
+        rr, cc = r + dr, c + dc
+        inside = (rr < Hc) & (cc >= 0) & (cc < Wc)
+        a = ids[inside]
+        b = rr[inside] * Wc + cc[inside]
+        keep = ok.reshape(-1)[b] & (np.abs(hf[a] - hf[b]) <= step)
+        a_list.append(a[keep])
+        b_list.append(b[keep])
+    a = np.concatenate(a_list)
+    b = np.concatenate(b_list)
+    for _ in range(200):
+        la, lb = lab[a], lab[b]
+        m = np.minimum(la, lb)
+        before = lab[ids].copy()
+        np.minimum.at(lab, la, m)  # hook each root onto the smaller label
+        np.minimum.at(lab, lb, m)
+        while True:  # pointer jumping: point every cell at its root
+            nxt = lab[lab[ids]]
+            if np.array_equal(nxt, lab[ids]):
+                break
+            lab[ids] = nxt
+        if np.array_equal(before, lab[ids]):
+            break
+    return lab
+
+
+def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
+    """Ground height per point's column (NaN where no ground was found).
+
+    Returns ``(height, accepted)``: ``height`` (N,) float64 and ``accepted``
+    (N,) bool, True where the point's own column was accepted as ground (as
+    opposed to borrowing its height from neighbours).
     """
     n = len(xyz)
-    finite = np.isfinite(xyz).all(axis=1)
-    cell_index = np.full(n, -1, dtype=np.int64)
-    if not finite.any():
-        return np.zeros((1, 1), dtype=np.float64), cell_index
-    pts = xyz[finite]
-    ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
-    lo = ij.min(axis=0)
-    ij -= lo
-    shape = tuple(ij.max(axis=0) + 1)
-    flat = ij[:, 0] * shape[1] + ij[:, 1]
-    cell_index[finite] = flat
+    height = np.full(n, np.nan)
+    accepted_pt = np.zeros(n, dtype=bool)
+    x, y = xyz[:, 0], xyz[:, 1]
+    z = np.asarray(xyz[:, 2], dtype=np.float64)
+    # Column-wise tests: much faster than .all(axis=1) on (N, 3); NaN and inf fail them.
+    use = (np.abs(x) <= cfg.max_range) & (np.abs(y) <= cfg.max_range) & np.isfinite(z)
+    idx = None
+    if not use.all():
+        idx = np.flatnonzero(use)
+        if len(idx) == 0:
+            return height, accepted_pt
+        x, y, z = x[idx], y[idx], z[idx]
 
-    zmin = np.full(shape[0] * shape[1], np.inf)
-    np.minimum.at(zmin, flat, pts[:, 2].astype(np.float64))
-    zmin = zmin.reshape(shape)
-    occupied = np.isfinite(zmin)
+    # Raster with an even number of cells per side so the 2x coarse raster tiles it.
+    i = np.floor(x * (1.0 / cfg.cell)).astype(np.int64)
+    j = np.floor(y * (1.0 / cfg.cell)).astype(np.int64)
+    i -= i.min()
+    j -= j.min()
+    H = int(i.max()) + 1
+    W = int(j.max()) + 1
+    H, W = H + H % 2, W + W % 2
+    count_grid = np.bincount(i * W + j, minlength=H * W)
+    occ = np.flatnonzero(count_grid)  # occupied columns; all statistics live on these
+    pos = np.zeros(H * W, dtype=np.int64)
+    pos[occ] = np.arange(len(occ))
+    k = pos[i * W + j]  # compact column index of each point
+    m = len(occ)
+    count = count_grid[occ]
 
-    # Progressive opening. Cells whose lowest point rises more than the
-    # threshold above the opened surface are object cells; the surface that is
-    # kept for them is the opened one.
-    surface = zmin.copy()
-    is_object = np.zeros(shape, dtype=bool)
-    prev_w = 1
-    for w in cfg.windows:
-        eroded = _min_filter(surface, w)
-        eroded[~np.isfinite(eroded)] = -np.inf
-        opened = _max_filter(eroded, w)
-        thr = min(cfg.base_threshold + cfg.slope * (w - prev_w) * cfg.cell, cfg.max_threshold)
-        rising = occupied & np.isfinite(opened) & (surface - opened > thr)
-        is_object |= rising
-        surface = np.where(rising, opened, surface)
-        prev_w = w
-    return surface, cell_index
+    zmin = np.full(m, np.inf)
+    np.minimum.at(zmin, k, z)
+    dz = z - zmin[k]
+    in_layer = dz <= cfg.layer
+    kl, dl = k[in_layer], dz[in_layer]
+    lc = np.bincount(kl, minlength=m)
+    lmean = np.bincount(kl, weights=dl, minlength=m) / lc  # relative to zmin: no precision loss
+    lstd = np.sqrt(np.maximum(np.bincount(kl, weights=dl * dl, minlength=m) / lc - lmean ** 2, 0.0))
+    sc = np.bincount(k[dz <= cfg.stack_height], minlength=m) - lc  # points standing on the layer
+    lheight = zmin + lmean
+    cand = (lstd <= cfg.flat_std) & (sc <= cfg.max_stack * count)
+
+    # Lowness: compare with the opening of the lowest-point raster on a coarse grid.
+    Hc, Wc = H // 2, W // 2
+    ci, cj = np.divmod(occ, W)
+    ccell = (ci // 2) * Wc + cj // 2  # coarse cell of each occupied column
+    ncoarse = Hc * Wc
+    coarse = np.full(ncoarse, np.inf)
+    np.minimum.at(coarse, ccell, zmin)
+    r = max(int(cfg.reach), 1)
+    eroded = _erode(coarse.reshape(Hc, Wc), r)
+    eroded[np.isinf(eroded)] = -np.inf  # so the dilation ignores empty areas
+    low = _dilate(eroded, r).reshape(-1)
+    allowed = cfg.rise + cfg.slope * (2 * r + 1) * 2 * cfg.cell
+    cand &= ~(lheight - low[ccell] > allowed)
+
+    # Support: true ground forms wide connected surfaces; the bottom ring of an
+    # isolated object (what a ground-removed cloud leaves lowest) does not.
+    cc = ccell[cand]
+    n_acc = np.bincount(cc, minlength=ncoarse)
+    h_coarse = np.bincount(cc, weights=lheight[cand], minlength=ncoarse) / np.maximum(n_acc, 1)
+    lab = _components((n_acc > 0).reshape(Hc, Wc), h_coarse, cfg.step)
+    labelled = lab >= 0
+    size = np.bincount(lab[labelled], minlength=ncoarse)
+    big = np.zeros(ncoarse, dtype=bool)
+    big[labelled] = size[lab[labelled]] >= cfg.min_area
+    accepted_occ = cand & big[ccell]
+
+    # Ground height per column: own layer where accepted, neighbours' mean where
+    # not (gathered for the occupied columns only, the raster can be large).
+    acc_grid = np.zeros(H * W, dtype=bool)
+    acc_grid[occ[accepted_occ]] = True
+    g_grid = np.zeros(H * W)
+    g_grid[occ[accepted_occ]] = lheight[accepted_occ]
+    ground = np.where(accepted_occ, lheight, np.nan)
+    todo = np.flatnonzero(~accepted_occ)
+    if cfg.fill > 0 and len(todo):
+        ti, tj = ci[todo], cj[todo]
+        gs = np.zeros(len(todo))
+        gc = np.zeros(len(todo))
+        for di in range(-cfg.fill, cfg.fill + 1):
+            for dj in range(-cfg.fill, cfg.fill + 1):
+                ni, nj = ti + di, tj + dj
+                inside = (ni >= 0) & (ni < H) & (nj >= 0) & (nj < W)
+                nb = np.where(inside, ni * W + nj, 0)
+                hit = inside & acc_grid[nb]
+                gs += np.where(hit, g_grid[nb], 0.0)
+                gc += hit
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ground[todo] = np.where(gc > 0, gs / gc, np.nan)
+
+    if idx is None:
+        return ground[k], accepted_occ[k]
+    height[idx] = ground[k]
+    accepted_pt[idx] = accepted_occ[k]
+    return height, accepted_pt
 
 
 def ground_mask(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> np.ndarray:
-    """Boolean mask, True for ground points. Non-finite rows are never ground.
+    """Boolean mask, True for ground points.
 
-    ``xyz`` is (N, 3) in a frame whose z axis points up (the usual lidar/ego
-    frame). The filter is local, so slopes and undulating roads are handled.
+    ``xyz`` is (N, >=3) with z up. Non-finite rows are never ground. Clouds
+    whose ground was already removed come back (almost) all False.
     """
     xyz = np.asarray(xyz)
-    mask = np.zeros(len(xyz), dtype=bool)
     if len(xyz) == 0:
-        return mask
-    surface, cell_index = ground_surface(xyz, cfg)
-    ok = cell_index >= 0
-    h = surface.reshape(-1)[cell_index[ok]]
-    mask[ok] = xyz[ok, 2] - h <= cfg.max_height
-    return mask
+        return np.zeros(0, dtype=bool)
+    height, _ = ground_height(xyz, cfg)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(xyz[:, 2], dtype=np.float64) - height <= cfg.max_height

@@ -1,0 +1,106 @@
+"""Ground removal: accuracy on ray-cast scenes with exact labels, and the real pairs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit.ground import GroundConfig, ground_mask
+from raycast_scene import World, scan, ego_pose, street_world
+
+
+def _scores(mask, truth):
+    tp = (mask & truth).sum()
+    return tp / max(mask.sum(), 1), tp / max(truth.sum(), 1), mask[~truth].mean()
+
+
+@pytest.fixture(scope="module")
+def street_scans():
+    out = []
+    for seed in (0, 1):
+        world = street_world(seed)
+        out.append(scan(world, ego_pose(seed * 3.0, 0.5, 0.1 * seed, world), seed=seed))
+    return out
+
+
+def test_raw_sweep_precision_recall(street_scans):
+    for s in street_scans:
+        precision, recall, false_ground = _scores(ground_mask(s["points"]), s["is_ground"])
+        assert precision >= 0.97, precision
+        assert recall >= 0.97, recall
+        assert false_ground <= 0.03, false_ground  # object points called ground
+
+
+def test_ground_removed_cloud_is_left_alone(street_scans):
+    # Published scene-flow clouds often come with the ground already removed;
+    # then the lowest points are object bottoms and must not be called ground.
+    for s in street_scans:
+        objects = s["points"][~s["is_ground"]]
+        assert ground_mask(objects).mean() <= 0.01
+
+
+def test_slope_and_sensor_frame():
+    world = street_world(3)
+    world.slope = (0.08, -0.05)  # 8 % grade plus cross-fall
+    s = scan(world, ego_pose(0.0, 0.0, 0.0, world), seed=3)
+    m = ground_mask(s["points"])
+    precision, recall, _ = _scores(m, s["is_ground"])
+    assert precision >= 0.95 and recall >= 0.93, (precision, recall)
+    # The filter makes no assumption about where z = 0 is (sensor frame vs ego frame).
+    lowered = s["points"] - np.float32([0.0, 0.0, 1.8])
+    assert (ground_mask(lowered) == m).mean() >= 0.999
+
+
+def test_flat_plate_above_ground_is_not_ground():
+    # A roof-like plate 2.6 m up is flat but far above the surrounding road.
+    world = World(slope=(0.0, 0.0), wave=0.0, boxes=street_world(0).boxes)
+    s = scan(world, ego_pose(-20.0, 0.0, 0.0, world), seed=5)
+    roof = s["box"] == 3
+    assert roof.sum() > 20
+    assert ground_mask(s["points"])[roof].mean() <= 0.05
+
+
+def test_real_pair_a_is_already_ground_free(real_pair_a):
+    pc, classes = real_pair_a["pc0"], real_pair_a["classes"]
+    m = ground_mask(pc)
+    assert m.mean() <= 0.03, m.mean()
+    assert m[classes >= 0].mean() <= 0.06, m[classes >= 0].mean()
+    moving = np.linalg.norm(real_pair_a["flow"], axis=1) > 0.05
+    assert m[moving].mean() <= 0.06, m[moving].mean()
+
+
+def test_real_pair_b(real_pair_b):
+    # Pair b, too, carries no road surface (inspected in BEV and side views).
+    assert ground_mask(real_pair_b["pc0"]).mean() <= 0.03
+
+
+def test_bad_rows_and_inputs():
+    assert ground_mask(np.zeros((0, 3))).shape == (0,)
+    one = ground_mask(np.zeros((1, 3), np.float32))
+    assert one.shape == (1,) and one.dtype == bool
+    assert not ground_mask(np.full((5, 3), np.nan)).any()
+
+    world = street_world(0)
+    s = scan(world, ego_pose(0.0, 0.0, 0.0, world), seed=0)
+    pts = s["points"].astype(np.float64)
+    ref = ground_mask(pts)
+    bad = pts.copy()
+    bad[::50, 2] = np.nan
+    bad[1::50, 0] = np.inf
+    bad[2::50, :2] = 1e9  # far outside the raster bound: never ground, no huge raster
+    m = ground_mask(bad)
+    broken = np.zeros(len(pts), bool)
+    broken[::50] = broken[1::50] = broken[2::50] = True
+    assert not m[broken].any()
+    assert (m[~broken] == ref[~broken]).mean() >= 0.995
+    # Extra columns (intensity) are ignored; float16 input works.
+    four = np.c_[pts, np.ones(len(pts))]
+    assert (ground_mask(four) == ref).all()
+    assert (ground_mask(pts.astype(np.float16)) == ref).mean() >= 0.98
+
+
+def test_config_is_used():
+    world = street_world(0)
+    s = scan(world, ego_pose(0.0, 0.0, 0.0, world), seed=0)
+    loose = ground_mask(s["points"], GroundConfig(max_height=1.0))
+    strict = ground_mask(s["points"])
+    assert loose.sum() > strict.sum()
