@@ -1,0 +1,20 @@
+"""TrackFlow: any 3D detector + Kalman tracking -> rigid per-point scene flow.
+
+Needs the ``trackflow`` extra (scipy, filterpy)::
+
+    import flowkit
+    tf = flowkit.TrackFlow()                      # geometric detector, no training
+    flow = tf.predict(pc_t, pc_t1, ego_motion=T)  # (N, 3) float32, same convention as Estimator
+"""
+from .boxes import LABEL_NAMES, Boxes, label_of_class_name
+from .detection import (Detector, GeometricConfig, GeometricDetector, OnnxDetector, PrecomputedDetector,
+                        fit_box_bev, size_label)
+from .pipeline import TrackFlow
+from .rigid import box_motion, rigid_point_flow
+from .tracking import Tracker, TrackerConfig, giou_matrix
+
+__all__ = [
+    "TrackFlow", "Boxes", "Detector", "GeometricDetector", "GeometricConfig", "OnnxDetector",
+    "PrecomputedDetector", "Tracker", "TrackerConfig", "LABEL_NAMES", "label_of_class_name",
+    "box_motion", "rigid_point_flow", "giou_matrix", "fit_box_bev", "size_label",
+]

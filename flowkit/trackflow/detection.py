@@ -1,0 +1,270 @@
+"""Box proposers for TrackFlow: the Detector protocol and three built-ins.
+
+- :class:`GeometricDetector`: class-agnostic, no training. Ground removal,
+  BEV connected components, an oriented box fit per cluster, size-based labels.
+- :class:`OnnxDetector`: wraps a user's ONNX detector with the user's own pre-
+  and post-processing.
+- :class:`PrecomputedDetector`: replays given boxes (ground truth gives the
+  oracle upper bound of the whole pipeline).
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+from scipy import ndimage
+
+from flowkit.geometry import as_points, describe
+from flowkit.ground import GroundConfig, ground_mask
+
+from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """Anything callable as ``detector(points) -> Boxes``.
+
+    ``points`` is an (N, >=3) array in the sensor/ego frame (z up), finite
+    rows only. Returned boxes are in the same frame.
+    """
+
+    def __call__(self, points: np.ndarray) -> Boxes: ...
+
+
+def as_boxes(result, name: str = "detector output") -> Boxes:
+    """Accept a Boxes or an (M, 7..10) array (see ``Boxes.from_array``)."""
+    if isinstance(result, Boxes):
+        return result
+    return Boxes.from_array(result, name)
+
+
+# ------------------------------------------------------------- geometric
+@dataclass(frozen=True)
+class GeometricConfig:
+    """Options of the geometric detector (metres unless stated).
+
+    Size rules (after the fit, ``l >= w``; checked in this order):
+      - dropped: ``l > max_length`` or ``h < min_height`` or fewer than
+        ``min_points`` points (buildings, long walls, low clutter: static
+        structure keeps ego-only flow, which is what it should get);
+      - PEDESTRIAN: ``l <= 1.3``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
+      - CYCLIST: ``l <= 2.5``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
+      - CAR: ``l <= 6.5``, ``w <= 2.8`` and ``h <= 2.8``;
+      - LARGE_VEHICLE: ``l <= 20``, ``w <= 3.5`` and ``h <= 4.5``;
+      - UNKNOWN: the rest (poles, thin walls, bushes).
+    """
+
+    remove_ground: bool = True  # False for clouds that are already ground-removed
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    max_range: float = 60.0      # L-inf x/y crop around the sensor; farther points are not clustered
+    cell: float = 0.25           # BEV occupancy cell
+    connectivity: int = 2        # 1: 4-neighbours, 2: 8-neighbours
+    min_points: int = 6
+    min_height: float = 0.3
+    max_length: float = 20.0
+    fit_angles: int = 45         # heading candidates over 90 deg for the box fit
+    max_fit_points: int = 400    # the fit subsamples bigger clusters (speed)
+
+
+def fit_box_bev(xy: np.ndarray, angles: int = 45) -> tuple[float, float, float, float, float]:
+    """Oriented rectangle around 2D points: (cx, cy, l, w, yaw).
+
+    L-shape closeness criterion (Zhang et al., 2017): a lidar sees one or two
+    sides of an object, so the right heading puts many points close to two
+    rectangle edges. Candidate headings span 90 deg (a rectangle repeats
+    every 90 deg); the winner's extents give the box, with l >= w.
+    """
+    th = np.linspace(0.0, np.pi / 2, angles, endpoint=False)
+    e1 = np.stack([np.cos(th), np.sin(th)])           # (2, K)
+    e2 = np.stack([-np.sin(th), np.cos(th)])
+    c1, c2 = xy @ e1, xy @ e2                         # (n, K)
+    d1 = np.minimum(c1.max(0) - c1, c1 - c1.min(0))
+    d2 = np.minimum(c2.max(0) - c2, c2 - c2.min(0))
+    d = np.maximum(np.minimum(d1, d2), 0.01)          # floor: points on an edge do not explode
+    k = int(np.argmax((1.0 / d).sum(axis=0)))
+    a, b = c1[:, k], c2[:, k]
+    l, w = a.max() - a.min(), b.max() - b.min()
+    ca, cb = 0.5 * (a.max() + a.min()), 0.5 * (b.max() + b.min())
+    cx, cy = ca * e1[:, k] + cb * e2[:, k]
+    yaw = th[k]
+    if w > l:
+        l, w, yaw = w, l, yaw + np.pi / 2
+    return float(cx), float(cy), float(l), float(w), float(yaw)
+
+
+def size_label(l: float, w: float, h: float) -> int:
+    """Size rule of :class:`GeometricConfig` (l >= w)."""
+    if l <= 1.3 and w <= 1.3 and 0.8 <= h <= 2.3:
+        return PEDESTRIAN
+    if l <= 2.5 and w <= 1.3 and 0.8 <= h <= 2.3:
+        return CYCLIST
+    if l <= 6.5 and w <= 2.8 and h <= 2.8:
+        return CAR
+    if l <= 20.0 and w <= 3.5 and h <= 4.5:
+        return LARGE_VEHICLE
+    return UNKNOWN
+
+
+class GeometricDetector:
+    """Class-agnostic boxes from geometry alone (see :class:`GeometricConfig`).
+
+    Steps: ground removal (``flowkit.ground.ground_mask``), an occupancy grid
+    of the remaining points in BEV, connected components
+    (``scipy.ndimage.label``), then one oriented box per component. Boxes get
+    ``score`` = min(1, points / 50) so that sparse far clusters rank lower.
+    ``last_mask`` after a call holds the non-ground, in-range points used.
+    """
+
+    def __init__(self, config: GeometricConfig | None = None, **options):
+        if config is not None and options:
+            raise TypeError("pass either config or keyword options, not both")
+        self.config = config if config is not None else GeometricConfig(**options)
+        self.last_mask: np.ndarray | None = None
+
+    def __call__(self, points) -> Boxes:
+        cfg = self.config
+        xyz = as_points(points, "points")[:, :3].astype(np.float64)
+        keep = np.isfinite(xyz).all(axis=1)
+        keep &= (np.abs(xyz[:, 0]) <= cfg.max_range) & (np.abs(xyz[:, 1]) <= cfg.max_range)
+        if cfg.remove_ground and keep.any():
+            g = np.zeros(len(xyz), bool)
+            g[keep] = ground_mask(xyz[keep], cfg.ground)
+            keep &= ~g
+        self.last_mask = keep
+        pts = xyz[keep]
+        if len(pts) < cfg.min_points:
+            return Boxes.empty()
+        ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
+        ij -= ij.min(axis=0)
+        shape = tuple(ij.max(axis=0) + 1)
+        grid = np.zeros(shape, bool)
+        grid[ij[:, 0], ij[:, 1]] = True
+        structure = ndimage.generate_binary_structure(2, cfg.connectivity)
+        labels, n = ndimage.label(grid, structure=structure)
+        comp = labels[ij[:, 0], ij[:, 1]]  # 1..n per point
+        order = np.argsort(comp, kind="stable")
+        bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
+        rows, labs, scores = [], [], []
+        rng = np.random.default_rng(0)  # deterministic subsampling
+        for k in range(n):
+            idx = order[bounds[k]:bounds[k + 1]]
+            if len(idx) < cfg.min_points:
+                continue
+            c = pts[idx]
+            z0, z1 = c[:, 2].min(), c[:, 2].max()
+            h = z1 - z0
+            if h < cfg.min_height:
+                continue
+            xy = c[:, :2]
+            if len(xy) > cfg.max_fit_points:
+                xy = xy[rng.choice(len(xy), cfg.max_fit_points, replace=False)]
+            mean = xy.mean(axis=0)
+            cx, cy, l, w, yaw = fit_box_bev(xy - mean, cfg.fit_angles)
+            if l > cfg.max_length:
+                continue
+            # The fit is on a subsample; a small pad keeps every point inside.
+            l, w = max(l, 0.1) + 0.02, max(w, 0.1) + 0.02
+            rows.append([cx + mean[0], cy + mean[1], 0.5 * (z0 + z1), l, w, h + 0.02, yaw])
+            labs.append(size_label(l, w, h))
+            scores.append(min(1.0, len(idx) / 50.0))
+        return Boxes.from_params(np.array(rows).reshape(-1, 7), scores, labs)
+
+
+# ------------------------------------------------------------------ ONNX
+class OnnxDetector:
+    """A user's ONNX detector with the user's own pre- and post-processing.
+
+    ``preprocess(points) -> {input_name: array}`` (or one array, fed to the
+    model's first input); ``postprocess(outputs, points) -> Boxes`` or an
+    (M, 7..10) array (x, y, z, l, w, h, yaw[, score, label, track]), where
+    ``outputs`` is the list onnxruntime returns. ``min_score`` drops weak
+    boxes; the TrackFlow chapter found a low threshold (about 0.2) best,
+    because recall matters more than precision for flow.
+    """
+
+    def __init__(self, model, preprocess: Callable, postprocess: Callable, *, min_score: float = 0.2,
+                 num_threads: int | None = None):
+        import onnxruntime as ort
+
+        if not callable(preprocess) or not callable(postprocess):
+            raise TypeError("preprocess and postprocess must be callables")
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if num_threads is not None:
+            opts.intra_op_num_threads = int(num_threads)
+        if hasattr(model, "SerializeToString"):  # an onnx.ModelProto
+            model = model.SerializeToString()
+        if not isinstance(model, (bytes, bytearray)):
+            import os
+
+            model = os.fspath(model)
+            if not os.path.exists(model):
+                raise FileNotFoundError(f"ONNX detector not found: {model}")
+        try:
+            self.session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            raise ValueError(f"cannot load the ONNX detector: {exc}") from None
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.preprocess, self.postprocess, self.min_score = preprocess, postprocess, float(min_score)
+
+    def __call__(self, points) -> Boxes:
+        points = as_points(points, "points")
+        feeds = self.preprocess(points)
+        if not isinstance(feeds, dict):
+            feeds = {self.input_names[0]: feeds}
+        missing = set(self.input_names) - set(feeds)
+        if missing:
+            raise ValueError(f"preprocess did not provide ONNX inputs {sorted(missing)}")
+        outputs = self.session.run(None, feeds)
+        boxes = as_boxes(self.postprocess(outputs, points), "postprocess output")
+        return boxes[boxes.score >= self.min_score]
+
+
+# ----------------------------------------------------------- precomputed
+def fingerprint(points) -> str:
+    """Content hash of a cloud's finite xyz rows (float32), to find its boxes."""
+    xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    return hashlib.blake2b(xyz.tobytes(), digest_size=16).hexdigest()
+
+
+class PrecomputedDetector:
+    """Replays known boxes, e.g. ground truth (the oracle upper bound).
+
+    With ``points`` (one cloud per entry of ``boxes``) a call looks its boxes
+    up by the cloud's content, so any call order works and an unknown cloud
+    is a clear KeyError. Without ``points`` the boxes are returned in call
+    order (``reset()`` rewinds).
+    """
+
+    def __init__(self, boxes, points=None):
+        self.boxes = [as_boxes(b, f"boxes[{i}]") for i, b in enumerate(boxes)]
+        self._by_key = None
+        if points is not None:
+            points = list(points)
+            if len(points) != len(self.boxes):
+                raise ValueError(f"points and boxes must have one entry per frame, got {len(points)} and {len(self.boxes)}")
+            self._by_key = {fingerprint(as_points(p, f"points[{i}]")): b for i, (p, b) in enumerate(zip(points, self.boxes))}
+        self._cursor = 0
+
+    @classmethod
+    def from_frames(cls, frames) -> "PrecomputedDetector":
+        """Ground-truth boxes of sim frames (``flowkit.sim`` Frame objects)."""
+        frames = list(frames)
+        return cls([Boxes.from_sim(f.boxes, f.class_names) for f in frames], [f.points for f in frames])
+
+    def reset(self) -> None:
+        self._cursor = 0
+
+    def __call__(self, points) -> Boxes:
+        if self._by_key is not None:
+            key = fingerprint(as_points(points, "points"))
+            if key not in self._by_key:
+                raise KeyError(f"PrecomputedDetector has no boxes for this cloud ({describe(np.asarray(points))})")
+            return self._by_key[key]
+        if self._cursor >= len(self.boxes):
+            raise IndexError(f"PrecomputedDetector ran out of frames ({len(self.boxes)} given)")
+        self._cursor += 1
+        return self.boxes[self._cursor - 1]

@@ -1,0 +1,246 @@
+"""TrackFlow: detector + Kalman tracking -> rigid per-point scene flow.
+
+Flow convention (the same as ``flowkit.Estimator.predict`` and the Argoverse 2
+labels): ``pc_t + flow`` is where each point of ``pc_t`` is at t+1, in
+``pc_t1``'s coordinates. ``ego_motion`` is the 4x4 rigid transform frame t+1
+<- frame t; ``None`` means both clouds are already in one common frame.
+
+How a single pair gets box motion: :meth:`TrackFlow.predict` runs a fresh
+tracker over the two frames. Every detection at t starts a track; at t+1 the
+tracks (predicted with zero velocity) are associated with the new detections
+by the tracker's own metric and thresholds, and the Kalman update with
+AB3DMOT's large initial velocity variance (1e4) puts the posterior on the
+t+1 detection (within 0.01 %), so the pair motion is the matched detections'
+relative pose. In a stream (:meth:`step`, :meth:`predict_sequence`) the same
+filter carries velocity from earlier frames, which is what bridges missed
+detections and rejects one-frame false positives (``min_hits``).
+The box motion is then refined by ICP of the box's points onto the next
+cloud (``refine=True``), because a box fitted to a partial view jumps when
+more of the object comes into view.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from flowkit.geometry import as_points, as_rigid, invert_rigid
+
+from .boxes import Boxes
+from .detection import GeometricDetector, as_boxes
+from .rigid import box_motion, refine_motion, rigid_point_flow
+from .tracking import Tracker, TrackerConfig
+
+
+@dataclass
+class _Frame:
+    xyz: np.ndarray          # (N, 3) float64, ego frame, NaN rows kept
+    pose: np.ndarray         # world <- ego
+    tracks: Boxes            # reported tracks, world frame
+
+
+class TrackFlow:
+    """Scene flow from tracked boxes.
+
+    ``detector``: any ``callable(points) -> Boxes`` (None: the geometric
+    detector). ``box_margin``: metres added to each box's length and width for
+    the point-membership test (Argoverse 2 grows its label boxes by 0.2 m).
+    ``refine``: ICP-refine each box motion on the box's points.
+    ``static_speed``: motions whose translation is below this (m/frame) and
+    rotation below 1 deg are set to zero, which keeps detector jitter off
+    static objects (0 disables). Other keywords go to
+    :class:`~flowkit.trackflow.tracking.TrackerConfig` (metric, thresholds,
+    algorithm, match_labels, min_hits, max_age).
+
+    After each ``predict``/``step``, ``last_info`` holds the boxes at t (ego
+    frame of t, with track ids), their motions, the box index of each point
+    and the time per stage in ms.
+    """
+
+    def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool = True,
+                 static_speed: float = 0.0, **tracker_options):
+        if detector is None:
+            detector = GeometricDetector()
+        if not callable(detector):
+            raise TypeError(f"detector must be callable as detector(points) -> Boxes, got {type(detector).__name__}")
+        if box_margin < 0 or static_speed < 0:
+            raise ValueError(f"box_margin and static_speed must be >= 0, got {box_margin}, {static_speed}")
+        self.detector = detector
+        self.box_margin = float(box_margin)
+        self.refine = bool(refine)
+        self.static_speed = float(static_speed)
+        self.tracker_config = TrackerConfig(**tracker_options)
+        self.last_info: dict = {}
+        self.reset()
+
+    # ---------------------------------------------------------------- stream
+    def reset(self) -> None:
+        """Forget the stream (tracks, last frame, accumulated pose)."""
+        self._tracker = Tracker(self.tracker_config)
+        self._prev: _Frame | None = None
+
+    def step(self, points, ego_motion=None, *, pose=None):
+        """Feed the next frame of a stream; returns the flow of the previous frame.
+
+        ``ego_motion``: 4x4, this frame <- previous frame. ``pose``: 4x4,
+        world <- this frame (give one or the other; neither means all frames
+        share one frame). Returns None for the first frame, else an (N_prev, 3)
+        float32 flow in the convention of :meth:`predict`.
+        """
+        timings = {}
+        t0 = time.perf_counter()
+        pts = as_points(points, "points")
+        if ego_motion is not None and pose is not None:
+            raise ValueError("give ego_motion or pose, not both")
+        xyz = pts[:, :3].astype(np.float64)
+        finite = np.isfinite(xyz).all(axis=1)
+        if pose is not None:
+            P = as_rigid(pose, "pose")
+        elif self._prev is None:
+            P = np.eye(4)
+            if ego_motion is not None:
+                as_rigid(ego_motion, "ego_motion")  # still validated
+        else:
+            E = np.eye(4) if ego_motion is None else as_rigid(ego_motion, "ego_motion")
+            P = self._prev.pose @ invert_rigid(E)
+        timings["validate"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        sub = pts if finite.all() else pts[finite]
+        dets = as_boxes(self.detector(sub) if len(sub) else Boxes.empty(), "detector output")
+        timings["detect"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        tracks = self._tracker.update(dets.transformed(P, "pose"))
+        timings["track"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        flow = None
+        cur = _Frame(xyz, P, tracks)
+        if self._prev is not None:
+            flow, info = self._pair_flow(self._prev, cur)
+            self.last_info = info
+        timings["flow"] = _ms(t0)
+        if flow is not None:
+            self.last_info["timings_ms"] = timings
+        self._prev = cur
+        return flow
+
+    def predict_sequence(self, clouds, *, ego_motions=None, poses=None, progress: bool = False):
+        """Flows of a sequence: a list with one (N_i, 3) flow per cloud but the last.
+
+        ``ego_motions``: one 4x4 per consecutive pair (frame i+1 <- frame i);
+        ``poses``: one 4x4 world <- ego per cloud. The stream state is reset
+        before and after.
+        """
+        clouds = list(clouds)
+        if ego_motions is not None and poses is not None:
+            raise ValueError("give ego_motions or poses, not both")
+        if ego_motions is not None and len(ego_motions) != len(clouds) - 1:
+            raise ValueError(f"ego_motions needs {len(clouds) - 1} transforms for {len(clouds)} clouds, got {len(ego_motions)}")
+        if poses is not None and len(poses) != len(clouds):
+            raise ValueError(f"poses needs one transform per cloud ({len(clouds)}), got {len(poses)}")
+        it = range(len(clouds))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="trackflow", unit="frame")
+        self.reset()
+        out = []
+        try:
+            for i in it:
+                if poses is not None:
+                    f = self.step(clouds[i], pose=poses[i])
+                else:
+                    E = ego_motions[i - 1] if (ego_motions is not None and i > 0) else None
+                    f = self.step(clouds[i], E)
+                if f is not None:
+                    out.append(f)
+        finally:
+            self.reset()
+        return out
+
+    # ------------------------------------------------------------------ pair
+    def predict(self, pc_t, pc_t1, *, ego_motion=None) -> np.ndarray:
+        """(len(pc_t), 3) float32 flow of ``pc_t``; NaN/inf rows give NaN rows.
+
+        Inputs are (N, >=3) arrays (float16/32/64 or integer); extra columns
+        are passed to the detector. Does not touch the stream state of
+        :meth:`step`.
+        """
+        pc_t = as_points(pc_t, "pc_t")
+        pc_t1 = as_points(pc_t1, "pc_t1")
+        if ego_motion is not None:
+            ego_motion = as_rigid(ego_motion, "ego_motion")
+        saved = (self._tracker, self._prev)
+        try:
+            self.reset()
+            t_first = time.perf_counter()
+            self.step(pc_t)
+            first_ms = _ms(t_first)
+            flow = self.step(pc_t1, ego_motion)
+            self.last_info["timings_ms"]["first_frame"] = first_ms
+        finally:
+            self._tracker, self._prev = saved
+        return flow
+
+    def __call__(self, pc_t, pc_t1, *, ego_motion=None) -> np.ndarray:
+        return self.predict(pc_t, pc_t1, ego_motion=ego_motion)
+
+    def _pair_flow(self, prev: _Frame, cur: _Frame):
+        # Tracks present in both frames carry a motion; others are static.
+        ids0 = {int(i): k for k, i in enumerate(prev.tracks.track_id)}
+        k0, k1 = [], []
+        for k, i in enumerate(cur.tracks.track_id):
+            if int(i) in ids0:
+                k0.append(ids0[int(i)])
+                k1.append(k)
+        b0, b1 = prev.tracks[np.array(k0, np.int64)], cur.tracks[np.array(k1, np.int64)]
+        to_ego0 = invert_rigid(prev.pose)
+        E = invert_rigid(cur.pose) @ prev.pose  # frame t+1 <- frame t
+        boxes_t = b0.transformed(to_ego0)
+        # Motions expressed in the ego frame of t: M_t = P_t^-1 M_w P_t.
+        M = to_ego0 @ box_motion(b0, b1) @ prev.pose if len(b0) else np.zeros((0, 4, 4))
+        if self.refine and len(b0):
+            M = self._refine(prev.xyz, cur.xyz, boxes_t, b1.transformed(to_ego0), M, E)
+        if self.static_speed > 0 and len(M):
+            ang = np.abs(np.arctan2(M[:, 1, 0], M[:, 0, 0]))
+            still = (np.linalg.norm(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center), axis=1) < self.static_speed) & (ang < np.radians(1.0))
+            M[still] = np.eye(4)
+        flow, which = rigid_point_flow(prev.xyz, boxes_t, M, margin=self.box_margin, ego_motion=E)
+        return flow, {"boxes_t": boxes_t, "motions": M, "box_index": which}
+
+    def _refine(self, xyz0, xyz1, boxes_t, boxes_t1, M, E):
+        """ICP-refine each motion (all in the ego frame of t)."""
+        finite1 = np.isfinite(xyz1).all(axis=1)
+        p1 = xyz1[finite1]
+        p1 = (p1 - E[:3, 3]) @ E[:3, :3]  # into the ego frame of t: E^-1 p
+        in1 = boxes_t1.enlarged(2 * self.box_margin, 2 * self.box_margin).point_box_index(p1)
+        dst = p1[in1 >= 0]
+        which0 = boxes_t.point_box_index(xyz0, margin=self.box_margin, margin_z=0.1)
+        if len(dst) < 8:
+            return M
+        tree = cKDTree(dst)
+        out = M.copy()
+        order = np.argsort(which0, kind="stable")
+        sorted_w = which0[order]
+        starts = np.searchsorted(sorted_w, np.arange(len(boxes_t) + 1))
+        for m in range(len(boxes_t)):
+            src = xyz0[order[starts[m]:starts[m + 1]]]
+            R = refine_motion(src, tree, dst, M[m])
+            # A refinement that wanders far from the box motion found another
+            # object; keep the box motion then.
+            if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.0:
+                out[m] = R
+        return out
+
+
+def _rot_about_centres(M: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Translation part that is only the rotation about each box centre."""
+    return centres - np.einsum("mij,mj->mi", M[:, :3, :3], centres)
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0

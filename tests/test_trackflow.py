@@ -1,0 +1,397 @@
+"""TrackFlow: boxes, tracker on synthetic box streams, detectors, rigid flow, API."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("filterpy")
+pytest.importorskip("scipy")
+
+import flowkit  # noqa: E402
+from flowkit.geometry import rigid_flow, yaw_transform  # noqa: E402
+from flowkit.trackflow import (  # noqa: E402
+    Boxes, GeometricDetector, OnnxDetector, PrecomputedDetector, TrackFlow, Tracker, box_motion,
+    giou_matrix, rigid_point_flow,
+)
+from flowkit.trackflow.boxes import CAR, PEDESTRIAN, UNKNOWN  # noqa: E402
+
+
+# ----------------------------------------------------------------- helpers
+def box_surface(params, n, rng):
+    """n points on the side faces and top of an oriented box (x,y,z,l,w,h,yaw)."""
+    x, y, z, l, w, h, yaw = params
+    face = rng.integers(0, 5, n)
+    u, v = rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n)
+    local = np.zeros((n, 3))
+    local[:, 0] = np.select([face == 0, face == 1], [0.5, -0.5], u) * l
+    local[:, 1] = np.select([face == 2, face == 3], [0.5, -0.5], np.where(face < 2, u, v)) * w
+    local[:, 2] = np.where(face == 4, 0.5, v) * h
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return local @ R.T + [x, y, z]
+
+
+def ground(rng, n=6000, half=30.0):
+    xy = rng.uniform(-half, half, (n, 2))
+    return np.column_stack([xy, rng.normal(0, 0.02, n)])
+
+
+def scene(rng, objects, n_per_m2=60):
+    """Ground plane plus box-shaped objects; returns points and per-point object index (-1 ground)."""
+    parts, ids = [ground(rng)], [np.full(6000, -1)]
+    for k, p in enumerate(objects):
+        area = 2 * (p[3] + p[4]) * p[5] + p[3] * p[4]
+        n = max(30, int(area * n_per_m2))
+        parts.append(box_surface(p, n, rng))
+        ids.append(np.full(n, k))
+    return np.concatenate(parts).astype(np.float32), np.concatenate(ids)
+
+
+def det(params, label=CAR, score=1.0):
+    return Boxes.from_params(np.atleast_2d(params), label=np.full(len(np.atleast_2d(params)), label), score=np.full(len(np.atleast_2d(params)), score))
+
+
+# ------------------------------------------------------------------- boxes
+def test_boxes_roundtrip_and_validation():
+    arr = np.array([[1, 2, 0.5, 4, 2, 1.5, 3.5, 0.9, 2, 7]], float)
+    b = Boxes.from_array(arr)
+    assert len(b) == 1 and b.track_id[0] == 7 and b.label[0] == 2
+    assert -np.pi <= b.yaw[0] < np.pi  # wrapped
+    np.testing.assert_allclose(Boxes.from_array(b.to_array()).params, b.params)
+    with pytest.raises(ValueError, match=r"shape \(M, 7..10\)"):
+        Boxes.from_array(np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="non-positive"):
+        Boxes.from_array([[0, 0, 0, 0, 1, 1, 0]])
+    with pytest.raises(ValueError, match="NaN"):
+        Boxes.from_array([[0, 0, np.nan, 1, 1, 1, 0]])
+    with pytest.raises(TypeError, match="numeric"):
+        Boxes.from_array(np.array([["a"] * 7]))
+    sim = Boxes.from_sim(np.array([[0, 0, 1, 4.5, 2, 1.6, 0.1, 1, 42]]), class_names=["BACKGROUND", "REGULAR_VEHICLE"])
+    assert sim.label[0] == CAR and sim.track_id[0] == 42
+
+
+def test_points_in_box_transform_and_giou():
+    rng = np.random.default_rng(0)
+    b = Boxes.from_params([[0, 0, 0, 4, 2, 1.5, 0.3], [1.5, 0.5, 0, 1, 1, 2, 0.0], [10, 0, 0, 1, 1, 1, 0]])
+    pts = rng.uniform(-4, 4, (4000, 3))
+    idx, exact = b.point_box_index(pts), b.contains(pts)
+    assert ((idx >= 0) == exact.any(axis=1)).all()
+    assert exact[np.arange(len(pts))[idx >= 0], idx[idx >= 0]].all()
+    # corners lie on the box surface: every corner is inside a 1 mm larger box
+    assert b.enlarged(1e-3, 1e-3, 1e-3).contains(b.corners().reshape(-1, 3)).any(axis=1).all()
+    T = yaw_transform(0.7, 3.0, -2.0, 0.5)
+    back = b.transformed(T).transformed(np.linalg.inv(T))
+    np.testing.assert_allclose(back.params, b.params, atol=1e-9)
+    moved = b.transformed(T)
+    assert (moved.point_box_index(pts @ T[:3, :3].T + T[:3, 3]) == idx).all()
+    # GIoU of axis-aligned 2 m cubes 1 m apart: IoU = 4/12, hull = union -> 1/3.
+    g = giou_matrix(Boxes.from_params([[0, 0, 0, 2, 2, 2, 0]]), Boxes.from_params([[1, 0, 0, 2, 2, 2, 0], [3, 0, 0, 2, 2, 2, 0]]))
+    np.testing.assert_allclose(g[0, 0], 1 / 3, atol=1e-9)
+    np.testing.assert_allclose(g[0, 1], -4 / 20, atol=1e-9)  # 1 m gap: IoU 0, hull 20, union 16
+    assert giou_matrix(b, b).diagonal().min() == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------- tracker
+def test_constant_velocity_target_is_tracked():
+    rng = np.random.default_rng(1)
+    tr = Tracker()
+    v = np.array([0.8, 0.3, 0.0])  # m/frame (8 m/s at 10 Hz)
+    ids = []
+    for k in range(25):
+        c = np.array([0.0, 0.0, 0.8]) + k * v + rng.normal(0, 0.05, 3)
+        out = tr.update(det([*c, 4.5, 1.9, 1.6, np.arctan2(v[1], v[0]) + rng.normal(0, 0.03)]))
+        assert len(out) == 1
+        ids.append(int(out.track_id[0]))
+    assert len(set(ids)) == 1
+    np.testing.assert_allclose(tr.tracks[0].velocity, v, atol=0.08)
+    np.testing.assert_allclose(out.center[0], [0, 0, 0.8] + 24 * v, atol=0.15)
+
+
+def test_crossing_pair_keeps_identities():
+    # Two pedestrians on crossing diagonals meet at the origin at frame 10.
+    tr = Tracker(metric="giou")
+    va, vb = np.array([0.12, 0.10]), np.array([0.12, -0.10])
+    first = None
+    for k in range(21):
+        pa, pb = (k - 10) * va, (k - 10) * vb
+        boxes = np.array([[*pa, 0.9, 0.6, 0.6, 1.8, 0.0], [*pb, 0.9, 0.6, 0.6, 1.8, 0.0]])
+        order = [1, 0] if k % 2 else [0, 1]  # detector order must not matter
+        out = tr.update(det(boxes[order], label=PEDESTRIAN))
+        assert len(out) == 2
+        # identify which reported box is A by its position
+        ida = int(out.track_id[np.argmin(np.linalg.norm(out.center[:, :2] - pa, axis=1))])
+        idb = int(out.track_id[np.argmin(np.linalg.norm(out.center[:, :2] - pb, axis=1))])
+        if k == 10:
+            continue  # both at the origin: positions cannot tell them apart
+        if first is None:
+            first = (ida, idb)
+        assert (ida, idb) == first, f"identity swap at frame {k}"
+    assert len(tr.tracks) == 2
+
+
+def test_missed_detection_is_bridged():
+    tr = Tracker(max_age=2)
+    v = np.array([0.5, 0.0, 0.0])
+    reported = []
+    for k in range(12):
+        c = np.array([0.0, 0.0, 0.8]) + k * v
+        boxes = det([*c, 4.5, 1.9, 1.6, 0.0]) if k not in (6, 7) else Boxes.empty()
+        out = tr.update(boxes)
+        reported.append(out)
+    ids = {int(o.track_id[0]) for o in reported}
+    assert len(ids) == 1, "the track must survive two missed frames"
+    for k in (6, 7):  # coasting: the predicted box is reported with score 0
+        assert len(reported[k]) == 1 and reported[k].score[0] == 0.0
+        np.testing.assert_allclose(reported[k].center[0, 0], k * 0.5, atol=0.1)
+    # one more missed frame than max_age deletes the track
+    for _ in range(3):
+        tr.update(Boxes.empty())
+    assert tr.tracks == []
+
+
+def test_yaw_flip_is_fixed():
+    tr = Tracker()
+    for k in range(6):
+        yaw = 0.0 if k % 2 == 0 else np.pi - 0.02  # detector flips the heading every other frame
+        tr.update(det([k * 0.5, 0, 0.8, 4.5, 1.9, 1.6, yaw]))
+    assert abs(tr.tracks[0].params[6]) < 0.05 and len(tr.tracks) == 1
+
+
+# --------------------------------------------------------------- detectors
+def test_geometric_detector_finds_boxes():
+    rng = np.random.default_rng(2)
+    car = [8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.4]
+    ped = [-5.0, -4.0, 0.9, 0.6, 0.6, 1.8, 0.0]
+    wall = [0.0, 20.0, 1.5, 30.0, 0.3, 3.0, 0.0]
+    pts, _ = scene(rng, [car, ped, wall])
+    boxes = GeometricDetector()(pts)
+    assert len(boxes) >= 2
+    for truth, label in ((car, CAR), (ped, PEDESTRIAN)):
+        d = np.linalg.norm(boxes.center[:, :2] - truth[:2], axis=1)
+        k = int(np.argmin(d))
+        assert d[k] < 0.2, f"no box near {truth[:2]}"
+        assert boxes.label[k] == label
+        assert abs(boxes.size[k, 0] - truth[3]) < 0.3 and abs(boxes.size[k, 1] - truth[4]) < 0.3
+    k = int(np.argmin(np.linalg.norm(boxes.center[:, :2] - car[:2], axis=1)))
+    yaw_err = (boxes.yaw[k] - car[6] + np.pi / 2) % np.pi - np.pi / 2  # heading is known modulo pi
+    assert abs(yaw_err) < np.radians(4)
+    # the 30 m wall is structure, not an object
+    assert not (np.abs(boxes.center[:, 1] - 20.0) < 1.0).any()
+
+
+def _tiny_onnx_detector():
+    """ONNX graph: points (N, 3) -> per-axis minimum and maximum (1, 3) each."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("points", TensorProto.FLOAT, ["N", 3])
+    lo = helper.make_tensor_value_info("lo", TensorProto.FLOAT, [1, 3])
+    hi = helper.make_tensor_value_info("hi", TensorProto.FLOAT, [1, 3])
+    nodes = [
+        helper.make_node("ReduceMin", ["points"], ["lo"], axes=[0], keepdims=1),
+        helper.make_node("ReduceMax", ["points"], ["hi"], axes=[0], keepdims=1),
+    ]
+    graph = helper.make_graph(nodes, "aabb_detector", [x], [lo, hi])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model
+
+
+def test_onnx_detector_adapter(tmp_path):
+    model = _tiny_onnx_detector()
+    path = tmp_path / "det.onnx"
+    path.write_bytes(model.SerializeToString())
+
+    def pre(points):
+        return {"points": np.ascontiguousarray(points[:, :3], dtype=np.float32)}
+
+    def post(outputs, points):  # one axis-aligned box around everything, score 0.9
+        lo, hi = outputs[0][0].astype(float), outputs[1][0].astype(float)
+        return np.array([[*(lo + hi) / 2, *np.maximum(hi - lo, 0.1), 0.0, 0.9, CAR]])
+
+    rng = np.random.default_rng(3)
+    car = [2.0, 1.0, 0.8, 4.0, 2.0, 1.5, 0.0]
+    pts = box_surface(car, 500, rng).astype(np.float32)
+    detector = OnnxDetector(path, pre, post, num_threads=1)
+    boxes = detector(pts)
+    assert len(boxes) == 1 and boxes.label[0] == CAR
+    np.testing.assert_allclose(boxes.center[0], (pts.min(0) + pts.max(0)) / 2, atol=1e-5)
+    np.testing.assert_allclose(boxes.size[0], car[3:6], atol=0.05)
+    # the same model as an in-memory ModelProto; a weak score is filtered out
+    weak = lambda o, p: post(o, p) * [1, 1, 1, 1, 1, 1, 1, 0.1, 1]  # noqa: E731  score 0.09
+    assert len(OnnxDetector(model, pre, weak, min_score=0.2)(pts)) == 0
+    # end to end: the whole cloud is one box that moves 0.3 m in x
+    flow = TrackFlow(detector, refine=False).predict(pts, pts + [0.3, 0, 0])
+    np.testing.assert_allclose(flow, np.tile([0.3, 0, 0], (len(pts), 1)), atol=1e-3)
+    with pytest.raises(FileNotFoundError):
+        OnnxDetector(tmp_path / "missing.onnx", pre, post)
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="cannot load"):
+        OnnxDetector(bad, pre, post)
+    with pytest.raises(TypeError, match="callables"):
+        OnnxDetector(path, None, post)
+
+
+def test_precomputed_detector():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(100, 3)), rng.normal(size=(120, 3))
+    ba, bb = det([0, 0, 0, 1, 1, 1, 0]), det([[1, 1, 0, 1, 1, 1, 0], [5, 5, 0, 2, 2, 2, 0]])
+    d = PrecomputedDetector([ba, bb], points=[a, b])
+    assert len(d(b)) == 2 and len(d(a)) == 1  # any order
+    with pytest.raises(KeyError, match="no boxes"):
+        d(a + 1.0)
+    seq = PrecomputedDetector([ba, bb.to_array()])
+    assert len(seq(a)) == 1 and len(seq(a)) == 2
+    with pytest.raises(IndexError):
+        seq(a)
+
+
+# -------------------------------------------------------------- rigid flow
+def test_rigid_flow_for_known_box_motion():
+    rng = np.random.default_rng(5)
+    b0 = Boxes.from_params([[5.0, 2.0, 0.8, 4.0, 2.0, 1.6, 0.3]])
+    # rotate 5 deg about the box centre and translate 0.6 m
+    b1 = Boxes.from_params([[5.5, 2.33, 0.8, 4.0, 2.0, 1.6, 0.3 + np.radians(5)]])
+    M = box_motion(b0, b1)
+    inside = box_surface(b0.params[0], 300, rng) * [0.98, 0.98, 1.0] + [5.0 * 0.02, 2.0 * 0.02, 0]
+    outside = rng.uniform(-20, 20, (300, 3)) + [0, 40, 0]
+    xyz = np.concatenate([inside, outside])
+    E = yaw_transform(-0.02, -1.0, 0.05)  # ego drove 1 m forward and turned slightly
+    flow, which = rigid_point_flow(xyz, b0, M, margin=0.2, ego_motion=E)
+    assert (which[:300] == 0).all() and (which[300:] == -1).all()
+    expected_in = rigid_flow(E @ M[0], inside)
+    np.testing.assert_allclose(flow[:300], expected_in, atol=1e-5)
+    np.testing.assert_allclose(flow[300:], rigid_flow(E, outside), atol=1e-4)
+    # the box corners at t land on the box corners at t+1 (motion is about the centre)
+    c0 = b0.corners()[0]
+    np.testing.assert_allclose(c0 @ M[0, :3, :3].T + M[0, :3, 3], b1.corners()[0], atol=1e-9)
+
+
+# ---------------------------------------------------------------- pipeline
+def _moving_pair(rng, ego=None):
+    car0 = [8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.4]
+    ped0 = [-5.0, -4.0, 0.9, 0.6, 0.6, 1.8, 0.0]
+    parked = [3.0, -8.0, 0.8, 4.4, 1.8, 1.5, 1.2]
+    car_m = yaw_transform(0.0, 0.9 * np.cos(0.4), 0.9 * np.sin(0.4))  # 9 m/s along its heading
+    ped_m = yaw_transform(0.0, 0.12, 0.0)
+    pts0, ids0 = scene(rng, [car0, ped0, parked])
+    gt_obj = np.zeros_like(pts0, dtype=np.float64)
+    for k, (obj, Mk) in enumerate(((car0, car_m), (ped0, ped_m))):
+        c = np.array(obj[:3])
+        sel = ids0 == k
+        local = pts0[sel] - c
+        gt_obj[sel] = local @ Mk[:3, :3].T + c + Mk[:3, 3] - pts0[sel]
+    moved = pts0 + gt_obj
+    # a fresh sample of the same surfaces at t+1 (different points, like a new sweep)
+    car1 = list(car0)
+    car1[0] += car_m[0, 3]
+    car1[1] += car_m[1, 3]
+    ped1 = list(ped0)
+    ped1[0] += 0.12
+    pts1, _ = scene(rng, [car1, ped1, parked])
+    E = np.eye(4) if ego is None else ego
+    pts1 = pts1 @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
+    gt = (moved @ E[:3, :3].T + E[:3, 3]) - pts0
+    return pts0, pts1, gt, ids0
+
+
+def test_predict_moving_objects_with_ego_motion():
+    rng = np.random.default_rng(6)
+    E = yaw_transform(-0.01, -1.0, 0.0)  # ego forward 1 m: the world moves back in the t+1 frame
+    pts0, pts1, gt, ids = _moving_pair(rng, E)
+    tf = TrackFlow()
+    flow = tf.predict(pts0, pts1, ego_motion=E)
+    assert flow.shape == pts0.shape and flow.dtype == np.float32
+    err = np.linalg.norm(flow - gt, axis=1)
+    assert np.median(err[ids == 0]) < 0.05, "moving car"
+    assert np.median(err[ids == 1]) < 0.05, "walking pedestrian"
+    assert np.median(err[ids == 2]) < 0.05, "parked car"
+    assert np.median(err[ids == -1]) < 1e-4, "ground gets ego-only flow"
+    # without the ego motion the same clouds look like everything moved
+    flow_no_ego = tf.predict(pts0, pts1)
+    assert np.median(np.linalg.norm(flow_no_ego - gt, axis=1)[ids == -1]) > 0.5
+    info = tf.last_info
+    assert set(info["timings_ms"]) >= {"detect", "track", "flow"}
+
+
+def test_stream_matches_world_frame_and_bridges():
+    rng = np.random.default_rng(7)
+    tf = TrackFlow(max_age=2)
+    car = np.array([0.0, 5.0, 0.8, 4.5, 1.9, 1.6, 0.0])
+    pose = np.eye(4)
+    outs, errs = [], []
+    for k in range(6):
+        c = car.copy()
+        c[0] += 0.8 * k
+        pts_world, ids = scene(rng, [c])
+        # ego drives +1 m/frame in x: points in the ego frame = pose^-1 world
+        pose = yaw_transform(0.0, 1.0 * k, 0.0)
+        pts = (pts_world - pose[:3, 3]).astype(np.float32)
+        f = tf.step(pts, pose=pose)
+        outs.append(f)
+        if f is not None:
+            # previous frame's car points moved 0.8 m in the world, the ego 1 m:
+            sel = prev_ids == 0
+            errs.append(np.median(np.linalg.norm(f[sel] - [-0.2, 0, 0], axis=1)))
+            ground_err = np.median(np.linalg.norm(f[prev_ids == -1] - [-1.0, 0, 0], axis=1))
+            assert ground_err < 1e-4
+        prev_ids = ids
+    assert outs[0] is None and all(o is not None for o in outs[1:])
+    assert max(errs) < 0.05
+    seq = TrackFlow().predict_sequence([np.zeros((0, 3))] * 3)
+    assert len(seq) == 2 and seq[0].shape == (0, 3)
+
+
+# -------------------------------------------------------------- bad input
+def test_bad_inputs():
+    tf = TrackFlow()
+    good = np.random.default_rng(8).normal(size=(50, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=r"pc_t must have shape \(N, 3\).*shape=\(50, 2\)"):
+        tf.predict(good[:, :2], good)
+    with pytest.raises(TypeError, match="pc_t1 must hold numbers"):
+        tf.predict(good, np.array([["a", "b", "c"]]))
+    with pytest.raises(ValueError, match="ego_motion"):
+        tf.predict(good, good, ego_motion=np.eye(3))
+    with pytest.raises(ValueError, match="ego_motion rotation"):
+        tf.predict(good, good, ego_motion=np.diag([2.0, 1, 1, 1]))
+    with pytest.raises(TypeError, match="detector must be callable"):
+        TrackFlow(detector="pointpillars")
+    with pytest.raises(ValueError, match="metric"):
+        TrackFlow(metric="iou2d")
+    with pytest.raises(TypeError):
+        TrackFlow(no_such_option=1)
+    with pytest.raises(TypeError, match="Boxes"):
+        Tracker().update(np.zeros((1, 7)))
+    with pytest.raises(ValueError, match="ego_motions needs 2"):
+        tf.predict_sequence([good] * 3, ego_motions=[np.eye(4)])
+    # a detector returning garbage is named
+    with pytest.raises(ValueError, match="detector output"):
+        TrackFlow(detector=lambda p: np.zeros((2, 3))).predict(good, good)
+    # empty clouds
+    assert tf.predict(np.zeros((0, 3)), good).shape == (0, 3)
+    assert np.allclose(tf.predict(good, np.zeros((0, 3))), 0.0)
+
+
+def test_nan_rows_in_nan_rows_out_and_dtypes():
+    rng = np.random.default_rng(9)
+    pts0, pts1, gt, ids = _moving_pair(rng)
+    ref = TrackFlow().predict(pts0, pts1)
+    bad = pts0.astype(np.float64)
+    rows = np.array([5, 100, len(bad) - 1])
+    bad[rows[0], 0] = np.nan
+    bad[rows[1], 2] = np.inf
+    bad[rows[2]] = np.nan
+    flow = TrackFlow().predict(bad, np.vstack([pts1, [[np.nan] * 3]]))
+    assert np.isnan(flow[rows]).all()
+    keep = np.setdiff1d(np.arange(len(bad)), rows)
+    assert np.isfinite(flow[keep]).all()
+    assert np.median(np.linalg.norm(flow[keep] - ref[keep], axis=1)) < 1e-3
+    # float16 and extra columns are accepted
+    f16 = TrackFlow().predict(np.column_stack([pts0, np.ones(len(pts0))]).astype(np.float16), pts1)
+    assert f16.shape == pts0.shape and f16.dtype == np.float32
+
+
+def test_top_level_export():
+    assert flowkit.TrackFlow is TrackFlow
