@@ -24,6 +24,7 @@ boundaries and a division, all of which export cleanly and run fast.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -38,7 +39,7 @@ NUM_FEATURES = len(FEATURE_LAYOUT)
 
 # Names of the network inputs, in the order of ``FastFlow3D.forward`` and of the ONNX graph.
 INPUT_NAMES = (
-    "points_t", "pillar_offsets_t", "pillar_cells_t", "point_cells_t",
+    "points_t", "pillar_offsets_t", "pillar_cells_t", "point_pillars_t",
     "points_t1", "pillar_offsets_t1", "pillar_cells_t1",
 )
 
@@ -93,14 +94,14 @@ class Voxels:
     - ``pillar_offsets`` (p + 1,) int64: pillar k holds feature rows
       ``pillar_offsets[k]:pillar_offsets[k + 1]`` (CSR layout)
     - ``pillar_cells`` (p,) int64: flat BEV cell ``iy * nx + ix`` of each pillar, unique, ascending
-    - ``point_cells`` (n,) int64: flat BEV cell of each feature row
+    - ``point_pillars`` (n,) int64: pillar (0..p-1) of each feature row
     - ``point_index`` (n,) int64: row of the input cloud that each feature row came from
     """
 
     features: np.ndarray
     pillar_offsets: np.ndarray
     pillar_cells: np.ndarray
-    point_cells: np.ndarray
+    point_pillars: np.ndarray
     point_index: np.ndarray
 
     @property
@@ -133,7 +134,7 @@ class PairInputs:
             "points_t": self.t.features,
             "pillar_offsets_t": self.t.pillar_offsets,
             "pillar_cells_t": self.t.pillar_cells,
-            "point_cells_t": self.t.point_cells,
+            "point_pillars_t": self.t.point_pillars,
             "points_t1": self.t1.features,
             "pillar_offsets_t1": self.t1.pillar_offsets,
             "pillar_cells_t1": self.t1.pillar_cells,
@@ -187,7 +188,7 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
             features=np.zeros((0, NUM_FEATURES), np.float32),
             pillar_offsets=np.zeros(1, np.int64),
             pillar_cells=np.zeros(0, np.int64),
-            point_cells=np.zeros(0, np.int64),
+            point_pillars=np.zeros(0, np.int64),
             point_index=np.zeros(0, np.int64),
         )
     starts = np.flatnonzero(np.r_[True, cells[1:] != cells[:-1]])
@@ -198,7 +199,7 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
     # Pillar means in float64: sums of many float32 coordinates near 50 m lose mm otherwise.
     sums = np.add.reduceat(pts.astype(np.float64), starts, axis=0)
     means = (sums / counts[:, None]).astype(np.float32)
-    point_pillar = np.repeat(np.arange(len(starts)), counts)
+    point_pillar = np.repeat(np.arange(len(starts), dtype=np.int64), counts)
 
     centers = np.empty((len(starts), 3), np.float32)
     centers[:, 0] = grid.x_range[0] + (pillar_cells % grid.nx + 0.5) * grid.pillar_size[0]
@@ -209,7 +210,7 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
     features[:, 0:3] = pts
     features[:, 3:6] = pts - means[point_pillar]
     features[:, 6:9] = pts - centers[point_pillar]
-    return Voxels(features, offsets, pillar_cells, cells, point_index)
+    return Voxels(features, offsets, pillar_cells, point_pillar, point_index)
 
 
 def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: bool = True,
@@ -246,15 +247,12 @@ class _Clock:
     """Adds elapsed milliseconds per named stage to a dict (no-op without one)."""
 
     def __init__(self, timings):
-        import time
-
-        self._now = time.perf_counter
         self.timings = timings
-        self.t0 = self._now()
+        self.t0 = time.perf_counter()
 
     def lap(self, name):
         if self.timings is not None:
-            t = self._now()
+            t = time.perf_counter()
             self.timings[name] = self.timings.get(name, 0.0) + 1e3 * (t - self.t0)
             self.t0 = t
 
@@ -263,8 +261,9 @@ def collate(pairs: list) -> dict:
     """Stack several pairs into one batch of network inputs (numpy).
 
     Points and pillars are concatenated; cells of pair b are shifted by
-    ``b * grid.num_cells`` and CSR offsets by the points before it, so the
-    network can scatter every pair into its own BEV canvas. Call the model
+    ``b * grid.num_cells``, CSR offsets by the points before it and point
+    pillar indices by the pillars before it, so the network can scatter every
+    pair into its own BEV canvas. Call the model
     with ``batch_size=len(pairs)``. Output rows follow the concatenated
     ``t.point_index`` of the pairs, in order.
     """
@@ -273,6 +272,7 @@ def collate(pairs: list) -> dict:
     grid = pairs[0].grid
     out = {name: [] for name in INPUT_NAMES}
     base = {"t": 0, "t1": 0}
+    pillar_base = 0
     for b, pair in enumerate(pairs):
         if pair.grid != grid:
             raise ValueError("all pairs in a batch must share one grid")
@@ -284,5 +284,6 @@ def collate(pairs: list) -> dict:
             out[f"points_{key}"].append(vox.features)
             out[f"pillar_cells_{key}"].append(vox.pillar_cells + shift)
             base[key] += vox.num_points
-        out["point_cells_t"].append(pair.t.point_cells + shift)
+        out["point_pillars_t"].append(pair.t.point_pillars + pillar_base)
+        pillar_base += pair.t.num_pillars
     return {name: np.concatenate(parts) for name, parts in out.items()}

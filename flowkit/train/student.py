@@ -17,7 +17,7 @@ name                shape        dtype    meaning
 points_t            (N, 9)       float32  point features of kept pc_t points, sorted by pillar
 pillar_offsets_t    (P + 1,)     int64    CSR offsets: pillar k owns rows offsets[k]:offsets[k+1]
 pillar_cells_t      (P,)         int64    flat BEV cell (iy * nx + ix) of each pillar, unique
-point_cells_t       (N,)         int64    flat BEV cell of each row of points_t
+point_pillars_t     (N,)         int64    pillar (0..P-1) of each row of points_t
 points_t1           (M, 9)       float32  same for pc_t1
 pillar_offsets_t1   (Q + 1,)     int64
 pillar_cells_t1     (Q,)         int64
@@ -115,7 +115,12 @@ class UpStep(nn.Module):
 
     def forward(self, coarse, skip):
         up = F.interpolate(self.coarse(coarse), scale_factor=2.0, mode="bilinear", align_corners=False)
-        return self.fuse(torch.cat([up, self.skip(skip)], dim=1))
+        # conv(cat[up, skip]) computed as conv(up) + conv(skip) with the two halves
+        # of the same weight: identical result, without materializing the concat.
+        conv, second = self.fuse
+        k = up.shape[1]
+        x = F.conv2d(up, conv.weight[:, :k], conv.bias, padding=1) + F.conv2d(self.skip(skip), conv.weight[:, k:], padding=1)
+        return second(x)
 
 
 class UNet(nn.Module):
@@ -135,12 +140,20 @@ class UNet(nn.Module):
         self.decoder = nn.ModuleList(steps)
         self.final = nn.Conv2d(joined[0], joined[0], 3, 1, 1)
 
-    def forward(self, img_t, img_t1):
-        joined = [torch.cat([img_t, img_t1], dim=1)]
-        a, b = img_t, img_t1
-        for stage in self.encoder:  # the same weights for both frames
-            a, b = stage(a), stage(b)
-            joined.append(torch.cat([a, b], dim=1))
+    def forward(self, frames):
+        """``frames``: (2B, C, H, W), images t and t+1 of pair b at 2b and 2b+1.
+
+        Running both frames as one batch shares the encoder weights and makes
+        the joined (channel-concatenated) maps a free reshape.
+        """
+        def join(x):
+            return x.reshape(-1, 2 * x.shape[1], x.shape[2], x.shape[3])
+
+        joined = [join(frames)]
+        x = frames
+        for stage in self.encoder:
+            x = stage(x)
+            joined.append(join(x))
         x = joined[-1]
         for step, skip in zip(self.decoder, reversed(joined[:-1])):
             x = step(x, skip)
@@ -174,28 +187,43 @@ class FastFlow3D(nn.Module):
         counts = (offsets[1:] - offsets[:-1]).to(torch.float64).unsqueeze(1)
         return (sums / counts).float()
 
-    def pseudo_image(self, pillars, cells, batch_size: int):
+    def pseudo_images(self, pillars_t, cells_t, pillars_t1, cells_t1, batch_size: int):
+        """Scatter pillar features into the BEV canvases: (2B, C, H, W), frame t of pair b at 2b.
+
+        Cells are unique per frame, so this is a plain ScatterND without a reduction.
+        """
         g = self.cfg.grid
-        canvas = pillars.new_zeros(batch_size * g.num_cells, pillars.shape[1])
-        canvas = canvas.index_put((cells,), pillars)  # unique cells: a plain ScatterND, no reduction
-        return canvas.reshape(batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+        hw = g.num_cells
+        # cell b*hw + c of pair b goes to canvas image 2b (t) or 2b + 1 (t+1).
+        slots = torch.cat([cells_t + (cells_t // hw) * hw, cells_t1 + (cells_t1 // hw) * hw + hw])
+        pillars = torch.cat([pillars_t, pillars_t1], dim=0)
+        canvas = pillars.new_zeros(2 * batch_size * hw, pillars.shape[1])
+        canvas = canvas.index_put((slots,), pillars)
+        return canvas.reshape(2 * batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
 
     @staticmethod
     def gather_cells(image, cells):
-        """Per-point rows (N, C) of a (B, C, H, W) map at flat cells ``b * H * W + iy * W + ix``."""
+        """Rows (P, C) of a (B, C, H, W) map at flat cells ``b * H * W + iy * W + ix``."""
         flat = image.transpose(0, 1).reshape(image.shape[1], -1)
         return flat[:, cells].transpose(0, 1)
 
-    def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_cells_t,
+    def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_pillars_t,
                 points_t1, pillar_offsets_t1, pillar_cells_t1, batch_size: int = 1):
-        img_t = self.pseudo_image(self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t, batch_size)
-        img_t1 = self.pseudo_image(self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size)
-        out, joined = self.unet(img_t, img_t1)
-        feats = torch.cat(
-            [self.gather_cells(joined, point_cells_t), self.gather_cells(out, point_cells_t), points_t[:, 6:9]],
-            dim=1,
+        frames = self.pseudo_images(
+            self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t,
+            self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size,
         )
-        return self.head(feats)
+        out, joined = self.unet(frames)
+        # The head's first Linear acts on [joined feature, U-Net feature, offset]. The
+        # map features are the same for all points of a pillar, so their share of
+        # the Linear runs once per pillar and is gathered per point: the same
+        # function as the per-point concat, with P instead of N map lookups.
+        first, act, last = self.head
+        n_map = first.in_features - 3
+        per_pillar = torch.cat([self.gather_cells(joined, pillar_cells_t), self.gather_cells(out, pillar_cells_t)], dim=1)
+        hidden = (per_pillar @ first.weight[:, :n_map].t())[point_pillars_t]
+        hidden = hidden + points_t[:, 6:9] @ first.weight[:, n_map:].t() + first.bias
+        return last(act(hidden))
 
 
 def to_tensors(arrays: dict) -> dict:
@@ -207,36 +235,20 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(model: FastFlow3D, inputs: dict) -> dict:
-    """Multiply-accumulates of one forward pass, measured with hooks on every Conv2d and Linear.
+def count_macs(model: FastFlow3D, inputs: dict) -> int:
+    """Multiply-accumulates of one forward pass on ``inputs``.
 
-    Returns ``{"total": ..., "conv": ..., "linear": ...}``. Element-wise ops
-    (norms, activations, averaging, gathers) are not counted; they are small
-    next to the convolutions.
+    Measured with torch's FlopCounterMode (convolutions and matrix products;
+    it counts 2 FLOPs per MAC). Element-wise ops (norms, activations, the
+    pillar average, gathers) are not counted; they are small next to the convolutions.
     """
-    counts = {"conv": 0, "linear": 0}
+    from torch.utils.flop_counter import FlopCounterMode
 
-    def conv_hook(mod, inp, out):
-        k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
-        counts["conv"] += out.numel() * k
-
-    def linear_hook(mod, inp, out):
-        counts["linear"] += out.numel() * mod.in_features
-
-    handles = []
-    for mod in model.modules():
-        if isinstance(mod, nn.Conv2d):
-            handles.append(mod.register_forward_hook(conv_hook))
-        elif isinstance(mod, nn.Linear):
-            handles.append(mod.register_forward_hook(linear_hook))
+    was_training = model.training
+    model.eval()
     try:
-        with torch.no_grad():
-            was_training = model.training
-            model.eval()
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
             model(**inputs)
-            model.train(was_training)
     finally:
-        for h in handles:
-            h.remove()
-    counts["total"] = counts["conv"] + counts["linear"]
-    return counts
+        model.train(was_training)
+    return counter.get_total_flops() // 2

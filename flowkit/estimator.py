@@ -1,0 +1,188 @@
+"""``flowkit.Estimator``: scene flow from two point clouds with one ONNX file, on CPU.
+
+Flow convention (Argoverse 2 labels): ``pc_t + flow`` is where each point of
+``pc_t`` is at time t+1, in ``pc_t1``'s coordinates. With a known ego motion
+``T`` (4x4, frame t+1 <- frame t) the flow is ``(T p - p) + object_motion``.
+
+What ``predict`` does, in order (every stage is a plain function in
+:mod:`flowkit.preprocess`):
+
+1. validate both clouds ((N, 3) or (N, >3), float16/32/64 or integer; extra
+   columns such as intensity are ignored) and ``ego_motion``;
+2. with ``ego_motion``, move ``pc_t`` into ``pc_t1``'s frame (the ego part of the
+   flow is ``T p - p``); without it both clouds must already share one frame;
+3. remove ground from both clouds (:func:`flowkit.ground.ground_mask`) when the
+   model metadata says the model was trained without ground;
+4. crop to the model's grid and voxelize (vectorized numpy);
+5. run the network on the kept points;
+6. assemble one row per input row: kept points get ``ego + network``; ground and
+   out-of-range points get the ego part only (zero object motion); rows with
+   NaN or inf in x, y or z are ignored by the network and come back as NaN rows.
+
+``predict`` is safe to call from several threads at once: the onnxruntime
+session is shared (onnxruntime allows concurrent ``run`` calls) and nothing
+else is mutated.
+"""
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flowkit import model_meta
+from flowkit import preprocess as pp
+from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
+
+
+def open_session(path, *, num_threads: int | None = None):
+    """onnxruntime CPU session plus validated flowkit metadata for an ONNX file.
+
+    Raises FileNotFoundError for a missing file and ValueError for a file that
+    is not ONNX, is corrupt, or is ONNX without flowkit metadata.
+    """
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"model file not found: {path}")
+    if not path.is_file():
+        raise ValueError(f"model path is not a file: {path}")
+    if num_threads is not None and (not isinstance(num_threads, (int, np.integer)) or num_threads < 1):
+        raise ValueError(f"num_threads must be a positive integer or None, got {num_threads!r}")
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3  # onnxruntime warnings would otherwise go to stderr of the host application
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
+        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
+    meta = model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
+    names = [i.name for i in sess.get_inputs()]
+    if names != list(pp.INPUT_NAMES):
+        raise ValueError(f"{path}: network inputs {names} do not match its flowkit metadata {list(pp.INPUT_NAMES)}")
+    return sess, meta
+
+
+@dataclass
+class Prediction:
+    """Everything ``predict_details`` knows about one pair. Arrays have one row per row of ``pc_t``.
+
+    - ``flow`` (N, 3) float32: ``ego_flow + object_flow``, what ``predict`` returns
+    - ``ego_flow`` (N, 3) float32: ``T p - p`` (zeros when ``ego_motion`` is None)
+    - ``object_flow`` (N, 3) float32: network output; 0 for ground and out-of-range rows
+    - ``valid`` (N,) bool: x, y, z finite (invalid rows are NaN in all three flows)
+    - ``ground`` (N,) bool: removed as ground (all False when the model keeps ground)
+    - ``in_range`` (N,) bool: inside the model's grid after ego compensation
+    - ``predicted`` (N,) bool: rows the network saw (valid, in range, not ground)
+    - ``ego_motion`` (4, 4) float64 or None: the transform used (estimated or given)
+    - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network, assemble, total)
+    """
+
+    flow: np.ndarray
+    ego_flow: np.ndarray
+    object_flow: np.ndarray
+    valid: np.ndarray
+    ground: np.ndarray
+    in_range: np.ndarray
+    predicted: np.ndarray
+    ego_motion: np.ndarray | None
+    timings_ms: dict = field(default_factory=dict)
+
+
+class Estimator:
+    """A FastFlow3D scene-flow model from a flowkit ONNX file.
+
+    ``num_threads``: onnxruntime intra-op threads (None: one per physical core).
+    ``remove_ground``: None follows the model metadata; True/False overrides it.
+    """
+
+    def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None):
+        self.path = Path(path)
+        self.session, self.meta = open_session(self.path, num_threads=num_threads)
+        self.grid = pp.Grid.from_dict(self.meta["grid"])
+        pre = self.meta["preprocessing"]
+        self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
+        self.num_threads = num_threads
+
+    @property
+    def name(self) -> str:
+        return self.meta["model"]["name"]
+
+    def __repr__(self) -> str:
+        g = self.grid
+        return (f"Estimator({str(self.path)!r}, model={self.name!r}, grid={g.nx}x{g.ny} pillars of "
+                f"{g.pillar_size[0]} m, remove_ground={self.remove_ground})")
+
+    def predict(self, pc_t, pc_t1, *, ego_motion=None) -> np.ndarray:
+        """(len(pc_t), 3) float32 flow; see the module docstring for the convention."""
+        return self.predict_details(pc_t, pc_t1, ego_motion=ego_motion).flow
+
+    def predict_details(self, pc_t, pc_t1, *, ego_motion=None) -> Prediction:
+        """Like :meth:`predict`, plus masks, the ego and object parts and timings per stage.
+
+        ``ego_motion``: None (clouds share one frame), a 4x4 rigid transform
+        (frame t+1 <- frame t), or ``"estimate"`` to estimate it with
+        :func:`flowkit.egomotion.estimate`.
+        """
+        t_start = time.perf_counter()
+        timings = {}
+        pts_t = as_points(pc_t, "pc_t")
+        pts_t1 = as_points(pc_t1, "pc_t1")
+        xyz_t, xyz_t1 = xyz32(pts_t), xyz32(pts_t1)
+        n = len(xyz_t)
+        if n and len(xyz_t1) == 0:
+            raise ValueError(f"pc_t1 is empty ({describe(pts_t1)}): flow needs points at t+1")
+        T = self._ego_motion(ego_motion, xyz_t, xyz_t1)
+        valid = finite_rows(xyz_t)
+        timings["validate"] = 1e3 * (time.perf_counter() - t_start)
+
+        pair = pp.prepare_pair(xyz_t, xyz_t1, self.grid, ego_motion=T, remove_ground=self.remove_ground,
+                               timings=timings)
+        ego_flow = pair.xyz_t - xyz_t if T is not None else np.zeros_like(xyz_t)
+        object_flow = np.zeros_like(xyz_t)
+
+        t0 = time.perf_counter()
+        if pair.t.num_points:
+            out = self.session.run(None, pair.arrays())[0]
+            object_flow[pair.t.point_index] = out
+        timings["network"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        flow = ego_flow + object_flow
+        if not valid.all():
+            bad = ~valid
+            flow[bad] = np.nan
+            ego_flow[bad] = np.nan
+            object_flow[bad] = np.nan
+        predicted = np.zeros(n, bool)
+        predicted[pair.t.point_index] = True
+        in_range = pp.in_range(pair.xyz_t, self.grid)
+        timings["assemble"] = 1e3 * (time.perf_counter() - t0)
+        timings["total"] = 1e3 * (time.perf_counter() - t_start)
+        return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, in_range, predicted, T, timings)
+
+    @staticmethod
+    def _ego_motion(ego_motion, xyz_t, xyz_t1):
+        if ego_motion is None:
+            return None
+        if isinstance(ego_motion, str):
+            if ego_motion != "estimate":
+                raise ValueError(f"ego_motion must be None, a 4x4 rigid transform or 'estimate', got {ego_motion!r}")
+            try:
+                egomotion = importlib.import_module("flowkit.egomotion")
+            except ModuleNotFoundError as exc:
+                if exc.name != "flowkit.egomotion":
+                    raise
+                raise RuntimeError(
+                    "ego_motion='estimate' needs flowkit.egomotion, which this installation lacks; "
+                    "pass a 4x4 ego_motion or None"
+                ) from None
+            return as_rigid(egomotion.estimate(xyz_t, xyz_t1), "estimated ego_motion")
+        return as_rigid(ego_motion, "ego_motion")
+
