@@ -28,10 +28,15 @@ from scipy.spatial import cKDTree
 
 from flowkit.geometry import as_points, as_rigid, invert_rigid
 
-from .boxes import Boxes
+from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
-from .rigid import box_motion, refine_motion, rigid_point_flow
+from .rigid import alignment_cost, box_motion, refine_motion, rigid_point_flow
 from .tracking import Tracker, TrackerConfig
+
+
+# Fastest plausible motion per label, m/frame at 10 Hz (pedestrians 4 m/s,
+# cyclists 12 m/s, vehicles 40 m/s); faster box jumps are association errors.
+MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 2.0}
 
 
 @dataclass
@@ -47,7 +52,13 @@ class TrackFlow:
     ``detector``: any ``callable(points) -> Boxes`` (None: the geometric
     detector). ``box_margin``: metres added to each box's length and width for
     the point-membership test (Argoverse 2 grows its label boxes by 0.2 m).
-    ``refine``: ICP-refine each box motion on the box's points.
+    ``refine``: ICP-refine each box motion on the box's points, choosing
+    between the box motion and "static" by how well each aligns the points
+    (``static_margin``: metres of mean alignment gain a motion needs to win).
+    None: on for the geometric detector, whose boxes follow the visible part
+    of an object, off for other detectors (with exact boxes ICP only adds the
+    sampling noise of two sweeps). ``max_speed`` ({label: m/frame}) and
+    ``max_yaw_rate`` (rad/frame) reject implausible box motions.
     ``static_speed``: motions whose translation is below this (m/frame) and
     rotation below 1 deg are set to zero, which keeps detector jitter off
     static objects (0 disables). Other keywords go to
@@ -59,10 +70,13 @@ class TrackFlow:
     and the time per stage in ms.
     """
 
-    def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool = True,
-                 static_speed: float = 0.0, **tracker_options):
+    def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
+                 static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
+                 max_yaw_rate: float = 0.2, **tracker_options):
         if detector is None:
             detector = GeometricDetector()
+        if refine is None:
+            refine = isinstance(detector, GeometricDetector)
         if not callable(detector):
             raise TypeError(f"detector must be callable as detector(points) -> Boxes, got {type(detector).__name__}")
         if box_margin < 0 or static_speed < 0:
@@ -70,6 +84,9 @@ class TrackFlow:
         self.detector = detector
         self.box_margin = float(box_margin)
         self.refine = bool(refine)
+        self.static_margin = float(static_margin)
+        self.max_speed = {**MAX_SPEED, **(max_speed or {})}
+        self.max_yaw_rate = float(max_yaw_rate)
         self.static_speed = float(static_speed)
         self.tracker_config = TrackerConfig(**tracker_options)
         self.last_info: dict = {}
@@ -200,40 +217,70 @@ class TrackFlow:
         b0, b1 = prev.tracks[np.array(k0, np.int64)], cur.tracks[np.array(k1, np.int64)]
         to_ego0 = invert_rigid(prev.pose)
         E = invert_rigid(cur.pose) @ prev.pose  # frame t+1 <- frame t
-        boxes_t = b0.transformed(to_ego0)
-        # Motions expressed in the ego frame of t: M_t = P_t^-1 M_w P_t.
-        M = to_ego0 @ box_motion(b0, b1) @ prev.pose if len(b0) else np.zeros((0, 4, 4))
+        boxes_t, boxes_t1 = b0.transformed(to_ego0), b1.transformed(to_ego0)
+        M = self._plausible(boxes_t, boxes_t1, box_motion(boxes_t, boxes_t1)) if len(b0) else np.zeros((0, 4, 4))
         if self.refine and len(b0):
-            M = self._refine(prev.xyz, cur.xyz, boxes_t, b1.transformed(to_ego0), M, E)
+            M = self._refine(prev.xyz, cur.xyz, boxes_t, boxes_t1, M, E)
         if self.static_speed > 0 and len(M):
             ang = np.abs(np.arctan2(M[:, 1, 0], M[:, 0, 0]))
-            still = (np.linalg.norm(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center), axis=1) < self.static_speed) & (ang < np.radians(1.0))
-            M[still] = np.eye(4)
+            shift = np.linalg.norm(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center), axis=1)
+            M[(shift < self.static_speed) & (ang < np.radians(1.0))] = np.eye(4)
         flow, which = rigid_point_flow(prev.xyz, boxes_t, M, margin=self.box_margin, ego_motion=E)
         return flow, {"boxes_t": boxes_t, "motions": M, "box_index": which}
 
+    def _plausible(self, b0: Boxes, b1: Boxes, M: np.ndarray) -> np.ndarray:
+        """Drop box motions no object of that label makes in one frame.
+
+        A turn faster than ``max_yaw_rate`` is a re-fit of the heading (a
+        near-square cluster swaps length and width), not a real turn: keep the
+        centre's translation only. A centre jump above the label's
+        ``max_speed`` is a wrong association or a merged cluster: static.
+        """
+        M = M.copy()
+        dyaw = np.abs(wrap_angle(b1.yaw - b0.yaw))
+        turn = dyaw > self.max_yaw_rate
+        M[turn] = np.eye(4)
+        M[turn, :3, 3] = b1.center[turn] - b0.center[turn]
+        limit = np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in b0.label])
+        M[np.linalg.norm(b1.center - b0.center, axis=1) > limit] = np.eye(4)
+        return M
+
     def _refine(self, xyz0, xyz1, boxes_t, boxes_t1, M, E):
-        """ICP-refine each motion (all in the ego frame of t)."""
+        """ICP-refine each motion (all in the ego frame of t).
+
+        Two starts per box: the box motion and "static". The static start
+        wins unless the moving one aligns the points clearly better: a
+        jittering box on a parked car or a wall must not make it move.
+        """
         finite1 = np.isfinite(xyz1).all(axis=1)
         p1 = xyz1[finite1]
         p1 = (p1 - E[:3, 3]) @ E[:3, :3]  # into the ego frame of t: E^-1 p
-        in1 = boxes_t1.enlarged(2 * self.box_margin, 2 * self.box_margin).point_box_index(p1)
-        dst = p1[in1 >= 0]
+        grow = 2 * self.box_margin + 1.0
+        near = Boxes.concatenate([boxes_t1, boxes_t]).enlarged(grow, grow, 0.2).point_box_index(p1)
+        dst = p1[near >= 0]
         which0 = boxes_t.point_box_index(xyz0, margin=self.box_margin, margin_z=0.1)
         if len(dst) < 8:
             return M
         tree = cKDTree(dst)
         out = M.copy()
         order = np.argsort(which0, kind="stable")
-        sorted_w = which0[order]
-        starts = np.searchsorted(sorted_w, np.arange(len(boxes_t) + 1))
+        starts = np.searchsorted(which0[order], np.arange(len(boxes_t) + 1))
+        eye = np.eye(4)
         for m in range(len(boxes_t)):
             src = xyz0[order[starts[m]:starts[m + 1]]]
-            R = refine_motion(src, tree, dst, M[m])
-            # A refinement that wanders far from the box motion found another
-            # object; keep the box motion then.
-            if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.0:
-                out[m] = R
+            if len(src) < 8:
+                continue
+            best, best_cost = eye, None
+            for start in (eye, M[m]):
+                R = refine_motion(src, tree, dst, start)
+                if R is None:
+                    continue
+                cost = alignment_cost(src, tree, R)
+                if best_cost is None or cost < best_cost - self.static_margin:
+                    best, best_cost = R, cost
+            # Within the static margin the motion is indistinguishable from noise.
+            if best_cost is not None and np.linalg.norm(best[:3, 3] - M[m][:3, 3]) < 1.5:
+                out[m] = best
         return out
 
 

@@ -66,6 +66,12 @@ def _fit_yaw_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return T
 
 
+def alignment_cost(src: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0.5) -> float:
+    """Mean nearest-neighbour distance of the moved points, each capped at ``cap``."""
+    d, _ = tree.query(src @ M[:3, :3].T + M[:3, 3], distance_upper_bound=cap)
+    return float(np.minimum(d, cap).mean())
+
+
 def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *, iterations: int = 10,
                   max_dist: float = 0.5, min_points: int = 8) -> np.ndarray | None:
     """Refine a box motion by ICP of the box's points at t onto the cloud at t+1.
