@@ -1,0 +1,161 @@
+"""Evaluation harness: conventions, masks, NaN accounting, tables, data sources."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flowkit import baselines as B
+from flowkit import evaluation as E
+from flowkit import metrics as M
+from flowkit.frame import Frame
+from flowkit.geometry import invert_rigid, rigid_flow, transform, yaw_transform
+
+CAR = M.AV2_CATEGORIES.index("REGULAR_VEHICLE")
+PED = M.AV2_CATEGORIES.index("PEDESTRIAN")
+
+
+def _frames(seed=0, n=2000):
+    """Two frames of a tiny world: static background, ground, a car and a pedestrian that move."""
+    rng = np.random.default_rng(seed)
+    world = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(0, 3, n)]
+    classes = np.full(n, -1, np.int16)
+    classes[:200], classes[200:260] = CAR, PED
+    instance = np.zeros(n, np.int32)
+    instance[:200], instance[200:260] = 1, 2
+    is_ground = np.zeros(n, bool)
+    is_ground[-500:] = True
+    world[-500:, 2] = 0.0
+    # Object motion in the world frame (m/frame).
+    motion = np.zeros((n, 3))
+    motion[:200] = [1.2, 0.1, 0.0]
+    motion[200:260] = [0.0, 0.15, 0.0]
+    pose0 = yaw_transform(0.3, 10.0, 5.0)
+    pose1 = yaw_transform(0.32, 11.0, 5.3)
+    pts0 = transform(invert_rigid(pose0), world)
+    pts1 = transform(invert_rigid(pose1), world + motion)  # same points, moved, in frame 1
+    flow = pts1 - pts0  # AV2 convention: next position in the next frame minus the point
+    boxes = np.array([[0, 0, 0, 4.5, 1.9, 1.6, 0, CAR, 1], [0, 0, 0, 0.6, 0.6, 1.8, 0, PED, 2.0]])
+    f0 = Frame(points=pts0.astype(np.float32), pose=pose0, timestamp=0.0, classes=classes,
+               class_names=M.AV2_CATEGORIES, instance=instance, boxes=boxes, is_ground=is_ground,
+               flow=flow.astype(np.float32))
+    f1 = Frame(points=pts1.astype(np.float32), pose=pose1, timestamp=0.1, classes=classes,
+               class_names=M.AV2_CATEGORIES, instance=instance, boxes=boxes, is_ground=is_ground)
+    return [f0, f1]
+
+
+def _pairs():
+    return list(E.pairs_from_frames(_frames(), name="toy"))
+
+
+def _gt_method(pair, scale=1.0, nan_rows=()):
+    """A method that returns (scaled) true object motion plus the ego part."""
+    def method(pc_t, pc_t1, ego_motion):
+        obj = pair.compensated_gt() * scale
+        out = (obj + rigid_flow(ego_motion, pc_t[:, :3].astype(np.float64))).astype(np.float32)
+        out[list(nan_rows)] = np.nan
+        return out
+    return method
+
+
+def test_pairs_from_frames_conventions():
+    (pair,) = _pairs()
+    assert pair.name == "toy/000000" and pair.dt_s == pytest.approx(0.1)
+    f0, f1 = _frames()
+    np.testing.assert_allclose(pair.ego_motion, np.linalg.inv(f1.pose) @ f0.pose, atol=1e-12)
+    comp = pair.compensated_gt()
+    np.testing.assert_allclose(np.linalg.norm(comp[:200], axis=1), np.hypot(1.2, 0.1), atol=1e-4)
+    np.testing.assert_allclose(comp[260:], 0, atol=1e-4)  # static points: no object motion
+    np.testing.assert_allclose(pair.box_volume_m3[:2], 4.5 * 1.9 * 1.6)
+    assert np.isnan(pair.box_volume_m3[-1])
+
+
+def test_zero_perfect_and_negated_through_the_harness():
+    (pair,) = _pairs()
+    zero = E.evaluate(B.zero_flow, [pair])
+    assert zero.bucketed.per_class["CAR"][1] == pytest.approx(1.0, abs=1e-5)
+    assert zero.bucketed.mean_dynamic_norm_epe == pytest.approx(1.0, abs=1e-5)
+    perfect = E.evaluate(_gt_method(pair), [pair], name="perfect")
+    assert perfect.bucketed.mean_dynamic_norm_epe == pytest.approx(0.0, abs=1e-5)
+    negated = E.evaluate(_gt_method(pair, -1.0), [pair], name="negated")
+    assert negated.bucketed.mean_dynamic_norm_epe == pytest.approx(2.0, abs=1e-5)
+    # Ground rows are not scored; everything else of the toy world is inside the 35 m box.
+    assert zero.scored_points == int((~pair.is_ground & (np.abs(transform(pair.ego_motion, pair.pc_t[:, :3])[:, :2]).max(1) < 35)).sum())
+    assert zero.size is not None and zero.size.per_class["MEDIUM"][1] == pytest.approx(1.0, abs=1e-5)
+    assert zero.size.per_class["SMALL"][1] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_nan_predictions_are_counted_and_scored_as_zero_motion():
+    (pair,) = _pairs()
+    rows = list(range(0, 200, 2))  # half of the car
+    rep = E.evaluate(_gt_method(pair, nan_rows=rows + [pair.pc_t.shape[0] - 1]), [pair], name="holes")
+    assert rep.nan_rows == 100          # the car rows; the last row is ground, not scored
+    assert rep.nan_rows_total == 101
+    # Half the car scores like zero flow (1.0 normalized), half perfect (0): about 0.5.
+    assert rep.bucketed.per_class["CAR"][1] == pytest.approx(0.5, abs=1e-3)
+    assert "100 NaN prediction rows" in rep.to_markdown()
+
+
+def test_wrong_prediction_shape_raises():
+    (pair,) = _pairs()
+    with pytest.raises(ValueError, match=r"bad returned flow shape=\(3, 3\)"):
+        E.evaluate(lambda a, b, ego_motion: np.zeros((3, 3)), [pair], name="bad")
+    with pytest.raises(ValueError, match="no pairs"):
+        E.evaluate(B.zero_flow, [])
+
+
+def test_distance_box_is_measured_in_the_next_frame():
+    # One moving car point at x = 35.5 in frame t; the ego moves 1 m forward, so it is
+    # at 34.5 in frame t+1 and counts (the reference measures in frame t+1).
+    T = np.eye(4)
+    T[0, 3] = -1.0
+    pc = np.array([[35.5, 0.0, 1.0], [36.5, 0.0, 1.0]])
+    gt = rigid_flow(T, pc) + [0.5, 0, 0]
+    pair = E.Pair(pc_t=pc, pc_t1=pc, ego_motion=T, gt_flow=gt, classes=[CAR, CAR],
+                  class_names=M.AV2_CATEGORIES)
+    rep = E.evaluate(B.zero_flow, [pair])
+    assert rep.scored_points == 1
+
+
+def test_pair_validation_names_the_field():
+    with pytest.raises(ValueError, match="gt_flow must have shape"):
+        E.Pair(pc_t=np.zeros((3, 3)), pc_t1=np.zeros((3, 3)), ego_motion=np.eye(4), gt_flow=np.zeros((2, 3)),
+               classes=np.zeros(3, int), class_names=M.AV2_CATEGORIES)
+    with pytest.raises(ValueError, match="mask must be a bool"):
+        E.Pair(pc_t=np.zeros((3, 3)), pc_t1=np.zeros((3, 3)), ego_motion=np.eye(4), gt_flow=np.zeros((3, 3)),
+               classes=np.zeros(3, int), class_names=M.AV2_CATEGORIES, mask=np.ones(3))
+
+
+def test_comparison_table_and_json():
+    pairs = _pairs()
+    reps = E.evaluate_many({"zero": B.zero_flow, "perfect": _gt_method(pairs[0])}, pairs)
+    table = E.comparison_table(reps, sort=True)
+    lines = table.splitlines()
+    assert lines[0].startswith("| method | CAR | OTHER_VEHICLES | PEDESTRIAN | WHEELED_VRU | mean Dyn. Norm. EPE")
+    assert lines[2].startswith("| perfect | 0.000 |") and lines[3].startswith("| zero | 1.000 |")
+    assert "| - |" in lines[3]  # no OTHER_VEHICLES in the toy world
+    doc = json.loads(json.dumps(reps[0].to_json(), allow_nan=False))
+    assert doc["method"] == "zero" and doc["pairs"] == 1 and len(doc["seconds_per_pair"]) == 1
+    assert doc["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_real_pair_source(real_pair_a):
+    from conftest import REAL_DIR
+
+    (pair,) = E.pairs_from_real(REAL_DIR / "av2_pair_a.npz")
+    assert pair.is_ground is None and np.array_equal(pair.ego_motion, np.eye(4))
+    assert pair.mask.sum() == real_pair_a["flow_valid"].sum()
+    rep = E.evaluate(B.zero_flow, [pair])
+    assert rep.bucketed.mean_dynamic_norm_epe == 1.0  # zero ego motion: exact
+    assert rep.bucketed.per_class["CAR"][1] == 1.0 and rep.size is None
+    with pytest.raises(FileNotFoundError):
+        list(E.pairs_from_real(REAL_DIR / "missing.npz"))
+
+
+def test_sim_split_source():
+    pairs = list(E.pairs_from_sim("test", sequences=1, frames=2))
+    assert len(pairs) == 1 and pairs[0].is_ground is not None and pairs[0].box_volume_m3 is not None
+    rep = E.evaluate(B.zero_flow, pairs)
+    assert rep.bucketed.mean_dynamic_norm_epe == pytest.approx(1.0, abs=1e-4)
+    assert rep.bucketed.mean_static_epe < 1e-4
