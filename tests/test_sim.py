@@ -58,20 +58,37 @@ def test_flow_is_ego_flow_plus_rotated_object_motion(noisy):
         assert not np.allclose(T, np.eye(4))  # the ego really moves
 
 
-def test_moving_points_land_on_the_true_surface_without_noise(clean):
-    world, cfg, frames = clean
-    checked = 0
+def _surface_errors(world, cfg, frames, moving_threshold):
+    """Per moving instance: largest distance of points + flow to its true surface at t+1."""
+    worst = []
     for k in range(len(frames) - 1):
         f, g = frames[k], frames[k + 1]
         poses = world.actor_poses((k + 1) / cfg.rate_hz)
-        moving = np.linalg.norm(f.flow_compensated, axis=1) > MOVING
+        moving = np.linalg.norm(f.flow_compensated, axis=1) > moving_threshold
         world_next = transform(g.pose, (f.xyz + f.flow).astype(np.float64))
         for tid in np.unique(f.instance[moving]):
             sel = moving & (f.instance == tid)
-            d = world.actor_surface_distance(tid - 1, poses[tid - 1], world_next[sel])
-            assert d.max() < 1e-3, (tid, d.max())
-            checked += 1
-    assert checked > 20
+            worst.append(world.actor_surface_distance(tid - 1, poses[tid - 1], world_next[sel]).max())
+    return np.array(worst)
+
+
+def test_moving_points_land_on_the_true_surface_without_noise(clean):
+    worst = _surface_errors(*clean, MOVING)
+    assert len(worst) > 20 and worst.max() < 1e-3
+
+
+def test_tabletop_scene_has_exact_flow_too():
+    world, cfg = build_world(1, 3, scene="tabletop", noise=False)
+    frames = render(world, cfg, 3, 1)
+    assert cfg.kind == "depth_camera" and frames[0].class_names == ("OBJECT",)
+    worst = _surface_errors(world, cfg, frames, 0.002)  # 3 cm/s at 15 Hz
+    assert len(worst) >= 3 and worst.max() < 1e-4
+    f, g = frames[0], frames[1]
+    T = ego_motion(f, g)
+    assert np.abs(rigid_flow(T, f.xyz.astype(np.float64)) + f.flow_compensated @ T[:3, :3].T - f.flow).max() < 1e-5
+    assert np.linalg.norm(f.xyz - [0, 0, cfg.mount_height], axis=1).max() <= cfg.max_range
+    with pytest.raises(TypeError, match="unknown world option.*pedestrians"):
+        make_sequence(1, frames=1, scene="tabletop", pedestrians=3)
 
 
 def test_moving_points_land_on_the_objects_next_points_with_noise(noisy):

@@ -25,6 +25,7 @@ class SensorConfig:
     width: int = 160                  # depth camera: pixels
     height: int = 120                 # depth camera: pixels
     hfov: float = 70.0                # depth camera: horizontal field of view, degrees
+    tilt: float = 0.0                 # downward tilt of the sensor about its y axis, degrees
 
     def __post_init__(self):
         if self.kind not in ("lidar", "depth_camera"):
@@ -46,6 +47,14 @@ class SensorConfig:
 
     def directions(self) -> np.ndarray:
         """(n_rays, 3) float64 unit directions in the sensor frame."""
+        d = self._untilted()
+        if self.tilt:
+            a = np.deg2rad(self.tilt)  # pitch down: rotate +x towards -z
+            R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+            d = d @ R.T
+        return d
+
+    def _untilted(self) -> np.ndarray:
         if self.kind == "depth_camera":
             return _pinhole_directions(self.width, self.height, self.hfov)
         elev = np.deg2rad(np.linspace(self.fov[0], self.fov[1], int(self.beams)))
@@ -77,8 +86,9 @@ PRESETS = {
     # VLS-128-like: 128 beams, -25 to +15 deg.
     "vls128": SensorConfig(beams=128, fov=(-25.0, 15.0), azimuth_step=0.2, max_range=200.0),
     # Small RGB-D style depth camera for tabletop scenes (noise grows with depth squared).
-    "depth_camera": SensorConfig(kind="depth_camera", range_noise=0.002, dropout=0.01, max_range=4.0,
-                                 min_range=0.2, mount_height=0.0, rate_hz=15.0),
+    # 160 x 120 at 15 Hz, mounted 1.3 m up and tilted 30 deg down at a table.
+    "depth_camera": SensorConfig(kind="depth_camera", range_noise=0.0015, dropout=0.01, max_range=4.0,
+                                 min_range=0.2, mount_height=1.3, rate_hz=15.0, tilt=30.0),
 }
 
 SENSOR_OPTIONS = {f.name for f in fields(SensorConfig)}

@@ -11,28 +11,29 @@ from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
 
 
-def _split_options(options: dict):
+def _split_options(options: dict, scene_options: set):
     sensor_opts = {k: v for k, v in options.items() if k in SENSOR_OPTIONS and k != "kind"}
-    world_opts = {k: v for k, v in options.items() if k in STREET_OPTIONS}
+    world_opts = {k: v for k, v in options.items() if k in scene_options}
     unknown = set(options) - set(sensor_opts) - set(world_opts) - {"noise"}
     if unknown:
-        raise TypeError(f"unknown world option(s) {sorted(unknown)}; sensor options: {sorted(SENSOR_OPTIONS)}, "
-                        f"scene options: {sorted(STREET_OPTIONS)}")
+        raise TypeError(f"unknown world option(s) {sorted(unknown)}; sensor options: {sorted(SENSOR_OPTIONS - {'kind'})}, "
+                        f"scene options: {sorted(scene_options)}, noise")
     if options.get("noise") is False:  # shorthand for an ideal sensor
         sensor_opts.update(range_noise=0.0, dropout=0.0)
     return sensor_opts, world_opts
 
 
-def make_sequence(seed: int, frames: int = 10, sensor="vlp32", scene: str = "street", **options) -> list[Frame]:
+def make_sequence(seed: int, frames: int = 10, sensor=None, scene: str = "street", **options) -> list[Frame]:
     """A labelled synthetic sequence, deterministic from ``seed``.
 
     ``sensor`` is a preset name ("vlp16", "vlp32", "hdl64", "vls128",
-    "depth_camera") or a :class:`SensorConfig`; sensor fields (beams, fov,
+    "depth_camera") or a :class:`SensorConfig`; the default is "vlp32" for the
+    street and "depth_camera" for the tabletop. Sensor fields (beams, fov,
     azimuth_step, rate_hz, range_noise, dropout, max_range, ...) and scene
-    density fields (moving_cars, trucks, pedestrians, cyclists, parked_cars,
-    trees, ego_speed, ...) can be overridden as keywords. ``noise=False``
-    turns off range noise and dropouts. ``scene="tabletop"`` renders small
-    moving objects on a table for the depth camera.
+    density fields (street: moving_cars, trucks, pedestrians, cyclists,
+    parked_cars, trees, ego_speed, ...; tabletop: objects, moving_share, ...)
+    can be overridden as keywords. ``noise=False`` turns off range noise and
+    dropouts. ``scene="tabletop"`` renders small objects moving on a table.
 
     Every returned frame has flow: the world is simulated one step past the
     last frame.
@@ -43,18 +44,17 @@ def make_sequence(seed: int, frames: int = 10, sensor="vlp32", scene: str = "str
     return render(world, cfg, int(frames), seed)
 
 
-def build_world(seed: int, frames: int, sensor="vlp32", scene: str = "street", **options):
+def build_world(seed: int, frames: int, sensor=None, scene: str = "street", **options):
     """The world and sensor that :func:`make_sequence` renders (tests query the world's true surfaces)."""
-    sensor_opts, world_opts = _split_options(options)
     if scene == "tabletop":
-        from flowkit.sim.tabletop import TabletopWorld, make_tabletop_config
-        if sensor == "vlp32" and "sensor" not in options:
-            sensor = "depth_camera"
-        cfg = make_sensor(sensor, **sensor_opts)
+        from flowkit.sim.tabletop import TABLETOP_OPTIONS, TabletopWorld, make_tabletop_config
+        sensor_opts, world_opts = _split_options(options, TABLETOP_OPTIONS)
+        cfg = make_sensor(sensor or "depth_camera", **sensor_opts)
         rng = np.random.default_rng([int(seed), 1])
         world = TabletopWorld(rng, (frames + 1) / cfg.rate_hz, make_tabletop_config(world_opts))
     elif scene == "street":
-        cfg = make_sensor(sensor, **sensor_opts)
+        sensor_opts, world_opts = _split_options(options, STREET_OPTIONS)
+        cfg = make_sensor(sensor or "vlp32", **sensor_opts)
         rng = np.random.default_rng([int(seed), 0])
         world = StreetWorld(rng, (frames + 1) / cfg.rate_hz, StreetConfig(**world_opts), horizon=cfg.max_range)
     else:
