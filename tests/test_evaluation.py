@@ -159,3 +159,54 @@ def test_sim_split_source():
     rep = E.evaluate(B.zero_flow, pairs)
     assert rep.bucketed.mean_dynamic_norm_epe == pytest.approx(1.0, abs=1e-4)
     assert rep.bucketed.mean_static_epe < 1e-4
+
+
+# ----------------------------------------------------------------------------- flowkit eval
+
+def _cli(argv):
+    from flowkit.cli import main
+
+    return main(["eval", *argv])
+
+
+def test_cli_sequence_dir_baselines_and_saved_flows(tmp_path, capsys):
+    from flowkit.io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", _frames())
+    (pair,) = E.pairs_from_frames(_frames())
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    np.save(preds / "000000.npy", pair.gt_flow)  # the ground truth itself, as saved flows
+    out = tmp_path / "out" / "report.json"
+    assert _cli(["--method", "zero,nn", "--pred-dir", str(preds), "--data", str(seq), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| zero | 1.000 |" in text and "| pred:preds | 0.000 |" in text and "| nn |" in text
+    doc = json.loads(out.read_text())
+    assert [r["method"] for r in doc["reports"]] == ["zero", "nn", "pred:preds"]
+    assert doc["pairs"] == ["seq/000000"]
+    # A directory of sequence directories works too.
+    assert _cli(["--method", "zero", "--data", str(tmp_path), "--list-pairs"]) == 0
+    assert "000000  seq/000000" in capsys.readouterr().out
+
+
+def test_cli_real_pair(capsys):
+    if not E.DEFAULT_REAL_PAIR.exists():
+        pytest.skip("real data not found")
+    assert _cli(["--method", "zero", "--data", "real"]) == 0
+    assert "| zero | 1.000 | 1.000 | 1.000 | - | **1.000** |" in capsys.readouterr().out
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    assert _cli(["--method", "magic", "--data", "real:" + str(tmp_path / "x.npz")]) == 2
+    assert _cli(["--method", "zero", "--data", "nowhere"]) == 2
+    assert _cli(["--method", "zero", "--data", "sim:test:two"]) == 2
+    assert _cli(["--data", str(tmp_path)]) == 2
+    from flowkit.io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", _frames())
+    assert _cli(["--method", "magic", "--data", str(seq)]) == 2
+    assert _cli(["--pred-dir", str(tmp_path / "none"), "--data", str(seq)]) == 2
+    (tmp_path / "empty").mkdir()
+    assert _cli(["--pred-dir", str(tmp_path / "empty"), "--data", str(seq)]) == 2
+    err = capsys.readouterr().err
+    assert "magic" in err and "nowhere" in err and "missing" in err

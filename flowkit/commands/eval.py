@@ -1,0 +1,160 @@
+"""``flowkit eval``: score scene flow methods on a dataset and print the table.
+
+Methods (any mix, each adds a row):
+  --model M.onnx           a flowkit ONNX model (flowkit.Estimator), repeatable
+  --method zero,nn,icp,trackflow
+                           baselines (flowkit.baselines) and TrackFlow, comma-separated
+  --pred-dir DIR           precomputed flows: DIR/000000.npy, 000001.npy, ... one (N, 3)
+                           float array per pair in dataset order (AV2 convention, ego
+                           motion included); --list-pairs prints that order. Repeatable.
+Data:
+  sim:SPLIT[:N]            N sequences (default 2) of the synthetic split (train|val|test),
+                           --sim-frames frames each
+  real[:PATH]              the labelled Argoverse 2 pair (default ../shared/data/real/av2_pair_a.npz)
+  DIR                      a sequence-format directory (manifest.json), or a directory of them
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+NAME = "eval"
+HELP = "Score scene flow methods (ONNX model, baselines, TrackFlow or saved flows) on sim, real or sequence data."
+METHODS = ("zero", "nn", "icp", "trackflow")
+
+
+def add_arguments(p):
+    p.description = __doc__.split("\n", 1)[1]
+    p.formatter_class = __import__("argparse").RawDescriptionHelpFormatter
+    p.add_argument("--model", action="append", default=[], metavar="M.onnx", help="flowkit ONNX model (repeatable)")
+    p.add_argument("--method", default=None, help=f"comma-separated: {', '.join(METHODS)}")
+    p.add_argument("--pred-dir", action="append", default=[], metavar="DIR", help="directory of saved flows (repeatable)")
+    p.add_argument("--data", required=True, help="sim:SPLIT[:N] | real[:PATH] | DIR")
+    p.add_argument("--sim-frames", type=int, default=6, help="frames per synthetic sequence (default 6: 5 pairs)")
+    p.add_argument("--json", default=None, metavar="OUT.json", help="write all reports as JSON (atomically)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads for --model")
+    p.add_argument("--sort", action="store_true", help="rank rows by mean Dynamic Normalized EPE")
+    p.add_argument("--details", action="store_true", help="also print each method's per-class tables")
+    p.add_argument("--list-pairs", action="store_true", help="print the pairs of --data in order and exit")
+
+
+def load_pairs(spec: str, sim_frames: int = 6) -> list:
+    """The pairs a ``--data`` spec names (see the module docstring)."""
+    from flowkit import evaluation as E
+
+    if spec.startswith("sim:"):
+        parts = spec.split(":")
+        if len(parts) not in (2, 3) or not parts[1]:
+            raise ValueError(f"--data {spec!r}: expected sim:SPLIT or sim:SPLIT:N")
+        try:
+            count = int(parts[2]) if len(parts) == 3 else 2
+        except ValueError:
+            raise ValueError(f"--data {spec!r}: N must be an integer number of sequences") from None
+        if count < 1 or sim_frames < 2:
+            raise ValueError(f"--data {spec!r}: need N >= 1 sequences and --sim-frames >= 2, got {count}, {sim_frames}")
+        return list(E.pairs_from_sim(parts[1], count, frames=sim_frames))
+    if spec == "real" or spec.startswith("real:"):
+        path = spec[5:] or E.DEFAULT_REAL_PAIR
+        return list(E.pairs_from_real(path))
+    directory = Path(spec)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"--data {spec!r}: not sim:SPLIT[:N], real[:PATH] or an existing directory")
+    from flowkit.io import read_sequence
+
+    dirs = [directory] if (directory / "manifest.json").exists() else sorted(
+        d for d in directory.iterdir() if (d / "manifest.json").exists())
+    if not dirs:
+        raise FileNotFoundError(f"--data {spec!r}: no manifest.json in it or in its subdirectories")
+    pairs = []
+    for d in dirs:
+        pairs += list(E.pairs_from_frames(read_sequence(d), name=d.name))
+    if not pairs:
+        raise ValueError(f"--data {spec!r}: no labelled frame pairs (frames need flow and classes)")
+    return pairs
+
+
+def saved_flows(directory: str):
+    """A method that returns the k-th saved flow on its k-th call (pairs in dataset order)."""
+    root = Path(directory)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--pred-dir {directory}: not a directory")
+    state = {"k": 0}
+
+    def method(pc_t, pc_t1, ego_motion=None):
+        path = root / f"{state['k']:06d}.npy"
+        state["k"] += 1
+        if not path.exists():
+            raise FileNotFoundError(f"--pred-dir: missing {path} (one file per pair, see --list-pairs)")
+        return np.load(path, allow_pickle=False)
+
+    method.__name__ = f"pred:{root.name}"
+    return method
+
+
+def build_methods(args) -> dict:
+    from flowkit import baselines as B
+
+    methods = {}
+    for path in args.model:
+        if not Path(path).exists():
+            raise FileNotFoundError(f"--model {path}: file not found")
+        from flowkit.estimator import Estimator
+
+        est = Estimator(path, num_threads=args.threads)
+        methods[Path(path).stem] = est.predict
+    for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:
+        if name not in METHODS:
+            raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
+        if name == "trackflow":
+            from flowkit.trackflow import TrackFlow
+
+            methods[name] = TrackFlow().predict
+        else:
+            methods[name] = B.BASELINES[name]
+    for d in args.pred_dir:
+        fn = saved_flows(d)
+        methods[fn.__name__] = fn
+    if not methods:
+        raise ValueError("give at least one of --model, --method or --pred-dir")
+    return methods
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=1, allow_nan=False)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def run(args) -> int:
+    from flowkit import evaluation as E
+
+    pairs = load_pairs(args.data, args.sim_frames)
+    if args.list_pairs:
+        for k, p in enumerate(pairs):
+            print(f"{k:06d}  {p.name}  points={len(p.pc_t)}")
+        return 0
+    methods = build_methods(args)
+    reports = [E.evaluate(fn, pairs, name=name, progress=True) for name, fn in methods.items()]
+    points = sum(int(p.eval_mask().sum()) for p in pairs)
+    print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box)\n")
+    print(E.comparison_table(reports, sort=args.sort))
+    print("\nDynamic Normalized EPE per meta-class (lower is better; zero flow = 1.0); Static EPE and "
+          "Threeway EPE in m/frame; ms/pair = median method time.")
+    if args.details:
+        for r in reports:
+            print("\n" + r.to_markdown())
+    if args.json:
+        _write_json(Path(args.json), {"data": args.data, "pairs": [p.name for p in pairs],
+                                      "reports": [r.to_json() for r in reports]})
+        print(f"\nwrote {args.json}")
+    return 0
