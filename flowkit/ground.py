@@ -10,16 +10,20 @@ Method, on a bird's-eye-view raster of ``cell``-sized columns:
    walls, car sides, trunks and vegetation, whose lowest points are the
    bottom of a vertical surface rather than a horizontal one.
 2. A candidate must also be locally low: its layer height may rise at most
-   ``rise + slope * distance`` above the morphological opening of the
-   lowest-point raster (on a 2x coarser raster, window ``2*reach+1``). This
-   rejects flat tops of objects (car roofs, shelter roofs) wherever anything
-   lower was seen around them. The opening rather than a plain minimum keeps
-   isolated low outliers (multipath returns) from pulling the surface down.
-3. Columns that are not accepted (mixed columns where an object stands on
+   ``rise + slope * reach_distance`` above the lowest surface seen within
+   ``reach`` cells of a 2x coarser raster. This rejects flat tops of objects
+   (car hoods and roofs, shelter roofs) wherever anything lower was seen
+   around them.
+3. Accepted columns must belong to a connected surface (neighbours differ
+   by at most ``step``) of at least ``min_area`` coarse cells. The bottom
+   ring of an isolated object, which is the lowest thing left in a cloud
+   whose ground was removed, is flat and low but small.
+4. Columns that are not accepted (mixed columns where an object stands on
    the road, or empty ones) take the mean height of accepted neighbours
    within ``fill`` cells; columns with no accepted neighbour have no ground.
-4. A point is ground when it lies at most ``max_height`` above its column's
-   ground height.
+5. A point is ground when it lies at most ``max_height`` above its column's
+   ground height (``max_height_borrowed`` in borrowing columns, which hold an
+   object standing on the road).
 
 Why not a plain lowest-point or morphological filter: on clouds whose ground
 was already removed (common in published scene-flow data, such as both real
@@ -44,16 +48,17 @@ import numpy as np
 class GroundConfig:
     cell: float = 1.0          # raster column size, m
     layer: float = 0.25        # thickness of a column's bottom layer, m
-    flat_std: float = 0.07     # max z standard deviation of a ground column's bottom layer, m
+    flat_std: float = 0.05     # max z standard deviation of a ground column's bottom layer, m
     stack_height: float = 2.0  # points up to this height above the bottom count as standing on it, m
-    max_stack: float = 0.3     # max fraction of a ground column's points standing on the bottom layer
+    max_stack: float = 0.15    # max fraction of a ground column's points standing on the bottom layer
     reach: int = 3             # half window of the lowness test, in coarse (2 * cell) columns
-    rise: float = 0.3          # a ground column may be this much above the local low surface, m ...
-    slope: float = 0.1         # ... plus this rise per metre of distance (terrain slope)
+    rise: float = 0.25         # a ground column may be this much above the local low surface, m ...
+    slope: float = 0.1         # ... plus this rise per metre of reach (terrain grade)
     step: float = 0.5          # max height step between neighbouring coarse cells of one ground surface, m
     min_area: int = 8          # a ground surface must span this many coarse (2 * cell)^2 cells
     fill: int = 1              # columns up to this many cells from accepted ground borrow its height
-    max_height: float = 0.2    # a point this close above the ground height is ground, m
+    max_height: float = 0.2    # a point this close above its column's ground height is ground, m
+    max_height_borrowed: float = 0.1  # the same in columns that borrow a neighbour's height, m
     max_range: float = 300.0   # points beyond this |x| or |y| (m) are never ground; bounds the raster
 
 
@@ -72,10 +77,6 @@ def _shift_min(a: np.ndarray, r: int, axis: int) -> np.ndarray:
 
 def _erode(a: np.ndarray, r: int) -> np.ndarray:
     return _shift_min(_shift_min(a, r, 0), r, 1)
-
-
-def _dilate(a: np.ndarray, r: int) -> np.ndarray:
-    return -_erode(-a, r)
 
 
 def _components(ok: np.ndarray, h: np.ndarray, step: float) -> np.ndarray:
@@ -170,19 +171,23 @@ def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
     lheight = zmin + lmean
     cand = (lstd <= cfg.flat_std) & (sc <= cfg.max_stack * count)
 
-    # Lowness: compare with the opening of the lowest-point raster on a coarse grid.
+    # Lowness: no ground column may stand clearly above the lowest surface seen
+    # within ``reach`` coarse cells. Only columns with >= 2 points in their
+    # bottom layer count as "seen", so single low outliers (multipath) do not
+    # drag the reference down. A plain minimum, not an opening: an object
+    # next to the sensor plus its occlusion shadow can be wider than any
+    # opening window, and its flat hood would survive an opening.
     Hc, Wc = H // 2, W // 2
     ci, cj = np.divmod(occ, W)
     ccell = (ci // 2) * Wc + cj // 2  # coarse cell of each occupied column
     ncoarse = Hc * Wc
     coarse = np.full(ncoarse, np.inf)
-    np.minimum.at(coarse, ccell, zmin)
+    seen = lc >= 2
+    np.minimum.at(coarse, ccell[seen], zmin[seen])
     r = max(int(cfg.reach), 1)
-    eroded = _erode(coarse.reshape(Hc, Wc), r)
-    eroded[np.isinf(eroded)] = -np.inf  # so the dilation ignores empty areas
-    low = _dilate(eroded, r).reshape(-1)
-    allowed = cfg.rise + cfg.slope * (2 * r + 1) * 2 * cfg.cell
-    cand &= ~(lheight - low[ccell] > allowed)
+    low = _erode(coarse.reshape(Hc, Wc), r).reshape(-1)
+    allowed = cfg.rise + cfg.slope * (r + 0.5) * 2 * cfg.cell
+    cand &= ~(lheight - low[ccell] > allowed)  # inf low (nothing seen): keep
 
     # Support: true ground forms wide connected surfaces; the bottom ring of an
     # isolated object (what a ground-removed cloud leaves lowest) does not.
@@ -235,6 +240,9 @@ def ground_mask(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> np.ndarr
     xyz = np.asarray(xyz)
     if len(xyz) == 0:
         return np.zeros(0, dtype=bool)
-    height, _ = ground_height(xyz, cfg)
+    height, own = ground_height(xyz, cfg)
+    # Borrowing columns hold an object standing on the road (that is why they
+    # were rejected), so only points very close to the road height are ground.
+    limit = np.where(own, cfg.max_height, cfg.max_height_borrowed)
     with np.errstate(invalid="ignore"):
-        return np.asarray(xyz[:, 2], dtype=np.float64) - height <= cfg.max_height
+        return np.asarray(xyz[:, 2], dtype=np.float64) - height <= limit

@@ -104,3 +104,17 @@ def test_config_is_used():
     loose = ground_mask(s["points"], GroundConfig(max_height=1.0))
     strict = ground_mask(s["points"])
     assert loose.sum() > strict.sum()
+
+
+@pytest.mark.parametrize("sensor, min_recall", [("vlp16", 0.90), ("vlp32", 0.95)])
+def test_sim_world(sensor, min_recall):
+    sim = pytest.importorskip("flowkit.sim")
+    for seed in (20, 21):
+        f = sim.make_sequence(seed, frames=1, sensor=sensor)[0]
+        g = f.is_ground
+        precision, recall, _ = _scores(ground_mask(f.xyz), g)
+        objects = (f.classes >= 0) & ~g
+        assert precision >= 0.97, precision
+        assert recall >= min_recall, recall
+        assert ground_mask(f.xyz)[objects].mean() <= 0.04
+        assert ground_mask(f.xyz[~g]).mean() <= 0.02
