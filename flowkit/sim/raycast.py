@@ -166,13 +166,18 @@ def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, max_range: flo
     best = np.full(n, np.inf)
     index = np.full(n, MISS, np.int32)
     normal = np.zeros((n, 3))
+    if len(prims):
+        _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal)
     if height_fn is not None:
-        tg = ground_hit(origin, dirs, height_fn, max_range)
-        hit = np.isfinite(tg)
+        # After the primitives, so rays that already hit something close skip the ground search.
+        tg = ground_hit(origin, dirs, height_fn, max_range, limit=best)
+        hit = tg < best
         best[hit] = tg[hit]
         index[hit] = GROUND
-    if len(prims) == 0:
-        return _finish(origin, dirs, best, index, normal, height_fn)
+    return _finish(origin, dirs, best, index, normal, height_fn)
+
+
+def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal):
     az = np.arctan2(dirs[:, 1], dirs[:, 0])
     order = np.argsort(az, kind="stable")
     az_sorted = az[order]
@@ -201,7 +206,6 @@ def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, max_range: flo
         best[idx] = t[closer]
         index[idx] = p
         normal[idx] = n_local[closer] @ R.T
-    return _finish(origin, dirs, best, index, normal, height_fn)
 
 
 def _finish(origin, dirs, best, index, normal, height_fn):
@@ -209,8 +213,9 @@ def _finish(origin, dirs, best, index, normal, height_fn):
     if g.any():
         p = origin + best[g, None] * dirs[g]
         eps = 0.05
-        gx = (height_fn(p[:, 0] + eps, p[:, 1]) - height_fn(p[:, 0] - eps, p[:, 1])) / (2 * eps)
-        gy = (height_fn(p[:, 0], p[:, 1] + eps) - height_fn(p[:, 0], p[:, 1] - eps)) / (2 * eps)
+        h = height_fn(p[:, 0], p[:, 1])
+        gx = (height_fn(p[:, 0] + eps, p[:, 1]) - h) / eps
+        gy = (height_fn(p[:, 0], p[:, 1] + eps) - h) / eps
         nrm = np.stack([-gx, -gy, np.ones_like(gx)], axis=1)
         normal[g] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
     return best, index, normal
@@ -229,33 +234,55 @@ def _azimuth_slice(order, az_sorted, lo, hi):
     return np.concatenate([order[i0:], order[:i1]])
 
 
-def ground_hit(origin, dirs, height_fn, max_range, samples: int = 20, refine: int = 8):
+def ground_hit(origin, dirs, height_fn, max_range, limit=None, samples: int = 5, refine: int = 9):
     """First crossing of each ray with the surface ``z = height_fn(x, y)``.
 
-    Samples the range geometrically (ground features are larger far away, and
-    the kerb step is found wherever it is), then refines the bracket with
-    bisection; only rays pointing down are tested.
+    ``height_fn`` may describe itself with ``plane = (a, b, c)`` (z = a x + b y
+    + c) and ``residual = (lo, hi)``, the bounds of the height minus that
+    plane. Then each ray only searches the range between its crossings of the
+    two bounding planes, which is short: a few samples find the first
+    crossing (so a kerb step is found where it is) and bisection plus a final
+    secant step refines it. Rays whose ``limit`` (an object hit) comes first
+    are not searched. Only rays pointing down are tested.
     """
-    t_out = np.full(len(dirs), np.inf)
-    down = np.flatnonzero(dirs[:, 2] < -1e-3)
-    if len(down) == 0:
+    n = len(dirs)
+    t_out = np.full(n, np.inf)
+    limit = np.full(n, max_range) if limit is None else np.minimum(limit, max_range)
+    a, b, c = getattr(height_fn, "plane", (0.0, 0.0, 0.0))
+    lo_res, hi_res = getattr(height_fn, "residual", (-np.inf, np.inf))
+    normal = np.array([-a, -b, 1.0])
+    # Signed height of the origin over the plane and the ray's rate of descent towards it.
+    h0 = origin[2] - (a * origin[0] + b * origin[1] + c)
+    rate = dirs @ normal
+    cand = np.flatnonzero(rate < -1e-4)
+    if len(cand) == 0:
         return t_out
-    d = dirs[down]
-    ts = np.geomspace(0.3, max_range, samples)
+    rate = rate[cand]
+    if np.isfinite(lo_res):
+        t_lo = np.maximum((h0 - hi_res) / -rate, 0.0)
+        t_hi = (h0 - lo_res) / -rate
+    else:
+        t_lo = np.zeros(len(cand))
+        t_hi = np.full(len(cand), max_range)
+    t_hi = np.minimum(t_hi, limit[cand])
+    keep = t_lo <= t_hi
+    cand, t_lo, t_hi = cand[keep], t_lo[keep], t_hi[keep]
+    d = dirs[cand]
 
     def gap(t, rows=slice(None)):
         p = origin + t[:, None] * d[rows]
         return p[:, 2] - height_fn(p[:, 0], p[:, 1])
 
-    # (n, samples) heights above ground along each ray.
-    p = origin + ts[None, :, None] * d[:, None, :]
+    # Coarse samples over each ray's bracket, end point included; first one below ground wins.
+    frac = np.linspace(0.0, 1.0, samples + 1)[1:]
+    ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * frac[None, :]
+    p = origin + ts[..., None] * d[:, None, :]
     h = p[..., 2] - height_fn(p[..., 0], p[..., 1])
     below = h <= 0
     first = below.argmax(axis=1)
-    ok = below[np.arange(len(d)), first] & (first > 0)
-    rows = np.flatnonzero(ok)
-    lo = ts[first[rows] - 1]
-    hi = ts[first[rows]]
+    rows = np.flatnonzero(below[np.arange(len(d)), first])
+    hi = ts[rows, first[rows]]
+    lo = np.where(first[rows] > 0, ts[rows, np.maximum(first[rows] - 1, 0)], t_lo[rows])
     for _ in range(refine):
         mid = 0.5 * (lo + hi)
         above = gap(mid, rows) > 0
@@ -265,5 +292,5 @@ def ground_hit(origin, dirs, height_fn, max_range, samples: int = 20, refine: in
     glo, ghi = gap(lo, rows), gap(hi, rows)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(glo - ghi > 1e-12, lo + (hi - lo) * glo / (glo - ghi), hi)
-    t_out[down[rows]] = t
+    t_out[cand[rows]] = t
     return t_out

@@ -58,10 +58,13 @@ class Terrain:
     def __init__(self, rng, cross_x: float):
         self.sx = rng.uniform(-0.03, 0.03)
         self.sy = rng.uniform(-0.008, 0.008)
-        self.a1, self.k1, self.p1 = rng.uniform(0.15, 0.4), 2 * np.pi / rng.uniform(80, 160), rng.uniform(0, 6.3)
+        self.a1, self.k1, self.p1 = rng.uniform(0.1, 0.3), 2 * np.pi / rng.uniform(80, 160), rng.uniform(0, 6.3)
         self.a2, self.k2, self.p2 = rng.uniform(0.03, 0.1), 2 * np.pi / rng.uniform(20, 40), rng.uniform(0, 6.3)
         self.k3, self.p3 = 2 * np.pi / rng.uniform(20, 40), rng.uniform(0, 6.3)
         self.cross_x = cross_x
+        # Let the ray caster bracket its search: height = plane + residual, residual in these bounds.
+        self.plane = (self.sx, self.sy, 0.0)
+        self.residual = (-self.a1 - self.a2 - 0.015 * ROAD_HALF - 1e-3, self.a1 + self.a2 + KERB + 1e-3)
 
     def height(self, x, y):
         ay = np.abs(y)

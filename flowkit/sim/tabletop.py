@@ -39,6 +39,9 @@ def make_tabletop_config(options: dict) -> TabletopConfig:
 
 
 class _Flat:
+    plane = (0.0, 0.0, 0.0)
+    residual = (-1e-6, 1e-6)
+
     def __call__(self, x, y):
         return np.zeros(np.broadcast(x, y).shape)
 
