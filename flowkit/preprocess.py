@@ -162,27 +162,15 @@ def in_range(xyz: np.ndarray, grid: Grid) -> np.ndarray:
 def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Voxels:
     """Voxelize the points of ``xyz`` (N, 3) that are in range and, if given, in ``keep``.
 
-    Vectorized: one stable argsort by flat cell, then ``np.add.reduceat`` over
-    the sorted segments for the pillar means.
+    Vectorized: one argsort by flat cell, then ``np.add.reduceat`` over the
+    sorted segments for the pillar means.
     """
     xyz = np.asarray(xyz, dtype=np.float32)
     mask = in_range(xyz, grid)
     if keep is not None:
         mask &= keep
     idx = np.flatnonzero(mask)
-    pts = xyz[idx]
-    ix = ((pts[:, 0] - grid.x_range[0]) / grid.pillar_size[0]).astype(np.int64)
-    iy = ((pts[:, 1] - grid.y_range[0]) / grid.pillar_size[1]).astype(np.int64)
-    # Float rounding at the max edge can give nx; clamp (the point is in range by the mask).
-    np.clip(ix, 0, grid.nx - 1, out=ix)
-    np.clip(iy, 0, grid.ny - 1, out=iy)
-    cells = iy * grid.nx + ix
-    order = np.argsort(cells, kind="stable")
-    cells = cells[order]
-    pts = pts[order]
-    point_index = idx[order]
-
-    n = len(pts)
+    n = len(idx)
     if n == 0:
         return Voxels(
             features=np.zeros((0, NUM_FEATURES), np.float32),
@@ -191,16 +179,28 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
             point_pillars=np.zeros(0, np.int64),
             point_index=np.zeros(0, np.int64),
         )
-    starts = np.flatnonzero(np.r_[True, cells[1:] != cells[:-1]])
-    offsets = np.r_[starts, n].astype(np.int64)
+    # np.take along axis 0 is several times faster than fancy indexing for row gathers.
+    sel = np.take(xyz, idx, axis=0)
+    ix = ((sel[:, 0] - np.float32(grid.x_range[0])) * np.float32(1.0 / grid.pillar_size[0])).astype(np.int32)
+    iy = ((sel[:, 1] - np.float32(grid.y_range[0])) * np.float32(1.0 / grid.pillar_size[1])).astype(np.int32)
+    # Float rounding at the max edge can give nx; clamp (the point is in range by the mask).
+    np.minimum(ix, grid.nx - 1, out=ix)
+    np.minimum(iy, grid.ny - 1, out=iy)
+    cells = iy * np.int32(grid.nx) + ix
+    # int32 quicksort is ~5x faster than a stable int64 sort; the order inside a
+    # pillar does not matter (the network only averages over it).
+    order = np.argsort(cells)
+    cells = np.take(cells, order)
+    point_index = np.take(idx, order)
+    pts = np.take(sel, order, axis=0)
+
+    starts = np.flatnonzero(np.concatenate(([True], cells[1:] != cells[:-1])))
+    offsets = np.append(starts, n).astype(np.int64)
     counts = np.diff(offsets)
-    pillar_cells = cells[starts]
+    pillar_cells = cells[starts].astype(np.int64)
 
     # Pillar means in float64: sums of many float32 coordinates near 50 m lose mm otherwise.
-    sums = np.add.reduceat(pts.astype(np.float64), starts, axis=0)
-    means = (sums / counts[:, None]).astype(np.float32)
-    point_pillar = np.repeat(np.arange(len(starts), dtype=np.int64), counts)
-
+    means = (np.add.reduceat(pts.astype(np.float64), starts, axis=0) / counts[:, None]).astype(np.float32)
     centers = np.empty((len(starts), 3), np.float32)
     centers[:, 0] = grid.x_range[0] + (pillar_cells % grid.nx + 0.5) * grid.pillar_size[0]
     centers[:, 1] = grid.y_range[0] + (pillar_cells // grid.nx + 0.5) * grid.pillar_size[1]
@@ -208,8 +208,10 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
 
     features = np.empty((n, NUM_FEATURES), np.float32)
     features[:, 0:3] = pts
-    features[:, 3:6] = pts - means[point_pillar]
-    features[:, 6:9] = pts - centers[point_pillar]
+    # np.repeat over contiguous segments is cheaper than a fancy-index gather per point.
+    np.subtract(pts, np.repeat(means, counts, axis=0), out=features[:, 3:6])
+    np.subtract(pts, np.repeat(centers, counts, axis=0), out=features[:, 6:9])
+    point_pillar = np.repeat(np.arange(len(starts), dtype=np.int64), counts)
     return Voxels(features, offsets, pillar_cells, point_pillar, point_index)
 
 

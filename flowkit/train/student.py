@@ -88,13 +88,16 @@ class FastFlow3DConfig:
 CONFIGS = {
     # REFERENCE: 0.2 m pillars on a 102.4 m square (512^2), 32 pillar channels, 6,815,619 parameters.
     "paper": FastFlow3DConfig(),
-    # CPU class: 0.4 m pillars (256^2) and a quarter of the channels. Cars stay ~11x5 pillars.
+    # CPU class: 0.4 m pillars (256^2, a car is still ~11x5 pillars), a quarter of the
+    # encoder width, one stride-1 block per stage: ~88x fewer MACs than "paper"
+    # on the real AV2 pair. Widths are multiples of 8 because onnxruntime's
+    # CPU convolutions work on blocks of 8/16 channels.
     "cpu": FastFlow3DConfig(
         name="cpu",
         grid=Grid(pillar_size=(0.4, 0.4)),
-        pillar_channels=16,
-        encoder_channels=(32, 48, 64),
-        encoder_blocks=(1, 2, 2),
+        pillar_channels=8,
+        encoder_channels=(16, 32, 64),
+        encoder_blocks=(1, 1, 1),
         head_hidden=32,
     ),
 }
@@ -235,20 +238,19 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(model: FastFlow3D, inputs: dict) -> int:
-    """Multiply-accumulates of one forward pass on ``inputs``.
+def count_macs(cfg: FastFlow3DConfig, inputs: dict) -> int:
+    """Multiply-accumulates of one forward pass of a ``cfg`` model on ``inputs`` (batch size 1).
 
-    Measured with torch's FlopCounterMode (convolutions and matrix products;
-    it counts 2 FLOPs per MAC). Element-wise ops (norms, activations, the
+    Counted by torch's FlopCounterMode (convolutions and matrix products, 2
+    FLOPs per MAC) on the "meta" device, so nothing is computed and even the
+    paper config takes a moment. Element-wise ops (norms, activations, the
     pillar average, gathers) are not counted; they are small next to the convolutions.
     """
     from torch.utils.flop_counter import FlopCounterMode
 
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad(), FlopCounterMode(display=False) as counter:
-            model(**inputs)
-    finally:
-        model.train(was_training)
+    with torch.device("meta"):
+        model = FastFlow3D(cfg).eval()
+    meta_inputs = {k: torch.as_tensor(v).to("meta") for k, v in inputs.items()}
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(**meta_inputs)
     return counter.get_total_flops() // 2

@@ -1,0 +1,31 @@
+"""Small random-weight flowkit models for tests (exported to ONNX in a tmp dir)."""
+from __future__ import annotations
+
+from flowkit.preprocess import Grid
+
+
+def tiny_config(pillar: float = 1.6):
+    """A FastFlow3D a few thousand parameters big: 64x64 pillars over the standard 102.4 m range."""
+    from flowkit.train.student import FastFlow3DConfig
+
+    return FastFlow3DConfig(name="tiny", grid=Grid(pillar_size=(pillar, pillar)), pillar_channels=4,
+                            encoder_channels=(8, 8, 8), encoder_blocks=(1, 1, 1), head_hidden=8)
+
+
+def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool = True):
+    """Export a tiny random model; with ``constant_flow`` (3 numbers) the network outputs exactly that."""
+    import torch
+
+    from flowkit.train.export_onnx import export
+    from flowkit.train.student import FastFlow3D
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    model = FastFlow3D(tiny_config())
+    if constant_flow is not None:
+        last = model.head[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor(constant_flow, dtype=torch.float32))
+    export(model, path, ground_removed=ground_removed)
+    return model

@@ -1,0 +1,100 @@
+"""ONNX export: one self-describing file, dynamic sizes, no reduction scatter, torch parity."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+from flowkit import model_meta  # noqa: E402
+from flowkit import preprocess as pp  # noqa: E402
+from flowkit.train.export_onnx import export, parity  # noqa: E402
+from flowkit.train.student import CONFIGS, FastFlow3D  # noqa: E402
+from model_fixtures import tiny_config  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def _pair(n, seed):
+    rng = np.random.default_rng(seed)
+    a = np.c_[rng.uniform(-50, 50, (n, 2)), rng.uniform(-2, 2, n)].astype(np.float32)
+    return a, a + rng.normal(0, 0.1, a.shape).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    torch.manual_seed(0)
+    model = FastFlow3D(tiny_config())
+    path = tmp_path_factory.mktemp("export") / "tiny.onnx"
+    meta = export(model, path, training_summary={"data": "none", "epochs": 0}, verify_with=_pair(1500, 1))
+    return model, path, meta
+
+
+def test_metadata_describes_the_model(tiny_export):
+    model, path, meta = tiny_export
+    proto = onnx.load(path)
+    stored = {p.key: p.value for p in proto.metadata_props}
+    loaded = json.loads(stored[model_meta.METADATA_KEY])
+    assert loaded == meta
+    assert loaded["format"] == model_meta.FORMAT and loaded["format_version"] == model_meta.FORMAT_VERSION
+    assert loaded["model"]["name"] == "tiny" and loaded["model"]["config"] == model.cfg.to_dict()
+    assert pp.Grid.from_dict(loaded["grid"]) == model.cfg.grid
+    assert loaded["features"]["layout"] == list(pp.FEATURE_LAYOUT)
+    assert loaded["preprocessing"] == {"ego_compensated": True, "ground_removed": True,
+                                       "ground_method": "flowkit.ground.ground_mask"}
+    assert loaded["training"] == {"data": "none", "epochs": 0}
+    assert loaded["export_check"]["max_abs_diff_m"] <= 1e-4
+    assert model_meta.read(path) == meta
+
+
+def test_graph_has_dynamic_sizes_and_no_reduction_scatter(tiny_export):
+    _, path, _ = tiny_export
+    proto = onnx.load(path)
+    for node in proto.graph.node:
+        assert node.op_type not in ("ScatterElements", "Scatter", "ScatterReduce"), node.op_type
+        if node.op_type == "ScatterND":
+            attrs = {a.name: a for a in node.attribute}
+            assert "reduction" not in attrs or attrs["reduction"].s in (b"", b"none")
+    dims = {i.name: i.type.tensor_type.shape.dim[0] for i in proto.graph.input}
+    assert all(d.dim_param for d in dims.values())  # symbolic, not fixed sizes
+    assert [i.name for i in proto.graph.input] == list(pp.INPUT_NAMES)
+
+
+def test_parity_on_other_sizes_than_traced(tiny_export):
+    model, path, _ = tiny_export
+    for n, seed in ((700, 3), (5000, 4)):
+        pair = pp.prepare_pair(*_pair(n, seed), model.cfg.grid, remove_ground=False)
+        assert parity(model, path, pair, num_threads=1) <= 1e-4
+
+
+def test_failed_check_leaves_no_file(tmp_path):
+    model = FastFlow3D(tiny_config())
+    target = tmp_path / "bad.onnx"
+    with pytest.raises(RuntimeError, match="export check failed"):
+        export(model, target, verify_with=_pair(500, 0), tolerance=-1.0)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cpu_config_parity_on_real_pair(real_pair_a, tmp_path):
+    torch.manual_seed(0)
+    model = FastFlow3D(CONFIGS["cpu"])
+    path = tmp_path / "cpu.onnx"
+    meta = export(model, path, verify_with=(real_pair_a["pc0"], real_pair_a["pc1"]))
+    check = meta["export_check"]
+    assert check["max_abs_diff_m"] <= 1e-4 and check["num_points"] > 50_000
+
+
+def test_metadata_validation_names_the_problem(tiny_export):
+    _, _, meta = tiny_export
+    bad = dict(meta, format_version=99)
+    with pytest.raises(ValueError, match="format_version 99"):
+        model_meta.validate(bad)
+    with pytest.raises(ValueError, match="lacks"):
+        model_meta.validate({k: v for k, v in meta.items() if k != "grid"})
+    with pytest.raises(ValueError, match="not valid JSON"):
+        model_meta.loads("{oops")
+    with pytest.raises(ValueError, match="not a flowkit model"):
+        model_meta.from_custom_map({}, "x.onnx")

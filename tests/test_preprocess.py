@@ -1,0 +1,100 @@
+"""Shared numpy preprocessing: range crop, voxelization, features, batching."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit import preprocess as pp
+from flowkit.geometry import transform, yaw_transform
+
+GRID = pp.Grid(pillar_size=(3.2, 3.2))
+
+
+def _cloud(n=4000, seed=0, spread=60.0):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-spread, spread, (n, 3)).astype(np.float32)
+    xyz[:, 2] = rng.uniform(-4, 4, n)
+    return xyz
+
+
+def test_grid_shape_and_validation():
+    g = pp.Grid()
+    assert (g.nx, g.ny, g.num_cells) == (512, 512, 512 * 512)
+    assert pp.Grid.from_dict(g.to_dict()) == g
+    with pytest.raises(ValueError, match="whole number"):
+        pp.Grid(pillar_size=(0.3, 0.3))
+    with pytest.raises(ValueError, match="max > min"):
+        pp.Grid(x_range=(1.0, -1.0))
+
+
+def test_in_range_edges_and_nan():
+    g = pp.Grid()
+    xyz = np.array([[-51.2, 0, 0], [51.2, 0, 0], [0, 51.1999, 2.999], [0, 0, 3.0], [np.nan, 0, 0], [0, 0, np.inf]],
+                   np.float32)
+    assert pp.in_range(xyz, g).tolist() == [True, False, True, False, False, False]
+
+
+def test_voxelize_features_and_indices():
+    xyz = _cloud()
+    keep = np.random.default_rng(1).random(len(xyz)) > 0.2
+    v = pp.voxelize(xyz, GRID, keep)
+    expected_rows = np.flatnonzero(pp.in_range(xyz, GRID) & keep)
+    assert np.array_equal(np.sort(v.point_index), expected_rows)
+    assert v.features.dtype == np.float32 and v.features.shape == (len(expected_rows), 9)
+    assert np.array_equal(v.features[:, :3], xyz[v.point_index])
+    # CSR: offsets cover all rows, pillars unique and ascending, point_pillars consistent.
+    assert v.pillar_offsets[0] == 0 and v.pillar_offsets[-1] == v.num_points
+    assert np.all(np.diff(v.pillar_offsets) > 0)
+    assert np.all(np.diff(v.pillar_cells) > 0)
+    assert np.array_equal(v.point_pillars, np.repeat(np.arange(v.num_pillars), np.diff(v.pillar_offsets)))
+    # Every point lies in the cell of its pillar; mean features average to 0; centre offsets within half a pillar.
+    pts = v.features[:, :3]
+    ix = np.floor((pts[:, 0] - GRID.x_range[0]) / GRID.pillar_size[0]).astype(int)
+    iy = np.floor((pts[:, 1] - GRID.y_range[0]) / GRID.pillar_size[1]).astype(int)
+    assert np.array_equal(iy * GRID.nx + ix, v.pillar_cells[v.point_pillars])
+    sums = np.add.reduceat(v.features[:, 3:6].astype(np.float64), v.pillar_offsets[:-1], axis=0)
+    assert np.abs(sums).max() < 1e-3
+    assert np.abs(v.features[:, 6:8]).max() <= GRID.pillar_size[0] / 2 + 1e-4
+    assert np.allclose(v.features[:, 8], pts[:, 2] - 0.0)
+
+
+def test_voxelize_empty_and_all_out_of_range():
+    for xyz in (np.zeros((0, 3), np.float32), np.full((5, 3), 500.0, np.float32)):
+        v = pp.voxelize(xyz, GRID)
+        assert v.num_points == 0 and v.num_pillars == 0
+        assert v.pillar_offsets.tolist() == [0]
+
+
+def test_compensate_matches_geometry_transform():
+    xyz = _cloud(100)
+    T = yaw_transform(0.3, 1.0, -2.0, 0.1)
+    assert np.allclose(pp.compensate(xyz, T), transform(T, xyz.astype(np.float64)), atol=1e-4)
+
+
+def test_prepare_pair_removes_ground_and_times_stages():
+    rng = np.random.default_rng(2)
+    ground = np.c_[rng.uniform(-40, 40, (3000, 2)), rng.normal(-1.8, 0.02, 3000)].astype(np.float32)
+    box = np.c_[rng.uniform(5, 9, (500, 2)), rng.uniform(-1.0, 0.5, 500)].astype(np.float32)
+    xyz = np.concatenate([ground, box])
+    timings = {}
+    pair = pp.prepare_pair(xyz, xyz, GRID, remove_ground=True, timings=timings)
+    assert set(timings) == {"compensate", "ground", "voxelize"}
+    assert pair.ground_t[:3000].mean() > 0.95 and not pair.ground_t[3000:].any()
+    assert not np.isin(pair.t.point_index, np.flatnonzero(pair.ground_t)).any()
+    no_ground = pp.prepare_pair(xyz, xyz, GRID, remove_ground=False)
+    assert no_ground.t.num_points == len(xyz) and not no_ground.ground_t.any()
+
+
+def test_collate_shifts_indices():
+    pairs = [pp.prepare_pair(_cloud(seed=s), _cloud(seed=s + 10), GRID, remove_ground=False) for s in range(3)]
+    batch = pp.collate(pairs)
+    assert set(batch) == set(pp.INPUT_NAMES)
+    assert len(batch["points_t"]) == sum(p.t.num_points for p in pairs)
+    assert batch["pillar_offsets_t"][-1] == len(batch["points_t"])
+    assert len(batch["pillar_offsets_t1"]) == sum(p.t1.num_pillars for p in pairs) + 1
+    # Pair b's cells live in [b * num_cells, (b + 1) * num_cells).
+    second = batch["pillar_cells_t"][pairs[0].t.num_pillars:pairs[0].t.num_pillars + pairs[1].t.num_pillars]
+    assert second.min() >= GRID.num_cells and second.max() < 2 * GRID.num_cells
+    assert batch["point_pillars_t"].max() == len(batch["pillar_cells_t"]) - 1
+    with pytest.raises(ValueError):
+        pp.collate([])
