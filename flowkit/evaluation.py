@@ -217,11 +217,14 @@ class EvalReport:
 
 def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None,
              frame_rate_hz: float | None = None, max_distance_m: float = 35.0,
-             progress: bool = False) -> EvalReport:
+             progress: bool = False, on_prediction: Callable | None = None) -> EvalReport:
     """Run ``method`` on every pair and score it (see the module docstring).
 
     ``frame_rate_hz`` defaults to ``1 / dt_s`` of the first pair; every pair
     must share it. ``progress=True`` shows a tqdm bar when tqdm is installed.
+    ``on_prediction(pair, pred_compensated, scored)`` is called per pair with
+    the compensated prediction (NaN rows already zeroed) and the scored-point
+    mask, e.g. to collect residuals for plots without running the method twice.
     """
     name = name or getattr(method, "__name__", type(method).__name__)
     it = iter(pairs)
@@ -265,6 +268,8 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
         points = transform(pair.ego_motion, np.where(keep[:, None], pair.pc_t[:, :3].astype(np.float64), 0.0))
         scored += bucketed.update(points, gt, comp, pair.classes, mask=keep)
         threeway.update(points, gt, comp, pair.classes, mask=keep)
+        if on_prediction is not None:
+            on_prediction(pair, comp, keep & (np.abs(points[:, :2]).max(axis=1) < max_distance_m))
         if pair.box_volume_m3 is not None:
             if size is None:
                 size = M.BucketedEPE.size_based(frame_rate_hz=rate, max_distance_m=max_distance_m)

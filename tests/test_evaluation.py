@@ -210,3 +210,14 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert _cli(["--pred-dir", str(tmp_path / "empty"), "--data", str(seq)]) == 2
     err = capsys.readouterr().err
     assert "magic" in err and "nowhere" in err and "missing" in err
+
+
+def test_cli_plots(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from flowkit.io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", _frames())
+    assert _cli(["--method", "zero", "--data", str(seq), "--plots", str(tmp_path / "plots")]) == 0
+    names = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert names == ["bev_zero.png", "dynamic_norm_epe.png", "residuals_zero.png"]
+    assert "plots:" in capsys.readouterr().out

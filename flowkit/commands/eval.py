@@ -40,6 +40,8 @@ def add_arguments(p):
     p.add_argument("--sort", action="store_true", help="rank rows by mean Dynamic Normalized EPE")
     p.add_argument("--details", action="store_true", help="also print each method's per-class tables")
     p.add_argument("--list-pairs", action="store_true", help="print the pairs of --data in order and exit")
+    p.add_argument("--plots", default=None, metavar="DIR",
+                   help="write PNGs: per-class bar chart, residual heatmaps and a BEV flow picture per method")
 
 
 def load_pairs(spec: str, sim_frames: int = 6) -> list:
@@ -129,10 +131,29 @@ def _write_json(path: Path, doc: dict) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(doc, f, indent=1, allow_nan=False)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
+    from flowkit import viz
+
+    safe = lambda n: "".join(c if c.isalnum() or c in "-_." else "_" for c in n)  # noqa: E731
+    written = [viz.class_bar_chart_png(directory / "dynamic_norm_epe.png", {r.method: r for r in reports},
+                                       title=f"Dynamic Normalized EPE on {data}")]
+    for r in reports:
+        res = np.concatenate(residuals[r.method]) if residuals[r.method] else np.zeros((0, 2))
+        written.append(viz.residual_heatmaps_png(directory / f"residuals_{safe(r.method)}.png", res,
+                                                 title=f"{r.method} on {data}: endpoint residuals"))
+        pair, comp = first[r.method]
+        keep = pair.eval_mask()
+        points = pair.pc_t[:, :3].astype(np.float64)
+        written.append(viz.bev_flow_png(directory / f"bev_{safe(r.method)}.png", points[keep], comp[keep],
+                                        title=f"{r.method}: flow of {pair.name} (object motion, non-ground)"))
+    print("\nplots: " + ", ".join(str(p) for p in written))
 
 
 def run(args) -> int:
@@ -144,7 +165,20 @@ def run(args) -> int:
             print(f"{k:06d}  {p.name}  points={len(p.pc_t)}")
         return 0
     methods = build_methods(args)
-    reports = [E.evaluate(fn, pairs, name=name, progress=True) for name, fn in methods.items()]
+    plots = None if args.plots is None else Path(args.plots)
+    reports, residuals, first = [], {}, {}
+    for name, fn in methods.items():
+        collect = None
+        if plots is not None:
+            from flowkit.viz import rotated_residuals
+
+            residuals[name] = []
+
+            def collect(pair, comp, scored, name=name):
+                gt = pair.compensated_gt()
+                residuals[name].append(rotated_residuals(comp[scored], gt[scored]))
+                first.setdefault(name, (pair, comp))
+        reports.append(E.evaluate(fn, pairs, name=name, progress=True, on_prediction=collect))
     points = sum(int(p.eval_mask().sum()) for p in pairs)
     print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box)\n")
     print(E.comparison_table(reports, sort=args.sort))
@@ -153,6 +187,8 @@ def run(args) -> int:
     if args.details:
         for r in reports:
             print("\n" + r.to_markdown())
+    if plots is not None:
+        _write_plots(plots, reports, residuals, first, args.data)
     if args.json:
         _write_json(Path(args.json), {"data": args.data, "pairs": [p.name for p in pairs],
                                       "reports": [r.to_json() for r in reports]})
