@@ -46,24 +46,28 @@ class GeometricConfig:
     """Options of the geometric detector (metres unless stated).
 
     Size rules (after the fit, ``l >= w``; checked in this order):
-      - dropped: ``l > max_length`` or ``h < min_height`` or fewer than
-        ``min_points`` points (buildings, long walls, low clutter: static
-        structure keeps ego-only flow, which is what it should get);
+      - dropped: ``l > max_length``, ``h > max_height``, ``h < min_height``
+        or fewer than ``min_points`` points (buildings, long walls, trees,
+        low clutter: static structure keeps ego-only flow, which is what it
+        should get);
       - PEDESTRIAN: ``l <= 1.3``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
       - CYCLIST: ``l <= 2.5``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
-      - CAR: ``l <= 6.5``, ``w <= 2.8`` and ``h <= 2.8``;
-      - LARGE_VEHICLE: ``l <= 20``, ``w <= 3.5`` and ``h <= 4.5``;
-      - UNKNOWN: the rest (poles, thin walls, bushes).
+      - CAR: ``2.0 <= l <= 6.5``, ``w <= 2.8`` and ``0.8 <= h <= 2.8``
+        (a car seen from one side is a thin box, so there is no lower bound on w);
+      - LARGE_VEHICLE: ``4.0 <= l <= 20``, ``w <= 3.5`` and ``1.5 <= h <= 4.5``;
+      - UNKNOWN: the rest (poles, thin walls, bushes, fragments).
     """
 
     remove_ground: bool = True  # False for clouds that are already ground-removed
     ground: GroundConfig = field(default_factory=GroundConfig)
     max_range: float = 60.0      # L-inf x/y crop around the sensor; farther points are not clustered
-    cell: float = 0.25           # BEV occupancy cell
-    connectivity: int = 2        # 1: 4-neighbours, 2: 8-neighbours
+    cell: float = 0.25           # BEV cell / voxel size in x and y
+    connectivity: int = 2        # BEV: 1 = 4-neighbours, 2 = 8-neighbours
+    cell_z: float = 0.5          # voxel height when an oversized BEV cluster is split in 3D
     min_points: int = 6
     min_height: float = 0.3
     max_length: float = 20.0
+    max_height: float = 5.0
     fit_angles: int = 45         # heading candidates over 90 deg for the box fit
     max_fit_points: int = 400    # the fit subsamples bigger clusters (speed)
 
@@ -100,9 +104,9 @@ def size_label(l: float, w: float, h: float) -> int:
         return PEDESTRIAN
     if l <= 2.5 and w <= 1.3 and 0.8 <= h <= 2.3:
         return CYCLIST
-    if l <= 6.5 and w <= 2.8 and h <= 2.8:
+    if 2.0 <= l <= 6.5 and w <= 2.8 and 0.8 <= h <= 2.8:
         return CAR
-    if l <= 20.0 and w <= 3.5 and h <= 4.5:
+    if 4.0 <= l <= 20.0 and w <= 3.5 and 1.5 <= h <= 4.5:
         return LARGE_VEHICLE
     return UNKNOWN
 
@@ -110,9 +114,13 @@ def size_label(l: float, w: float, h: float) -> int:
 class GeometricDetector:
     """Class-agnostic boxes from geometry alone (see :class:`GeometricConfig`).
 
-    Steps: ground removal (``flowkit.ground.ground_mask``), an occupancy grid
-    of the remaining points in BEV, connected components
-    (``scipy.ndimage.label``), then one oriented box per component. Boxes get
+    Steps: ground removal (``flowkit.ground.ground_mask``), a BEV occupancy
+    grid of the remaining points, connected components
+    (``scipy.ndimage.label``), then one oriented box per component. A
+    component too tall or too long for an object is split once more by 3D
+    voxel components: in BEV a car under a tree canopy is one blob, in 3D the
+    gap under the canopy separates them. (3D everywhere would split sparse
+    objects into their scan rings, which lie up to ~0.5 m apart at 20 m.) Boxes get
     ``score`` = min(1, points / 50) so that sparse far clusters rank lower.
     ``last_mask`` after a call holds the non-ground, in-range points used.
     """
@@ -122,6 +130,27 @@ class GeometricDetector:
             raise TypeError("pass either config or keyword options, not both")
         self.config = config if config is not None else GeometricConfig(**options)
         self.last_mask: np.ndarray | None = None
+
+    def _components(self, pts: np.ndarray, three_d: bool):
+        """Connected components (labels 1..n per point, n) of occupied BEV cells or voxels."""
+        cfg = self.config
+        if three_d:
+            ij = np.floor(pts / [cfg.cell, cfg.cell, cfg.cell_z]).astype(np.int64)
+            structure = ndimage.generate_binary_structure(3, 3)
+        else:
+            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
+            structure = ndimage.generate_binary_structure(2, cfg.connectivity)
+        ij -= ij.min(axis=0)
+        grid = np.zeros(tuple(ij.max(axis=0) + 1), bool)
+        grid[tuple(ij.T)] = True
+        labels, n = ndimage.label(grid, structure=structure)
+        return labels[tuple(ij.T)], n
+
+    def _groups(self, pts: np.ndarray, three_d: bool):
+        comp, n = self._components(pts, three_d)
+        order = np.argsort(comp, kind="stable")
+        bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
+        return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
 
     def __call__(self, points) -> Boxes:
         cfg = self.config
@@ -136,26 +165,23 @@ class GeometricDetector:
         pts = xyz[keep]
         if len(pts) < cfg.min_points:
             return Boxes.empty()
-        ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
-        ij -= ij.min(axis=0)
-        shape = tuple(ij.max(axis=0) + 1)
-        grid = np.zeros(shape, bool)
-        grid[ij[:, 0], ij[:, 1]] = True
-        structure = ndimage.generate_binary_structure(2, cfg.connectivity)
-        labels, n = ndimage.label(grid, structure=structure)
-        comp = labels[ij[:, 0], ij[:, 1]]  # 1..n per point
-        order = np.argsort(comp, kind="stable")
-        bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
         rows, labs, scores = [], [], []
         rng = np.random.default_rng(0)  # deterministic subsampling
-        for k in range(n):
-            idx = order[bounds[k]:bounds[k + 1]]
+        todo = [(idx, False) for idx in self._groups(pts, False)]
+        while todo:
+            idx, split = todo.pop()
             if len(idx) < cfg.min_points:
                 continue
             c = pts[idx]
             z0, z1 = c[:, 2].min(), c[:, 2].max()
             h = z1 - z0
-            if h < cfg.min_height:
+            ext = np.ptp(c[:, :2], axis=0)
+            if (h > cfg.max_height or ext.max() > cfg.max_length) and not split:
+                # Too big for an object: in BEV a car under a tree or an
+                # awning merges with it. Voxel components split them apart.
+                todo += [(idx[sub], True) for sub in self._groups(c, True)]
+                continue
+            if h < cfg.min_height or h > cfg.max_height:
                 continue
             xy = c[:, :2]
             if len(xy) > cfg.max_fit_points:
@@ -209,6 +235,22 @@ class OnnxDetector:
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.preprocess, self.postprocess, self.min_score = preprocess, postprocess, float(min_score)
 
+    def _components(self, pts: np.ndarray):
+        """Connected components of occupied cells (BEV) or voxels (3D)."""
+        cfg = self.config
+        if cfg.cluster == "3d":
+            size = np.array([cfg.cell, cfg.cell, cfg.cell_z])
+            ij = np.floor(pts / size).astype(np.int64)
+        else:
+            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
+        ij -= ij.min(axis=0)
+        shape = tuple(ij.max(axis=0) + 1)
+        grid = np.zeros(shape, bool)
+        grid[tuple(ij.T)] = True
+        structure = ndimage.generate_binary_structure(ij.shape[1], cfg.connectivity if ij.shape[1] == 2 else 3)
+        labels, n = ndimage.label(grid, structure=structure)
+        return labels[tuple(ij.T)], n
+
     def __call__(self, points) -> Boxes:
         points = as_points(points, "points")
         feeds = self.preprocess(points)
@@ -257,6 +299,22 @@ class PrecomputedDetector:
 
     def reset(self) -> None:
         self._cursor = 0
+
+    def _components(self, pts: np.ndarray):
+        """Connected components of occupied cells (BEV) or voxels (3D)."""
+        cfg = self.config
+        if cfg.cluster == "3d":
+            size = np.array([cfg.cell, cfg.cell, cfg.cell_z])
+            ij = np.floor(pts / size).astype(np.int64)
+        else:
+            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
+        ij -= ij.min(axis=0)
+        shape = tuple(ij.max(axis=0) + 1)
+        grid = np.zeros(shape, bool)
+        grid[tuple(ij.T)] = True
+        structure = ndimage.generate_binary_structure(ij.shape[1], cfg.connectivity if ij.shape[1] == 2 else 3)
+        labels, n = ndimage.label(grid, structure=structure)
+        return labels[tuple(ij.T)], n
 
     def __call__(self, points) -> Boxes:
         if self._by_key is not None:

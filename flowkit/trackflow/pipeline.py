@@ -36,7 +36,7 @@ from .tracking import Tracker, TrackerConfig
 
 # Fastest plausible motion per label, m/frame at 10 Hz (pedestrians 4 m/s,
 # cyclists 12 m/s, vehicles 40 m/s); faster box jumps are association errors.
-MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 2.0}
+MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 1.0}
 
 
 @dataclass
@@ -58,7 +58,8 @@ class TrackFlow:
     None: on for the geometric detector, whose boxes follow the visible part
     of an object, off for other detectors (with exact boxes ICP only adds the
     sampling noise of two sweeps). ``max_speed`` ({label: m/frame}) and
-    ``max_yaw_rate`` (rad/frame) reject implausible box motions.
+    ``max_yaw_rate`` (rad/frame) reject implausible box motions;
+    ``max_climb`` (m/frame) drops the vertical part of a box motion above it.
     ``static_speed``: motions whose translation is below this (m/frame) and
     rotation below 1 deg are set to zero, which keeps detector jitter off
     static objects (0 disables). Other keywords go to
@@ -72,7 +73,7 @@ class TrackFlow:
 
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
                  static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
-                 max_yaw_rate: float = 0.2, **tracker_options):
+                 max_yaw_rate: float = 0.2, max_climb: float = 0.1, **tracker_options):
         if detector is None:
             detector = GeometricDetector()
         if refine is None:
@@ -87,6 +88,7 @@ class TrackFlow:
         self.static_margin = float(static_margin)
         self.max_speed = {**MAX_SPEED, **(max_speed or {})}
         self.max_yaw_rate = float(max_yaw_rate)
+        self.max_climb = float(max_climb)
         self.static_speed = float(static_speed)
         self.tracker_config = TrackerConfig(**tracker_options)
         self.last_info: dict = {}
@@ -219,13 +221,14 @@ class TrackFlow:
         E = invert_rigid(cur.pose) @ prev.pose  # frame t+1 <- frame t
         boxes_t, boxes_t1 = b0.transformed(to_ego0), b1.transformed(to_ego0)
         M = self._plausible(boxes_t, boxes_t1, box_motion(boxes_t, boxes_t1)) if len(b0) else np.zeros((0, 4, 4))
+        which = boxes_t.point_box_index(prev.xyz, margin=self.box_margin, margin_z=0.1)
         if self.refine and len(b0):
-            M = self._refine(prev.xyz, cur.xyz, boxes_t, boxes_t1, M, E)
+            M = self._refine(prev.xyz, which, cur.xyz, boxes_t, boxes_t1, M, E)
         if self.static_speed > 0 and len(M):
             ang = np.abs(np.arctan2(M[:, 1, 0], M[:, 0, 0]))
             shift = np.linalg.norm(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center), axis=1)
             M[(shift < self.static_speed) & (ang < np.radians(1.0))] = np.eye(4)
-        flow, which = rigid_point_flow(prev.xyz, boxes_t, M, margin=self.box_margin, ego_motion=E)
+        flow, which = rigid_point_flow(prev.xyz, boxes_t, M, ego_motion=E, which=which)
         return flow, {"boxes_t": boxes_t, "motions": M, "box_index": which}
 
     def _plausible(self, b0: Boxes, b1: Boxes, M: np.ndarray) -> np.ndarray:
@@ -241,11 +244,15 @@ class TrackFlow:
         turn = dyaw > self.max_yaw_rate
         M[turn] = np.eye(4)
         M[turn, :3, 3] = b1.center[turn] - b0.center[turn]
+        # Box heights follow what the sensor sees of an object; road vehicles
+        # climb a few cm per frame at most, so a larger dz is fit noise.
+        climb = np.abs(b1.center[:, 2] - b0.center[:, 2]) > self.max_climb
+        M[climb, 2, 3] = 0.0
         limit = np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in b0.label])
-        M[np.linalg.norm(b1.center - b0.center, axis=1) > limit] = np.eye(4)
+        M[np.linalg.norm(b1.center[:, :2] - b0.center[:, :2], axis=1) > limit] = np.eye(4)
         return M
 
-    def _refine(self, xyz0, xyz1, boxes_t, boxes_t1, M, E):
+    def _refine(self, xyz0, which0, xyz1, boxes_t, boxes_t1, M, E):
         """ICP-refine each motion (all in the ego frame of t).
 
         Two starts per box: the box motion and "static". The static start
@@ -258,7 +265,6 @@ class TrackFlow:
         grow = 2 * self.box_margin + 1.0
         near = Boxes.concatenate([boxes_t1, boxes_t]).enlarged(grow, grow, 0.2).point_box_index(p1)
         dst = p1[near >= 0]
-        which0 = boxes_t.point_box_index(xyz0, margin=self.box_margin, margin_z=0.1)
         if len(dst) < 8:
             return M
         tree = cKDTree(dst)
@@ -266,21 +272,29 @@ class TrackFlow:
         order = np.argsort(which0, kind="stable")
         starts = np.searchsorted(which0[order], np.arange(len(boxes_t) + 1))
         eye = np.eye(4)
+        rng = np.random.default_rng(0)
         for m in range(len(boxes_t)):
             src = xyz0[order[starts[m]:starts[m + 1]]]
             if len(src) < 8:
                 continue
-            best, best_cost = eye, None
-            for start in (eye, M[m]):
+            if len(src) > 300:  # enough for a 4-DoF fit; keeps big objects cheap
+                src = src[rng.choice(len(src), 300, replace=False)]
+            static_cost = alignment_cost(src, tree, eye)
+            best, best_cost = eye, static_cost
+            small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < 0.05
+            for start in (eye,) if small else (eye, M[m]):
                 R = refine_motion(src, tree, dst, start)
-                if R is None:
-                    continue
+                if R is None or np.linalg.norm(R[:3, 3] - M[m][:3, 3]) > 1.5:
+                    continue  # too few matches, or it wandered onto another object
                 cost = alignment_cost(src, tree, R)
-                if best_cost is None or cost < best_cost - self.static_margin:
+                if cost < best_cost:
                     best, best_cost = R, cost
-            # Within the static margin the motion is indistinguishable from noise.
-            if best_cost is not None and np.linalg.norm(best[:3, 3] - M[m][:3, 3]) < 1.5:
+            # A motion must align the points clearly better than standing still
+            # (by static_margin metres and by 20 %), or it is detector noise.
+            if best_cost < static_cost - self.static_margin and best_cost < 0.8 * static_cost:
                 out[m] = best
+            else:
+                out[m] = eye
         return out
 
 

@@ -25,7 +25,8 @@ def box_motion(boxes_t: Boxes, boxes_t1: Boxes) -> np.ndarray:
 
 
 def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, margin: float = 0.2,
-                     margin_z: float = 0.1, ego_motion: np.ndarray | None = None):
+                     margin_z: float = 0.1, ego_motion: np.ndarray | None = None,
+                     which: np.ndarray | None = None):
     """Flow for ``xyz`` (N, 3) at t: ``E M_b p - p`` inside box b, ``E p - p`` elsewhere.
 
     ``boxes_t`` and ``motions`` are in the frame of ``xyz``; ``ego_motion``
@@ -37,7 +38,8 @@ def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, ma
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     E = np.eye(4) if ego_motion is None else np.asarray(ego_motion, np.float64)
-    which = boxes_t.point_box_index(xyz, margin=margin, margin_z=margin_z)
+    if which is None:  # the caller may already know each point's box
+        which = boxes_t.point_box_index(xyz, margin=margin, margin_z=margin_z)
     moved = xyz.copy()
     inside = which >= 0
     if inside.any():

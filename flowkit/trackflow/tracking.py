@@ -118,8 +118,10 @@ def giou_matrix(a: Boxes, b: Boxes) -> np.ndarray:
 
     GIoU = IoU - (C - U) / C with C the volume of the smallest enclosing
     prism (convex hull of both footprints times the joint height span). Pairs
-    whose bounding circles are far apart are set to -1 without the polygon
-    work: GIoU of distant boxes tends to -1 and no threshold accepts them.
+    farther apart than 1.5 x the sum of their bounding radii plus 0.5 m are
+    set to -1 without the polygon work: that is a miss of the predicted
+    position by more than a box length, which no threshold should accept
+    even where GIoU (it only tends to -1 with distance) would.
     """
     out = np.full((len(a), len(b)), -1.0)
     if len(a) == 0 or len(b) == 0:
@@ -128,7 +130,7 @@ def giou_matrix(a: Boxes, b: Boxes) -> np.ndarray:
     ra = 0.5 * np.hypot(a.size[:, 0], a.size[:, 1])
     rb = 0.5 * np.hypot(b.size[:, 0], b.size[:, 1])
     d = np.linalg.norm(a.center[:, None, :2] - b.center[None, :, :2], axis=2)
-    near = d < 2.0 * (ra[:, None] + rb[None, :])
+    near = d < 1.5 * (ra[:, None] + rb[None, :]) + 0.5
     za0, za1 = a.center[:, 2] - a.size[:, 2] / 2, a.center[:, 2] + a.size[:, 2] / 2
     zb0, zb1 = b.center[:, 2] - b.size[:, 2] / 2, b.center[:, 2] + b.size[:, 2] / 2
     va, vb = a.volume, b.volume
