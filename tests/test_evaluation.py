@@ -221,3 +221,23 @@ def test_cli_plots(tmp_path, capsys):
     names = sorted(p.name for p in (tmp_path / "plots").iterdir())
     assert names == ["bev_zero.png", "dynamic_norm_epe.png", "residuals_zero.png"]
     assert "plots:" in capsys.readouterr().out
+
+
+def test_cli_model(tmp_path, capsys):
+    """An ONNX model whose network outputs zero object motion must score like zero flow."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from model_fixtures import export_tiny
+
+    from flowkit.io import write_sequence
+
+    model = tmp_path / "still.onnx"
+    export_tiny(model, constant_flow=(0.0, 0.0, 0.0))
+    seq = write_sequence(tmp_path / "seq", _frames())
+    out = tmp_path / "r.json"
+    assert _cli(["--model", str(model), "--model", str(model), "--data", str(seq), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["method"] for r in doc["reports"]] == ["still", "still-2"]
+    car = doc["reports"][0]["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"]
+    assert car == pytest.approx(1.0, abs=1e-4)
+    assert _cli(["--model", str(tmp_path / "missing.onnx"), "--data", str(seq)]) == 2

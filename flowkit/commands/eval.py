@@ -107,7 +107,10 @@ def build_methods(args) -> dict:
         from flowkit.estimator import Estimator
 
         est = Estimator(path, num_threads=args.threads)
-        methods[Path(path).stem] = est.predict
+        name, k = Path(path).stem, 2
+        while name in methods:  # two models with one file name stay two rows
+            name, k = f"{Path(path).stem}-{k}", k + 1
+        methods[name] = est.predict
     for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:
         if name not in METHODS:
             raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
