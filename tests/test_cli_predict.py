@@ -1,0 +1,100 @@
+"""`flowkit predict A B -o flow.npy`."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+import flowkit  # noqa: E402
+from flowkit.cli import main  # noqa: E402
+from flowkit.geometry import transform, yaw_transform  # noqa: E402
+from model_fixtures import export_tiny  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "tiny.onnx"
+    export_tiny(path, seed=1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def clouds(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    d = tmp_path_factory.mktemp("clouds")
+    a = np.c_[rng.uniform(-40, 40, (3000, 2)), rng.uniform(-2, 1, 3000), rng.uniform(0, 255, 3000)].astype(np.float32)
+    b = a.copy()
+    b[:, :3] += 0.1
+    np.save(d / "a.npy", a)
+    np.save(d / "b.npy", b)
+    a.tofile(d / "a.bin")  # KITTI layout: float32 x y z intensity
+    b.tofile(d / "b.bin")
+    np.savez(d / "pair.npz", pc0=a[:, :3], pc1=b[:, :3])
+    return d, a, b
+
+
+def test_predict_npy_matches_the_api(model, clouds, tmp_path):
+    d, a, b = clouds
+    out = tmp_path / "flow.npy"
+    assert main(["predict", str(d / "a.npy"), str(d / "b.npy"), "-o", str(out), "--model", str(model)]) == 0
+    flow = np.load(out)
+    assert flow.shape == (len(a), 3) and flow.dtype == np.float32
+    assert np.array_equal(flow, flowkit.Estimator(model).predict(a, b))
+
+
+def test_predict_kitti_bin_and_npz_keys(model, clouds, tmp_path):
+    d, a, b = clouds
+    ref = flowkit.Estimator(model).predict(a, b)
+    out = tmp_path / "bin.npy"
+    assert main(["predict", str(d / "a.bin"), str(d / "b.bin"), "-o", str(out), "--model", str(model)]) == 0
+    assert np.array_equal(np.load(out), ref)
+    out = tmp_path / "npz.npy"
+    args = ["predict", str(d / "pair.npz"), str(d / "pair.npz"), "--key-t", "pc0", "--key-t1", "pc1"]
+    assert main(args + ["-o", str(out), "--model", str(model)]) == 0
+    assert np.array_equal(np.load(out), ref)
+
+
+def test_predict_with_ego_motion_file(model, clouds, tmp_path):
+    d, a, _ = clouds
+    T = yaw_transform(0.1, 2.0, 0.0, 0.0)
+    b = transform(T, a[:, :3].astype(np.float64)).astype(np.float32)
+    np.save(tmp_path / "b.npy", b)
+    np.save(tmp_path / "T.npy", T)
+    np.savetxt(tmp_path / "T.txt", T)
+    ref = flowkit.Estimator(model).predict(a, b, ego_motion=T)
+    for name in ("T.npy", "T.txt"):
+        out = tmp_path / f"flow_{name}.npy"
+        args = ["predict", str(d / "a.npy"), str(tmp_path / "b.npy"), "-o", str(out), "--model", str(model),
+                "--ego-motion", str(tmp_path / name)]
+        assert main(args) == 0
+        assert np.array_equal(np.load(out), ref)
+
+
+def test_predict_bad_input_exits_2(model, clouds, tmp_path, capsys):
+    d, _, _ = clouds
+    out = str(tmp_path / "flow.npy")
+    base = [str(d / "a.npy"), str(d / "b.npy"), "-o", out]
+    assert main(["predict", *base, "--model", str(tmp_path / "none.onnx")]) == 2
+    assert "model file not found" in capsys.readouterr().err
+    np.save(tmp_path / "scale.npy", np.diag([2.0, 2.0, 2.0, 1.0]))
+    assert main(["predict", *base, "--model", str(model), "--ego-motion", str(tmp_path / "scale.npy")]) == 2
+    assert "rigid" in capsys.readouterr().err
+    assert main(["predict", str(d / "a.npy"), str(tmp_path / "missing.npy"), "-o", out, "--model", str(model)]) == 2
+    assert main(["predict", *base[:2], "-o", str(tmp_path / "flow.txt"), "--model", str(model)]) == 2
+    assert "must end in .npy" in capsys.readouterr().err
+    assert not (tmp_path / "flow.npy").exists()
+
+
+@pytest.mark.skipif(shutil.which("flowkit") is None, reason="flowkit console script not installed")
+def test_console_script(model, clouds, tmp_path):
+    d, a, _ = clouds
+    out = tmp_path / "flow.npy"
+    res = subprocess.run(["flowkit", "predict", str(d / "a.npy"), str(d / "b.npy"), "-o", str(out),
+                          "--model", str(model), "--threads", "1"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert np.load(out).shape == (len(a), 3)

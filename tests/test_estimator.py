@@ -1,0 +1,242 @@
+"""flowkit.Estimator: flow convention, masks, bad input, threads, large clouds."""
+from __future__ import annotations
+
+import importlib.util
+import threading
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+import flowkit  # noqa: E402
+from flowkit.geometry import transform, yaw_transform  # noqa: E402
+from model_fixtures import export_tiny  # noqa: E402
+
+T = yaw_transform(0.05, 1.2, -0.4, 0.02)  # frame t+1 <- frame t: a car turning slightly while driving
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    export_tiny(d / "random.onnx", seed=0)
+    export_tiny(d / "zero.onnx", constant_flow=(0.0, 0.0, 0.0))
+    export_tiny(d / "const.onnx", constant_flow=(0.5, -0.25, 0.125))
+    export_tiny(d / "keep_ground.onnx", seed=0, ground_removed=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def est(models):
+    return flowkit.Estimator(models / "random.onnx", num_threads=1)
+
+
+def _scene(n_ground=3000, n_obj=1500, seed=0):
+    """Flat ground at z = -1.8 plus boxes; all inside the +-51.2 m grid."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-45, 45, (n_ground, 2)), rng.normal(-1.8, 0.01, n_ground)]
+    centres = rng.uniform(-35, 35, (6, 2))
+    objs = np.concatenate([np.c_[c + rng.uniform(-1.5, 1.5, (n_obj // 6, 2)), rng.uniform(-1.2, 0.2, n_obj // 6)]
+                           for c in centres])
+    return np.concatenate([ground, objs]).astype(np.float32)
+
+
+def test_static_scene_without_ego_motion_gives_zero_flow(models):
+    pc = _scene()
+    flow = flowkit.Estimator(models / "zero.onnx").predict(pc, pc)
+    assert flow.shape == (len(pc), 3) and flow.dtype == np.float32
+    assert np.abs(flow).max() == 0.0
+
+
+def test_static_scene_with_ego_motion_lands_on_pc_t1(models):
+    """pc_t + flow must be in pc_t1's coordinates: for a static scene that is T p exactly."""
+    pc_t = _scene()
+    pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
+    est = flowkit.Estimator(models / "zero.onnx")
+    flow = est.predict(pc_t, pc_t1, ego_motion=T)
+    assert np.abs(pc_t + flow - pc_t1).max() < 1e-4
+
+
+def test_object_motion_is_added_on_top_of_ego_motion(models):
+    pc_t = _scene()
+    far = np.array([[80.0, 0.0, 0.0], [0.0, -70.0, 1.0]], np.float32)  # outside the grid
+    pc_t = np.concatenate([pc_t, far])
+    pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
+    est = flowkit.Estimator(models / "const.onnx")
+    det = est.predict_details(pc_t, pc_t1, ego_motion=T)
+    ego = transform(T, pc_t.astype(np.float64)) - pc_t
+    assert np.abs(det.ego_flow - ego).max() < 1e-4
+    net = det.predicted
+    assert net.sum() > 1000 and not det.predicted[-2:].any() and not det.in_range[-2:].any()
+    assert np.abs(det.object_flow[net] - [0.5, -0.25, 0.125]).max() < 1e-5
+    # Ground and out-of-range rows: ego-only flow, zero object motion.
+    assert det.ground.sum() > 2500
+    assert np.all(det.object_flow[~net] == 0)
+    assert np.allclose(det.flow, det.ego_flow + det.object_flow)
+    assert set(det.timings_ms) >= {"validate", "compensate", "ground", "voxelize", "network", "assemble", "total"}
+    assert np.array_equal(det.flow, est.predict(pc_t, pc_t1, ego_motion=T))
+
+
+def test_ego_motion_equals_compensating_first(est):
+    """Raw frames + ego_motion == the compensated pair without it, plus T p - p."""
+    pc_t = _scene(seed=1)
+    pc_t1 = _scene(seed=2)
+    raw = est.predict(pc_t, pc_t1, ego_motion=T)
+    comp = transform(T, pc_t.astype(np.float64)).astype(np.float32)
+    common = est.predict(comp, pc_t1)
+    assert np.abs(raw - ((comp - pc_t) + common)).max() < 1e-4
+
+
+def test_row_order_and_dtypes(est):
+    pc_t, pc_t1 = _scene(seed=3), _scene(seed=4)
+    ref = est.predict(pc_t, pc_t1)
+    perm = np.random.default_rng(0).permutation(len(pc_t))
+    assert np.abs(est.predict(pc_t[perm], pc_t1) - ref[perm]).max() < 1e-5
+    with_intensity = np.c_[pc_t, np.full(len(pc_t), 7.0, np.float32)]
+    assert np.array_equal(est.predict(with_intensity, pc_t1), ref)
+    assert np.array_equal(est.predict(pc_t.astype(np.float64), pc_t1.astype(np.float64)), ref)
+    half = est.predict(pc_t.astype(np.float16), pc_t1.astype(np.float16))
+    assert half.dtype == np.float32 and half.shape == ref.shape and np.isfinite(half).all()
+    assert est.predict(pc_t.tolist(), pc_t1).shape == ref.shape  # array-likes
+
+
+def test_nan_rows_come_back_as_nan_and_do_not_change_others(est):
+    pc_t, pc_t1 = _scene(seed=5), _scene(seed=6)
+    ref = est.predict(pc_t, pc_t1)
+    bad = pc_t.copy()
+    bad[[3, 10, 4000]] = [[np.nan, 0, 0], [0, np.inf, 0], [0, 0, -np.inf]]
+    pc_t1_bad = np.concatenate([pc_t1, [[np.nan, np.nan, np.nan]]]).astype(np.float32)
+    det = est.predict_details(bad, pc_t1_bad)
+    rows = np.zeros(len(pc_t), bool)
+    rows[[3, 10, 4000]] = True
+    assert np.isnan(det.flow[rows]).all() and not det.valid[rows].any()
+    # The other rows only change through the removed points' pillars (they leave the averages).
+    assert np.isfinite(det.flow[~rows]).all()
+    assert np.abs(det.flow[~rows] - ref[~rows]).max() < 1.0
+
+
+def test_empty_clouds(est):
+    pc = _scene(seed=7)
+    out = est.predict(np.zeros((0, 3), np.float32), pc)
+    assert out.shape == (0, 3) and out.dtype == np.float32
+    assert est.predict(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0, 3)
+    with pytest.raises(ValueError, match="pc_t1 is empty"):
+        est.predict(pc, np.zeros((0, 3), np.float32))
+    # pc_t1 entirely outside the grid: the network sees an empty t+1 canvas, output stays finite.
+    far = pc + 500.0
+    assert np.isfinite(est.predict(pc, far)).all()
+    # pc_t entirely outside: no network call, zero flow.
+    assert np.all(est.predict(far, pc) == 0)
+
+
+@pytest.mark.parametrize("bad, err, words", [
+    (np.zeros(10), ValueError, "pc_t must have shape"),
+    (np.zeros((10, 2)), ValueError, r"shape=\(10, 2\)"),
+    (np.zeros((2, 3, 3)), ValueError, "pc_t must have shape"),
+    (np.array([["a", "b", "c"]]), TypeError, "pc_t must hold numbers"),
+    (np.zeros((4, 3), bool), TypeError, "dtype=bool"),
+    (np.zeros((4, 3), complex), TypeError, "complex"),
+])
+def test_bad_points_name_the_problem(est, bad, err, words):
+    with pytest.raises(err, match=words):
+        est.predict(bad, _scene(seed=8))
+
+
+def test_bad_pc_t1_is_named(est):
+    with pytest.raises(ValueError, match="pc_t1"):
+        est.predict(_scene(seed=8), np.zeros((5, 2)))
+
+
+@pytest.mark.parametrize("ego, err, words", [
+    (np.eye(3), ValueError, "4x4"),
+    (np.diag([2.0, 2.0, 2.0, 1.0]), ValueError, "not a rigid"),
+    (np.full((4, 4), np.nan), ValueError, "NaN"),
+    (np.array([["1"] * 4] * 4), TypeError, "numeric"),
+    ("guess", ValueError, "'estimate'"),
+])
+def test_bad_ego_motion_names_the_problem(est, ego, err, words):
+    pc = _scene(seed=9)
+    with pytest.raises(err, match=words):
+        est.predict(pc, pc, ego_motion=ego)
+
+
+def test_bad_model_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        flowkit.Estimator(tmp_path / "missing.onnx")
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x07 this is not protobuf" * 10)
+    with pytest.raises(ValueError, match="not a readable ONNX model"):
+        flowkit.Estimator(corrupt)
+    with pytest.raises(ValueError, match="not a file"):
+        flowkit.Estimator(tmp_path)
+    # A valid ONNX file that flowkit did not write.
+    from onnx import TensorProto, helper
+
+    node = helper.make_node("Identity", ["x"], ["y"])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    plain = tmp_path / "plain.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), plain)
+    with pytest.raises(ValueError, match="not a flowkit model"):
+        flowkit.Estimator(plain)
+    with pytest.raises(ValueError, match="num_threads"):
+        flowkit.Estimator(plain, num_threads=0)
+
+
+def test_model_keeps_ground_when_metadata_says_so(models):
+    pc = _scene(seed=10)
+    keep = flowkit.Estimator(models / "keep_ground.onnx")
+    assert keep.remove_ground is False
+    det = keep.predict_details(pc, pc)
+    assert not det.ground.any() and det.predicted.all()
+    assert flowkit.Estimator(models / "random.onnx", remove_ground=False).remove_ground is False
+
+
+def test_predict_from_several_threads(est):
+    pairs = [(_scene(seed=20 + i), _scene(seed=40 + i)) for i in range(4)]
+    expected = [est.predict(a, b) for a, b in pairs]
+    results, errors = {}, []
+
+    def work(k):
+        try:
+            for rep in range(3):
+                i = (k + rep) % len(pairs)
+                results[(k, rep)] = (i, est.predict(*pairs[i]))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(results) == 12
+    for i, out in results.values():
+        assert np.array_equal(out, expected[i])
+
+
+def test_one_million_points(est):
+    rng = np.random.default_rng(11)
+    n = 1_000_000
+    pc_t = np.c_[rng.uniform(-60, 60, (n, 2)), rng.uniform(-2.5, 2.5, n)].astype(np.float32)
+    pc_t1 = pc_t[: n // 2] + 0.05
+    flow = est.predict(pc_t, pc_t1)
+    assert flow.shape == (n, 3) and np.isfinite(flow).all()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("flowkit.egomotion") is not None, reason="flowkit.egomotion exists")
+def test_estimate_without_egomotion_module_is_a_clear_error(est):
+    pc = _scene(seed=12)
+    with pytest.raises(RuntimeError, match="flowkit.egomotion"):
+        est.predict(pc, pc, ego_motion="estimate")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("flowkit.egomotion") is None, reason="flowkit.egomotion not written yet")
+def test_estimate_recovers_a_synthetic_ego_motion(models):
+    pc_t = _scene(seed=13)
+    pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
+    det = flowkit.Estimator(models / "zero.onnx").predict_details(pc_t, pc_t1, ego_motion="estimate")
+    assert det.ego_motion.shape == (4, 4)
+    assert np.abs(pc_t + det.flow - pc_t1).max() < 0.05
