@@ -29,6 +29,7 @@ labelled Argoverse 2 pair).
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +40,9 @@ import numpy as np
 from flowkit import metrics as M
 from flowkit.geometry import as_points, as_rigid, describe, rigid_flow, transform
 
-DEFAULT_REAL_PAIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+# The project's shared fixtures sit next to the checkout; FLOWKIT_REAL_DATA (a folder) overrides.
+DEFAULT_REAL_PAIR = Path(os.environ.get("FLOWKIT_REAL_DATA", Path(__file__).resolve().parents[1].parent / "shared"
+                                        / "data" / "real")) / "av2_pair_a.npz"
 DYNAMIC_COLUMNS = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
 
 
@@ -231,7 +234,7 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
     if progress:
         try:
             from tqdm import tqdm
-            it = tqdm(it, desc=f"eval {name}", unit="pair")
+            it = tqdm(it, desc=f"eval {name}", unit="pair", total=len(pairs) if hasattr(pairs, "__len__") else None)
         except ImportError:
             pass
     bucketed = threeway = size = None
@@ -239,7 +242,8 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
     n_pairs = scored = nan_scored = nan_total = 0
     seconds = []
     for pair in it:
-        rate = frame_rate_hz or 1.0 / pair.dt_s
+        # Timestamps differ by 0.1 only up to float rounding; 6 digits keep the bucket edges exact.
+        rate = frame_rate_hz or float(f"{1.0 / pair.dt_s:.6g}")
         if bucketed is None:
             class_names, rate0 = pair.class_names, rate
             bucketed = M.BucketedEPE(class_names, frame_rate_hz=rate, max_distance_m=max_distance_m)
