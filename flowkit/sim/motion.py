@@ -24,7 +24,8 @@ class PathMotion:
     """
 
     def __init__(self, waypoints, speed: float, s0: float = 0.0, wobble: float = 0.0,
-                 wobble_period: float = 4.0, phase: float = 0.0, smooth: int = 3):
+                 wobble_period: float = 4.0, phase: float = 0.0, smooth: int = 3,
+                 stop_at: float | None = None, decel: float = 2.5):
         xy = chaikin(np.asarray(waypoints, float), smooth)
         head = xy[1] - xy[0]
         tail = xy[-1] - xy[-2]
@@ -41,8 +42,24 @@ class PathMotion:
         self.wobble = float(wobble)
         self.omega = 2 * np.pi / wobble_period
         self.phase = float(phase)
+        # Optional stop (a car waiting at a junction): brake at ``decel`` to rest at arc length ``stop_at``.
+        self.stop_at = None if stop_at is None else float(stop_at)
+        self.decel = float(decel)
+        if self.stop_at is not None:
+            self.wobble = 0.0
+            self.speed = min(self.speed, float(np.sqrt(2 * self.decel * max(self.stop_at, 0.0))))
 
     def arc(self, t: float) -> float:
+        if self.stop_at is not None:
+            v, a = self.speed, self.decel
+            s_brake = self.stop_at - v * v / (2 * a)
+            t_brake = s_brake / v if v > 0 else 0.0
+            if t <= t_brake:
+                s = v * t
+            else:
+                tau = min(t - t_brake, v / a)
+                s = s_brake + v * tau - 0.5 * a * tau * tau
+            return self.offset + self.s0 + s
         # Integral of speed * (1 + wobble * cos(omega t + phase)); never moves backwards for wobble < 1.
         s = self.speed * t
         if self.wobble:

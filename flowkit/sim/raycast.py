@@ -155,19 +155,21 @@ _HIT = {BOX: _hit_box, CYLINDER: _hit_cylinder, SPHERE: _hit_sphere}
 
 
 def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, max_range: float, rng: np.random.Generator,
-         height_fn=None):
+         height_fn=None, cull: bool = True):
     """Closest hit along each ray.
 
     Returns ``(t, index, normal)``: range (inf on a miss), the index of the
     primitive hit (``GROUND`` for the height field, ``MISS`` for nothing) and
-    the world-frame surface normal (used for intensity).
+    the world-frame surface normal (used for intensity). ``cull=False``
+    tests every ray against every primitive (the slow reference the
+    benchmark compares with).
     """
     n = len(dirs)
     best = np.full(n, np.inf)
     index = np.full(n, MISS, np.int32)
     normal = np.zeros((n, 3))
     if len(prims):
-        _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal)
+        _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal, cull)
     if height_fn is not None:
         # After the primitives, so rays that already hit something close skip the ground search.
         tg = ground_hit(origin, dirs, height_fn, max_range, limit=best)
@@ -177,7 +179,7 @@ def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, max_range: flo
     return _finish(origin, dirs, best, index, normal, height_fn)
 
 
-def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal):
+def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal, cull=True):
     az = np.arctan2(dirs[:, 1], dirs[:, 0])
     order = np.argsort(az, kind="stable")
     az_sorted = az[order]
@@ -186,7 +188,7 @@ def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal):
     rad = prims.bounding_radius_xy()
     center_az = np.arctan2(rel[:, 1], rel[:, 0])
     for p in np.flatnonzero(dist - rad < max_range):
-        if dist[p] <= rad[p] + 1e-6:
+        if not cull or dist[p] <= rad[p] + 1e-6:
             sel = order
         else:
             half = np.arcsin(min(1.0, rad[p] / dist[p])) + 1e-3
@@ -274,8 +276,11 @@ def ground_hit(origin, dirs, height_fn, max_range, limit=None, samples: int = 5,
         return p[:, 2] - height_fn(p[:, 0], p[:, 1])
 
     # Coarse samples over each ray's bracket, end point included; first one below ground wins.
-    frac = np.linspace(0.0, 1.0, samples + 1)[1:]
-    ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * frac[None, :]
+    if np.isfinite(lo_res):
+        frac = np.linspace(0.0, 1.0, samples + 1)[1:]
+        ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * frac[None, :]
+    else:  # no bounds: geometric samples over the whole range (slower, 4x the samples)
+        ts = np.minimum(np.geomspace(0.3, max_range, 4 * samples)[None, :], t_hi[:, None])
     p = origin + ts[..., None] * d[:, None, :]
     h = p[..., 2] - height_fn(p[..., 0], p[..., 1])
     below = h <= 0

@@ -26,6 +26,7 @@ class SensorConfig:
     height: int = 120                 # depth camera: pixels
     hfov: float = 70.0                # depth camera: horizontal field of view, degrees
     tilt: float = 0.0                 # downward tilt of the sensor about its y axis, degrees
+    elevations: tuple | None = None   # lidar: explicit beam elevations, degrees (overrides beams/fov spacing)
 
     def __post_init__(self):
         if self.kind not in ("lidar", "depth_camera"):
@@ -38,6 +39,8 @@ class SensorConfig:
             raise ValueError(f"sensor fov must be (min_deg, max_deg) with min < max, got {self.fov}")
         if not 0 <= self.min_range < self.max_range:
             raise ValueError("sensor needs 0 <= min_range < max_range")
+        if self.elevations is not None and len(self.elevations) != int(self.beams):
+            raise ValueError(f"sensor elevations has {len(self.elevations)} angles but beams={self.beams}")
 
     @property
     def n_rays(self) -> int:
@@ -57,7 +60,10 @@ class SensorConfig:
     def _untilted(self) -> np.ndarray:
         if self.kind == "depth_camera":
             return _pinhole_directions(self.width, self.height, self.hfov)
-        elev = np.deg2rad(np.linspace(self.fov[0], self.fov[1], int(self.beams)))
+        if self.elevations is not None:
+            elev = np.deg2rad(np.sort(np.asarray(self.elevations, float)))
+        else:
+            elev = np.deg2rad(np.linspace(self.fov[0], self.fov[1], int(self.beams)))
         n_az = int(round(360.0 / self.azimuth_step))
         az = np.deg2rad(np.arange(n_az) * (360.0 / n_az) - 180.0)
         el, a = np.meshgrid(elev, az, indexing="ij")
@@ -76,11 +82,21 @@ def _pinhole_directions(width: int, height: int, hfov_deg: float) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+# Velodyne VLP-32C beam elevations (degrees, from its datasheet): dense near the horizon, where
+# distant objects are, sparse towards the ground and sky.
+VLP32C_ELEVATIONS = (-25.0, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667, -4.0, -3.667, -3.333, -3.0,
+                     -2.667, -2.333, -2.0, -1.667, -1.333, -1.0, -0.667, -0.333, 0.0, 0.333, 0.667, 1.0, 1.333,
+                     1.667, 2.333, 3.333, 4.667, 7.0, 10.333, 15.0)
+
 PRESETS = {
     # Velodyne VLP-16: +-15 deg, 16 beams; cheap, for unit tests.
     "vlp16": SensorConfig(beams=16, fov=(-15.0, 15.0), azimuth_step=0.4, max_range=100.0),
-    # VLP-32C-like (each of AV2's two lidars): the default.
-    "vlp32": SensorConfig(),
+    # VLP-32C (each of AV2's two lidars): the default, with the real beam pattern.
+    "vlp32": SensorConfig(elevations=VLP32C_ELEVATIONS),
+    # 32 evenly spaced beams over the same field of view.
+    "vlp32_uniform": SensorConfig(),
+    # Argoverse 2 roof: two VLP-32C, one flipped, merged into one 64-beam sweep.
+    "av2": SensorConfig(beams=64, fov=(-25.0, 15.0), azimuth_step=0.2, max_range=200.0),
     # HDL-64E-like (KITTI): 64 beams, about -24.8 to +2 deg.
     "hdl64": SensorConfig(beams=64, fov=(-24.8, 2.0), azimuth_step=0.17, max_range=120.0),
     # VLS-128-like: 128 beams, -25 to +15 deg.
@@ -106,4 +122,9 @@ def make_sensor(sensor="vlp32", **overrides) -> SensorConfig:
         raise TypeError(f"sensor must be a preset name or a SensorConfig, got {type(sensor).__name__}")
     if "fov" in overrides:
         overrides["fov"] = tuple(float(v) for v in overrides["fov"])
+    if ("beams" in overrides or "fov" in overrides) and "elevations" not in overrides:
+        overrides["elevations"] = None  # a new beam count or field of view means evenly spaced beams
+    if overrides.get("elevations") is not None:
+        overrides["elevations"] = tuple(float(v) for v in overrides["elevations"])
+        overrides.setdefault("beams", len(overrides["elevations"]))
     return replace(base, **overrides) if overrides else base

@@ -74,12 +74,12 @@ def render(world, cfg: SensorConfig, frames: int, seed: int) -> list[Frame]:
     return out
 
 
-def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng) -> Frame:
+def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = True) -> Frame:
     R = E0[:3, :3]
     origin = E0[:3, 3] + R[:, 2] * cfg.mount_height
     dirs = dirs_sensor @ R.T
     prims = world.scene(A0, E0[:2, 3], cfg.max_range)
-    rng_t, index, normal = cast(origin, dirs, prims, cfg.max_range, rng, world.terrain)
+    rng_t, index, normal = cast(origin, dirs, prims, cfg.max_range, rng, world.terrain, cull=cull)
     keep = np.isfinite(rng_t) & (rng_t >= cfg.min_range) & (rng_t <= cfg.max_range) & (index != MISS)
     if cfg.dropout > 0:
         keep &= rng.random(len(keep)) >= cfg.dropout

@@ -35,13 +35,16 @@ class StreetConfig:
     pedestrians: int = 24
     cyclists: int = 6
     parked_cars: int = 16
-    trees: int = 20
+    trees: int = 20            # per 300 m of street
+    clutter: float = 1.0       # scales signs, bins, benches, bushes, fences and shelters
+    cross_traffic: int = 3     # cars on the cross street: waiting at the junction or turning off
     ego_speed: float | None = None   # m/s; None draws 5-11 m/s from the seed
     pedestrian_speed: tuple = (0.5, 2.0)
     cyclist_speed: tuple = (3.0, 7.0)
     standing_share: float = 0.15     # pedestrians who stand still (foreground static)
     group_share: float = 0.4         # pedestrians walking in groups of 2-3
     crossing_share: float = 0.2      # pedestrians who cross the road
+    door_share: float = 0.15         # walkers who come out of or go into a building
 
 
 STREET_OPTIONS = {f.name for f in fields(StreetConfig)}
@@ -165,6 +168,7 @@ class StreetWorld:
     # --- static structure -------------------------------------------------------------
     def _static_structure(self, rng, x0, x1, cross_x):
         parts = []
+        self.frontage = []  # (x start, x end, signed y of the facade) for doorways
         for side in (-1.0, 1.0):
             x = x0
             while x < x1:
@@ -178,8 +182,18 @@ class StreetWorld:
                 else:
                     h, depth = rng.uniform(4, 25), rng.uniform(8, 20)
                 yc = side * (front + depth / 2)
-                parts.append(make_part(BOX, (x + length / 2, yc, h / 2 - 0.5), (length / 2, depth / 2, h / 2 + 0.5),
-                                       reflect=rng.uniform(0.15, 0.6)))
+                refl = rng.uniform(0.15, 0.6)
+                if h > 8 and rng.random() < 0.5:  # a tall building: ground floor plus a set-back tower
+                    base = rng.uniform(3.5, 6.0)
+                    back = rng.uniform(1.0, 4.0)
+                    parts.append(make_part(BOX, (x + length / 2, yc, base / 2 - 0.5), (length / 2, depth / 2, base / 2 + 0.5),
+                                           reflect=refl))
+                    parts.append(make_part(BOX, (x + length / 2, yc + side * back / 2, base + (h - base) / 2),
+                                           (length / 2 - 0.3, (depth - back) / 2, (h - base) / 2), reflect=refl * 0.8))
+                else:
+                    parts.append(make_part(BOX, (x + length / 2, yc, h / 2 - 0.5), (length / 2, depth / 2, h / 2 + 0.5),
+                                           reflect=refl))
+                self.frontage.append((x, x + length, side * front))
                 if rng.random() < 0.3:  # hedge in front
                     hh = rng.uniform(0.6, 1.3)
                     parts.append(make_part(BOX, (x + length / 2, side * (front - 0.5), hh / 2), (length / 2 - 0.5, 0.4, hh / 2 + 0.2),
@@ -192,6 +206,7 @@ class StreetWorld:
                     h = rng.uniform(4, 8)
                     parts.append(make_part(CYLINDER, (x, side * 10.9, h / 2), (0.12, 0.12, h / 2 + 0.3), reflect=0.5))
                 x += rng.uniform(15, 35)
+        parts += self._clutter(rng, x0, x1, cross_x)
         # Trees: trunk + porous canopy, along the sidewalk.
         n_trees = int(self.cfg.trees * (x1 - x0) / 300.0)
         for _ in range(n_trees):
@@ -206,6 +221,43 @@ class StreetWorld:
         # Rest the structure on the terrain.
         prims.c[:, 2] += self.terrain(prims.c[:, 0], prims.c[:, 1])
         return prims
+
+    def _clutter(self, rng, x0, x1, cross_x):
+        """Street furniture and vegetation: background points of many shapes, as in real sweeps."""
+        parts = []
+        per_100m = lambda n: rng.poisson(n * self.cfg.clutter * (x1 - x0) / 100.0)
+        def spot(y_lo, y_hi):
+            while True:
+                x = rng.uniform(x0, x1)
+                if abs(x - cross_x) > CROSS_HALF + 1:
+                    return x, rng.choice([-1.0, 1.0]) * rng.uniform(y_lo, y_hi)
+        for _ in range(per_100m(6)):  # signs: post and plate
+            x, y = spot(10.7, 11.0)
+            h = rng.uniform(2.2, 3.0)
+            parts.append(make_part(CYLINDER, (x, y, h / 2), (0.04, 0.04, h / 2 + 0.3), reflect=0.5))
+            parts.append(make_part(BOX, (x, y, h + 0.3), (0.02, rng.uniform(0.3, 0.5), rng.uniform(0.25, 0.4)),
+                                   yaw=rng.normal(0, 0.2), reflect=0.9))
+        for _ in range(per_100m(8)):  # bins, benches, bollards, boxes
+            x, y = spot(10.8, 14.0)
+            l, w, h = rng.uniform(0.3, 1.8), rng.uniform(0.3, 0.6), rng.uniform(0.4, 1.2)
+            parts.append(make_part(BOX, (x, y, h / 2), (l / 2, w / 2, h / 2 + 0.1), yaw=rng.normal(0, 0.1),
+                                   reflect=rng.uniform(0.2, 0.6)))
+        for _ in range(per_100m(10)):  # bushes
+            x, y = spot(13.0, 15.5)
+            r = rng.uniform(0.4, 1.1)
+            parts.append(make_part(SPHERE, (x, y, 0.6 * r), (r, r, r), reflect=0.3, porosity=0.3))
+        for _ in range(per_100m(0.6)):  # fences along the back of the sidewalk
+            x, y = spot(14.3, 14.5)
+            l = rng.uniform(5, 20)
+            parts.append(make_part(BOX, (x, y, 0.5), (l / 2, 0.03, 0.7), reflect=0.4, porosity=0.5))
+        for _ in range(per_100m(0.4)):  # bus shelters: roof on posts, glass back wall
+            x, y = spot(12.5, 13.0)
+            sy = np.sign(y)
+            parts.append(make_part(BOX, (x, y, 2.5), (2.0, 0.9, 0.05), reflect=0.5))
+            parts.append(make_part(BOX, (x, y + sy * 0.8, 1.2), (2.0, 0.03, 1.0), reflect=0.3, porosity=0.6))
+            for dx in (-1.9, 1.9):
+                parts.append(make_part(CYLINDER, (x + dx, y + sy * 0.8, 1.3), (0.05, 0.05, 1.5), reflect=0.5))
+        return parts
 
     # --- actors ---------------------------------------------------------------------------
     def _add(self, class_name, parts_fn, motion, rng):
@@ -266,6 +318,28 @@ class StreetWorld:
             path = [(x, side * 7.6 + rng.normal(0, 0.2)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.2)),
                     (x + direction * 50, side * 7.6 + rng.normal(0, 0.2))]
             self._add("BICYCLIST", _cyclist_parts, PathMotion(path, v, wobble=0.05, phase=rng.uniform(0, 6.3)), rng)
+        # Cross-street traffic: cars that drive up and wait at the junction, and cars that turn off the
+        # main road into the cross street (they leave the scene).
+        queue = {-1.0: 0, 1.0: 0}
+        for _ in range(cfg.cross_traffic):
+            if rng.random() < 0.5:
+                side = float(rng.choice([-1.0, 1.0]))
+                # Right-hand traffic: on the cross street a car approaching from +y drives in -y at x = xc - 1.75.
+                x = cross_x - side * 1.75
+                start = side * rng.uniform(25, 60)
+                stop = abs(start) - ROAD_HALF - rng.uniform(1.5, 3.0) - 7.0 * queue[side]
+                queue[side] += 1
+                path = [(x, start), (x, start - side * 60.0)]
+                motion = PathMotion(path, rng.uniform(5, 10), stop_at=max(stop, 0.0), smooth=0)
+            else:
+                y0 = -5.25
+                v = lanes[1][2]
+                x_turn = cross_x - 5.25
+                x_start = x_turn - v * rng.uniform(0.5, 1.0) * duration - rng.uniform(0, 20)
+                path = [(x_start, y0), (x_turn - 4, y0), (x_turn + 1, y0 - 1.0), (x_turn + 3.3, y0 - 5),
+                        (x_turn + 3.5, y0 - 12), (x_turn + 3.5, y0 - 80)]
+                motion = PathMotion(path, min(v, 7.0), smooth=4)
+            self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
         # Pedestrians: wandering walkers on the sidewalks, groups, standers and road crossers.
         remaining = cfg.pedestrians
         while remaining > 0:
@@ -275,12 +349,40 @@ class StreetWorld:
             remaining -= group
             speed = 0.0 if rng.random() < cfg.standing_share else rng.uniform(*cfg.pedestrian_speed)
             crossing = speed > 0 and rng.random() < cfg.crossing_share
-            path = self._walk_path(rng, crossing, cross_x, speed * duration + 10)
+            door = speed > 0 and not crossing and rng.random() < cfg.door_share and self.frontage
+            s_start = 0.0
+            if door:
+                path, s_start = self._door_path(rng, speed, duration)
+            else:
+                path = self._walk_path(rng, crossing, cross_x, speed * duration + 10)
             for g in range(group):
                 offset = np.array([0.0, 0.0]) if g == 0 else rng.normal(0, 0.25, 2) + [0.0, 0.65 * g]
-                motion = PathMotion(path + offset, speed, s0=-0.6 * g * rng.random(), wobble=0.1 if speed else 0.0,
+                motion = PathMotion(path + offset, speed, s0=s_start - 0.6 * g * rng.random(), wobble=0.1 if speed else 0.0,
                                     wobble_period=rng.uniform(1.0, 2.0), phase=rng.uniform(0, 6.3), smooth=3)
                 self._add("PEDESTRIAN", _pedestrian_parts, motion, rng)
+
+    def _door_path(self, rng, speed, duration):
+        """Out of a doorway onto the sidewalk, or along the sidewalk and in through a door.
+
+        The walker is inside the building's box for part of the sequence, so
+        the facade hides it: it appears or disappears as in a real street.
+        """
+        near = [f for f in self.frontage if f[1] > self.x_lo - 10 and f[0] < self.x_hi + 10 and f[1] - f[0] > 4]
+        x0, x1, yf = near[rng.integers(len(near))] if near else self.frontage[rng.integers(len(self.frontage))]
+        xd = rng.uniform(x0 + 1, x1 - 1)
+        sy = np.sign(yf)
+        inside = (xd, yf + sy * 3.0)
+        door = (xd, yf - sy * 0.8)
+        walk = rng.choice([-1.0, 1.0])
+        out = [(xd + walk * 1.5, sy * 12.5 + rng.normal(0, 0.3)), (xd + walk * 6, sy * 12.0 + rng.normal(0, 0.5)),
+               (xd + walk * 30, sy * 12.5)]
+        pts = np.array([inside, door] + out, float)
+        if rng.random() < 0.5:
+            return pts, 0.0  # coming out: starts inside, emerges after about 4 m
+        # Going in: the same route backwards, started so that the door is reached mid-sequence.
+        pts = pts[::-1]
+        to_door = np.linalg.norm(np.diff(pts[:-1], axis=0), axis=1).sum()
+        return pts, max(0.0, to_door - speed * rng.uniform(0.3, 0.8) * duration)
 
     def _walk_path(self, rng, crossing, cross_x, length):
         """A wandering path: heading drifts at random, the walker stays on the sidewalk band."""
