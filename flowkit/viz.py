@@ -180,7 +180,8 @@ def residual_heatmaps_png(path, residuals, *, extent_m: float | None = None, bin
     clipped = np.clip(res, -extent_m, extent_m)
     hist, xe, ye = np.histogram2d(clipped[:, 0], clipped[:, 1], bins=bins,
                                   range=[[-extent_m, extent_m], [-extent_m, extent_m]])
-    fig = _figure(12, 5.4)
+    fig = _figure(13.5, 5.6)
+    fig.subplots_adjust(wspace=0.55)  # room for the left colourbar's label
     for k, (scale, norm) in enumerate((("linear", None), ("log", LogNorm(vmin=1, vmax=max(hist.max(), 1))))):
         ax = fig.add_subplot(1, 2, k + 1)
         shown = np.where(hist.T > 0, hist.T, np.nan)
