@@ -52,8 +52,9 @@ class GeometricConfig:
         should get);
       - PEDESTRIAN: ``l <= 1.3``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
       - CYCLIST: ``l <= 2.5``, ``w <= 1.3`` and ``0.8 <= h <= 2.3``;
-      - CAR: ``2.0 <= l <= 6.5``, ``w <= 2.8`` and ``0.8 <= h <= 2.8``
-        (a car seen from one side is a thin box, so there is no lower bound on w);
+      - CAR: ``l <= 6.5``, ``w <= 2.8``, ``0.8 <= h <= 2.8`` and either
+        ``l >= 2.0`` or ``w > 1.3`` (a car seen from one side is a thin box,
+        one seen from behind a short wide one);
       - LARGE_VEHICLE: ``4.0 <= l <= 20``, ``w <= 3.5`` and ``1.5 <= h <= 4.5``;
       - UNKNOWN: the rest (poles, thin walls, bushes, fragments).
     """
@@ -104,7 +105,7 @@ def size_label(l: float, w: float, h: float) -> int:
         return PEDESTRIAN
     if l <= 2.5 and w <= 1.3 and 0.8 <= h <= 2.3:
         return CYCLIST
-    if 2.0 <= l <= 6.5 and w <= 2.8 and 0.8 <= h <= 2.8:
+    if (2.0 <= l <= 6.5 or 1.3 < w) and l <= 6.5 and w <= 2.8 and 0.8 <= h <= 2.8:
         return CAR
     if 4.0 <= l <= 20.0 and w <= 3.5 and 1.5 <= h <= 4.5:
         return LARGE_VEHICLE

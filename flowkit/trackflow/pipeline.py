@@ -35,8 +35,9 @@ from .tracking import Tracker, TrackerConfig
 
 
 # Fastest plausible motion per label, m/frame at 10 Hz (pedestrians 4 m/s,
-# cyclists 12 m/s, vehicles 40 m/s); faster box jumps are association errors.
-MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 1.0}
+# cyclists 12 m/s, vehicles 30-40 m/s); faster box jumps are association
+# errors. UNKNOWN allows 20 m/s: the visible rear of a car is UNKNOWN-sized.
+MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 2.0}
 
 
 @dataclass
@@ -282,10 +283,12 @@ class TrackFlow:
             static_cost = alignment_cost(src, tree, eye)
             best, best_cost = eye, static_cost
             small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < 0.05
+            candidates = [] if small else [M[m]]  # the box motion itself competes too
             for start in (eye,) if small else (eye, M[m]):
                 R = refine_motion(src, tree, dst, start)
-                if R is None or np.linalg.norm(R[:3, 3] - M[m][:3, 3]) > 1.5:
-                    continue  # too few matches, or it wandered onto another object
+                if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.5:
+                    candidates.append(R)  # else too few matches, or it wandered onto another object
+            for R in candidates:
                 cost = alignment_cost(src, tree, R)
                 if cost < best_cost:
                     best, best_cost = R, cost

@@ -1,0 +1,199 @@
+"""TrackFlow quality and latency.
+
+    python benchmarks/trackflow.py quality [--sequences 4 --frames 10 --out results.json]
+    python benchmarks/trackflow.py latency [--runs 7]
+
+quality: per-class Bucket Normalized EPE of TrackFlow against the baselines
+(zero flow, nearest neighbour, rigid ICP), on sim *test* sequences (the
+parameters were tuned on the val split) with the geometric detector and with
+the ground-truth boxes (the oracle upper bound), and on the real Argoverse 2
+pair a with the geometric detector. TrackFlow runs pair by pair (``predict``,
+a fresh tracker per pair) and as a stream (``predict_sequence``: the Kalman
+filter carries velocity across frames; the flow of frame t is emitted when
+frame t+1 arrives, so it is causal).
+
+latency: median per-frame time of TrackFlow's stages (detector, tracker,
+flow) and of the nearest-neighbour baseline, measured in the same run, on the
+real pair a and on a sim frame. Thread pools are capped at 2 (the target CPU).
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "2")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from flowkit import baselines  # noqa: E402
+from flowkit.evaluation import (DEFAULT_REAL_PAIR, comparison_table, evaluate, pairs_from_frames,  # noqa: E402
+                                pairs_from_real)
+from flowkit.sim import make_split  # noqa: E402
+from flowkit.trackflow import GeometricDetector, PrecomputedDetector, TrackFlow  # noqa: E402
+from flowkit.trackflow.detection import fingerprint  # noqa: E402
+
+
+class StreamFlows:
+    """A method that replays the flows of ``TrackFlow.predict_sequence`` per pair."""
+
+    def __init__(self, make_trackflow, sequences):
+        self.flows, self.seconds = {}, []
+        for frames in sequences:
+            tf = make_trackflow(frames)
+            t0 = time.perf_counter()
+            flows = tf.predict_sequence([f.points for f in frames], poses=[f.pose for f in frames])
+            self.seconds.append((time.perf_counter() - t0) / max(1, len(flows)))
+            for f, flow in zip(frames[:-1], flows):
+                self.flows[fingerprint(f.points)] = flow
+
+    def __call__(self, pc_t, pc_t1, *, ego_motion=None):
+        return self.flows[fingerprint(pc_t)]
+
+
+def _oracle(frames):
+    return TrackFlow(PrecomputedDetector.from_frames(frames))
+
+
+def _geometric(frames=None):
+    return TrackFlow()
+
+
+def quality(args) -> dict:
+    out = {}
+    t0 = time.time()
+    sequences = [frames for _, frames in make_split("test", args.sequences, frames=args.frames)]
+    pairs = [p for i, frames in enumerate(sequences) for p in pairs_from_frames(frames, name=f"test{i}")]
+    print(f"sim test: {len(sequences)} sequences x {args.frames} frames = {len(pairs)} pairs "
+          f"(generated in {time.time() - t0:.0f} s)", flush=True)
+
+    # The oracle needs each sequence's boxes; one detector holds them all.
+    oracle_boxes = PrecomputedDetector.from_frames([f for frames in sequences for f in frames])
+    methods = {
+        "zero flow": baselines.zero_flow,
+        "nearest neighbour": baselines.nearest_neighbor_flow,
+        "rigid ICP": baselines.icp_flow,
+        "TrackFlow geometric, pairwise": TrackFlow().predict,
+        "TrackFlow geometric, stream": StreamFlows(_geometric, sequences),
+        "TrackFlow GT boxes, pairwise": TrackFlow(oracle_boxes).predict,
+        "TrackFlow GT boxes, stream": StreamFlows(_oracle, sequences),
+    }
+    reports = []
+    for name, fn in methods.items():
+        r = evaluate(fn, pairs, name=name, progress=args.progress)
+        if isinstance(fn, StreamFlows):  # its work happened up front
+            r.seconds = list(fn.seconds)
+        reports.append(r)
+        print(f"  {name}: mean dynamic {r.bucketed.mean_dynamic_norm_epe:.3f}", flush=True)
+    print("\n## sim test split: per-class Dynamic Normalized EPE\n")
+    print(comparison_table(reports))
+    for r in reports:
+        if r.method.startswith("TrackFlow"):
+            print(f"\n### {r.method}\n\n{r.bucketed.to_markdown()}")
+            if r.size is not None:
+                print(f"\nby box volume\n\n{r.size.to_markdown()}")
+    out["sim_test"] = {"sequences": args.sequences, "frames": args.frames, "reports": [r.to_json() for r in reports]}
+
+    real = Path(args.real)
+    if real.exists():
+        pairs = list(pairs_from_real(real))
+        # Pair a is already ground-removed (see the data README): methods that
+        # remove ground are run without it, and TrackFlow is shown both ways.
+        methods = {
+            "zero flow": baselines.zero_flow,
+            "nearest neighbour": lambda a, b, ego_motion=None: baselines.nearest_neighbor_flow(
+                a, b, ego_motion=ego_motion, remove_ground=False),
+            "rigid ICP": lambda a, b, ego_motion=None: baselines.icp_flow(a, b, ego_motion=ego_motion, remove_ground=False),
+            "TrackFlow geometric (remove_ground=False)": TrackFlow(GeometricDetector(remove_ground=False)).predict,
+            "TrackFlow geometric (default)": TrackFlow().predict,
+        }
+        reports = [evaluate(fn, pairs, name=name) for name, fn in methods.items()]
+        print(f"\n## real pair {real.name}: per-class Dynamic Normalized EPE\n")
+        print(comparison_table(reports))
+        for r in reports:
+            if r.method.startswith("TrackFlow"):
+                print(f"\n### {r.method}\n\n{r.bucketed.to_markdown()}")
+        out["real_pair_a"] = [r.to_json() for r in reports]
+    else:
+        print(f"real pair not found at {real}; skipped")
+    return out
+
+
+def _median_ms(fn, runs: int) -> tuple[float, list]:
+    fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return float(np.median(times)), times
+
+
+def latency(args) -> dict:
+    cases = []
+    real = Path(args.real)
+    if real.exists():
+        with np.load(real) as d:
+            cases.append((f"real {real.stem} ({len(d['pc0'])} pts, ground-removed)", d["pc0"], d["pc1"], None,
+                          dict(remove_ground=False)))
+    _, frames = next(make_split("test", 1, frames=2))
+    a, b = frames
+    cases.append((f"sim test frame ({len(a.points)} pts, with ground)", a.points, b.points, a.ego_motion_to(b), {}))
+    out = []
+    print(f"median of {args.runs} runs after a warm-up, ms per frame\n")
+    print("| cloud | detector | tracker | flow | TrackFlow total | nearest neighbour | ratio |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name, p0, p1, E, det_opts in cases:
+        tf = TrackFlow(GeometricDetector(**det_opts))
+        stages = {"detect": [], "track": [], "flow": []}
+
+        def run_tf():
+            tf.predict(p0, p1, ego_motion=E)
+            for k in stages:
+                stages[k].append(tf.last_info["timings_ms"][k])
+
+        total, _ = _median_ms(run_tf, args.runs)
+        nn, _ = _median_ms(lambda: baselines.nearest_neighbor_flow(p0, p1, ego_motion=E, **det_opts), args.runs)
+        # predict() runs the detector and tracker on both frames; a stream pays them once per
+        # frame, so the per-frame cost is one detect + one track + one flow.
+        med = {k: float(np.median(v[1:])) for k, v in stages.items()}
+        per_frame = sum(med.values())
+        print(f"| {name} | {med['detect']:.0f} | {med['track']:.0f} | {med['flow']:.0f} | {per_frame:.0f} "
+              f"(pair predict {total:.0f}) | {nn:.0f} | {per_frame / nn:.1f}x |")
+        out.append({"case": name, "stage_ms": med, "per_frame_ms": per_frame, "predict_pair_ms": total,
+                    "nearest_neighbour_ms": nn, "ratio_vs_nn": per_frame / nn, "runs": args.runs})
+    return {"latency": out}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["quality", "latency", "all"])
+    ap.add_argument("--sequences", type=int, default=4, help="sim test sequences")
+    ap.add_argument("--frames", type=int, default=10, help="frames per sim sequence")
+    ap.add_argument("--runs", type=int, default=7, help="timed runs per latency case")
+    ap.add_argument("--real", default=str(DEFAULT_REAL_PAIR), help="labelled real pair (.npz)")
+    ap.add_argument("--out", help="write the numbers as JSON here (atomically)")
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args(argv)
+    result = {"argv": sys.argv[1:]}
+    if args.what in ("quality", "all"):
+        result.update(quality(args))
+    if args.what in ("latency", "all"):
+        result.update(latency(args))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
+            json.dump(result, f, indent=1)
+        os.replace(f.name, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
