@@ -1,0 +1,95 @@
+"""Ego-motion ICP: accuracy against known poses, real pairs, diagnostics, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit.egomotion import estimate
+from flowkit.geometry import invert_rigid, transform, yaw_transform
+from raycast_scene import Box, World, ego_pose, scan, scan_pair
+
+
+def _errors(T, truth):
+    """Translation error (cm) and rotation error (deg) of T against the truth."""
+    D = invert_rigid(truth) @ T
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+    return 100 * np.linalg.norm(D[:3, 3]), angle
+
+
+@pytest.mark.parametrize("seed, speed, yaw_rate", [(0, 10.0, 0.2), (1, 25.0, 0.8), (2, 0.0, 0.0)])
+def test_raycast_pairs(seed, speed, yaw_rate):
+    # Moving car, bus and walkers in the scene; the ego drives 0 to 2.5 m per frame.
+    s0, s1, truth = scan_pair(seed, speed=speed, yaw_rate=yaw_rate)
+    T, info = estimate(s0["points"], s1["points"], return_info=True)
+    t_err, r_err = _errors(T, truth)
+    assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+    assert not info.degenerate and info.inlier_fraction > 0.8
+
+
+def test_sim_sequence_poses():
+    sim = pytest.importorskip("flowkit.sim")
+    frames = sim.make_sequence(30, frames=3)
+    for f0, f1 in zip(frames[:-1], frames[1:]):
+        truth = f0.ego_motion_to(f1)  # inv(pose_t1) @ pose_t
+        t_err, r_err = _errors(estimate(f0.points, f1.points), truth)
+        assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+
+
+def test_init_extends_the_capture_range():
+    # 8 m in one frame is beyond what the identity start recovers (about 5 m
+    # here); a rough constant-velocity guess brings it back into range.
+    s0, s1, truth = scan_pair(3, speed=80.0, yaw_rate=0.1)
+    guess = yaw_transform(0.0, -7.5, 0.0)  # the ego moves +x, so the world moves -x
+    t_err, r_err = _errors(estimate(s0["points"], s1["points"], init=guess), truth)
+    assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+
+
+def test_corridor_is_flagged_degenerate():
+    # Two endless parallel walls: motion along them is unobservable.
+    world = World(boxes=[Box((0.0, 6.0), (400.0, 0.5, 5.0)), Box((0.0, -6.0), (400.0, 0.5, 5.0))])
+    a = scan(world, ego_pose(0.0, 0.0, 0.0, world), seed=1)
+    b = scan(world, ego_pose(1.0, 0.0, 0.0, world), seed=2)
+    _, info = estimate(a["points"], b["points"], return_info=True)
+    assert info.degenerate
+
+
+def test_real_pair_a_is_already_compensated(real_pair_a):
+    # Both clouds of pair a are in one frame: the right answer is the identity.
+    T = estimate(real_pair_a["pc0"], real_pair_a["pc1"])
+    t_err, r_err = _errors(T, np.eye(4))
+    assert t_err <= 8.0 and r_err <= 0.2, (t_err, r_err)
+
+
+def test_real_pair_b_known_offset(real_pair_b):
+    # No poses for pair b, so move pc1 by a known transform K: the estimate
+    # must move by exactly K as well.
+    pc0, pc1 = real_pair_b["pc0"], real_pair_b["pc1"]
+    base = estimate(pc0, pc1)
+    assert np.linalg.norm(base[:3, 3]) < 3.0  # at most 30 m/s at 10 Hz
+    K = yaw_transform(0.05, 1.5, -0.4, 0.05)
+    moved = pc1.copy()
+    moved[:, :3] = transform(K, pc1[:, :3].astype(np.float64))
+    t_err, r_err = _errors(estimate(pc0, moved), K @ base)
+    assert t_err <= 3.0 and r_err <= 0.1, (t_err, r_err)
+
+
+def test_nan_rows_are_ignored_and_inputs_validated():
+    s0, s1, truth = scan_pair(5)
+    a = s0["points"].astype(np.float64)
+    a[::97] = np.nan
+    t_err, _ = _errors(estimate(a, s1["points"]), truth)
+    assert t_err <= 5.0
+    # Extra columns (intensity) are ignored.
+    four = np.c_[s0["points"], np.ones(len(s0["points"]), np.float32)]
+    assert np.allclose(estimate(four, s1["points"]), estimate(s0["points"], s1["points"]))
+
+    with pytest.raises(ValueError, match="pc_t1"):
+        estimate(s0["points"], np.zeros((10, 2)))
+    with pytest.raises(TypeError, match="pc_t"):
+        estimate(np.array([["a", "b", "c"]]), s1["points"])
+    with pytest.raises(ValueError, match="at least 20"):
+        estimate(s0["points"][:5], s1["points"])
+    with pytest.raises(ValueError, match="init"):
+        estimate(s0["points"], s1["points"], init=np.ones((4, 4)))
+    with pytest.raises(ValueError, match="init"):
+        estimate(s0["points"], s1["points"], init=np.eye(3))
