@@ -182,3 +182,34 @@ def test_split_seeds_are_disjoint_and_stable():
         split_seeds("dev", 3)
     seed, seq = next(make_split("test", 1, frames=1, sensor="vlp16"))
     assert seed == split_seeds("test", 1)[0] and isinstance(seq[0], Frame)
+
+
+def test_frame_validates_its_fields():
+    pts = np.zeros((5, 3), np.float32)
+    with pytest.raises(ValueError, match="flow must have shape"):
+        Frame(points=pts, pose=np.eye(4), flow=np.zeros((4, 3), np.float32))
+    with pytest.raises(ValueError, match="pose"):
+        Frame(points=pts, pose=np.eye(3))
+    with pytest.raises(ValueError, match="points"):
+        Frame(points=np.zeros((5, 2)), pose=np.eye(4))
+    with pytest.raises(ValueError, match="boxes"):
+        Frame(points=pts, pose=np.eye(4), boxes=np.zeros((2, 7)))
+    f = Frame(points=pts, pose=np.eye(4))
+    assert not f.labelled and f.label_dict() == {}
+
+
+def test_ego_motion_maps_static_world_points_between_frames(noisy):
+    f, g = noisy[0], noisy[1]
+    T = f.ego_motion_to(g)
+    assert np.allclose(T, ego_motion(f, g))
+    static = (f.instance == 0) & ~f.is_ground
+    p_world = transform(f.pose, f.xyz[static].astype(np.float64))
+    # A static point keeps its world position: T p = inv(pose_t1) pose_t p.
+    assert np.allclose(transform(T, f.xyz[static].astype(np.float64)), transform(np.linalg.inv(g.pose), p_world), atol=1e-4)
+    assert np.allclose(f.xyz[static] + f.flow[static], transform(T, f.xyz[static].astype(np.float64)), atol=1e-4)
+
+
+def test_actors_enter_and_leave_the_view():
+    frames = make_sequence(12, frames=20, sensor="vlp16")
+    seen = [set(np.unique(f.instance[f.instance > 0])) for f in frames]
+    assert seen[0] - seen[-1] and seen[-1] - seen[0]  # some leave, some arrive

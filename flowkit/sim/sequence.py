@@ -96,6 +96,8 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
     # Ground truth: move each actor point with its actor's rigid motion t -> t+1.
     qw = pw.copy()
     for a in np.unique(owner[owner >= 0]):
+        if np.array_equal(A0[a], A1[a]):
+            continue  # parked or standing: exactly zero object motion
         sel = owner == a
         M = A1[a] @ invert_rigid(A0[a])
         qw[sel] = pw[sel] @ M[:3, :3].T + M[:3, 3]

@@ -305,7 +305,7 @@ class StreetWorld:
         # Parked cars in the parking lanes.
         for x, side in zip(self._lane_slots(rng, cfg.parked_cars, lo - 30, hi + 50, 6.0),
                            rng.choice([-1.0, 1.0], cfg.parked_cars)):
-            if abs(x - cross_x) < CROSS_HALF + 3:
+            if abs(x - cross_x) < CROSS_HALF + 7:  # keep the junction and its crosswalks clear
                 continue
             yaw = 0.0 if side < 0 else np.pi
             self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
@@ -347,7 +347,9 @@ class StreetWorld:
             if rng.random() < cfg.group_share and remaining >= 2:
                 group = int(min(remaining, rng.integers(2, 4)))
             remaining -= group
-            speed = 0.0 if rng.random() < cfg.standing_share else rng.uniform(*cfg.pedestrian_speed)
+            # The gait wobble (+-10 %) keeps the instantaneous speed inside pedestrian_speed.
+            lo, hi = cfg.pedestrian_speed
+            speed = 0.0 if rng.random() < cfg.standing_share else rng.uniform(lo / 0.9, max(lo / 0.9, hi / 1.1))
             crossing = speed > 0 and rng.random() < cfg.crossing_share
             door = speed > 0 and not crossing and rng.random() < cfg.door_share and self.frontage
             s_start = 0.0
