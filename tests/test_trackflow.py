@@ -92,9 +92,10 @@ def test_points_in_box_transform_and_giou():
 
 
 # ----------------------------------------------------------------- tracker
-def test_constant_velocity_target_is_tracked():
+@pytest.mark.parametrize("metric", ["distance", "giou"])
+def test_constant_velocity_target_is_tracked(metric):
     rng = np.random.default_rng(1)
-    tr = Tracker()
+    tr = Tracker(metric=metric)
     v = np.array([0.8, 0.3, 0.0])  # m/frame (8 m/s at 10 Hz)
     ids = []
     for k in range(25):
@@ -107,9 +108,10 @@ def test_constant_velocity_target_is_tracked():
     np.testing.assert_allclose(out.center[0], [0, 0, 0.8] + 24 * v, atol=0.15)
 
 
-def test_crossing_pair_keeps_identities():
+@pytest.mark.parametrize("metric,algorithm", [("distance", "hungarian"), ("giou", "hungarian"), ("distance", "greedy")])
+def test_crossing_pair_keeps_identities(metric, algorithm):
     # Two pedestrians on crossing diagonals meet at the origin at frame 10.
-    tr = Tracker(metric="giou")
+    tr = Tracker(metric=metric, algorithm=algorithm)
     va, vb = np.array([0.12, 0.10]), np.array([0.12, -0.10])
     first = None
     for k in range(21):
@@ -129,8 +131,9 @@ def test_crossing_pair_keeps_identities():
     assert len(tr.tracks) == 2
 
 
-def test_missed_detection_is_bridged():
-    tr = Tracker(max_age=2)
+@pytest.mark.parametrize("metric", ["distance", "giou"])
+def test_missed_detection_is_bridged(metric):
+    tr = Tracker(max_age=2, metric=metric)
     v = np.array([0.5, 0.0, 0.0])
     reported = []
     for k in range(12):

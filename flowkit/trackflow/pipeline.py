@@ -90,6 +90,8 @@ class TrackFlow:
         self.max_speed = {**MAX_SPEED, **(max_speed or {})}
         self.max_yaw_rate = float(max_yaw_rate)
         self.max_climb = float(max_climb)
+        self._small, self._ratio = 0.05, 0.8
+        self._icp_labels = {PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN}
         self.static_speed = float(static_speed)
         self.tracker_config = TrackerConfig(**tracker_options)
         self.last_info: dict = {}
@@ -282,9 +284,10 @@ class TrackFlow:
                 src = src[rng.choice(len(src), 300, replace=False)]
             static_cost = alignment_cost(src, tree, eye)
             best, best_cost = eye, static_cost
-            small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < 0.05
+            small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < self._small
             candidates = [] if small else [M[m]]  # the box motion itself competes too
-            for start in (eye,) if small else (eye, M[m]):
+            inits = () if int(boxes_t.label[m]) not in self._icp_labels else (eye,) if small else (eye, M[m])
+            for start in inits:
                 R = refine_motion(src, tree, dst, start)
                 if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.5:
                     candidates.append(R)  # else too few matches, or it wandered onto another object
@@ -294,7 +297,7 @@ class TrackFlow:
                     best, best_cost = R, cost
             # A motion must align the points clearly better than standing still
             # (by static_margin metres and by 20 %), or it is detector noise.
-            if best_cost < static_cost - self.static_margin and best_cost < 0.8 * static_cost:
+            if best_cost < static_cost - self.static_margin and best_cost < self._ratio * static_cost:
                 out[m] = best
             else:
                 out[m] = eye

@@ -31,8 +31,11 @@ DEFAULT_DISTANCE = {PEDESTRIAN: 1.0, CYCLIST: 1.5, CAR: 2.5, LARGE_VEHICLE: 2.5,
 class TrackerConfig:
     """Tracker options (all accepted as keywords by :class:`Tracker` and TrackFlow).
 
-    metric: "giou" (3D generalized IoU, higher is better) or "distance" (BEV
-    centre distance in metres, lower is better). thresholds: {label: value}
+    metric: "distance" (BEV centre distance in metres, lower is better; the
+    default, it was better than GIoU on the sim val split with the geometric
+    detector, whose partial-view boxes change shape from frame to frame) or
+    "giou" (3D generalized IoU, higher is better; AB3DMOT's choice for
+    learned detectors). thresholds: {label: value}
     overriding the defaults for that metric. A detection and a track match
     when their score passes the threshold of the detection's label.
     algorithm: "hungarian" or "greedy". match_labels: only match equal labels
@@ -42,7 +45,7 @@ class TrackerConfig:
     track, as AB3DMOT does). max_age: frames a track survives without a match.
     """
 
-    metric: str = "giou"
+    metric: str = "distance"
     thresholds: dict = field(default_factory=dict)
     algorithm: str = "hungarian"
     match_labels: bool = False
