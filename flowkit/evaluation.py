@@ -6,8 +6,8 @@ the same way:
 1. A method is any callable ``method(pc_t, pc_t1, ego_motion=T) -> (N, 3)``
    returning flow in the Argoverse 2 convention (ego motion included), e.g.
    :func:`flowkit.baselines.zero_flow`, ``flowkit.Estimator(path).predict`` or
-   ``flowkit.TrackFlow().predict``. It receives the raw clouds (ground
-   included where the data has ground) and the true ego motion.
+   ``flowkit.TrackFlow().predict``. It receives read-only views of the raw
+   clouds (ground included where the data has ground) and the true ego motion.
 2. Prediction and ground truth are converted to motion-compensated flow the
    same way: ``flow - (T p - p)`` (object motion, in frame t+1's axes).
 3. Only points that are valid (``Pair.mask``), not ground (``Pair.is_ground``)
@@ -253,8 +253,12 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
         elif abs(rate - rate0) > 0.01 * rate0:
             raise ValueError(f"pair {pair.name!r} has frame rate {rate:.3g} Hz, the first pair {rate0:.3g} Hz")
 
+        # Read-only views: a method that edits its inputs in place cannot corrupt the scoring.
+        args = [a.view() for a in (pair.pc_t, pair.pc_t1, pair.ego_motion)]
+        for a in args:
+            a.flags.writeable = False
         start = time.perf_counter()
-        pred = method(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion)
+        pred = method(args[0], args[1], ego_motion=args[2])
         seconds.append(time.perf_counter() - start)
         pred = np.asarray(pred)
         if pred.shape != (len(pair.pc_t), 3) or pred.dtype.kind != "f":

@@ -241,3 +241,16 @@ def test_cli_model(tmp_path, capsys):
     car = doc["reports"][0]["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"]
     assert car == pytest.approx(1.0, abs=1e-4)
     assert _cli(["--model", str(tmp_path / "missing.onnx"), "--data", str(seq)]) == 2
+
+
+def test_methods_get_read_only_inputs():
+    (pair,) = _pairs()
+    before = pair.pc_t.copy()
+
+    def vandal(pc_t, pc_t1, ego_motion):
+        pc_t[:] = 0.0
+        return np.zeros((len(pc_t), 3), np.float32)
+
+    with pytest.raises(ValueError, match="read-only"):
+        E.evaluate(vandal, [pair])
+    np.testing.assert_array_equal(pair.pc_t, before)
