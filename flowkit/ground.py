@@ -55,7 +55,8 @@ class GroundConfig:
     rise: float = 0.25         # a ground column may be this much above the local low surface, m ...
     slope: float = 0.1         # ... plus this rise per metre of reach (terrain grade)
     step: float = 0.5          # max height step between neighbouring coarse cells of one ground surface, m
-    min_area: int = 8          # a ground surface must span this many coarse (2 * cell)^2 cells
+    link: int = 2              # coarse cells this far apart still join one surface (bridges ring gaps)
+    min_area: int = 12         # a ground surface must span this many coarse (2 * cell)^2 cells
     fill: int = 1              # columns up to this many cells from accepted ground borrow its height
     max_height: float = 0.2    # a point this close above its column's ground height is ground, m
     max_height_borrowed: float = 0.1  # the same in columns that borrow a neighbour's height, m
@@ -79,10 +80,11 @@ def _erode(a: np.ndarray, r: int) -> np.ndarray:
     return _shift_min(_shift_min(a, r, 0), r, 1)
 
 
-def _components(ok: np.ndarray, h: np.ndarray, step: float) -> np.ndarray:
-    """Connected-component labels of the True cells of a 2D mask (8-connected).
+def _components(ok: np.ndarray, h: np.ndarray, step: float, radius: int = 1) -> np.ndarray:
+    """Connected-component labels of the True cells of a 2D mask.
 
-    Neighbours join only when their heights ``h`` differ by at most ``step``.
+    Cells up to ``radius`` cells apart (Chebyshev distance; 1 = 8-connected)
+    join when their heights ``h`` differ by at most ``step``.
     Returns one label per cell (-1 where ``ok`` is False). Labels are found by
     min-label hooking with pointer jumping, which needs a few dozen vectorized
     rounds at most instead of one round per cell of component diameter.
@@ -96,7 +98,10 @@ def _components(ok: np.ndarray, h: np.ndarray, step: float) -> np.ndarray:
     hf = h.reshape(-1)
     a_list, b_list = [], []
     r, c = np.divmod(ids, Wc)
-    for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each undirected neighbour pair once
+    # Each undirected neighbour pair once: the half of the window "after" a cell.
+    offsets = [(0, dc) for dc in range(1, radius + 1)]
+    offsets += [(dr, dc) for dr in range(1, radius + 1) for dc in range(-radius, radius + 1)]
+    for dr, dc in offsets:
         rr, cc = r + dr, c + dc
         inside = (rr < Hc) & (cc >= 0) & (cc < Wc)
         a = ids[inside]
@@ -194,7 +199,7 @@ def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
     cc = ccell[cand]
     n_acc = np.bincount(cc, minlength=ncoarse)
     h_coarse = np.bincount(cc, weights=lheight[cand], minlength=ncoarse) / np.maximum(n_acc, 1)
-    lab = _components((n_acc > 0).reshape(Hc, Wc), h_coarse, cfg.step)
+    lab = _components((n_acc > 0).reshape(Hc, Wc), h_coarse, cfg.step, cfg.link)
     labelled = lab >= 0
     size = np.bincount(lab[labelled], minlength=ncoarse)
     big = np.zeros(ncoarse, dtype=bool)
