@@ -1,0 +1,82 @@
+"""``flowkit bench``: latency, stages and memory of a model against the baselines."""
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+NAME = "bench"
+HELP = "Time predict per stage and end to end, peak memory, and baselines on real and synthetic clouds."
+
+EPILOG = """\
+examples:
+  flowkit bench                                  # shipped model, real pairs + sim 10k..1M, baselines
+  flowkit bench --paper --out bench_out          # also the paper-size FastFlow3D (random weights; needs torch)
+  flowkit bench --sizes 50k --no-real --baselines nn --repeats 3 --no-memory   # a quick look
+
+Figures are medians of --repeats runs after --warmup runs, on --threads
+onnxruntime threads. Compare methods by the "x NN" column: the nearest
+neighbour baseline is timed in the same run, so machine load cancels out.
+Writes bench.md, bench.json and scaling.png into --out.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from flowkit.bench import BASELINES, DEFAULT_MODEL, NSFP_ITERATIONS
+
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = EPILOG
+    p.add_argument("--model", action="append", metavar="PATH",
+                   help=f"ONNX model to time (repeatable; default {DEFAULT_MODEL.relative_to(DEFAULT_MODEL.parents[1])})")
+    p.add_argument("--paper", action="store_true",
+                   help="also time the paper configuration (6.8M parameters), exported with random weights")
+    p.add_argument("--sizes", default="10k,50k,100k,300k,1M", metavar="LIST",
+                   help="synthetic cloud sizes, comma separated (default: %(default)s; empty for none)")
+    p.add_argument("--no-real", action="store_true", help="skip the real Argoverse 2 pairs")
+    p.add_argument("--baselines", default=",".join(BASELINES), metavar="LIST",
+                   help="baselines to time: nn, nsfp, trackflow (default: %(default)s; empty for none)")
+    p.add_argument("--nsfp-iterations", type=int, default=NSFP_ITERATIONS, metavar="N",
+                   help="NSFP optimizer steps per pair (default: %(default)s; the published method runs up to 1000+)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime / torch threads (default: %(default)s)")
+    p.add_argument("--repeats", type=int, default=7, help="timed runs per figure (default: %(default)s)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed runs first (default: %(default)s)")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS subprocesses")
+    p.add_argument("--stream-frames", type=int, default=8, metavar="N",
+                   help="time FlowStream against pairwise predict on N sim frames, for models with a "
+                        "streaming pair (default: %(default)s; 0 to skip)")
+    p.add_argument("--out", default="bench_out", metavar="DIR", help="output folder (default: %(default)s)")
+
+
+def run(args) -> int:
+    from flowkit import bench
+
+    if args.repeats < 1 or args.threads < 1 or args.warmup < 0:
+        raise ValueError("--repeats and --threads must be >= 1 and --warmup >= 0")
+    baselines = tuple(b for b in args.baselines.split(",") if b)
+    for b in baselines:
+        if b not in bench.BASELINES:
+            raise ValueError(f"unknown baseline {b!r}; choose from {', '.join(bench.BASELINES)}")
+    sizes = [bench.parse_size(s) for s in args.sizes.split(",") if s.strip()]
+    paths = [Path(m) for m in (args.model or [bench.DEFAULT_MODEL])]
+    for p in paths:
+        if not p.exists():
+            raise FileNotFoundError(f"model file not found: {p}")
+    models = {p.stem: p for p in paths}
+    clouds = [] if args.no_real else bench.real_clouds()
+    if not args.no_real and not clouds:
+        print(f"note: real pairs not found under {bench.REAL_DIR}; timing synthetic clouds only")
+    clouds += [bench.sim_pair(n) for n in sizes]
+    if not clouds:
+        raise ValueError("nothing to time: give --sizes or drop --no-real")
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.paper:
+            print("exporting the paper configuration with random weights ...", flush=True)
+            models["paper"] = bench.export_random("paper", Path(tmp) / "paper.onnx")
+        cfg = bench.BenchConfig(models=models, clouds=clouds, baselines=baselines, threads=args.threads,
+                                repeats=args.repeats, warmup=args.warmup, memory=not args.no_memory,
+                                nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames)
+        result = bench.run(cfg)
+    print(bench.format_table(result))
+    written = bench.write_outputs(result, args.out)
+    print("wrote " + ", ".join(str(p) for p in written.values()))
+    return 0

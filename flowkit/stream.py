@@ -1,0 +1,206 @@
+"""Streaming scene flow: each new frame is encoded once and reused for the next pair.
+
+FastFlow3D encodes frame t and frame t+1 with the same weights and joins them
+only in the decoder. In a stream, frame k is frame t+1 of pair (k-1, k) and
+frame t of pair (k, k+1), so :class:`FlowStream` keeps frame k's preprocessing
+(ground mask, voxels) and its encoder pyramid, and per new frame runs one
+ground removal, one voxelization, one encoder pass and one decoder pass
+instead of two of each.
+
+It needs the model's two streaming graphs next to it (``X.encoder.onnx`` and
+``X.decoder.onnx`` for ``X.onnx``), written from the same weights by
+``python -m flowkit.train.export_stream``. The result is the one-graph
+:meth:`flowkit.Estimator.predict` on ``(previous frame, new frame)`` with
+``ego_motion=None``, to float rounding (``tests/test_stream.py`` checks
+max abs difference <= 1e-5 m).
+
+Frames must share one coordinate frame (a static sensor, or clouds already
+brought into a common odometry frame). With a per-pair ego motion a frame would
+have to be re-voxelized in the next frame's coordinates, so its encoding could
+not be reused; use ``Estimator.predict(..., ego_motion=T)`` for that case.
+
+    stream = FlowStream("models/zeroflow.onnx", num_threads=2)
+    for pc in frames:
+        flow = stream.push(pc)      # None for the first frame, then the previous frame's flow
+        if flow is not None:
+            ...                     # flow[i]: motion of row i of the previous frame
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowkit import model_meta
+from flowkit import preprocess as pp
+from flowkit.geometry import as_points, describe, finite_rows, xyz32
+
+STREAM_KEY = "flowkit.stream"
+
+
+def stream_paths(model_path) -> tuple[Path, Path]:
+    """Encoder and decoder files that belong to the one-graph model ``model_path``."""
+    p = Path(model_path)
+    stem = p.name[:-5] if p.name.endswith(".onnx") else p.name
+    return p.with_name(stem + ".encoder.onnx"), p.with_name(stem + ".decoder.onnx")
+
+
+@dataclass
+class _Frame:
+    """What is kept of the newest frame: its rows, masks, voxels and encoder pyramid."""
+
+    xyz: np.ndarray
+    valid: np.ndarray
+    ground: np.ndarray
+    voxels: pp.Voxels
+    levels: list
+
+
+@dataclass
+class StreamResult:
+    """Flow of the previous frame, with the same fields as ``flowkit.estimator.Prediction``
+    for a common-frame pair (``ego_flow`` is zero there, so ``flow == object_flow``)."""
+
+    flow: np.ndarray
+    valid: np.ndarray
+    ground: np.ndarray
+    in_range: np.ndarray
+    predicted: np.ndarray
+    timings_ms: dict
+
+
+def _session(path: Path, num_threads):
+    import onnxruntime as ort
+
+    if not path.exists():
+        raise FileNotFoundError(f"stream model file not found: {path}")
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = int(num_threads or 0)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
+    custom = sess.get_modelmeta().custom_metadata_map
+    meta = model_meta.from_custom_map(custom, str(path))
+    if STREAM_KEY not in custom:
+        raise ValueError(f"{path} is a flowkit model but not a streaming graph (no {STREAM_KEY!r} metadata); "
+                         "write one with python -m flowkit.train.export_stream")
+    return sess, meta, json.loads(custom[STREAM_KEY])
+
+
+class FlowStream:
+    """Flow for a stream of point clouds in one common frame; see the module docstring.
+
+    ``model``: the one-graph model path ``X.onnx`` (its ``X.encoder.onnx`` and
+    ``X.decoder.onnx`` are loaded), or pass ``encoder=`` and ``decoder=``
+    paths. ``num_threads``: onnxruntime intra-op threads per session.
+    ``remove_ground``: None follows the model metadata.
+
+    ``push`` is serialized by a lock (a stream has one order of frames); use
+    one ``FlowStream`` per sensor.
+    """
+
+    def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
+                 remove_ground: bool | None = None):
+        if model is None and (encoder is None or decoder is None):
+            raise ValueError("FlowStream needs a model path, or both encoder= and decoder= paths")
+        if model is not None:
+            enc_default, dec_default = stream_paths(model)
+            encoder = enc_default if encoder is None else encoder
+            decoder = dec_default if decoder is None else decoder
+        self.encoder_path, self.decoder_path = Path(encoder), Path(decoder)
+        for p in (self.encoder_path, self.decoder_path):
+            if not p.exists():
+                raise FileNotFoundError(
+                    f"stream model file not found: {p} (write the streaming pair with "
+                    f"python -m flowkit.train.export_stream CHECKPOINT -o {model or 'MODEL.onnx'})")
+        self._enc, self.meta, enc_info = _session(self.encoder_path, num_threads)
+        self._dec, dec_meta, dec_info = _session(self.decoder_path, num_threads)
+        if (enc_info.get("role"), dec_info.get("role")) != ("encoder", "decoder"):
+            raise ValueError(f"{self.encoder_path} / {self.decoder_path}: expected an encoder and a decoder graph, "
+                             f"got roles {enc_info.get('role')!r} / {dec_info.get('role')!r}")
+        if enc_info.get("weights") != dec_info.get("weights") or self.meta["model"] != dec_meta["model"]:
+            raise ValueError(f"{self.encoder_path} and {self.decoder_path} come from different weights "
+                             f"({enc_info.get('weights')} vs {dec_info.get('weights')}); export them together")
+        self.grid = pp.Grid.from_dict(self.meta["grid"])
+        pre = self.meta["preprocessing"]
+        self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
+        self._enc_inputs = [i.name for i in self._enc.get_inputs()]
+        self._dec_inputs = [i.name for i in self._dec.get_inputs()]
+        self._lock = threading.Lock()
+        self._prev: _Frame | None = None
+        self.frames = 0
+
+    def reset(self) -> None:
+        """Forget the previous frame (e.g. after a gap in the stream or a jump of the common frame)."""
+        with self._lock:
+            self._prev = None
+
+    def push(self, pc) -> np.ndarray | None:
+        """Add a frame; return the previous frame's (N_prev, 3) float32 flow, or None for the first frame."""
+        result = self.push_details(pc)
+        return None if result is None else result.flow
+
+    def push_details(self, pc) -> StreamResult | None:
+        """Like :meth:`push`, with masks and milliseconds per stage."""
+        with self._lock:
+            timings = {}
+            t0 = time.perf_counter()
+            pts = as_points(pc, "pc")
+            xyz = xyz32(pts)
+            if self._prev is not None and len(self._prev.xyz) and len(xyz) == 0:
+                raise ValueError(f"pc is empty ({describe(pts)}): the previous frame's flow needs points; "
+                                 "the stream keeps the previous frame")
+            valid = finite_rows(xyz)
+            timings["validate"] = 1e3 * (time.perf_counter() - t0)
+            frame = self._encode(xyz, valid, timings)
+            prev, self._prev = self._prev, frame
+            self.frames += 1
+            if prev is None:
+                return None
+            return self._decode(prev, frame, timings, t0)
+
+    def _encode(self, xyz, valid, timings) -> _Frame:
+        t = time.perf_counter()
+        if self.remove_ground:
+            from flowkit.ground import ground_mask
+            ground = ground_mask(xyz)
+        else:
+            ground = np.zeros(len(xyz), bool)
+        t = _lap(timings, "ground", t)
+        vox = pp.voxelize(xyz, self.grid, ~ground)
+        t = _lap(timings, "voxelize", t)
+        levels = self._enc.run(None, dict(zip(self._enc_inputs, (vox.features, vox.pillar_offsets, vox.pillar_cells))))
+        _lap(timings, "encoder", t)
+        return _Frame(xyz, valid, ground, vox, levels)
+
+    def _decode(self, prev: _Frame, cur: _Frame, timings, t_start) -> StreamResult:
+        t = time.perf_counter()
+        n = len(prev.xyz)
+        flow = np.zeros((n, 3), np.float32)
+        vox = prev.voxels
+        if vox.num_points:
+            feed = dict(zip(self._dec_inputs, (*prev.levels, *cur.levels, vox.features, vox.pillar_cells,
+                                               vox.point_pillars)))
+            flow[vox.point_index] = self._dec.run(None, feed)[0]
+        t = _lap(timings, "decoder", t)
+        flow[~prev.valid] = np.nan
+        predicted = np.zeros(n, bool)
+        predicted[vox.point_index] = True
+        in_range = pp.in_range(prev.xyz, self.grid)
+        _lap(timings, "assemble", t)
+        timings["total"] = 1e3 * (time.perf_counter() - t_start)
+        return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings)
+
+
+def _lap(timings: dict, name: str, t0: float) -> float:
+    t = time.perf_counter()
+    timings[name] = 1e3 * (t - t0)
+    return t

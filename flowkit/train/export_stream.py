@@ -1,0 +1,257 @@
+"""Export a FastFlow3D student as two ONNX graphs for streaming.
+
+FastFlow3D runs the same encoder weights on the pseudo-image of frame t and on
+that of frame t+1; the frames only meet in the decoder, which joins the two
+feature pyramids by channel concatenation. In a stream every frame is frame
+t+1 of one pair and frame t of the next, so its encoder output can be kept and
+reused: each new frame then costs one encoder pass instead of two.
+
+This module cuts the network along that seam, without changing the student:
+
+- **encoder** graph, once per frame: ``points, pillar_offsets, pillar_cells``
+  (one frame's :class:`flowkit.preprocess.Voxels`) -> the frame's pyramid
+  ``level0`` (pseudo-image, C x H x W), ``level1`` .. ``levelK`` (encoder stages).
+- **decoder** graph, once per pair: both pyramids, plus ``points_t``,
+  ``pillar_cells_t`` and ``point_pillars_t`` of frame t (for the per-point
+  head) -> ``flow`` (N, 3).
+
+Both wrappers call the student's own modules (pillar net, encoder stages,
+decoder steps, head), so the composition computes what ``FastFlow3D.forward``
+computes; ``tests/test_stream.py`` checks the outputs against the one-graph
+model. Each file carries the same flowkit metadata as the one-graph export plus
+a ``stream`` entry naming its role and a fingerprint of the weights, so the
+runtime (:class:`flowkit.stream.FlowStream`) refuses a mismatched pair.
+
+Usage::
+
+    python -m flowkit.train.export_stream student.pt -o models/zeroflow.onnx
+
+writes ``models/zeroflow.encoder.onnx`` and ``models/zeroflow.decoder.onnx``
+(the names :class:`~flowkit.stream.FlowStream` looks for next to a model).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowkit import model_meta
+from flowkit.stream import STREAM_KEY, stream_paths
+from flowkit.train.student import FastFlow3D
+
+STREAM_FORMAT = 1
+
+
+class FrameEncoder(nn.Module):
+    """One frame's voxels -> its feature pyramid (pseudo-image, then one map per encoder stage)."""
+
+    def __init__(self, model: FastFlow3D):
+        super().__init__()
+        self.model = model
+
+    def forward(self, points, pillar_offsets, pillar_cells):
+        m = self.model
+        g = m.cfg.grid
+        pillars = m.pillar_average(points, pillar_offsets)
+        # The same unique-cell scatter as FastFlow3D.pseudo_images, for one image.
+        canvas = pillars.new_zeros(g.num_cells, pillars.shape[1]).index_put((pillar_cells,), pillars)
+        x = canvas.reshape(1, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+        levels = [x]
+        for stage in m.unet.encoder:
+            x = stage(x)
+            levels.append(x)
+        return tuple(levels)
+
+
+class PairDecoder(nn.Module):
+    """Both frames' pyramids and frame t's points -> flow of frame t's points."""
+
+    def __init__(self, model: FastFlow3D):
+        super().__init__()
+        self.model = model
+        self.levels = len(model.unet.encoder) + 1
+
+    def forward(self, *args):
+        k = self.levels
+        levels_t, levels_t1 = args[:k], args[k:2 * k]
+        points_t, pillar_cells_t, point_pillars_t = args[2 * k:]
+        m = self.model
+        # Channel concat of t and t+1 per scale: what UNet.forward's reshape of the (2, C, H, W) batch gives.
+        joined = [torch.cat([a, b], dim=1) for a, b in zip(levels_t, levels_t1)]
+        x = joined[-1]
+        for step, skip in zip(m.unet.decoder, reversed(joined[:-1])):
+            x = step(x, skip)
+        out = m.unet.final(x)
+        # Head as in FastFlow3D.forward: the map part of the first Linear once per pillar.
+        first, act, last = m.head
+        n_map = first.in_features - 3
+        per_pillar = torch.cat([m.gather_cells(joined[0], pillar_cells_t), m.gather_cells(out, pillar_cells_t)], dim=1)
+        hidden = (per_pillar @ first.weight[:, :n_map].t())[point_pillars_t]
+        hidden = hidden + points_t[:, 6:9] @ first.weight[:, n_map:].t() + first.bias
+        return last(act(hidden))
+
+
+def level_names(model: FastFlow3D, suffix: str = "") -> list[str]:
+    """Names of the pyramid tensors: level0 (pseudo-image) .. levelK (last encoder stage)."""
+    return [f"level{i}{suffix}" for i in range(len(model.unet.encoder) + 1)]
+
+
+def weights_fingerprint(model: nn.Module) -> str:
+    """sha256 over the state dict (names, shapes, bytes): ties an encoder file to its decoder."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(tuple(tensor.shape)).encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _example_inputs(model: FastFlow3D, seed: int = 0):
+    """Small random voxelized pair, only to trace the graphs (the axes are dynamic)."""
+    from flowkit.preprocess import prepare_pair
+
+    rng = np.random.default_rng(seed)
+    g = model.cfg.grid
+    def cloud(n):
+        return np.column_stack([rng.uniform(g.x_range[0] * 0.5, g.x_range[1] * 0.5, n),
+                                rng.uniform(g.y_range[0] * 0.5, g.y_range[1] * 0.5, n),
+                                rng.uniform(-1.0, 2.0, n)]).astype(np.float32)
+    return prepare_pair(cloud(3000), cloud(3100), g, remove_ground=False)
+
+
+def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -> dict:
+    """The one-graph model's flowkit metadata: read from ``model_path`` when it exists, else built.
+
+    Reading it keeps the training summary and preprocessing flags of the shipped
+    file; its config must be this model's config.
+    """
+    if model_path.exists():
+        meta = model_meta.read(model_path)
+        if meta["model"]["config"] != model.cfg.to_dict():
+            raise ValueError(f"{model_path} holds a different model config than the weights being exported")
+        return meta
+    return model_meta.build(name=model.cfg.name, config=model.cfg.to_dict(), grid=model.cfg.grid, training=training)
+
+
+def _save(onnx_path: Path, meta: dict, role: str, fingerprint: str, levels: int) -> None:
+    import onnx
+
+    proto = onnx.load(str(onnx_path))
+    model_meta.write(proto, meta)
+    entry = proto.metadata_props.add()
+    entry.key = STREAM_KEY
+    entry.value = json.dumps({"format": STREAM_FORMAT, "role": role, "weights": fingerprint, "levels": levels})
+    onnx.save(proto, str(onnx_path))
+
+
+def _export(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes):
+    # The TorchScript exporter, as flowkit.train.export_onnx uses: its dynamic_axes handle the point/pillar axes.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about shape ints; shapes are static per config
+        torch.onnx.export(module, args, str(path), input_names=list(input_names), output_names=list(output_names),
+                          dynamic_axes=dynamic_axes, opset_version=17, dynamo=False, do_constant_folding=True)
+
+
+def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None,
+                  verify: bool = True) -> tuple[Path, Path]:
+    """Write the encoder and decoder graphs of ``model`` next to ``model_path``.
+
+    ``model_path`` names the one-graph model; the files written are
+    :func:`flowkit.stream.stream_paths` of it. When it exists its flowkit
+    metadata is copied (and must describe the same config); otherwise it is
+    built as :func:`flowkit.train.export_onnx.export` would, with ``training``.
+    ``verify`` runs both graphs in onnxruntime against the torch wrappers on a
+    small random pair and raises if they differ by more than 1e-4.
+    Files are written to a temporary name first and moved into place.
+    """
+    model = model.eval()
+    model_path = Path(model_path)
+    enc_path, dec_path = stream_paths(model_path)
+    enc_path.parent.mkdir(parents=True, exist_ok=True)
+    fingerprint = weights_fingerprint(model)
+    base = _base_metadata(model, model_path, training)
+    pair = _example_inputs(model)
+    arrays = {k: torch.from_numpy(v) for k, v in pair.arrays().items()}
+    encoder, decoder = FrameEncoder(model).eval(), PairDecoder(model).eval()
+    enc_args = (arrays["points_t"], arrays["pillar_offsets_t"], arrays["pillar_cells_t"])
+    with torch.no_grad():
+        levels_t = encoder(*enc_args)
+        levels_t1 = encoder(arrays["points_t1"], arrays["pillar_offsets_t1"], arrays["pillar_cells_t1"])
+        dec_args = (*levels_t, *levels_t1, arrays["points_t"], arrays["pillar_cells_t"], arrays["point_pillars_t"])
+        flow = decoder(*dec_args)
+
+    names = level_names(model)
+    names_t, names_t1 = level_names(model, "_t"), level_names(model, "_t1")
+    dec_inputs = [*names_t, *names_t1, "points_t", "pillar_cells_t", "point_pillars_t"]
+    with tempfile.TemporaryDirectory(dir=enc_path.parent) as tmp:
+        tmp_enc, tmp_dec = Path(tmp) / "encoder.onnx", Path(tmp) / "decoder.onnx"
+        _export(encoder, enc_args, tmp_enc, ["points", "pillar_offsets", "pillar_cells"], names,
+                {"points": {0: "n"}, "pillar_offsets": {0: "p_plus_1"}, "pillar_cells": {0: "p"}})
+        _export(decoder, dec_args, tmp_dec, dec_inputs, ["flow"],
+                {"points_t": {0: "n"}, "pillar_cells_t": {0: "p"}, "point_pillars_t": {0: "n"}, "flow": {0: "n"}})
+        levels = len(names)
+        _save(tmp_enc, base, "encoder", fingerprint, levels)
+        _save(tmp_dec, base, "decoder", fingerprint, levels)
+        if verify:
+            _verify(tmp_enc, tmp_dec, enc_args, dec_args, levels_t, flow)
+        os.replace(tmp_enc, enc_path)
+        os.replace(tmp_dec, dec_path)
+    return enc_path, dec_path
+
+
+def _verify(enc_path, dec_path, enc_args, dec_args, levels_t, flow, tol: float = 1e-4) -> None:
+    import onnxruntime as ort
+
+    enc = ort.InferenceSession(str(enc_path), providers=["CPUExecutionProvider"])
+    dec = ort.InferenceSession(str(dec_path), providers=["CPUExecutionProvider"])
+    got_levels = enc.run(None, {i.name: a.numpy() for i, a in zip(enc.get_inputs(), enc_args)})
+    diff_enc = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got_levels, levels_t))
+    got_flow = dec.run(None, {i.name: a.numpy() for i, a in zip(dec.get_inputs(), dec_args)})[0]
+    diff_dec = float(np.abs(got_flow - flow.numpy()).max())
+    if not (diff_enc <= tol and diff_dec <= tol):
+        raise RuntimeError(f"stream export does not match torch: encoder max abs diff {diff_enc:.3g}, "
+                           f"decoder {diff_dec:.3g} (tolerance {tol})")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m flowkit.train.export_stream",
+        description="Write the streaming pair (X.encoder.onnx, X.decoder.onnx) of a FastFlow3D student.")
+    parser.add_argument("checkpoint", help="student checkpoint (.pt) as written by the training code, "
+                        "or a config name ('paper', 'cpu') for random weights")
+    parser.add_argument("-o", "--output", required=True, help="path of the one-graph model, e.g. models/zeroflow.onnx")
+    args = parser.parse_args(argv)
+    model = load_student(args.checkpoint)
+    enc, dec = export_stream(model, args.output)
+    print(f"wrote {enc} and {dec}")
+    return 0
+
+
+def load_student(checkpoint) -> FastFlow3D:
+    """A student from a config name (random weights, seeded) or a checkpoint file."""
+    from flowkit.train.student import CONFIGS, FastFlow3DConfig
+
+    if str(checkpoint) in CONFIGS:
+        torch.manual_seed(0)
+        return FastFlow3D(str(checkpoint)).eval()
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    cfg = state.get("config") if isinstance(state, dict) else None
+    if cfg is None or "model" not in state:
+        raise ValueError(f"{checkpoint}: expected a dict with 'config' and 'model' (state dict) entries")
+    cfg = FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
+    model = FastFlow3D(cfg)
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
