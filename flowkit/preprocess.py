@@ -119,7 +119,7 @@ class PairInputs:
 
     ``xyz_t`` is ``pc_t`` in the common frame (after ego compensation);
     ``ground_t`` / ``ground_t1`` are the ground masks (all False when ground
-    removal is off).
+    removal is off); ``in_range_t`` marks the finite rows of ``xyz_t`` inside the grid.
     """
 
     t: Voxels
@@ -128,6 +128,7 @@ class PairInputs:
     xyz_t: np.ndarray
     ground_t: np.ndarray
     ground_t1: np.ndarray
+    in_range_t: np.ndarray
 
     def arrays(self) -> dict:
         return {
@@ -169,7 +170,11 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
     mask = in_range(xyz, grid)
     if keep is not None:
         mask &= keep
-    idx = np.flatnonzero(mask)
+    return _voxelize_rows(xyz, grid, np.flatnonzero(mask))
+
+
+def _voxelize_rows(xyz: np.ndarray, grid: Grid, idx: np.ndarray) -> Voxels:
+    """Voxelize rows ``idx`` of float32 ``xyz``; they must be finite and in range."""
     n = len(idx)
     if n == 0:
         return Voxels(
@@ -239,10 +244,11 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     else:
         ground_t, ground_t1 = np.zeros(len(xyz_t), bool), np.zeros(len(xyz_t1), bool)
     clock.lap("ground")
-    vox_t = voxelize(xyz_t, grid, ~ground_t)
+    in_range_t = in_range(xyz_t, grid)
+    vox_t = _voxelize_rows(xyz_t, grid, np.flatnonzero(in_range_t & ~ground_t))
     vox_t1 = voxelize(xyz_t1, grid, ~ground_t1)
     clock.lap("voxelize")
-    return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1)
+    return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1, in_range_t)
 
 
 class _Clock:

@@ -42,6 +42,9 @@ from torch.nn import functional as F
 from flowkit.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
 
 
+_ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
+
+
 @dataclass(frozen=True)
 class FastFlow3DConfig:
     """Size of a FastFlow3D student.
@@ -58,8 +61,11 @@ class FastFlow3DConfig:
     encoder_channels: tuple = (64, 128, 256)
     encoder_blocks: tuple = (3, 5, 5)
     head_hidden: int = 32
+    activation: str = "gelu"  # of the conv blocks and the head; "relu" fuses into onnxruntime's CPU convs
 
     def __post_init__(self):
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
         if len(self.encoder_channels) != len(self.encoder_blocks):
             raise ValueError("encoder_channels and encoder_blocks must have the same length")
         factor = 2 ** len(self.encoder_channels)
@@ -91,7 +97,8 @@ CONFIGS = {
     # CPU class: 0.4 m pillars (256^2, a car is still ~11x5 pillars), a quarter of the
     # encoder width, one stride-1 block per stage: ~88x fewer MACs than "paper"
     # on the real AV2 pair. Widths are multiples of 8 because onnxruntime's
-    # CPU convolutions work on blocks of 8/16 channels.
+    # CPU convolutions work on blocks of 8/16 channels. ReLU instead of GELU:
+    # onnxruntime fuses it into the convolution (measured ~12% less network time).
     "cpu": FastFlow3DConfig(
         name="cpu",
         grid=Grid(pillar_size=(0.4, 0.4)),
@@ -99,12 +106,13 @@ CONFIGS = {
         encoder_channels=(16, 32, 64),
         encoder_blocks=(1, 1, 1),
         head_hidden=32,
+        activation="relu",
     ),
 }
 
 
-def conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.BatchNorm2d(cout), nn.GELU())
+def conv_block(cin: int, cout: int, stride: int = 1, activation: str = "gelu") -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.BatchNorm2d(cout), _ACTIVATIONS[activation]())
 
 
 class UpStep(nn.Module):
@@ -131,7 +139,8 @@ class UNet(nn.Module):
         super().__init__()
         stages, cin = [], cfg.pillar_channels
         for cout, blocks in zip(cfg.encoder_channels, cfg.encoder_blocks):
-            stages.append(nn.Sequential(conv_block(cin, cout, 2), *[conv_block(cout, cout) for _ in range(blocks)]))
+            act = cfg.activation
+            stages.append(nn.Sequential(conv_block(cin, cout, 2, act), *[conv_block(cout, cout, 1, act) for _ in range(blocks)]))
             cin = cout
         self.encoder = nn.ModuleList(stages)
         # Joined widths per scale, fine to coarse: both frames concatenated.
@@ -176,7 +185,8 @@ class FastFlow3D(nn.Module):
         c = cfg.pillar_channels
         self.pillar_net = nn.Sequential(nn.Linear(NUM_FEATURES, c, bias=False), nn.BatchNorm1d(c), nn.ReLU())
         self.unet = UNet(cfg)
-        self.head = nn.Sequential(nn.Linear(4 * c + 3, cfg.head_hidden), nn.GELU(), nn.Linear(cfg.head_hidden, 3))
+        self.head = nn.Sequential(nn.Linear(4 * c + 3, cfg.head_hidden), _ACTIVATIONS[cfg.activation](),
+                                  nn.Linear(cfg.head_hidden, 3))
 
     def pillar_average(self, points, offsets):
         """Mean of the encoded point features per pillar (rows sorted by pillar, CSR offsets).

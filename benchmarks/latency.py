@@ -1,0 +1,153 @@
+"""Median ``Estimator.predict`` latency per model config on a real pair, with per-stage medians.
+
+    python benchmarks/latency.py                       # both configs, random weights, real pair a
+    python benchmarks/latency.py --runs 9 --threads 2
+    python benchmarks/latency.py --model zeroflow=models/zeroflow.onnx --baseline zeroflow
+
+Without ``--model`` the script exports the named student configs ("paper"
+and "cpu") with random weights (needs torch; latency does not depend on the
+weights). Ratios are against the baseline model measured in the same run, so
+they stay meaningful on a busy machine. The functions are reusable:
+``time_predict`` (one model), ``measure`` (several), ``format_table``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_PAIR = ROOT.parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble", "total")
+
+
+def load_pair(path=DEFAULT_PAIR):
+    """(pc_t, pc_t1) float32 from an .npz with pc0 / pc1."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"pair not found: {path}")
+    with np.load(path) as d:
+        return d["pc0"].astype(np.float32), d["pc1"].astype(np.float32)
+
+
+def export_configs(names, directory, seed: int = 0) -> dict:
+    """Export random-weight students of the named configs; returns {name: path}."""
+    import torch
+
+    from flowkit.train.export_onnx import export
+    from flowkit.train.student import CONFIGS, FastFlow3D
+
+    paths = {}
+    for name in names:
+        torch.manual_seed(seed)
+        path = Path(directory) / f"{name}.onnx"
+        export(FastFlow3D(CONFIGS[name]), path, name=name,
+               training_summary={"trained": False, "note": "random weights, for latency only"})
+        paths[name] = path
+    return paths
+
+
+def time_predict(estimator, pc_t, pc_t1, *, runs: int = 5, warmup: int = 1, ego_motion=None) -> dict:
+    """Median milliseconds per stage over ``runs`` calls of ``predict_details`` (after ``warmup``).
+
+    Returns {"stages": {stage: median ms}, "total_runs_ms": [...], "points": n, "network_points": m}.
+    """
+    for _ in range(warmup):
+        estimator.predict_details(pc_t, pc_t1, ego_motion=ego_motion)
+    per_stage = {s: [] for s in STAGES}
+    wall = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        det = estimator.predict_details(pc_t, pc_t1, ego_motion=ego_motion)
+        wall.append(1e3 * (time.perf_counter() - t0))
+        for s in STAGES:
+            per_stage[s].append(det.timings_ms.get(s, 0.0))
+    return {
+        "stages": {s: float(np.median(v)) for s, v in per_stage.items()},
+        "wall_ms": float(np.median(wall)),
+        "runs_ms": wall,
+        "points": int(len(pc_t)),
+        "network_points": int(det.predicted.sum()),
+    }
+
+
+def measure(models: dict, pc_t, pc_t1, *, threads: int = 2, runs: int = 5, warmup: int = 1) -> dict:
+    """``time_predict`` for each {name: onnx path}; models are timed round-robin to share machine noise."""
+    import flowkit
+
+    ests = {name: flowkit.Estimator(path, num_threads=threads) for name, path in models.items()}
+    for est in ests.values():
+        for _ in range(warmup):
+            est.predict(pc_t, pc_t1)
+    results = {name: {"stages": {s: [] for s in STAGES}, "wall": []} for name in ests}
+    for _ in range(runs):
+        for name, est in ests.items():
+            r = time_predict(est, pc_t, pc_t1, runs=1, warmup=0)
+            for s in STAGES:
+                results[name]["stages"][s].append(r["stages"][s])
+            results[name]["wall"].append(r["wall_ms"])
+            results[name]["network_points"] = r["network_points"]
+    out = {}
+    for name, r in results.items():
+        out[name] = {
+            "stages": {s: float(np.median(v)) for s, v in r["stages"].items()},
+            "wall_ms": float(np.median(r["wall"])),
+            "runs_ms": [round(x, 2) for x in r["wall"]],
+            "network_points": r["network_points"],
+            "grid": f"{ests[name].grid.nx}x{ests[name].grid.ny}",
+        }
+    return out
+
+
+def format_table(results: dict, baseline: str) -> str:
+    base = results[baseline]["wall_ms"]
+    head = ["model", "grid", *STAGES[:-1], "total", f"vs {baseline}"]
+    rows = [head]
+    for name, r in results.items():
+        st = r["stages"]
+        rows.append([name, r["grid"], *[f"{st[s]:.1f}" for s in STAGES[:-1]], f"{r['wall_ms']:.1f}",
+                     f"{base / r['wall_ms']:.1f}x faster" if name != baseline else "1.0x"])
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    lines = [" | ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
+    lines.insert(1, "-+-".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--pair", default=str(DEFAULT_PAIR), help="npz with pc0/pc1 (default: real AV2 pair a)")
+    ap.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="time this ONNX file")
+    ap.add_argument("--configs", default="paper,cpu", help="student configs to export when no --model is given")
+    ap.add_argument("--baseline", default=None, help="model the ratios refer to (default: the first)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    args = ap.parse_args(argv)
+    if args.runs < 5:
+        print("note: fewer than 5 runs; medians are noisy", file=sys.stderr)
+    pc_t, pc_t1 = load_pair(args.pair)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.model:
+            models = dict(m.split("=", 1) for m in args.model)
+        else:
+            models = export_configs(args.configs.split(","), tmp)
+        results = measure(models, pc_t, pc_t1, threads=args.threads, runs=args.runs)
+    baseline = args.baseline or next(iter(results))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"pair {Path(args.pair).name}: {len(pc_t)} -> {len(pc_t1)} points; {args.threads} onnxruntime threads; "
+          f"median of {args.runs} runs, ms; load average at the end {load:.1f} on {os.cpu_count()} CPUs")
+    print(format_table(results, baseline))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"pair": str(args.pair), "threads": args.threads, "runs": args.runs,
+                                               "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
