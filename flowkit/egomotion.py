@@ -39,8 +39,8 @@ class EgoMotionInfo:
     inlier_fraction: float   # source points matched within the last gate
     rmse: float              # point-to-plane RMS residual of the matched points, m
     iterations: int          # total ICP iterations over all levels
-    condition: float         # smallest / largest eigenvalue of the (radius-scaled) normal equations
-    degenerate: bool         # True when some direction is barely constrained (long corridor, open field)
+    weakest_share: float     # share of the normals' weight along the least constrained translation (<= 1/3)
+    degenerate: bool         # weakest_share < 0.005: a direction is barely observable (corridor, open field)
     n_source: int            # points used from pc_t at the finest level
     n_target: int            # points used from pc_t1 at the finest level
 
@@ -161,7 +161,7 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
         g_dst = np.zeros(len(dst_all), bool)
     rng = np.random.default_rng(seed)
     total_iters = 0
-    info_inliers, info_rmse, condition = 0.0, float("nan"), 0.0
+    info_inliers, info_rmse, weakest = 0.0, float("nan"), 0.0
     n_src = n_dst = 0
 
     use_ground = ground_weight > 0 and g_src.any() and g_dst.any()
@@ -221,13 +221,11 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
             T = step @ T
             info_inliers = float(ok.mean())
             info_rmse = float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-12)))
-            # Conditioning with rotations scaled by the cloud's radius, so that
-            # all six directions are in metres: a long straight corridor (no
-            # constraint along it) or an open field shows as one tiny eigenvalue.
-            L = max(float(np.sqrt(np.mean(np.sum(pj * pj, axis=1)))), 1.0)
-            S = np.r_[np.full(3, 1.0 / L), np.ones(3)]
-            ev = np.linalg.eigvalsh(Hm * np.outer(S, S))
-            condition = float(ev[0] / max(ev[-1], 1e-12))
+            # Share of the weighted normals along the least constrained
+            # translation direction, min over unit d of mean(w (n . d)^2): about
+            # 1/3 for well spread normals, near 0 along a straight corridor or
+            # over an open field, where that direction is not observable.
+            weakest = float(np.linalg.eigvalsh(Hm[3:, 3:])[0] / max(np.sum(w), 1e-12))
             if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
                 break
 
@@ -235,5 +233,5 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
     u, _, vt = np.linalg.svd(T[:3, :3])
     T[:3, :3] = u @ vt
     if return_info:
-        return T, EgoMotionInfo(info_inliers, info_rmse, total_iters, condition, condition < 0.003, n_src, n_dst)
+        return T, EgoMotionInfo(info_inliers, info_rmse, total_iters, weakest, weakest < 0.005, n_src, n_dst)
     return T

@@ -51,6 +51,12 @@ def test_corridor_is_flagged_degenerate():
     b = scan(world, ego_pose(1.0, 0.0, 0.0, world), seed=2)
     _, info = estimate(a["points"], b["points"], return_info=True)
     assert info.degenerate
+    # An empty flat field: nothing but road.
+    field = World(boxes=[])
+    a = scan(field, ego_pose(0.0, 0.0, 0.0, field), seed=1)
+    b = scan(field, ego_pose(1.0, 0.0, 0.0, field), seed=2)
+    _, info = estimate(a["points"], b["points"], return_info=True)
+    assert info.degenerate
 
 
 def test_real_pair_a_is_already_compensated(real_pair_a):
