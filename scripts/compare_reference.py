@@ -14,9 +14,12 @@ used them would fail loudly instead of being silently skipped.
 Both implementations score the same cases and every figure (per meta-class
 Static EPE and Dynamic Normalized EPE, the means, Threeway EPE cells) must agree
 to 1e-6:
-  1. the real AV2 pair a with zero flow, noisy ground truth and random flow;
-  2. random scenes with all 30 AV2 categories (including the ignored ones);
-  3. multi-frame accumulation (five frames of different sizes in one evaluator).
+  1. the real AV2 pair a with zero, perfect, negated, noisy and random flow;
+  2. random scenes with all 30 AV2 categories (including the ignored ones) and
+     points beyond the 35 m box;
+  3. multi-frame accumulation (frames of different sizes in one evaluator), at
+     10 Hz and at 20 Hz (bucket edges and Threeway split follow the rate);
+  4. the size-based variant (BACKGROUND / SMALL / MEDIUM / LARGE), multi-frame.
 Exit status 0 when everything agrees, 1 otherwise. Needs network access to PyPI
 (or a pip cache) once; the project's test suite does not need the reference.
 """
@@ -72,6 +75,7 @@ _RUNNER = textwrap.dedent('''
     spec = importlib.util.spec_from_file_location("meta", av2 / "av2_metacategories.py")
     meta = importlib.util.module_from_spec(spec); spec.loader.exec_module(meta)
     BUCKETED_METACATAGORIES, THREEWAY_EPE_METACATAGORIES = meta.BUCKETED_METACATAGORIES, meta.THREEWAY_EPE_METACATAGORIES
+    SIZE_MAP = {-1: "BACKGROUND", 0: "SMALL", 1: "MEDIUM", 2: "LARGE"}  # the reference's volume-eval class map
     tree = ast.parse((av2 / "argoverse_scene_flow.py").read_text())
     CATEGORY_MAP = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
                         and getattr(n.targets[0], "id", "") == "CATEGORY_MAP")
@@ -87,19 +91,29 @@ _RUNNER = textwrap.dedent('''
     out = {}
     for case in json.loads(str(data["cases"])):
         tmp = tempfile.mkdtemp()
-        b = BucketedEPEEvaluator(CATEGORY_MAP, meta_class_lookup=BUCKETED_METACATAGORIES, output_path=tmp + "/b")
-        t = ThreeWayEPEEvaluator(CATEGORY_MAP, meta_class_lookup=THREEWAY_EPE_METACATAGORIES, output_path=tmp + "/t")
+        rate = case["rate"]
+        if case["size"]:
+            b = BucketedEPEEvaluator(SIZE_MAP, bucket_max_speed=20.0 / rate, output_path=tmp + "/b",
+                                     meta_class_lookup=meta.BUCKETED_VOLUME_METACATAGORIES)
+            evs = (b,)
+        else:
+            b = BucketedEPEEvaluator(CATEGORY_MAP, bucket_max_speed=20.0 / rate, output_path=tmp + "/b",
+                                     meta_class_lookup=BUCKETED_METACATAGORIES)
+            t = ThreeWayEPEEvaluator(CATEGORY_MAP, meta_class_lookup=THREEWAY_EPE_METACATAGORIES,
+                                     dynamic_threshold_meters_per_frame=0.5 / rate, output_path=tmp + "/t")
+            evs = (b, t)
         for f in range(case["frames"]):
             k = case["name"] + "/" + str(f) + "/"
             fr = frame(data[k + "points"], data[k + "gt"], data[k + "classes"], data[k + "valid"])
-            for ev in (b, t):
+            for ev in evs:
                 ev.eval(EgoLidarFlow(full_flow=data[k + "pred"], mask=data[k + "valid"].copy()), fr)
         bres = b.compute_results(save_results=False)
         matrix = b._build_stat_table(b._category_to_average_stats(b._category_to_per_frame_stats()), 35)
         mean = matrix.get_mean_average_values()
         out[case["name"]] = {"bucketed": {k: list(map(float, v)) for k, v in bres.items()},
                              "mean": [float(mean.static_epe), float(mean.dynamic_error)],
-                             "threeway": {k: list(map(float, v)) for k, v in t.compute_results(save_results=False).items()}}
+                             "threeway": {} if case["size"] else
+                                 {k: list(map(float, v)) for k, v in t.compute_results(save_results=False).items()}}
     json.dump(out, open(sys.argv[2], "w"))
 ''')
 
@@ -121,45 +135,57 @@ def _make_venv(path: Path) -> Path:
 
 
 def _cases(data_path: Path):
-    """(name, frames) where a frame is (points, gt, pred, classes, valid); flows motion-compensated."""
+    """Case dicts: name, frames [(points, gt, pred, classes, valid)], size (bool), rate (Hz)."""
     rng = np.random.default_rng(12345)
     cases = []
+
+    def case(name, frames, size=False, rate=10.0):
+        cases.append({"name": name, "frames": frames, "size": size, "rate": rate})
+
     if data_path.exists():
         with np.load(data_path) as d:
             pts, gt, cls, valid = d["pc0"], d["flow"].astype(np.float32), d["classes"], d["flow_valid"]
         noisy = (gt + rng.normal(scale=0.05, size=gt.shape)).astype(np.float32)
         rand = rng.normal(scale=0.5, size=gt.shape).astype(np.float32)
-        cases += [("real_a_zero", [(pts, gt, np.zeros_like(gt), cls, valid)]),
-                  ("real_a_perfect", [(pts, gt, gt.copy(), cls, valid)]),
-                  ("real_a_negated", [(pts, gt, -gt, cls, valid)]),
-                  ("real_a_noisy_gt", [(pts, gt, noisy, cls, valid)]),
-                  ("real_a_random", [(pts, gt, rand, cls, valid)]),
-                  # float64 inputs: the reference then sums in float64 too, so the remaining
-                  # differences of the float32 cases show up as its float32 rounding.
-                  ("real_a_random_f64", [(pts, gt.astype(np.float64), rand.astype(np.float64), cls, valid)])]
+        case("real_a_zero", [(pts, gt, np.zeros_like(gt), cls, valid)])
+        case("real_a_perfect", [(pts, gt, gt.copy(), cls, valid)])
+        case("real_a_negated", [(pts, gt, -gt, cls, valid)])
+        case("real_a_noisy_gt", [(pts, gt, noisy, cls, valid)])
+        case("real_a_random", [(pts, gt, rand, cls, valid)])
+        # float64 inputs: the reference then sums in float64 too, so the remaining
+        # differences of the float32 cases show up as its float32 rounding.
+        case("real_a_random_f64", [(pts, gt.astype(np.float64), rand.astype(np.float64), cls, valid)])
     else:
         print(f"note: {data_path} not found; real-pair cases skipped", flush=True)
 
-    def random_frame(n):
+    def random_frame(n, n_classes=30):
         p = rng.uniform(-60, 60, size=(n, 3)).astype(np.float32)
-        c = rng.integers(-1, 30, size=n).astype(np.int16)
+        c = rng.integers(-1, n_classes, size=n).astype(np.int16)
         g = np.zeros((n, 3), np.float32)
         moving = rng.random(n) < 0.5
         g[moving] = rng.normal(scale=rng.uniform(0.01, 1.5), size=(moving.sum(), 3))
         pr = (g + rng.normal(scale=0.2, size=g.shape)).astype(np.float32)
         return p, g, pr, c, rng.random(n) < 0.9
 
-    cases += [("random_single", [random_frame(20000)]),
-              ("random_multi_frame", [random_frame(n) for n in (500, 3000, 12000, 50, 8000)])]
+    case("random_single", [random_frame(20000)])
+    case("random_multi_frame", [random_frame(n) for n in (500, 3000, 12000, 50, 8000)])
+    case("random_multi_frame_20hz", [random_frame(n) for n in (4000, 9000, 700)], rate=20.0)
+    case("size_multi_frame", [random_frame(n, 3) for n in (6000, 2500, 10000)], size=True)
     return cases
 
 
-def _ours(frames):
-    b, t = M.BucketedEPE(M.AV2_CATEGORIES), M.ThreewayEPE(M.AV2_CATEGORIES)
-    for pts, gt, pred, cls, valid in frames:
+def _ours(case):
+    rate = case["rate"]
+    if case["size"]:
+        b, t = M.BucketedEPE.size_based(frame_rate_hz=rate), None
+    else:
+        b = M.BucketedEPE(M.AV2_CATEGORIES, frame_rate_hz=rate)
+        t = M.ThreewayEPE(M.AV2_CATEGORIES, frame_rate_hz=rate)
+    for pts, gt, pred, cls, valid in case["frames"]:
         for m in (b, t):
-            m.update(pts, gt, pred, cls, mask=valid)
-    return b.result(), t.result()
+            if m is not None:
+                m.update(pts, gt, pred, cls, mask=valid)
+    return b.result(), None if t is None else t.result()
 
 
 def _diff(a, b) -> float:
@@ -179,11 +205,12 @@ def main() -> int:
         tmp = Path(tmp)
         py = _make_venv(args.venv or tmp / "venv")
         cases = _cases(args.data)
-        arrays = {"cases": json.dumps([{"name": n, "frames": len(f)} for n, f in cases])}
-        for name, frames in cases:
-            for i, (p, g, pr, c, v) in enumerate(frames):
-                k = f"{name}/{i}/"
-                arrays.update({k + "points": p, k + "gt": g, k + "pred": pr, k + "classes": c, k + "valid": v})
+        arrays = {"cases": json.dumps([{"name": c["name"], "frames": len(c["frames"]), "size": c["size"],
+                                        "rate": c["rate"]} for c in cases])}
+        for c in cases:
+            for i, (p, g, pr, cl, v) in enumerate(c["frames"]):
+                k = f"{c['name']}/{i}/"
+                arrays.update({k + "points": p, k + "gt": g, k + "pred": pr, k + "classes": cl, k + "valid": v})
         np.savez(tmp / "cases.npz", **arrays)
         (tmp / "runner.py").write_text(_RUNNER)
         # The reference prints a line per table it saves; keep that out of the report unless it fails.
@@ -196,26 +223,31 @@ def main() -> int:
 
     worst_all = 0.0
     print(f"\nflowkit.metrics vs {REFERENCE} (tolerance {TOL:g})")
-    print("| case | frames | points | CAR dyn (ours / ref) | mean dyn (ours / ref) | Threeway FG dyn | max abs diff |")
-    print("| --- | ---: | ---: | --- | --- | --- | ---: |")
-    for name, frames in cases:
-        b, t = _ours(frames)
-        r = ref[name]
+    print("| case | Hz | frames | points | dyn of CAR or MEDIUM (ours / ref) | mean dyn (ours / ref) | "
+          "Threeway FG dyn (ours / ref) | max abs diff |")
+    print("| --- | ---: | ---: | ---: | --- | --- | --- | ---: |")
+    for c in cases:
+        b, t = _ours(c)
+        r = ref[c["name"]]
         worst = 0.0
-        for cls, (s, d) in b.per_class.items():
+        for cls, (st, dy) in b.per_class.items():
             rs, rd = r["bucketed"].get(cls, (np.nan, np.nan))
-            worst = max(worst, _diff(s, rs), _diff(d, rd))
+            worst = max(worst, _diff(st, rs), _diff(dy, rd))
         worst = max(worst, _diff(b.mean_static_epe, r["mean"][0]), _diff(b.mean_dynamic_norm_epe, r["mean"][1]))
         if set(r["bucketed"]) != set(b.per_class):
             worst = np.inf
-        for cls, (s, d) in t.per_class.items():
-            rs, rd = r["threeway"][cls]
-            worst = max(worst, _diff(s, rs), _diff(d, rd))
+        three = "n/a"
+        if t is not None:
+            for cls, (st, dy) in t.per_class.items():
+                rs, rd = r["threeway"][cls]
+                worst = max(worst, _diff(st, rs), _diff(dy, rd))
+            three = f"{t.foreground_dynamic_epe:.6f} / {r['threeway']['FOREGROUND'][1]:.6f}"
         worst_all = max(worst_all, worst)
-        n = sum(int(f[4].sum()) for f in frames)
-        car, rcar = b.per_class["CAR"][1], r["bucketed"]["CAR"][1]
-        print(f"| {name} | {len(frames)} | {n} | {car:.6f} / {rcar:.6f} | {b.mean_dynamic_norm_epe:.6f} / "
-              f"{r['mean'][1]:.6f} | {t.foreground_dynamic_epe:.6f} / {r['threeway']['FOREGROUND'][1]:.6f} | {worst:.2e} |")
+        n = sum(int(f[4].sum()) for f in c["frames"])
+        key = "MEDIUM" if c["size"] else "CAR"
+        print(f"| {c['name']} | {c['rate']:g} | {len(c['frames'])} | {n} | {b.per_class[key][1]:.6f} / "
+              f"{r['bucketed'][key][1]:.6f} | {b.mean_dynamic_norm_epe:.6f} / {r['mean'][1]:.6f} | {three} | "
+              f"{worst:.2e} |")
     ok = worst_all <= TOL
     print(f"\nlargest absolute difference over all figures: {worst_all:.3e} -> {'AGREE' if ok else 'DISAGREE'}")
     return 0 if ok else 1
