@@ -154,8 +154,14 @@ def test_real_pair_source(real_pair_a):
 
 
 def test_sim_split_source():
+    from flowkit.sim import make_sequence
+
     pairs = list(E.pairs_from_sim("test", sequences=1, frames=2))
     assert len(pairs) == 1 and pairs[0].is_ground is not None and pairs[0].box_volume_m3 is not None
+    # The harness's compensation agrees with the simulator's own object-motion labels.
+    frame = make_sequence(2_000_000, frames=2)[0]
+    np.testing.assert_allclose(np.linalg.norm(pairs[0].compensated_gt(), axis=1),
+                               np.linalg.norm(frame.flow_compensated, axis=1), atol=1e-4)
     rep = E.evaluate(B.zero_flow, pairs)
     assert rep.bucketed.mean_dynamic_norm_epe == pytest.approx(1.0, abs=1e-4)
     assert rep.bucketed.mean_static_epe < 1e-4
