@@ -220,7 +220,8 @@ class EvalReport:
 
 def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None,
              frame_rate_hz: float | None = None, max_distance_m: float = 35.0,
-             progress: bool = False, on_prediction: Callable | None = None) -> EvalReport:
+             progress: bool = False, on_prediction: Callable | None = None,
+             give_ego_motion: bool = True) -> EvalReport:
     """Run ``method`` on every pair and score it (see the module docstring).
 
     ``frame_rate_hz`` defaults to ``1 / dt_s`` of the first pair; every pair
@@ -228,6 +229,9 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
     ``on_prediction(pair, pred_compensated, scored)`` is called per pair with
     the compensated prediction (NaN rows already zeroed) and the scored-point
     mask, e.g. to collect residuals for plots without running the method twice.
+    ``give_ego_motion=False`` calls ``method(pc_t, pc_t1, ego_motion=None)``:
+    the method must then find the ego motion itself (scoring still uses the
+    true one), which measures the pose-free path users ask for.
     """
     name = name or getattr(method, "__name__", type(method).__name__)
     it = iter(pairs)
@@ -258,7 +262,7 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
         for a in args:
             a.flags.writeable = False
         start = time.perf_counter()
-        pred = method(args[0], args[1], ego_motion=args[2])
+        pred = method(args[0], args[1], ego_motion=args[2] if give_ego_motion else None)
         seconds.append(time.perf_counter() - start)
         pred = np.asarray(pred)
         if pred.shape != (len(pair.pc_t), 3) or pred.dtype.kind != "f":

@@ -260,3 +260,19 @@ def test_methods_get_read_only_inputs():
     with pytest.raises(ValueError, match="read-only"):
         E.evaluate(vandal, [pair])
     np.testing.assert_array_equal(pair.pc_t, before)
+
+
+def test_without_ego_motion_methods_must_find_it():
+    (pair,) = _pairs()
+    seen = []
+
+    def spy(pc_t, pc_t1, ego_motion):
+        seen.append(ego_motion)
+        return B.zero_flow(pc_t, pc_t1, ego_motion=ego_motion)
+
+    rep = E.evaluate(spy, [pair], give_ego_motion=False)
+    assert seen == [None]
+    # Zero flow without the ego part is wrong on static points by the ego flow itself.
+    ego = np.linalg.norm(rigid_flow(pair.ego_motion, pair.pc_t[:, :3].astype(np.float64)), axis=1)
+    bg = (pair.classes == -1) & ~pair.is_ground
+    assert rep.bucketed.per_class["BACKGROUND"][0] > 0.5 * np.median(ego[bg])

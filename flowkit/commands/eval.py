@@ -39,6 +39,8 @@ def add_arguments(p):
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads for --model")
     p.add_argument("--sort", action="store_true", help="rank rows by mean Dynamic Normalized EPE")
     p.add_argument("--details", action="store_true", help="also print each method's per-class tables")
+    p.add_argument("--no-ego-motion", action="store_true",
+                   help="do not give methods the true ego motion (they must estimate it; scoring still uses it)")
     p.add_argument("--list-pairs", action="store_true", help="print the pairs of --data in order and exit")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="write PNGs: per-class bar chart, residual heatmaps and a BEV flow picture per method")
@@ -181,9 +183,11 @@ def run(args) -> int:
                 gt = pair.compensated_gt()
                 residuals[name].append(rotated_residuals(comp[scored], gt[scored]))
                 first.setdefault(name, (pair, comp))
-        reports.append(E.evaluate(fn, pairs, name=name, progress=True, on_prediction=collect))
+        reports.append(E.evaluate(fn, pairs, name=name, progress=True, on_prediction=collect,
+                                  give_ego_motion=not args.no_ego_motion))
     points = sum(int(p.eval_mask().sum()) for p in pairs)
-    print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box)\n")
+    ego = "methods estimate the ego motion" if args.no_ego_motion else "true ego motion given"
+    print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box; {ego})\n")
     print(E.comparison_table(reports, sort=args.sort))
     print("\nDynamic Normalized EPE per meta-class (lower is better; zero flow = 1.0); Static EPE and "
           "Threeway EPE in m/frame; ms/pair = median method time.")
@@ -193,7 +197,8 @@ def run(args) -> int:
     if plots is not None:
         _write_plots(plots, reports, residuals, first, args.data)
     if args.json:
-        _write_json(Path(args.json), {"data": args.data, "pairs": [p.name for p in pairs],
+        _write_json(Path(args.json), {"data": args.data, "ego_motion_given": not args.no_ego_motion,
+                                      "pairs": [p.name for p in pairs],
                                       "reports": [r.to_json() for r in reports]})
         print(f"\nwrote {args.json}")
     return 0
