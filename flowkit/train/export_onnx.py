@@ -147,3 +147,37 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
         if os.path.exists(tmp):
             os.remove(tmp)
     return meta
+
+
+def main(argv=None) -> int:
+    """Export a random-weight student of a named config and print its size and export check.
+
+    python -m flowkit.train.export_onnx --config cpu -o /tmp/cpu.onnx --verify-with ../shared/data/real/av2_pair_a.npz
+    """
+    import argparse
+    import json
+
+    from flowkit.train.student import CONFIGS, count_macs, count_parameters
+
+    ap = argparse.ArgumentParser(description="Export an untrained FastFlow3D student (random weights) to ONNX.")
+    ap.add_argument("--config", choices=sorted(CONFIGS), default="cpu")
+    ap.add_argument("-o", "--output", required=True)
+    ap.add_argument("--verify-with", default=None, help=".npz with pc0/pc1 for the torch/onnxruntime check")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.manual_seed(args.seed)
+    cfg = CONFIGS[args.config]
+    model = FastFlow3D(cfg)
+    meta = export(model, args.output, verify_with=args.verify_with)
+    line = {"config": args.config, "parameters": count_parameters(model), "output": args.output}
+    if args.verify_with:
+        xyz_t, xyz_t1, _ = _load_pair(args.verify_with)
+        pair = pp.prepare_pair(xyz_t, xyz_t1, cfg.grid, remove_ground=meta["preprocessing"]["ground_removed"])
+        line["gmac_per_pair"] = round(count_macs(cfg, pair.arrays()) / 1e9, 3)
+        line["export_check"] = meta["export_check"]
+    print(json.dumps(line))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
