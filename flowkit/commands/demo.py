@@ -1,0 +1,160 @@
+"""``flowkit demo``: the shipped model and TrackFlow on a synthetic street (or the real AV2 pair)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+NAME = "demo"
+HELP = "Run the default model and TrackFlow on a synthetic street scene (or --real), print metrics, write BEV PNGs."
+
+EPILOG = """\
+examples:
+  flowkit demo                      # synthetic street, 2 frame pairs, results in demo_out/
+  flowkit demo --real               # the labelled real Argoverse 2 pair (needs ../shared/data/real)
+  flowkit demo --model my.onnx --frames 5 --out /tmp/demo
+
+What it does: builds the scene, runs the model (flowkit.Estimator), TrackFlow
+and the zero / nearest-neighbour baselines, prints the Bucket Normalized EPE
+table (lower is better; zero motion scores 1.0 Dynamic Normalized EPE), and
+writes bird's-eye-view pictures of the predicted and the true flow.
+No network access is needed. Exit codes: 0 done, 1 a step failed or the model
+file is missing (the other methods still run), 2 bad arguments.
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from flowkit.bench import DEFAULT_MODEL
+
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = EPILOG
+    p.add_argument("--model", default=None, metavar="PATH",
+                   help=f"flowkit ONNX model (default: the shipped {DEFAULT_MODEL.parent.name}/{DEFAULT_MODEL.name})")
+    p.add_argument("--real", nargs="?", const="", default=None, metavar="NPZ",
+                   help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim")
+    p.add_argument("--frames", type=int, default=3, help="synthetic frames, giving frames-1 pairs (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="which synthetic test-split scene (default: %(default)s)")
+    p.add_argument("--no-trackflow", action="store_true", help="skip TrackFlow (it needs scipy and filterpy)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
+    p.add_argument("--out", default="demo_out", metavar="DIR", help="folder for the PNGs (default: %(default)s)")
+
+
+class _Steps:
+    """Numbered progress lines with elapsed seconds, flushed at once (the demo is watched live)."""
+
+    def __init__(self, total: int):
+        self.total, self.i, self.t0 = total, 0, time.perf_counter()
+
+    def __call__(self, text: str) -> None:
+        self.i += 1
+        print(f"[{self.i}/{self.total}] {text} (t={time.perf_counter() - self.t0:.1f} s)", flush=True)
+
+
+def run(args) -> int:
+    from flowkit import evaluation as E
+    from flowkit.bench import DEFAULT_MODEL
+
+    if args.frames < 2 or args.threads < 1:
+        raise ValueError("--frames must be >= 2 and --threads >= 1")
+    model_path = Path(args.model) if args.model else DEFAULT_MODEL
+    if args.model and not model_path.exists():
+        raise FileNotFoundError(f"--model {model_path}: file not found")
+    out = Path(args.out)
+    step = _Steps(5)
+    failed = []
+
+    if args.real is not None:
+        path = Path(args.real) if args.real else E.DEFAULT_REAL_PAIR
+        step(f"loading the real Argoverse 2 pair {path}")
+        pairs = list(E.pairs_from_real(path))
+    else:
+        from flowkit.sim import split_seeds
+        from flowkit.sim import make_sequence
+
+        seed = split_seeds("test", args.seed + 1)[-1]
+        step(f"building a synthetic street: test-split scene {args.seed} (seed {seed}), {args.frames} lidar frames")
+        pairs = list(E.pairs_from_frames(make_sequence(seed, frames=args.frames), name=f"sim-test-{seed}"))
+    print(f"      {len(pairs)} pair(s), {len(pairs[0].pc_t)} points in the first cloud", flush=True)
+
+    step("loading the methods")
+    methods = {}
+    if model_path.exists():
+        import flowkit
+        est = flowkit.Estimator(model_path, num_threads=args.threads)
+        training = est.meta.get("training", {})
+        print(f"      model: {est!r}", flush=True)
+        if not training.get("trained", True):
+            print("      note: this model file has untrained (random) weights; its scores mean nothing", flush=True)
+        methods[f"model ({model_path.stem})"] = est.predict
+    else:
+        failed.append("model missing")
+        print(f"      MODEL MISSING: {model_path} does not exist. The shipped model belongs in models/; "
+              f"pass --model PATH to use another. Continuing with the other methods.", flush=True)
+    if not args.no_trackflow:
+        try:
+            import flowkit
+            methods["TrackFlow"] = flowkit.TrackFlow().predict
+        except ImportError as exc:
+            failed.append("TrackFlow unavailable")
+            print(f"      TrackFlow unavailable ({exc}); install flowkit[trackflow]", flush=True)
+    from flowkit.baselines import nearest_neighbor_flow, zero_flow
+    methods["nearest neighbour"] = nearest_neighbor_flow
+    methods["zero (ego only)"] = zero_flow
+
+    step(f"running {len(methods)} methods on {len(pairs)} pair(s)")
+    first_preds = {}
+
+    def keep_first(name):
+        def hook(pair, pred_compensated, scored):
+            first_preds.setdefault(name, pred_compensated)
+        return hook
+
+    reports = []
+    for name, fn in methods.items():
+        t0 = time.perf_counter()
+        try:
+            reports.append(E.evaluate(fn, pairs, name=name, on_prediction=keep_first(name)))
+        except Exception as exc:  # one method failing must not hide the others' results
+            failed.append(name)
+            print(f"      {name} FAILED: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            continue
+        print(f"      {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+    step("scores (Bucket Normalized EPE, points within 35 m; lower is better)")
+    if reports:
+        print(E.comparison_table(reports), flush=True)
+
+    step(f"writing bird's-eye-view pictures to {out}/")
+    try:
+        written = _pictures(pairs[0], first_preds, out)
+        for p in written:
+            print(f"      {p}", flush=True)
+    except ImportError as exc:
+        failed.append("pictures")
+        print(f"      no pictures: {exc}", flush=True)
+
+    if failed:
+        print(f"demo finished with problems: {', '.join(failed)}", flush=True)
+        return 1
+    print("demo finished", flush=True)
+    return 0
+
+
+def _pictures(pair, preds: dict, out: Path) -> list:
+    """BEV PNGs of the true flow and of each method's flow on the first pair (motion-compensated)."""
+    import re
+
+    from flowkit import viz
+
+    out.mkdir(parents=True, exist_ok=True)
+    points = pair.pc_t[:, :3]
+    keep = pair.eval_mask()
+    written = [viz.bev_flow_png(out / "ground_truth.png", points[keep], pair.compensated_gt()[keep],
+                                title=f"ground truth ({pair.name})")]
+    for name, comp in preds.items():
+        if name.startswith("zero"):
+            continue
+        slug = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+        written.append(viz.bev_flow_png(out / f"{slug}.png", points[keep], comp[keep], title=f"{name} ({pair.name})"))
+    return written

@@ -1,0 +1,64 @@
+"""``flowkit quantize``: int8 copy of a model (onnxruntime static QDQ, calibrated on sim frames)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "quantize"
+HELP = "Write an int8 (static QDQ S8S8) copy of a flowkit model, calibrated on synthetic frames."
+
+EPILOG = """\
+examples:
+  flowkit quantize models/zeroflow.onnx -o models/zeroflow.int8.onnx
+  flowkit bench --model models/zeroflow.onnx --model models/zeroflow.int8.onnx --sizes 50k
+
+Only the U-Net convolutions are quantized (coordinates and the flow head stay
+float32). The output keeps the flowkit metadata, so flowkit.Estimator and
+`flowkit predict --model` load it unchanged. After writing, the command
+compares both models on a held-out sim pair and prints the difference.
+Speed gains need int8 instructions (AVX-512 VNNI / AMX) on the CPU.
+Needs the onnx package: pip install "flowkit[train]".
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = EPILOG
+    p.add_argument("model", help="flowkit ONNX model (float32)")
+    p.add_argument("-o", "--output", required=True, help="path of the int8 model to write")
+    p.add_argument("--sequences", type=int, default=4, metavar="N",
+                   help="sim sequences (val split) for calibration (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=3, metavar="N",
+                   help="frames per calibration sequence (default: %(default)s)")
+    p.add_argument("--method", choices=("minmax", "percentile"), default="minmax",
+                   help="activation range calibration (default: %(default)s)")
+    p.add_argument("--no-check", action="store_true", help="skip the float vs int8 comparison")
+
+
+def run(args) -> int:
+    from flowkit import quantize as q
+
+    if args.sequences < 1 or args.frames < 2:
+        raise ValueError("--sequences must be >= 1 and --frames >= 2")
+    src, dst = Path(args.model), Path(args.output)
+    if src.resolve() == dst.resolve():
+        raise ValueError("--output must differ from the input model")
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        print('flowkit quantize: error: needs the onnx package: pip install "flowkit[train]"')
+        return 1
+    print(f"calibrating on {args.sequences} sim sequences x {args.frames - 1} pairs ...", flush=True)
+    meta = q.quantize(src, dst, sequences=args.sequences, frames=args.frames, calibrate_method=args.method,
+                      progress=True)
+    print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB, from {src.stat().st_size / 1e6:.2f} MB); "
+          f"scheme {meta['quantization']['scheme']}, ops {meta['quantization']['op_types']}")
+    if not args.no_check:
+        from flowkit.bench import sim_pair
+        from flowkit.sim import split_seeds
+
+        cloud = sim_pair(50_000, seed=split_seeds("test", 1)[0])
+        d = q.compare(src, dst, [(cloud.pc_t, cloud.pc_t1, cloud.ego_motion)])
+        print(f"check on a held-out sim pair: max |flow_int8 - flow_fp32| = {d['max_abs_diff_m']:.4f} m, "
+              f"mean {d['mean_abs_diff_m']:.4f} m")
+    return 0

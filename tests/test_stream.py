@@ -1,0 +1,92 @@
+"""FlowStream: the split encoder/decoder graphs give the one-graph Estimator's flow."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from random_models import cpu_model
+
+import flowkit
+from flowkit.stream import FlowStream, stream_paths
+
+
+@pytest.fixture(scope="module")
+def model():
+    return cpu_model()
+
+
+def test_stream_matches_pairwise_on_real_pair(model, real_pair_a):
+    est = flowkit.Estimator(model, num_threads=2)
+    stream = FlowStream(model, num_threads=2)
+    pc0, pc1 = real_pair_a["pc0"].copy(), real_pair_a["pc1"]
+    pc0[[5, 17]] = np.nan  # NaN rows in -> NaN rows out, as predict does
+    assert stream.push(pc0) is None
+    got = stream.push_details(pc1)
+    want = est.predict_details(pc0, pc1)
+    assert got.flow.shape == (len(pc0), 3) and got.flow.dtype == np.float32
+    assert np.array_equal(np.isnan(got.flow), np.isnan(want.flow))
+    assert np.isnan(got.flow[[5, 17]]).all()
+    diff = np.nanmax(np.abs(got.flow - want.flow))
+    assert diff <= 1e-5, diff
+    assert np.nanmax(np.abs(want.flow)) > 0.01  # a non-trivial output, not zeros on both sides
+    assert np.array_equal(got.predicted, want.predicted) and np.array_equal(got.ground, want.ground)
+    assert {"ground", "voxelize", "encoder", "decoder", "total"} <= set(got.timings_ms)
+
+
+def test_stream_over_a_sequence_equals_each_pair(model):
+    from flowkit.bench import common_frame_sequence
+
+    frames = common_frame_sequence(4, seed=3)
+    est = flowkit.Estimator(model, num_threads=2)
+    stream = FlowStream(model, num_threads=2)
+    outs = [stream.push(pc) for pc in frames]
+    assert outs[0] is None and stream.frames == 4
+    for k in range(1, 4):
+        want = est.predict(frames[k - 1], frames[k])
+        assert outs[k].shape == (len(frames[k - 1]), 3)
+        assert np.nanmax(np.abs(outs[k] - want)) <= 1e-5
+    # reset: the next frame starts a new stream
+    stream.reset()
+    assert stream.push(frames[0]) is None
+
+
+def test_empty_frame_is_refused_and_the_stream_keeps_its_state(model, real_pair_a):
+    stream = FlowStream(model, num_threads=1)
+    stream.push(real_pair_a["pc0"])
+    with pytest.raises(ValueError, match="empty"):
+        stream.push(np.zeros((0, 3), np.float32))
+    flow = stream.push(real_pair_a["pc1"])
+    assert flow.shape == (len(real_pair_a["pc0"]), 3)
+
+
+def test_bad_input_names_the_argument(model):
+    stream = FlowStream(model, num_threads=1)
+    with pytest.raises(ValueError, match="pc"):
+        stream.push(np.zeros((10, 2), np.float32))
+    with pytest.raises(TypeError, match="pc"):
+        stream.push(np.array([["a", "b", "c"]]))
+
+
+def test_missing_or_mismatched_stream_files(model, tmp_path):
+    lone = tmp_path / "lone.onnx"
+    shutil.copy(model, lone)
+    with pytest.raises(FileNotFoundError, match="export_stream"):
+        FlowStream(lone)
+    # A decoder from other weights: same graph, different fingerprint.
+    onnx = pytest.importorskip("onnx")
+    enc, dec = stream_paths(model)
+    proto = onnx.load(str(dec))
+    for p in proto.metadata_props:
+        if p.key == "flowkit.stream":
+            p.value = p.value.replace('"weights": "', '"weights": "0')
+    other = tmp_path / "other.decoder.onnx"
+    onnx.save(proto, str(other))
+    with pytest.raises(ValueError, match="different weights"):
+        FlowStream(encoder=enc, decoder=other)
+    with pytest.raises(ValueError, match="encoder and a decoder"):
+        FlowStream(encoder=dec, decoder=dec)
+    # The one-graph Estimator refuses a streaming graph with a clear message.
+    with pytest.raises(ValueError, match="inputs"):
+        flowkit.Estimator(enc)
