@@ -101,8 +101,8 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return T
 
 
-def icp_transform(src: np.ndarray, dst: np.ndarray, *, max_iterations: int = 40,
-                  max_correspondence_m: float = 1.0, min_correspondence_m: float = 0.25,
+def icp_transform(src: np.ndarray, dst: np.ndarray, *, max_iterations: int = 80,
+                  max_correspondence_m: float = 5.0, min_correspondence_m: float = 0.25,
                   tolerance_m: float = 1e-4, max_points: int = 20000, seed: int = 0) -> np.ndarray:
     """Point-to-point ICP: the 4x4 rigid transform that maps ``src`` onto ``dst``.
 
