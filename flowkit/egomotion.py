@@ -142,7 +142,11 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
         Non-numeric or wrongly shaped inputs, a bad ``init``, or clouds with
         fewer than 20 finite points.
     """
-    from scipy.spatial import cKDTree  # lazy: scipy is not a core dependency
+    try:
+        from scipy.spatial import cKDTree  # lazy: scipy is not a core dependency
+    except ImportError:
+        raise ImportError("flowkit.egomotion.estimate needs scipy: pip install 'flowkit[trackflow]' "
+                          "(or pass a known 4x4 ego_motion instead)") from None
 
     src_all = _clean(pc_t, "pc_t")
     dst_all = _clean(pc_t1, "pc_t1")
