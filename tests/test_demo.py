@@ -1,0 +1,36 @@
+"""flowkit demo: a shortened run end to end, and its behaviour without the default model."""
+from __future__ import annotations
+
+import pytest
+
+from random_models import cpu_model
+
+from flowkit import bench
+from flowkit.cli import main
+
+
+def test_demo_short_run(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    rc = main(["demo", "--model", str(cpu_model()), "--frames", "2", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "[5/5]" in out and "demo finished" in out
+    for row in ("| model (cpu) |", "| TrackFlow |", "| nearest neighbour |", "| zero (ego only) |"):
+        assert row in out
+    assert "untrained" in out  # a random-weight file says so
+    for name in ("ground_truth.png", "model_cpu.png", "trackflow.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_demo_without_the_default_model_says_so_and_fails(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(bench, "DEFAULT_MODEL", tmp_path / "models" / "zeroflow.onnx")
+    rc = main(["demo", "--frames", "2", "--no-trackflow", "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert "MODEL MISSING" in out and "zeroflow.onnx" in out
+    assert "| nearest neighbour |" in out  # the rest still runs
+
+
+def test_demo_bad_arguments(tmp_path):
+    assert main(["demo", "--frames", "1"]) == 2
+    assert main(["demo", "--model", str(tmp_path / "nope.onnx")]) == 2
