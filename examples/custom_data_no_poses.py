@@ -78,10 +78,13 @@ def run(directory: Path, out: Path, model: str | None = None, true_poses=None, t
     print(f"{'pair':>9} {'points':>7} {'ground':>7} {'ego |t|':>8} {'yaw':>7} {'moving':>7}" +
           (f" {'ego err':>8}" if true_poses is not None else ""))
     prev = io.read_points(files[0])
+    last_ego = None
     for k in range(1, len(files)):
         cur = io.read_points(files[k])
         ground = ground_mask(prev)
-        ego = estimate(prev, cur)  # frame k <- frame k-1
+        # frame k <- frame k-1; the previous motion is the starting guess
+        # (constant velocity), which keeps fast drives inside ICP's capture range.
+        ego = last_ego = estimate(prev, cur, init=last_ego)
         poses.append(poses[-1] @ invert_rigid(ego))
         if estimator is not None:
             flow = estimator.predict(prev, cur, ego_motion=ego)
