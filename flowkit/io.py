@@ -410,13 +410,14 @@ def _frame_arrays(frame: Frame) -> dict:
     return arrays
 
 
-def write_sequence(directory, frames, compress: bool = False, name: str | None = None) -> Path:
+def write_sequence(directory, frames, compress: bool = False, name: str | None = None, meta: dict | None = None) -> Path:
     """Write frames as ``frame_000000.npz``... plus ``manifest.json`` (written last).
 
     Existing files of the same names are replaced; a reader never sees a
     half-written file because each file is renamed into place, and the
     manifest comes last, so a directory with a manifest is complete.
-    Returns the directory.
+    ``meta`` (JSON-serializable) is stored in the manifest as is, e.g. the
+    generator and its options. Returns the directory.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -434,6 +435,8 @@ def write_sequence(directory, frames, compress: bool = False, name: str | None =
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": name or directory.name,
                 "frames": entries, "labelled": all(f.labelled for f in frames),
                 "class_names": list(frames[0].class_names), "point_columns": int(frames[0].points.shape[1])}
+    if meta is not None:
+        manifest["meta"] = meta
     text = json.dumps(manifest, indent=1).encode()
     _atomic_write(directory / MANIFEST, lambda fh: fh.write(text))
     return directory

@@ -169,9 +169,10 @@ def test_missing_files(tmp_path):
 
 
 def test_sequence_round_trip(tmp_path, sequence):
-    io.write_sequence(tmp_path / "seq", sequence)
+    io.write_sequence(tmp_path / "seq", sequence, meta={"generator": "flowkit.sim", "seed": 4})
     manifest = json.loads((tmp_path / "seq" / "manifest.json").read_text())
     assert manifest["format"] == "flowkit-sequence" and len(manifest["frames"]) == 2 and manifest["labelled"]
+    assert manifest["meta"] == {"generator": "flowkit.sim", "seed": 4}
     assert not any(p.name.startswith(".") for p in (tmp_path / "seq").iterdir())  # no temporary files left
     back = io.read_sequence(tmp_path / "seq")
     for a, b in zip(sequence, back):

@@ -131,7 +131,7 @@ def _hit_cylinder(o, d, half):
     yc = o[1] + tc * d[:, 1]
     tc = np.where((tc > 0) & (xc * xc + yc * yc <= r * r), tc, np.inf)
     t = np.minimum(ts, tc)
-    p = o + t[:, None] * d
+    p = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
     n = np.zeros_like(d)
     side = ts <= tc
     n[side, 0] = p[side, 0] / r
