@@ -398,3 +398,33 @@ def test_nan_rows_in_nan_rows_out_and_dtypes():
 
 def test_top_level_export():
     assert flowkit.TrackFlow is TrackFlow
+
+
+# ------------------------------------------------------------ sim world
+@pytest.fixture(scope="module")
+def sim_pair():
+    sim = pytest.importorskip("flowkit.sim")
+    return sim.make_sequence(5, frames=2)
+
+
+def test_ground_truth_boxes_reproduce_sim_flow(sim_pair):
+    # The oracle path: the sim's own boxes through TrackFlow give its exact flow,
+    # which checks the box, motion and flow conventions end to end.
+    a, b = sim_pair
+    tf = TrackFlow(PrecomputedDetector.from_frames(sim_pair))
+    err = np.linalg.norm(tf.predict(a.points, b.points, ego_motion=a.ego_motion_to(b)) - a.flow, axis=1)
+    obj = a.instance > 0
+    assert obj.sum() > 1000
+    assert np.median(err[obj]) < 1e-3 and np.percentile(err[obj], 95) < 0.01
+    assert np.median(err[~obj]) < 1e-4
+
+
+def test_geometric_detector_on_ray_cast_frame(sim_pair):
+    a = sim_pair[0]
+    truth = Boxes.from_sim(a.boxes, a.class_names)
+    found = GeometricDetector()(a.points)
+    counts = np.array([(a.instance == t).sum() for t in truth.track_id])
+    near = (np.abs(truth.center[:, :2]).max(axis=1) < 25) & (counts >= 50)
+    assert near.sum() >= 10
+    d = np.linalg.norm(truth.center[near, None, :2] - found.center[None, :, :2], axis=2).min(axis=1)
+    assert (d < 1.0).mean() >= 0.75, f"recall within 1 m: {(d < 1.0).mean():.2f}"

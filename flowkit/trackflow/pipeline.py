@@ -280,8 +280,8 @@ class TrackFlow:
             src = xyz0[order[starts[m]:starts[m + 1]]]
             if len(src) < 8:
                 continue
-            if len(src) > 300:  # enough for a 4-DoF fit; keeps big objects cheap
-                src = src[rng.choice(len(src), 300, replace=False)]
+            if len(src) > 200:  # plenty for a 4-DoF fit; keeps big objects cheap
+                src = src[rng.choice(len(src), 200, replace=False)]
             static_cost = alignment_cost(src, tree, eye)
             best, best_cost = eye, static_cost
             small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < self._small

@@ -74,7 +74,7 @@ def alignment_cost(src: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0
     return float(np.minimum(d, cap).mean())
 
 
-def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *, iterations: int = 10,
+def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *, iterations: int = 8,
                   max_dist: float = 0.5, min_points: int = 8) -> np.ndarray | None:
     """Refine a box motion by ICP of the box's points at t onto the cloud at t+1.
 
@@ -99,6 +99,6 @@ def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarra
         step = _fit_yaw_rigid(moved[ok], dst[j[ok]])
         M = step @ M
         radius = max(0.15, 0.6 * radius)
-        if np.abs(step[:3, 3]).max() < 1e-4:
-            break
+        if np.abs(step[:3, 3]).max() < 1e-3 and radius == 0.15:
+            break  # settled at the final matching radius (1 mm steps)
     return M
