@@ -7,8 +7,11 @@
 Without ``--model`` the script exports the named student configs ("paper"
 and "cpu") with random weights (needs torch; latency does not depend on the
 weights). Ratios are against the baseline model measured in the same run, so
-they stay meaningful on a busy machine. The functions are reusable:
-``time_predict`` (one model), ``measure`` (several), ``format_table``.
+they stay meaningful on a busy machine. A second pass with one onnxruntime
+thread reports process CPU time per call ("cpu ms, 1 thread"): on a shared
+machine that is close to what an idle core would take, while wall time with
+2 threads depends on what else runs. The functions are reusable:
+``time_predict`` (one model), ``measure`` (several), ``cpu_time`` and ``format_table``.
 """
 from __future__ import annotations
 
@@ -105,14 +108,35 @@ def measure(models: dict, pc_t, pc_t1, *, threads: int = 2, runs: int = 5, warmu
     return out
 
 
-def format_table(results: dict, baseline: str) -> str:
+def cpu_time(models: dict, pc_t, pc_t1, *, runs: int = 5) -> dict:
+    """Median process CPU milliseconds per ``predict`` with one onnxruntime thread, per model."""
+    import flowkit
+
+    out = {}
+    for name, path in models.items():
+        est = flowkit.Estimator(path, num_threads=1)
+        est.predict(pc_t, pc_t1)
+        times = []
+        for _ in range(runs):
+            t0 = time.process_time()
+            est.predict(pc_t, pc_t1)
+            times.append(1e3 * (time.process_time() - t0))
+        out[name] = float(np.median(times))
+    return out
+
+
+def format_table(results: dict, baseline: str, cpu_ms: dict | None = None) -> str:
     base = results[baseline]["wall_ms"]
     head = ["model", "grid", *STAGES[:-1], "total", f"vs {baseline}"]
+    if cpu_ms:
+        head.append("cpu ms, 1 thread")
     rows = [head]
     for name, r in results.items():
         st = r["stages"]
         rows.append([name, r["grid"], *[f"{st[s]:.1f}" for s in STAGES[:-1]], f"{r['wall_ms']:.1f}",
                      f"{base / r['wall_ms']:.1f}x faster" if name != baseline else "1.0x"])
+        if cpu_ms:
+            rows[-1].append(f"{cpu_ms[name]:.1f}")
     widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
     lines = [" | ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
     lines.insert(1, "-+-".join("-" * w for w in widths))
@@ -128,6 +152,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--no-cpu-time", action="store_true", help="skip the one-thread CPU-time pass")
     args = ap.parse_args(argv)
     if args.runs < 5:
         print("note: fewer than 5 runs; medians are noisy", file=sys.stderr)
@@ -138,14 +163,16 @@ def main(argv=None) -> int:
         else:
             models = export_configs(args.configs.split(","), tmp)
         results = measure(models, pc_t, pc_t1, threads=args.threads, runs=args.runs)
+        cpu_ms = None if args.no_cpu_time else cpu_time(models, pc_t, pc_t1, runs=args.runs)
     baseline = args.baseline or next(iter(results))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"pair {Path(args.pair).name}: {len(pc_t)} -> {len(pc_t1)} points; {args.threads} onnxruntime threads; "
           f"median of {args.runs} runs, ms; load average at the end {load:.1f} on {os.cpu_count()} CPUs")
-    print(format_table(results, baseline))
+    print(format_table(results, baseline, cpu_ms))
+    print("stage columns: median ms per stage with the same threads; total: median wall ms of predict_details")
     if args.json:
         Path(args.json).write_text(json.dumps({"pair": str(args.pair), "threads": args.threads, "runs": args.runs,
-                                               "results": results}, indent=2))
+                                               "results": results, "cpu_ms_1_thread": cpu_ms}, indent=2))
     return 0
 
 

@@ -192,32 +192,41 @@ class FastFlow3D(nn.Module):
         """Mean of the encoded point features per pillar (rows sorted by pillar, CSR offsets).
 
         Segment sums come from a float64 cumulative sum: float32 would lose
-        ~1e-3 of precision over 10^5 rows, float64 keeps it below 1e-9.
+        ~1e-3 of precision over 10^5 rows, float64 keeps it below 1e-9. The
+        running sum at the last row of each pillar minus that of the previous
+        pillar is the pillar's sum (only P rows are shifted, never all N).
         """
         x = self.pillar_net(points).double()
-        csum = torch.cat([x.new_zeros(1, x.shape[1]), torch.cumsum(x, dim=0)], dim=0)
-        sums = csum[offsets[1:]] - csum[offsets[:-1]]
+        ends = torch.cumsum(x, dim=0)[offsets[1:] - 1]
+        sums = ends - torch.cat([ends.new_zeros(1, x.shape[1]), ends[:-1]], dim=0)
         counts = (offsets[1:] - offsets[:-1]).to(torch.float64).unsqueeze(1)
         return (sums / counts).float()
 
     def pseudo_images(self, pillars_t, cells_t, pillars_t1, cells_t1, batch_size: int):
         """Scatter pillar features into the BEV canvases: (2B, C, H, W), frame t of pair b at 2b.
 
-        Cells are unique per frame, so this is a plain ScatterND without a reduction.
+        Every (pillar, channel) value goes to its own element of a flat NCHW
+        canvas: a ScatterND of unique indices without a reduction, and no
+        layout transpose afterwards.
         """
         g = self.cfg.grid
         hw = g.num_cells
-        # cell b*hw + c of pair b goes to canvas image 2b (t) or 2b + 1 (t+1).
-        slots = torch.cat([cells_t + (cells_t // hw) * hw, cells_t1 + (cells_t1 // hw) * hw + hw])
-        pillars = torch.cat([pillars_t, pillars_t1], dim=0)
-        canvas = pillars.new_zeros(2 * batch_size * hw, pillars.shape[1])
-        canvas = canvas.index_put((slots,), pillars)
-        return canvas.reshape(2 * batch_size, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+        c = pillars_t.shape[1]
+        # cell b*hw + k of pair b goes to image 2b (frame t) or 2b + 1 (frame t+1), at channel plane ch.
+        image = torch.cat([(cells_t // hw) * 2, (cells_t1 // hw) * 2 + 1])
+        cell = torch.cat([cells_t % hw, cells_t1 % hw])
+        index = (image * (c * hw) + cell).unsqueeze(1) + torch.arange(c, dtype=cell.dtype, device=cell.device) * hw
+        values = torch.cat([pillars_t, pillars_t1], dim=0)
+        canvas = values.new_zeros(2 * batch_size * c * hw)
+        canvas = canvas.index_put((index.reshape(-1),), values.reshape(-1))
+        return canvas.reshape(2 * batch_size, c, g.ny, g.nx)
 
     @staticmethod
-    def gather_cells(image, cells):
+    def gather_cells(image, cells, batch_size: int = 1):
         """Rows (P, C) of a (B, C, H, W) map at flat cells ``b * H * W + iy * W + ix``."""
-        flat = image.transpose(0, 1).reshape(image.shape[1], -1)
+        c = image.shape[1]
+        # With one pair the (C, H*W) view needs no transpose (the exported case).
+        flat = image.reshape(c, -1) if batch_size == 1 else image.transpose(0, 1).reshape(c, -1)
         return flat[:, cells].transpose(0, 1)
 
     def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_pillars_t,
@@ -229,13 +238,15 @@ class FastFlow3D(nn.Module):
         out, joined = self.unet(frames)
         # The head's first Linear acts on [joined feature, U-Net feature, offset]. The
         # map features are the same for all points of a pillar, so their share of
-        # the Linear runs once per pillar and is gathered per point: the same
-        # function as the per-point concat, with P instead of N map lookups.
+        # the Linear (and its bias) runs once per pillar and is gathered per point:
+        # the same function as the per-point concat, with P instead of N map lookups.
+        # addmm exports as one Gemm whose C input is the gathered pillar part.
         first, act, last = self.head
         n_map = first.in_features - 3
-        per_pillar = torch.cat([self.gather_cells(joined, pillar_cells_t), self.gather_cells(out, pillar_cells_t)], dim=1)
-        hidden = (per_pillar @ first.weight[:, :n_map].t())[point_pillars_t]
-        hidden = hidden + points_t[:, 6:9] @ first.weight[:, n_map:].t() + first.bias
+        per_pillar = torch.cat([self.gather_cells(joined, pillar_cells_t, batch_size),
+                                self.gather_cells(out, pillar_cells_t, batch_size)], dim=1)
+        pillar_hidden = torch.addmm(first.bias, per_pillar, first.weight[:, :n_map].t())
+        hidden = torch.addmm(pillar_hidden[point_pillars_t], points_t[:, 6:9], first.weight[:, n_map:].t())
         return last(act(hidden))
 
 
