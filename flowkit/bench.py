@@ -9,7 +9,12 @@ What is measured, and how:
   from ``Estimator.predict_details(...).timings_ms`` (validate, compensate,
   ground, voxelize, network = the ONNX run, assemble = scatter back to every
   input row). Every figure is the **median of ``repeats`` runs after
-  ``warmup`` runs**.
+  ``warmup`` runs**; on each cloud the methods are timed round-robin, so a
+  change in machine load hits all of them alike.
+- **CPU time with one thread** (``cpu_ms_1t``): process CPU time of one call
+  with one onnxruntime / torch thread. On a machine shared with other work,
+  wall time includes waiting for a core; this figure does not, and is close
+  to what an idle core takes.
 - **Peak RSS** of one model on one cloud, measured in a fresh subprocess per
   configuration (``resource.getrusage(RUSAGE_SELF).ru_maxrss``), so one
   configuration's memory does not leak into another's figure. It counts
@@ -17,7 +22,8 @@ What is measured, and how:
   two input clouds.
 - **Baselines timed in the same run**, on the same clouds: nearest neighbour
   (:func:`flowkit.baselines.nearest_neighbor_flow`), NSFP with a fixed small
-  iteration budget (:func:`nsfp_flow`; needs torch) and TrackFlow
+  iteration budget (:func:`nsfp_flow`, 20 steps by default, no early stop;
+  needs torch; on the real pair a only) and TrackFlow
   (:class:`flowkit.TrackFlow`). Ratios against nearest neighbour are printed,
   because absolute times on a shared machine move with its load.
 - Optionally the **stream**: :class:`flowkit.stream.FlowStream` per frame
@@ -47,7 +53,7 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
 DEFAULT_SIZES = (10_000, 50_000, 100_000, 300_000, 1_000_000)
 STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")
-NSFP_ITERATIONS = 50
+NSFP_ITERATIONS = 20
 
 
 # ----------------------------------------------------------------------------- timing
@@ -305,7 +311,10 @@ class BenchConfig:
     warmup: int = 1
     memory: bool = True
     nsfp_iterations: int = NSFP_ITERATIONS
-    baseline_max_points: dict = field(default_factory=lambda: {"nsfp": 100_000, "trackflow": 300_000, "nn": 10 ** 9})
+    # TrackFlow's geometric detector and NSFP are slow on big clouds; NSFP runs on the real pairs only
+    # (its cost is set by the iteration budget and its 8192-point samples, hardly by the cloud size).
+    baseline_max_points: dict = field(default_factory=lambda: {"trackflow": 300_000, "nn": 10 ** 9})
+    nsfp_clouds: tuple = ("real_a",)
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
     progress: bool = True
 
@@ -316,30 +325,59 @@ def _log(cfg: BenchConfig, text: str) -> None:
 
 
 def run(cfg: BenchConfig) -> dict:
-    """Run every model and baseline on every cloud; returns {"rows": [...], "stream": [...], "env": {...}}."""
+    """Run every model and baseline on every cloud; returns {"rows": [...], "stream": [...], "env": {...}}.
+
+    On each cloud all methods are timed round-robin (run k of every method,
+    then run k+1), so a change in machine load hits them alike and the ratios
+    hold. Each row also has ``cpu_ms_1t``: median process CPU time of one call
+    with one thread, which on a busy machine is close to what an idle core
+    would take (wall time there is inflated by waiting for a core).
+    """
     from flowkit.estimator import Estimator
 
+    estimators = {label: Estimator(path, num_threads=cfg.threads) for label, path in cfg.models.items()}
+    single = {label: Estimator(path, num_threads=1) for label, path in cfg.models.items()}
+    baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
+                 for name in cfg.baselines}
+    baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)
+                    for name in cfg.baselines}
     rows = []
-    for label, path in cfg.models.items():
-        est = Estimator(path, num_threads=cfg.threads)
-        for cloud in cfg.clouds:
-            _log(cfg, f"[bench] {label} on {cloud.name} ({cloud.points} points)")
-            r = time_predict(est, cloud.pc_t, cloud.pc_t1, ego_motion=cloud.ego_motion,
-                             repeats=cfg.repeats, warmup=cfg.warmup)
-            row = {"method": label, "kind": "model", "cloud": cloud.name, "points": cloud.points, **r}
-            if cfg.memory:
-                row.update(peak_rss_mb(path, cloud, threads=cfg.threads))
+    for cloud in cfg.clouds:
+        args = (cloud.pc_t, cloud.pc_t1)
+        kw = {"ego_motion": cloud.ego_motion}
+        methods = [(label, "model", est.predict, single[label].predict) for label, est in estimators.items()]
+        methods += [(name, "baseline", fn, baselines_1t[name]) for name, fn in baselines.items()
+                    if cloud.points <= cfg.baseline_max_points.get(name, 10 ** 9)
+                    and (name != "nsfp" or cloud.name in cfg.nsfp_clouds)]
+        _log(cfg, f"[bench] {cloud.name} ({cloud.points} points): {', '.join(m[0] for m in methods)}")
+        wall = {m[0]: [] for m in methods}
+        cpu = {m[0]: [] for m in methods}
+        stages = {label: {s: [] for s in STAGES} for label in estimators}
+        for label, _, fn, fn1 in methods:
+            for _ in range(cfg.warmup):
+                fn(*args, **kw)
+                fn1(*args, **kw)
+        for _ in range(cfg.repeats):
+            for label, kind, fn, fn1 in methods:
+                t0 = time.perf_counter()
+                fn(*args, **kw)
+                wall[label].append(1e3 * (time.perf_counter() - t0))
+                c0 = time.process_time()
+                fn1(*args, **kw)
+                cpu[label].append(1e3 * (time.process_time() - c0))
+                if kind == "model":
+                    t = estimators[label].predict_details(*args, **kw).timings_ms
+                    for s in STAGES:
+                        stages[label][s].append(t.get(s, 0.0))
+        for label, kind, _, _ in methods:
+            row = {"method": label, "kind": kind, "cloud": cloud.name, "points": cloud.points,
+                   "median_ms": float(statistics.median(wall[label])), "min_ms": float(min(wall[label])),
+                   "cpu_ms_1t": float(statistics.median(cpu[label])), "runs": cfg.repeats}
+            if kind == "model":
+                row["stages_ms"] = {s: float(statistics.median(v)) for s, v in stages[label].items()}
+                if cfg.memory:
+                    row.update(peak_rss_mb(cfg.models[label], cloud, threads=cfg.threads))
             rows.append(row)
-    for name in cfg.baselines:
-        method = baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
-        for cloud in cfg.clouds:
-            if cloud.points > cfg.baseline_max_points.get(name, 10 ** 9):
-                continue
-            _log(cfg, f"[bench] baseline {name} on {cloud.name} ({cloud.points} points)")
-            t, _ = time_calls(lambda: method(cloud.pc_t, cloud.pc_t1, ego_motion=cloud.ego_motion),
-                              repeats=cfg.repeats, warmup=cfg.warmup)
-            rows.append({"method": name, "kind": "baseline", "cloud": cloud.name, "points": cloud.points,
-                         "median_ms": t.median_ms, "min_ms": t.min_ms, "runs": cfg.repeats})
     _add_ratios(rows)
     stream = []
     if cfg.stream_frames:
@@ -422,11 +460,11 @@ def _fmt(x, digits: int = 1) -> str:
 def format_table(result: dict) -> str:
     """Markdown tables: latency per method and cloud, stage breakdown, stream speedup."""
     rows = result["rows"]
-    lines = ["| method | cloud | points | median ms | min ms | x NN | peak RSS MB |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| method | cloud | points | median ms | min ms | x NN | CPU ms, 1 thread | peak RSS MB |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['cloud']} | {r['points']} | {_fmt(r['median_ms'])} | {_fmt(r['min_ms'])} "
-                     f"| {_fmt(r.get('x_nn'), 2)} | {_fmt(r.get('peak_rss_mb'), 0)} |")
+                     f"| {_fmt(r.get('x_nn'), 2)} | {_fmt(r.get('cpu_ms_1t'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
     models = [r for r in rows if r["kind"] == "model"]
     if models:
         lines += ["", "Per-stage medians (ms) of predict_details:", "",

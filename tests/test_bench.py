@@ -46,7 +46,7 @@ def test_run_table_memory_and_plot(tmp_path):
     rows = {(r["method"], r["cloud"]): r for r in result["rows"]}
     r = rows[("cpu", "sim_5k")]
     assert r["runs"] == 2 and r["median_ms"] > 0 and set(bench.STAGES) <= set(r["stages_ms"])
-    assert r["stages_ms"]["network"] > 0
+    assert r["stages_ms"]["network"] > 0 and r["cpu_ms_1t"] > 0
     assert 0 < r["rss_before_predict_mb"] <= r["peak_rss_mb"]
     assert rows[("nn", "sim_5k")]["x_nn"] == pytest.approx(1.0)
     assert r["x_nn"] == pytest.approx(r["median_ms"] / rows[("nn", "sim_5k")]["median_ms"])
