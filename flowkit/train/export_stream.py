@@ -60,9 +60,12 @@ class FrameEncoder(nn.Module):
         m = self.model
         g = m.cfg.grid
         pillars = m.pillar_average(points, pillar_offsets)
-        # The same unique-cell scatter as FastFlow3D.pseudo_images, for one image.
-        canvas = pillars.new_zeros(g.num_cells, pillars.shape[1]).index_put((pillar_cells,), pillars)
-        x = canvas.reshape(1, g.ny, g.nx, -1).permute(0, 3, 1, 2)
+        # One image of FastFlow3D.pseudo_images: each (pillar, channel) value to its own
+        # element of a flat NCHW canvas (unique indices, no reduction, no transpose).
+        c, hw = pillars.shape[1], g.num_cells
+        index = pillar_cells.unsqueeze(1) + torch.arange(c, dtype=pillar_cells.dtype) * hw
+        canvas = pillars.new_zeros(c * hw).index_put((index.reshape(-1),), pillars.reshape(-1))
+        x = canvas.reshape(1, c, g.ny, g.nx)
         levels = [x]
         for stage in m.unet.encoder:
             x = stage(x)
@@ -93,8 +96,8 @@ class PairDecoder(nn.Module):
         first, act, last = m.head
         n_map = first.in_features - 3
         per_pillar = torch.cat([m.gather_cells(joined[0], pillar_cells_t), m.gather_cells(out, pillar_cells_t)], dim=1)
-        hidden = (per_pillar @ first.weight[:, :n_map].t())[point_pillars_t]
-        hidden = hidden + points_t[:, 6:9] @ first.weight[:, n_map:].t() + first.bias
+        pillar_hidden = torch.addmm(first.bias, per_pillar, first.weight[:, :n_map].t())
+        hidden = torch.addmm(pillar_hidden[point_pillars_t], points_t[:, 6:9], first.weight[:, n_map:].t())
         return last(act(hidden))
 
 
