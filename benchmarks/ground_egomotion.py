@@ -16,8 +16,9 @@ truth is the identity) and the real pair b (no poses: pc1 is moved by a known
 transform and the estimate must move with it). Baseline in the same run:
 flowkit.baselines.icp_transform (point-to-point trimmed ICP).
 
-Latency: median wall time of ``--runs`` runs after a warm-up, with numpy,
-BLAS and scipy limited to 2 threads.
+Latency: median wall and CPU time of ``--runs`` runs after a warm-up, with
+BLAS limited to 2 threads (the KD-tree queries run on one). On a shared
+machine read the CPU figures and the ratios to the baseline of the same run.
 """
 from __future__ import annotations
 
@@ -87,13 +88,18 @@ def optional_methods():
 
 
 def median_ms(fn, runs):
+    """Median wall and CPU (this process, all threads) milliseconds over ``runs`` calls.
+
+    On a shared machine the wall time includes waiting for other processes;
+    the CPU time does not, so both are printed."""
     fn()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(runs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def errors(T, truth):
@@ -134,7 +140,7 @@ def ground_section(methods, sensors, seeds, runs):
         print(f"| {name} | {100 * m.mean():.1f} % | {100 * m[objects].mean():.1f} % | "
               f"{100 * m[moving].mean():.1f} % | {100 * mb.mean():.1f} % |")
 
-    print(f"\n## Ground removal latency (median of {runs}, ms)")
+    print(f"\n## Ground removal latency (median of {runs}; wall ms / CPU ms)")
     big = make_sequence(10, frames=1, sensor="vls128")[0].xyz
     clouds = {"pair a (81k)": a["pc0"], "pair b (88k)": b["pc0"][:, :3],
               f"sim hdl64 ({len(frames['hdl64'][0].xyz) // 1000}k)": frames["hdl64"][0].xyz if "hdl64" in frames else None,
@@ -144,7 +150,7 @@ def ground_section(methods, sensors, seeds, runs):
     for cname, xyz in clouds.items():
         if xyz is None:
             continue
-        row = [f"{median_ms(lambda: fn(xyz), runs):.1f}" for fn in methods.values()]
+        row = ["%.1f / %.1f" % median_ms(lambda: fn(xyz), runs) for fn in methods.values()]
         print(f"| {cname} | " + " | ".join(row) + " |")
 
 
@@ -166,7 +172,7 @@ def ego_cases(quick):
 
 def ego_section(quick, runs):
     print("\n## Ego motion: error against known motion")
-    print("| data | pairs | mean true motion | method | transl. err median / max (cm) | rot. err median / max (deg) | median time (ms) |")
+    print("| data | pairs | mean true motion | method | transl. err median / max (cm) | rot. err median / max (deg) | median CPU ms |")
     print("|---|---|---|---|---|---|---|")
     groups = {}
     for name, a, b, truth in ego_cases(quick):
@@ -186,9 +192,9 @@ def ego_section(quick, runs):
         for mname, fn in (("flowkit.egomotion.estimate", ours), ("baseline point-to-point ICP", p2p)):
             errs, times = [], []
             for a, b, truth in items:
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 T = fn(a, b)
-                times.append(time.perf_counter() - t0)
+                times.append(time.process_time() - t0)
                 errs.append(errors(T, truth))
             e = np.array(errs)
             print(f"| {name} | {len(items)} | {motion:.2f} m | {mname} | {np.median(e[:, 0]):.2f} / {e[:, 0].max():.2f} | "
@@ -215,14 +221,16 @@ def ego_section(quick, runs):
           f"{100 * np.median(d_est):.2f} cm aligned; within 5 cm: {100 * (d_id < 0.05).mean():.1f} % -> "
           f"{100 * (d_est < 0.05).mean():.1f} %")
     print(f"- pc1 moved by a known 1.56 m / 2.9 deg transform: estimate follows it within {t_err:.2f} cm, {r_err:.3f} deg")
-    print(f"\n## Ego-motion latency on the real pairs (median of {runs}, ms)")
+    print(f"\n## Ego-motion latency on the real pairs (median of {runs}; wall ms / CPU ms)")
     a = np.load(REAL / "av2_pair_a.npz")
-    print("| pair | estimate | baseline point-to-point ICP | ratio |")
-    print("|---|---|---|---|")
+    print("| pair | estimate | baseline point-to-point ICP | ratio (wall, CPU) | ground_mask alone |")
+    print("|---|---|---|---|---|")
     for pname, x, y in (("pair a", a["pc0"], a["pc1"]), ("pair b", pc0, pc1)):
         t_ours = median_ms(lambda: ours(x, y), runs)
         t_base = median_ms(lambda: p2p(x, y), runs)
-        print(f"| {pname} | {t_ours:.0f} | {t_base:.0f} | {t_ours / t_base:.2f} |")
+        t_gm = median_ms(lambda: ground_mask(x), runs)
+        print(f"| {pname} | {t_ours[0]:.0f} / {t_ours[1]:.0f} | {t_base[0]:.0f} / {t_base[1]:.0f} | "
+              f"{t_ours[0] / t_base[0]:.2f}, {t_ours[1] / t_base[1]:.2f} | {t_gm[0]:.1f} / {t_gm[1]:.1f} |")
 
 
 def main():
