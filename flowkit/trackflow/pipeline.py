@@ -72,6 +72,13 @@ class TrackFlow:
     and the time per stage in ms.
     """
 
+    # Refinement constants (m): a box motion below _small counts as "barely
+    # moved"; if its points then already overlap the next sweep within
+    # _settled on average, ICP is skipped. A motion must also cost less than
+    # _ratio x the static cost to win.
+    _small, _settled, _ratio = 0.05, 0.05, 0.8
+    _icp_labels = frozenset({PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN})
+
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
                  static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
                  max_yaw_rate: float = 0.2, max_climb: float = 0.1, **tracker_options):
@@ -90,8 +97,6 @@ class TrackFlow:
         self.max_speed = {**MAX_SPEED, **(max_speed or {})}
         self.max_yaw_rate = float(max_yaw_rate)
         self.max_climb = float(max_climb)
-        self._small, self._ratio = 0.05, 0.8
-        self._icp_labels = {PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN}
         self.static_speed = float(static_speed)
         self.tracker_config = TrackerConfig(**tracker_options)
         self.last_info: dict = {}
@@ -285,6 +290,9 @@ class TrackFlow:
             static_cost = alignment_cost(src, tree, eye)
             best, best_cost = eye, static_cost
             small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < self._small
+            if small and static_cost < self._settled:
+                out[m] = eye  # the box barely moved and its points already overlap: static, skip ICP
+                continue
             candidates = [] if small else [M[m]]  # the box motion itself competes too
             inits = () if int(boxes_t.label[m]) not in self._icp_labels else (eye,) if small else (eye, M[m])
             for start in inits:
