@@ -122,3 +122,14 @@ def test_sim_world(sensor, min_precision, min_recall, max_objects):
         assert recall >= min_recall, recall
         assert m[objects].mean() <= max_objects, m[objects].mean()
         assert ground_mask(f.xyz[~g]).mean() <= 0.02
+
+
+def test_runtime_path_needs_numpy_only():
+    # ground_mask runs inside every predict; it must not pull in scipy (or torch).
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from flowkit.ground import ground_mask; import flowkit.egomotion; "
+            "ground_mask(np.random.default_rng(0).normal(size=(1000, 3))); "
+            "bad = [m for m in ('scipy', 'torch') if m in sys.modules]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
