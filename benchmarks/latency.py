@@ -81,7 +81,11 @@ def time_predict(estimator, pc_t, pc_t1, *, runs: int = 5, warmup: int = 1, ego_
 
 
 def measure(models: dict, pc_t, pc_t1, *, threads: int = 2, runs: int = 5, warmup: int = 1) -> dict:
-    """``time_predict`` for each {name: onnx path}; models are timed round-robin to share machine noise."""
+    """``time_predict`` for each {name: onnx path}; models are timed round-robin to share machine noise.
+
+    Each timed call follows an untimed call of the same model, so it never
+    competes with another session's onnxruntime threads still spinning down.
+    """
     import flowkit
 
     ests = {name: flowkit.Estimator(path, num_threads=threads) for name, path in models.items()}
@@ -91,7 +95,7 @@ def measure(models: dict, pc_t, pc_t1, *, threads: int = 2, runs: int = 5, warmu
     results = {name: {"stages": {s: [] for s in STAGES}, "wall": []} for name in ests}
     for _ in range(runs):
         for name, est in ests.items():
-            r = time_predict(est, pc_t, pc_t1, runs=1, warmup=0)
+            r = time_predict(est, pc_t, pc_t1, runs=1, warmup=1)
             for s in STAGES:
                 results[name]["stages"][s].append(r["stages"][s])
             results[name]["wall"].append(r["wall_ms"])
