@@ -22,6 +22,16 @@ GROUND = -1   # primitive index reported for height-field hits
 MISS = -2     # primitive index reported for rays that hit nothing
 
 
+def rotate(x: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``x @ R.T`` for (N, 3) rows, without BLAS.
+
+    A matrix product with an inner size of 3 gains nothing from BLAS, and a
+    threaded BLAS on a busy machine makes it many times slower than these
+    three broadcast multiply-adds.
+    """
+    return x[:, 0:1] * R[:, 0] + x[:, 1:2] * R[:, 1] + x[:, 2:3] * R[:, 2]
+
+
 @dataclass
 class Primitives:
     """Struct of arrays, one row per primitive."""
@@ -56,7 +66,7 @@ class Primitives:
     def moved(self, pose: np.ndarray) -> "Primitives":
         """These primitives (given in an object's frame) placed by a 4x4 world <- object pose."""
         Rp = pose[:3, :3]
-        return Primitives(self.kind, Rp @ self.R, self.c @ Rp.T + pose[:3, 3], self.size, self.owner,
+        return Primitives(self.kind, Rp @ self.R, rotate(self.c, Rp) + pose[:3, 3], self.size, self.owner,
                           self.reflect, self.porosity)
 
     def bounding_radius_xy(self) -> np.ndarray:
@@ -142,7 +152,7 @@ def _hit_cylinder(o, d, half):
 
 def _hit_sphere(o, d, half):
     r = half[0]
-    b = 2 * (d @ o)
+    b = 2 * (d[:, 0] * o[0] + d[:, 1] * o[1] + d[:, 2] * o[2])
     c = o @ o - r * r
     disc = b * b - 4 * c
     t = (-b - np.sqrt(np.maximum(disc, 0))) / 2
@@ -183,21 +193,35 @@ def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal, c
     az = np.arctan2(dirs[:, 1], dirs[:, 0])
     order = np.argsort(az, kind="stable")
     az_sorted = az[order]
-    rel = prims.c[:, :2] - origin[:2]
+    dz_sorted = dirs[order, 2]
+    rel = prims.c - origin
     dist = np.hypot(rel[:, 0], rel[:, 1])
+    dist3 = np.linalg.norm(rel, axis=1)
     rad = prims.bounding_radius_xy()
     center_az = np.arctan2(rel[:, 1], rel[:, 0])
-    for p in np.flatnonzero(dist - rad < max_range):
-        if not cull or dist[p] <= rad[p] + 1e-6:
+    center_el = np.arctan2(rel[:, 2], dist)
+    # Nearest first: rays stopped by something near skip everything behind it.
+    for p in np.argsort(dist3):
+        if dist[p] - rad[p] >= max_range:
+            continue
+        if not cull:
             sel = order
+        elif dist3[p] <= rad[p] + 1e-6:
+            sel = order[best[order] > 0]
         else:
-            half = np.arcsin(min(1.0, rad[p] / dist[p])) + 1e-3
-            sel = _azimuth_slice(order, az_sorted, center_az[p] - half, center_az[p] + half)
+            half = np.arcsin(min(1.0, rad[p] / dist[p])) + 1e-3 if dist[p] > rad[p] else np.pi
+            spans = _azimuth_range(az_sorted, center_az[p] - half, center_az[p] + half)
+            half_el = np.arcsin(rad[p] / dist3[p]) + 1e-3
+            z_lo = np.sin(max(center_el[p] - half_el, -np.pi / 2))
+            z_hi = np.sin(min(center_el[p] + half_el, np.pi / 2))
+            sel, dz = _take(order, spans), _take(dz_sorted, spans)
+            sel = sel[(dz >= z_lo) & (dz <= z_hi)]
+            sel = sel[best[sel] > dist3[p] - rad[p]]
         if len(sel) == 0:
             continue
         R = prims.R[p]
         o_local = (origin - prims.c[p]) @ R
-        d_local = dirs[sel] @ R
+        d_local = rotate(dirs[sel], R.T)
         t, n_local = _HIT[int(prims.kind[p])](o_local, d_local, prims.size[p])
         if prims.porosity[p] > 0:
             t = np.where(rng.random(len(t)) < prims.porosity[p], np.inf, t)
@@ -207,7 +231,28 @@ def _cast_primitives(origin, dirs, prims, max_range, rng, best, index, normal, c
         idx = sel[closer]
         best[idx] = t[closer]
         index[idx] = p
-        normal[idx] = n_local[closer] @ R.T
+        normal[idx] = rotate(n_local[closer], R)
+
+
+def _take(a, spans):
+    """a over one or two (start, stop) spans."""
+    if len(spans) == 1:
+        return a[spans[0][0]:spans[0][1]]
+    return np.concatenate([a[i0:i1] for i0, i1 in spans])
+
+
+def _azimuth_range(az_sorted, lo, hi):
+    """Spans of positions of the sorted azimuths inside [lo, hi], wrapping at +-pi."""
+    n = len(az_sorted)
+    if hi - lo >= 2 * np.pi:
+        return [(0, n)]
+    lo = (lo + np.pi) % (2 * np.pi) - np.pi
+    hi = (hi + np.pi) % (2 * np.pi) - np.pi
+    i0 = int(np.searchsorted(az_sorted, lo, "left"))
+    i1 = int(np.searchsorted(az_sorted, hi, "right"))
+    if lo <= hi:
+        return [(i0, i1)]
+    return [(i0, n), (0, i1)]  # the interval crosses +-pi
 
 
 def _finish(origin, dirs, best, index, normal, height_fn):
@@ -221,19 +266,6 @@ def _finish(origin, dirs, best, index, normal, height_fn):
         nrm = np.stack([-gx, -gy, np.ones_like(gx)], axis=1)
         normal[g] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
     return best, index, normal
-
-
-def _azimuth_slice(order, az_sorted, lo, hi):
-    """Indices of rays with azimuth in [lo, hi], handling the wrap at +-pi."""
-    if hi - lo >= 2 * np.pi:
-        return order
-    lo = (lo + np.pi) % (2 * np.pi) - np.pi
-    hi = (hi + np.pi) % (2 * np.pi) - np.pi
-    i0 = np.searchsorted(az_sorted, lo, "left")
-    i1 = np.searchsorted(az_sorted, hi, "right")
-    if lo <= hi:
-        return order[i0:i1]
-    return np.concatenate([order[i0:], order[:i1]])
 
 
 def ground_hit(origin, dirs, height_fn, max_range, limit=None, samples: int = 5, refine: int = 9):
@@ -255,7 +287,7 @@ def ground_hit(origin, dirs, height_fn, max_range, limit=None, samples: int = 5,
     normal = np.array([-a, -b, 1.0])
     # Signed height of the origin over the plane and the ray's rate of descent towards it.
     h0 = origin[2] - (a * origin[0] + b * origin[1] + c)
-    rate = dirs @ normal
+    rate = dirs[:, 0] * normal[0] + dirs[:, 1] * normal[1] + dirs[:, 2] * normal[2]
     cand = np.flatnonzero(rate < -1e-4)
     if len(cand) == 0:
         return t_out

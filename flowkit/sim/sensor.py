@@ -54,7 +54,7 @@ class SensorConfig:
         if self.tilt:
             a = np.deg2rad(self.tilt)  # pitch down: rotate +x towards -z
             R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-            d = d @ R.T
+            d = d @ R.T  # once per sensor
         return d
 
     def _untilted(self) -> np.ndarray:

@@ -6,7 +6,7 @@ import numpy as np
 from flowkit.frame import Frame
 from flowkit.geometry import invert_rigid
 from flowkit.sim.classes import CLASS_NAMES
-from flowkit.sim.raycast import GROUND, MISS, cast
+from flowkit.sim.raycast import GROUND, MISS, cast, rotate
 from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
 
@@ -77,7 +77,7 @@ def render(world, cfg: SensorConfig, frames: int, seed: int) -> list[Frame]:
 def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = True) -> Frame:
     R = E0[:3, :3]
     origin = E0[:3, 3] + R[:, 2] * cfg.mount_height
-    dirs = dirs_sensor @ R.T
+    dirs = rotate(dirs_sensor, R)
     prims = world.scene(A0, E0[:2, 3], cfg.max_range)
     rng_t, index, normal = cast(origin, dirs, prims, cfg.max_range, rng, world.terrain, cull=cull)
     keep = np.isfinite(rng_t) & (rng_t >= cfg.min_range) & (rng_t <= cfg.max_range) & (index != MISS)
@@ -100,11 +100,11 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
             continue  # parked or standing: exactly zero object motion
         sel = owner == a
         M = A1[a] @ invert_rigid(A0[a])
-        qw[sel] = pw[sel] @ M[:3, :3].T + M[:3, 3]
+        qw[sel] = rotate(pw[sel], M[:3, :3]) + M[:3, 3]
     inv0, inv1 = invert_rigid(E0), invert_rigid(E1)
-    p_ego = pw @ inv0[:3, :3].T + inv0[:3, 3]
-    flow = (qw @ inv1[:3, :3].T + inv1[:3, 3]) - p_ego
-    flow_comp = (qw - pw) @ inv0[:3, :3].T
+    p_ego = rotate(pw, inv0[:3, :3]) + inv0[:3, 3]
+    flow = (rotate(qw, inv1[:3, :3]) + inv1[:3, 3]) - p_ego
+    flow_comp = rotate(qw - pw, inv0[:3, :3])
 
     n_cls = len(world.class_names)
     classes = np.full(len(idx), -1, np.int16)
