@@ -90,3 +90,19 @@ def test_missing_or_mismatched_stream_files(model, tmp_path):
     # The one-graph Estimator refuses a streaming graph with a clear message.
     with pytest.raises(ValueError, match="inputs"):
         flowkit.Estimator(enc)
+
+
+def test_stream_pair_from_an_exported_file_alone(model, tmp_path, real_pair_a):
+    """The weights of a shipped .onnx are carried into the stream graphs without its checkpoint."""
+    pytest.importorskip("torch")
+    from flowkit.train.export_stream import export_from_onnx
+
+    copy = tmp_path / "shipped.onnx"
+    shutil.copy(model, copy)
+    enc, dec = export_from_onnx(copy)
+    assert (enc, dec) == stream_paths(copy)
+    stream = FlowStream(copy, num_threads=2)
+    stream.push(real_pair_a["pc0"])
+    got = stream.push(real_pair_a["pc1"])
+    want = flowkit.Estimator(copy, num_threads=2).predict(real_pair_a["pc0"], real_pair_a["pc1"])
+    assert np.nanmax(np.abs(got - want)) <= 1e-5

@@ -24,10 +24,13 @@ runtime (:class:`flowkit.stream.FlowStream`) refuses a mismatched pair.
 
 Usage::
 
-    python -m flowkit.train.export_stream student.pt -o models/zeroflow.onnx
+    python -m flowkit.train.export_stream models/zeroflow.onnx             # from the exported file
+    python -m flowkit.train.export_stream student.pt -o models/zeroflow.onnx  # from a checkpoint
 
-writes ``models/zeroflow.encoder.onnx`` and ``models/zeroflow.decoder.onnx``
+Either writes ``models/zeroflow.encoder.onnx`` and ``models/zeroflow.decoder.onnx``
 (the names :class:`~flowkit.stream.FlowStream` looks for next to a model).
+From an exported file the weights are carried over by :func:`export_from_onnx`
+and the result is checked against the file itself.
 """
 from __future__ import annotations
 
@@ -225,16 +228,136 @@ def _verify(enc_path, dec_path, enc_args, dec_args, levels_t, flow, tol: float =
                            f"decoder {diff_dec:.3g} (tolerance {tol})")
 
 
+def _randomize(model: FastFlow3D, seed: int = 0) -> FastFlow3D:
+    """Give every parameter and BatchNorm statistic a distinct random value (see export_from_onnx)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, t in list(model.named_parameters()) + list(model.named_buffers()):
+            if t.dtype.is_floating_point:
+                t.copy_(torch.rand(t.shape, generator=g) * 0.5 + (0.5 if "running_var" in name else -0.25))
+    return model.eval()
+
+
+def _by_value(proto) -> dict:
+    """{(dtype, dims, bytes digest): initializer name} for an onnx graph."""
+    from onnx import numpy_helper
+
+    out = {}
+    for init in proto.graph.initializer:
+        a = numpy_helper.to_array(init)
+        out[(a.dtype.str, a.shape, hashlib.sha256(a.tobytes()).hexdigest())] = init.name
+    return out
+
+
+def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -> tuple[Path, Path]:
+    """Write the streaming pair of an exported one-graph model, without its torch checkpoint.
+
+    How the weights get across: a reference student of the same config gets
+    distinct random values in every parameter, and is exported both ways
+    (one graph with :func:`flowkit.train.export_onnx.export`, and the
+    stream pair). Every weight-derived tensor (BatchNorm folded into a conv,
+    a split head matrix) then has the same value in the reference one-graph
+    file and in the stream files, so matching values tell which one-graph
+    initializer each stream initializer is. The shipped file's initializer of
+    that name is copied in. This needs the shipped file to come from the same
+    export code (same initializer names and shapes), which is checked, and the
+    result is checked against the one-graph model on ``verify_pair`` (an .npz
+    with pc0/pc1; default the real pair a when present, else a sim pair).
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    from flowkit.train.export_onnx import export
+    from flowkit.train.student import FastFlow3DConfig
+
+    model_path = Path(model_path)
+    meta = model_meta.read(model_path)
+    cfg = FastFlow3DConfig.from_dict(meta["model"]["config"])
+    shipped = onnx.load(str(model_path))
+    shipped_init = {i.name: i for i in shipped.graph.initializer}
+    enc_path, dec_path = stream_paths(model_path)
+    with tempfile.TemporaryDirectory() as tmp:
+        ref = _randomize(FastFlow3D(cfg))
+        ref_path = Path(tmp) / "ref.onnx"
+        export(ref, ref_path)
+        ref_proto = onnx.load(str(ref_path))
+        ref_shapes = {i.name: tuple(i.dims) for i in ref_proto.graph.initializer}
+        if ref_shapes != {n: tuple(i.dims) for n, i in shipped_init.items()}:
+            raise ValueError(f"{model_path} was exported by other export code than this flowkit's "
+                             "(its initializers differ); export the stream pair from the training checkpoint instead")
+        ref_values = _by_value(ref_proto)
+        export_stream(ref, Path(tmp) / "ref_stream.onnx", verify=False)
+        written = []
+        for role, dst in (("encoder", enc_path), ("decoder", dec_path)):
+            proto = onnx.load(str(Path(tmp) / f"ref_stream.{role}.onnx"))
+            for init in proto.graph.initializer:
+                a = numpy_helper.to_array(init)
+                name = ref_values.get((a.dtype.str, a.shape, hashlib.sha256(a.tobytes()).hexdigest()))
+                if name is not None:
+                    own = init.name  # the stream graph's nodes refer to this name
+                    init.CopyFrom(shipped_init[name])
+                    init.name = own
+            del proto.metadata_props[:]
+            model_meta.write(proto, meta)
+            entry = proto.metadata_props.add()
+            entry.key = STREAM_KEY
+            entry.value = json.dumps({"format": STREAM_FORMAT, "role": role, "weights": _file_fingerprint(model_path),
+                                      "levels": len(cfg.encoder_channels) + 1})
+            out = Path(tmp) / f"{role}.onnx"
+            onnx.save(proto, str(out))
+            written.append(out)
+        diff = _check_against_one_graph(model_path, *written, verify_pair)
+        if not diff <= tolerance:
+            raise RuntimeError(f"stream pair built from {model_path} differs from it by {diff:.3g} m "
+                               f"(tolerance {tolerance:g}); no files written")
+        os.replace(written[0], enc_path)
+        os.replace(written[1], dec_path)
+    return enc_path, dec_path
+
+
+def _file_fingerprint(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _check_against_one_graph(model_path, enc, dec, verify_pair=None) -> float:
+    """Max abs difference (m) between Estimator.predict and FlowStream on one pair."""
+    from flowkit.bench import REAL_DIR, sim_pair
+    from flowkit.estimator import Estimator
+    from flowkit.stream import FlowStream
+
+    verify_pair = verify_pair or REAL_DIR / "av2_pair_a.npz"
+    if Path(verify_pair).exists():
+        with np.load(verify_pair) as d:
+            a, b = d["pc0"][:, :3], d["pc1"][:, :3]
+    else:
+        c = sim_pair(30_000)
+        a, b = c.pc_t, c.pc_t1  # one common frame is not needed for the comparison itself
+    want = Estimator(model_path, num_threads=2).predict(a, b)
+    stream = FlowStream(encoder=enc, decoder=dec, num_threads=2)
+    stream.push(a)
+    got = stream.push(b)
+    return float(np.nanmax(np.abs(got - want))) if len(got) else 0.0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m flowkit.train.export_stream",
-        description="Write the streaming pair (X.encoder.onnx, X.decoder.onnx) of a FastFlow3D student.")
-    parser.add_argument("checkpoint", help="student checkpoint (.pt) as written by the training code, "
-                        "or a config name ('paper', 'cpu') for random weights")
-    parser.add_argument("-o", "--output", required=True, help="path of the one-graph model, e.g. models/zeroflow.onnx")
+        description="Write the streaming pair (X.encoder.onnx, X.decoder.onnx) of a FastFlow3D student, "
+                    "for flowkit.stream.FlowStream.")
+    parser.add_argument("source", help="an exported model X.onnx (its weights are carried over; writes next to it), "
+                        "a training checkpoint (.pt, flowkit.train.train_loop), or a config name "
+                        "('paper', 'cpu') for random weights")
+    parser.add_argument("-o", "--output", help="path of the one-graph model the pair belongs to, e.g. "
+                        "models/zeroflow.onnx (needed unless SOURCE is an .onnx file)")
     args = parser.parse_args(argv)
-    model = load_student(args.checkpoint)
-    enc, dec = export_stream(model, args.output)
+    if args.source.endswith(".onnx"):
+        if args.output and Path(args.output).resolve() != Path(args.source).resolve():
+            parser.error("with an .onnx SOURCE the pair is written next to it; leave out -o")
+        enc, dec = export_from_onnx(args.source)
+    else:
+        if not args.output:
+            parser.error("-o/--output is required for a checkpoint or config name")
+        enc, dec = export_stream(load_student(args.source), args.output)
     print(f"wrote {enc} and {dec}")
     return 0
 
@@ -247,9 +370,10 @@ def load_student(checkpoint) -> FastFlow3D:
         torch.manual_seed(0)
         return FastFlow3D(str(checkpoint)).eval()
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    cfg = state.get("config") if isinstance(state, dict) else None
+    # Training checkpoints (flowkit.train.train_loop) store the config under "student".
+    cfg = (state.get("student") or state.get("config")) if isinstance(state, dict) else None
     if cfg is None or "model" not in state:
-        raise ValueError(f"{checkpoint}: expected a dict with 'config' and 'model' (state dict) entries")
+        raise ValueError(f"{checkpoint}: expected a training checkpoint with 'student' (config) and 'model' (state dict)")
     cfg = FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
     model = FastFlow3D(cfg)
     model.load_state_dict(state["model"])
