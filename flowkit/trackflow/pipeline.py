@@ -78,6 +78,7 @@ class TrackFlow:
     # _ratio x the static cost to win.
     _small, _settled, _ratio = 0.05, 0.05, 0.8
     _icp_labels = frozenset({PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN})
+    _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: ICP yaw is noise (sim val 0.591 -> 0.559)
 
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
                  static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
@@ -296,7 +297,7 @@ class TrackFlow:
             candidates = [] if small else [M[m]]  # the box motion itself competes too
             inits = () if int(boxes_t.label[m]) not in self._icp_labels else (eye,) if small else (eye, M[m])
             for start in inits:
-                R = refine_motion(src, tree, dst, start)
+                R = refine_motion(src, tree, dst, start, rotate=int(boxes_t.label[m]) not in self._translate_only)
                 if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.5:
                     candidates.append(R)  # else too few matches, or it wandered onto another object
             for R in candidates:

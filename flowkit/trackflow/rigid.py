@@ -52,14 +52,14 @@ def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, ma
     return flow.astype(np.float32), which
 
 
-def _fit_yaw_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+def _fit_yaw_rigid(src: np.ndarray, dst: np.ndarray, rotate: bool = True) -> np.ndarray:
     """Least-squares rigid motion about z (x, y, yaw, plus dz) taking src to dst."""
     ms, md = src.mean(axis=0), dst.mean(axis=0)
     a, b = src[:, :2] - ms[:2], dst[:, :2] - md[:2]
     # 2D Kabsch: the angle that best aligns the centred point sets.
     num = np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
     den = np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
-    th = np.arctan2(num, den)
+    th = np.arctan2(num, den) if rotate else 0.0
     c, s = np.cos(th), np.sin(th)
     T = np.eye(4)
     T[:2, :2] = [[c, -s], [s, c]]
@@ -75,7 +75,7 @@ def alignment_cost(src: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0
 
 
 def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *, iterations: int = 8,
-                  max_dist: float = 0.5, min_points: int = 8) -> np.ndarray | None:
+                  max_dist: float = 0.5, min_points: int = 8, rotate: bool = True) -> np.ndarray | None:
     """Refine a box motion by ICP of the box's points at t onto the cloud at t+1.
 
     Why: a box fitted to a partial view moves with the visible part of the
@@ -83,8 +83,9 @@ def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarra
     themselves overlap closely between two 10 Hz sweeps. Starting from the
     tracker's motion ``M0``, each step matches the moved points to their
     nearest neighbours in ``dst`` (within ``max_dist``, shrinking) and solves
-    the rigid motion about z in closed form. Returns None when too few points
-    match, so the caller keeps ``M0``.
+    the rigid motion about z in closed form (``rotate=False``: translation
+    only, for objects too small for their heading change to be observable).
+    Returns None when too few points match, so the caller keeps ``M0``.
     """
     if len(src) < min_points:
         return None
@@ -96,7 +97,7 @@ def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarra
         ok = np.isfinite(d)
         if ok.sum() < min_points:
             return None
-        step = _fit_yaw_rigid(moved[ok], dst[j[ok]])
+        step = _fit_yaw_rigid(moved[ok], dst[j[ok]], rotate)
         M = step @ M
         radius = max(0.15, 0.6 * radius)
         if np.abs(step[:3, 3]).max() < 1e-3 and radius == 0.15:
