@@ -149,6 +149,11 @@ def compensate(xyz: np.ndarray, ego_motion: np.ndarray) -> np.ndarray:
     return xyz @ R.T + t
 
 
+def _xyz(points) -> np.ndarray:
+    """x, y, z columns as C-contiguous float32 (no copy when they already are)."""
+    return np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+
+
 def in_range(xyz: np.ndarray, grid: Grid) -> np.ndarray:
     """Mask of finite points inside the grid (NaN compares False, so it drops out)."""
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
@@ -166,7 +171,7 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
     Vectorized: one argsort by flat cell, then ``np.add.reduceat`` over the
     sorted segments for the pillar means.
     """
-    xyz = np.asarray(xyz, dtype=np.float32)
+    xyz = _xyz(xyz)
     mask = in_range(xyz, grid)
     if keep is not None:
         mask &= keep
@@ -224,8 +229,8 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
                  timings: dict | None = None) -> PairInputs:
     """Network inputs for one pair of clouds.
 
-    ``xyz_t`` / ``xyz_t1``: (N, 3) / (M, 3) float arrays (validated by the
-    caller). ``ego_motion``: optional 4x4 rigid transform (t+1 <- t, already
+    ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) float arrays (validated by the
+    caller; only x, y, z are used). ``ego_motion``: optional 4x4 rigid transform (t+1 <- t, already
     validated); without it both clouds must be in one frame. Network output
     row i belongs to input row ``result.t.point_index[i]`` of ``xyz_t``; rows
     that are ground, out of range or non-finite get no prediction.
@@ -234,8 +239,7 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     from flowkit.ground import ground_mask  # local: ground.py is replaced independently
 
     clock = _Clock(timings)
-    xyz_t = np.asarray(xyz_t, dtype=np.float32)
-    xyz_t1 = np.asarray(xyz_t1, dtype=np.float32)
+    xyz_t, xyz_t1 = _xyz(xyz_t), _xyz(xyz_t1)
     if ego_motion is not None:
         xyz_t = compensate(xyz_t, ego_motion)
     clock.lap("compensate")

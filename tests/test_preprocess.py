@@ -98,3 +98,11 @@ def test_collate_shifts_indices():
     assert batch["point_pillars_t"].max() == len(batch["pillar_cells_t"]) - 1
     with pytest.raises(ValueError):
         pp.collate([])
+
+
+def test_extra_columns_are_ignored():
+    xyz = _cloud(500)
+    with_intensity = np.c_[xyz, np.arange(len(xyz), dtype=np.float32)]
+    a = pp.prepare_pair(xyz, xyz, GRID, remove_ground=False).arrays()
+    b = pp.prepare_pair(with_intensity, with_intensity.astype(np.float64), GRID, remove_ground=False).arrays()
+    assert all(np.array_equal(a[k], b[k]) for k in pp.INPUT_NAMES)
