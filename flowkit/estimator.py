@@ -81,7 +81,8 @@ class Prediction:
     - ``in_range`` (N,) bool: inside the model's grid after ego compensation
     - ``predicted`` (N,) bool: rows the network saw (valid, in range, not ground)
     - ``ego_motion`` (4, 4) float64 or None: the transform used (estimated or given)
-    - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network, assemble, total)
+    - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network,
+      assemble, total; plus ego_estimate with ``ego_motion="estimate"``)
     """
 
     flow: np.ndarray
@@ -138,9 +139,16 @@ class Estimator:
         n = len(xyz_t)
         if n and len(xyz_t1) == 0:
             raise ValueError(f"pc_t1 is empty ({describe(pts_t1)}): flow needs points at t+1")
-        T = self._ego_motion(ego_motion, xyz_t, xyz_t1)
         valid = finite_rows(xyz_t)
-        timings["validate"] = 1e3 * (time.perf_counter() - t_start)
+        if isinstance(ego_motion, str) and ego_motion == "estimate":
+            timings["validate"] = 1e3 * (time.perf_counter() - t_start)
+            t0 = time.perf_counter()
+            # Nothing to compensate in an empty pc_t; estimating would only fail on it.
+            T = self._ego_motion(ego_motion, xyz_t, xyz_t1) if n else None
+            timings["ego_estimate"] = 1e3 * (time.perf_counter() - t0)
+        else:
+            T = self._ego_motion(ego_motion, xyz_t, xyz_t1)
+            timings["validate"] = 1e3 * (time.perf_counter() - t_start)
 
         pair = pp.prepare_pair(xyz_t, xyz_t1, self.grid, ego_motion=T, remove_ground=self.remove_ground,
                                timings=timings)

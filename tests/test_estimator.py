@@ -237,6 +237,8 @@ def test_estimate_without_egomotion_module_is_a_clear_error(est):
 def test_estimate_recovers_a_synthetic_ego_motion(models):
     pc_t = _scene(seed=13)
     pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
-    det = flowkit.Estimator(models / "zero.onnx").predict_details(pc_t, pc_t1, ego_motion="estimate")
-    assert det.ego_motion.shape == (4, 4)
+    est = flowkit.Estimator(models / "zero.onnx")
+    det = est.predict_details(pc_t, pc_t1, ego_motion="estimate")
+    assert det.ego_motion.shape == (4, 4) and "ego_estimate" in det.timings_ms
     assert np.abs(pc_t + det.flow - pc_t1).max() < 0.05
+    assert est.predict(np.zeros((0, 3)), pc_t1, ego_motion="estimate").shape == (0, 3)
