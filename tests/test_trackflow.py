@@ -343,6 +343,22 @@ def test_stream_matches_world_frame_and_bridges():
         prev_ids = ids
     assert outs[0] is None and all(o is not None for o in outs[1:])
     assert max(errs) < 0.05
+    # the batch helper gives the same flows from poses or from ego motions
+    clouds, poses = [], []
+    for k in range(4):
+        c = car.copy()
+        c[0] += 0.8 * k
+        poses.append(yaw_transform(0.02 * k, 1.0 * k, 0.1 * k))
+        world, _ = scene(np.random.default_rng(k), [c])
+        clouds.append((world - poses[-1][:3, 3]) @ poses[-1][:3, :3])
+    by_pose = TrackFlow().predict_sequence(clouds, poses=poses)
+    egos = [np.linalg.inv(poses[k + 1]) @ poses[k] for k in range(3)]
+    by_ego = TrackFlow().predict_sequence(clouds, ego_motions=egos)
+    assert len(by_pose) == 3
+    for fp, fe in zip(by_pose, by_ego):
+        np.testing.assert_allclose(fp, fe, atol=1e-4)
+    with pytest.raises(ValueError, match="not both"):
+        TrackFlow().step(clouds[0], np.eye(4), pose=np.eye(4))
     seq = TrackFlow().predict_sequence([np.zeros((0, 3))] * 3)
     assert len(seq) == 2 and seq[0].shape == (0, 3)
 

@@ -14,9 +14,9 @@ t+1 detection (within 0.01 %), so the pair motion is the matched detections'
 relative pose. In a stream (:meth:`step`, :meth:`predict_sequence`) the same
 filter carries velocity from earlier frames, which is what bridges missed
 detections and rejects one-frame false positives (``min_hits``).
-The box motion is then refined by ICP of the box's points onto the next
-cloud (``refine=True``), because a box fitted to a partial view jumps when
-more of the object comes into view.
+With the geometric detector the box motion is then refined by ICP of the
+box's points onto the next cloud (``refine``), because a box fitted to a
+partial view jumps when more of the object comes into view.
 """
 from __future__ import annotations
 
@@ -77,7 +77,6 @@ class TrackFlow:
     # _settled on average, ICP is skipped. A motion must also cost less than
     # _ratio x the static cost to win.
     _small, _settled, _ratio = 0.05, 0.05, 0.8
-    _icp_labels = frozenset({PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN})
     _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: ICP yaw is noise (sim val 0.591 -> 0.559)
 
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
@@ -295,8 +294,7 @@ class TrackFlow:
                 out[m] = eye  # the box barely moved and its points already overlap: static, skip ICP
                 continue
             candidates = [] if small else [M[m]]  # the box motion itself competes too
-            inits = () if int(boxes_t.label[m]) not in self._icp_labels else (eye,) if small else (eye, M[m])
-            for start in inits:
+            for start in (eye,) if small else (eye, M[m]):
                 R = refine_motion(src, tree, dst, start, rotate=int(boxes_t.label[m]) not in self._translate_only)
                 if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.5:
                     candidates.append(R)  # else too few matches, or it wandered onto another object
