@@ -16,7 +16,8 @@ def add_arguments(p):
     p.add_argument("pc_t", help="cloud at time t (.npy, .npz, KITTI .bin, .pcd, .ply, ...)")
     p.add_argument("pc_t1", help="cloud at time t+1")
     p.add_argument("-o", "--output", required=True, help="where to write the (N, 3) float32 flow (.npy)")
-    p.add_argument("--model", default=DEFAULT_MODEL, help=f"flowkit ONNX model (default: {DEFAULT_MODEL})")
+    p.add_argument("--model", default=DEFAULT_MODEL,
+                   help=f"flowkit ONNX model (default: {DEFAULT_MODEL}, in the working directory or the source checkout)")
     p.add_argument("--ego-motion", default=None,
                    help="4x4 rigid transform frame t+1 <- frame t (.npy or whitespace text), or 'estimate'; "
                         "omit when both clouds are in one frame")
@@ -52,6 +53,9 @@ def run(args) -> int:
     from flowkit.io import read_points
 
     model = Path(args.model)
+    if args.model == DEFAULT_MODEL and not model.exists():
+        # A source checkout (pip install -e .) ships the default model next to the package.
+        model = Path(__file__).resolve().parents[2] / DEFAULT_MODEL
     if not model.exists():
         raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file)")
     pc_t = read_points(args.pc_t, key=args.key_t)
