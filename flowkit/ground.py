@@ -34,12 +34,13 @@ Requiring an observed horizontal surface makes the filter remove (almost)
 nothing from such clouds while still removing a raw sweep's road.
 
 The z axis must point up; the ground need not be at z = 0 (any sensor height
-works) and may slope gently. Non-finite rows and points farther than
+works) and may slope gently. The defaults suit street scenes; for small ones
+(a depth camera over a table) use ``GroundConfig().scaled(0.1)``. Non-finite rows and points farther than
 ``max_range`` (in x or y) from the origin are never ground.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,6 +62,18 @@ class GroundConfig:
     max_height: float = 0.2    # a point this close above its column's ground height is ground, m
     max_height_borrowed: float = 0.1  # the same in columns that borrow a neighbour's height, m
     max_range: float = 300.0   # points beyond this |x| or |y| (m) are never ground; bounds the raster
+
+    def scaled(self, factor: float) -> "GroundConfig":
+        """The same filter for a scene ``factor`` times the size of a street.
+
+        All lengths shrink together (cells, layer, heights, steps), so the
+        counts and ratios keep their meaning; e.g. ``scaled(0.1)`` for a depth
+        camera over a table, where the default 1 m cells would see one cell.
+        """
+        if not factor > 0:
+            raise ValueError(f"factor must be > 0, got {factor!r}")
+        lengths = ("cell", "layer", "flat_std", "stack_height", "rise", "step", "max_height", "max_height_borrowed")
+        return replace(self, **{name: getattr(self, name) * factor for name in lengths})
 
 
 def _shift_min(a: np.ndarray, r: int, axis: int) -> np.ndarray:

@@ -133,3 +133,15 @@ def test_runtime_path_needs_numpy_only():
             "ground_mask(np.random.default_rng(0).normal(size=(1000, 3))); "
             "bad = [m for m in ('scipy', 'torch') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_scaled_config_for_a_tabletop_depth_camera():
+    sim = pytest.importorskip("flowkit.sim")
+    f = sim.make_sequence(10, frames=1, sensor="depth_camera", scene="tabletop")[0]
+    g = f.is_ground  # the table top
+    assert not ground_mask(f.xyz).any()  # street-sized cells see one flat patch: too small to trust
+    m = ground_mask(f.xyz, GroundConfig().scaled(0.1))
+    precision, recall, false_ground = _scores(m, g)
+    assert precision >= 0.97 and recall >= 0.95 and false_ground <= 0.01, (precision, recall, false_ground)
+    with pytest.raises(ValueError, match="factor"):
+        GroundConfig().scaled(0)
