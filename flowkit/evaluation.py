@@ -207,6 +207,15 @@ class EvalReport:
             parts += ["", "Bucket Normalized EPE by box volume", "", self.size.to_markdown()]
         return "\n".join(parts)
 
+    @classmethod
+    def from_json(cls, doc: dict) -> "EvalReport":
+        """Rebuild a report from :meth:`to_json` output (``flowkit eval --resume`` uses this)."""
+        return cls(method=doc["method"], bucketed=M.BucketedResult.from_json(doc["bucketed_epe"]),
+                   threeway=M.ThreewayResult.from_json(doc["threeway_epe"]),
+                   size=None if doc.get("size_bucketed_epe") is None else M.BucketedResult.from_json(doc["size_bucketed_epe"]),
+                   pairs=doc["pairs"], scored_points=doc["scored_points"], nan_rows=doc["nan_rows"],
+                   nan_rows_total=doc["nan_rows_total"], seconds=list(doc["seconds_per_pair"]))
+
     def to_json(self) -> dict:
         return {
             "method": self.method, "pairs": self.pairs, "scored_points": self.scored_points,

@@ -252,14 +252,26 @@ class BucketedResult:
     @classmethod
     def _from_cells(cls, acc: _CellAccumulator) -> "BucketedResult":
         mean_epe, mean_speed = acc.means()
+        return cls._from_arrays(acc.meta_names, acc.edges.copy(), acc.count.copy(), mean_epe, mean_speed)
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "BucketedResult":
+        """Rebuild a result from :meth:`to_json` output (e.g. to resume an evaluation)."""
+        nan = lambda rows: np.array([[np.nan if v is None else v for v in r] for r in rows], dtype=np.float64)  # noqa: E731
+        edges = np.array([np.inf if e == "inf" else e for e in doc["bucket_edges_m_per_frame"]], dtype=np.float64)
+        return cls._from_arrays(tuple(doc["per_class"]), edges, np.array(doc["counts"], dtype=np.int64),
+                                nan(doc["mean_epe"]), nan(doc["mean_speed"]))
+
+    @classmethod
+    def _from_arrays(cls, names, edges, counts, mean_epe, mean_speed) -> "BucketedResult":
         norm = mean_epe.copy()
         norm[:, 1:] = mean_epe[:, 1:] / mean_speed[:, 1:]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=RuntimeWarning)
             dynamic = np.nanmean(norm[:, 1:], axis=1) if norm.shape[1] > 1 else np.full(len(norm), np.nan)
-        per_class = {name: (float(norm[i, 0]), float(dynamic[i])) for i, name in enumerate(acc.meta_names)}
+        per_class = {name: (float(norm[i, 0]), float(dynamic[i])) for i, name in enumerate(names)}
         return cls(
-            class_names=acc.meta_names, bucket_edges=acc.edges.copy(), counts=acc.count.copy(),
+            class_names=tuple(names), bucket_edges=edges, counts=counts,
             mean_epe=mean_epe, mean_speed=mean_speed, per_class=per_class,
             mean_static_epe=_nanmean([v[0] for v in per_class.values()]),
             mean_dynamic_norm_epe=_nanmean([v[1] for v in per_class.values()]),
@@ -371,6 +383,29 @@ class ThreewayResult:
     mean_static_epe: float
     mean_dynamic_epe: float
 
+    @classmethod
+    def _from_arrays(cls, names, counts, mean_epe) -> "ThreewayResult":
+        per_class = {n: (float(mean_epe[i, 0]), float(mean_epe[i, 1])) for i, n in enumerate(names)}
+        fg = next(n for n in names if n != BACKGROUND)
+        bg_static, fg_static, fg_dynamic = per_class[BACKGROUND][0], per_class[fg][0], per_class[fg][1]
+        return cls(
+            class_names=tuple(names), counts=counts, per_class=per_class,
+            background_epe=bg_static, foreground_static_epe=fg_static, foreground_dynamic_epe=fg_dynamic,
+            threeway_epe=_nanmean([bg_static, fg_static, fg_dynamic]),
+            mean_static_epe=_nanmean([v[0] for v in per_class.values()]),
+            mean_dynamic_epe=_nanmean([v[1] for v in per_class.values()]),
+        )
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "ThreewayResult":
+        """Rebuild a result from :meth:`to_json` output."""
+        names = tuple(doc["per_class"])
+        val = lambda v: np.nan if v is None else v  # noqa: E731
+        pc = doc["per_class"]
+        counts = np.array([[pc[n]["static_points"], pc[n]["dynamic_points"]] for n in names], dtype=np.int64)
+        mean_epe = np.array([[val(pc[n]["static_epe"]), val(pc[n]["dynamic_epe"])] for n in names], dtype=np.float64)
+        return cls._from_arrays(names, counts, mean_epe)
+
     def to_markdown(self) -> str:
         lines = ["| class | Static EPE (m) | Dynamic EPE (m) | static points | dynamic points |",
                  "| --- | ---: | ---: | ---: | ---: |"]
@@ -421,14 +456,5 @@ class ThreewayEPE:
 
     def result(self) -> ThreewayResult:
         mean_epe, _ = self._cells.means()
-        names = self._cells.meta_names
-        per_class = {n: (float(mean_epe[i, 0]), float(mean_epe[i, 1])) for i, n in enumerate(names)}
-        fg = next(n for n in names if n != BACKGROUND)
-        bg_static, fg_static, fg_dynamic = per_class[BACKGROUND][0], per_class[fg][0], per_class[fg][1]
-        return ThreewayResult(
-            class_names=names, counts=self._cells.count.copy(), per_class=per_class,
-            background_epe=bg_static, foreground_static_epe=fg_static, foreground_dynamic_epe=fg_dynamic,
-            threeway_epe=_nanmean([bg_static, fg_static, fg_dynamic]),
-            mean_static_epe=_nanmean([v[0] for v in per_class.values()]),
-            mean_dynamic_epe=_nanmean([v[1] for v in per_class.values()]),
-        )
+        return ThreewayResult._from_arrays(self._cells.meta_names, self._cells.count.copy(), mean_epe)
+

@@ -276,3 +276,27 @@ def test_without_ego_motion_methods_must_find_it():
     ego = np.linalg.norm(rigid_flow(pair.ego_motion, pair.pc_t[:, :3].astype(np.float64)), axis=1)
     bg = (pair.classes == -1) & ~pair.is_ground
     assert rep.bucketed.per_class["BACKGROUND"][0] > 0.5 * np.median(ego[bg])
+
+
+def test_report_json_round_trip_and_cli_resume(tmp_path, capsys):
+    from flowkit.io import write_sequence
+
+    (pair,) = _pairs()
+    rep = E.evaluate(B.nearest_neighbor_flow, [pair], name="nn")
+    doc = json.loads(json.dumps(rep.to_json()))
+    assert E.EvalReport.from_json(doc).to_json() == rep.to_json()
+
+    seq = write_sequence(tmp_path / "seq", _frames())
+    out = tmp_path / "r.json"
+    assert _cli(["--method", "zero", "--data", str(seq), "--json", str(out)]) == 0
+    first = json.loads(out.read_text())["reports"][0]
+    capsys.readouterr()
+    # An interrupted run kept 'zero'; resuming reuses it and adds 'nn'.
+    assert _cli(["--method", "zero,nn", "--data", str(seq), "--json", str(out), "--resume"]) == 0
+    text = capsys.readouterr().out
+    assert "zero: reusing" in text and "| nn |" in text
+    reports = json.loads(out.read_text())["reports"]
+    assert [r["method"] for r in reports] == ["zero", "nn"] and reports[0] == first
+    # Other data in the file: refuse rather than mix results.
+    assert _cli(["--method", "zero", "--data", str(seq), "--json", str(out), "--resume", "--no-ego-motion"]) == 2
+    assert _cli(["--method", "zero", "--data", str(seq), "--resume"]) == 2

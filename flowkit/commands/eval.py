@@ -41,6 +41,8 @@ def add_arguments(p):
     p.add_argument("--details", action="store_true", help="also print each method's per-class tables")
     p.add_argument("--no-ego-motion", action="store_true",
                    help="do not give methods the true ego motion (they must estimate it; scoring still uses it)")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse methods already finished in the --json file of an interrupted run (same data)")
     p.add_argument("--list-pairs", action="store_true", help="print the pairs of --data in order and exit")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="write PNGs: per-class bar chart, residual heatmaps and a BEV flow picture per method")
@@ -161,18 +163,43 @@ def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
     print("\nplots: " + ", ".join(str(p) for p in written))
 
 
+def _resumable(path: Path, header: dict) -> dict:
+    """Reports of an earlier run with the same data, pairs and ego setting, by method name."""
+    from flowkit.evaluation import EvalReport
+
+    if not path.exists():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise ValueError(f"--resume: {path} is not a readable flowkit eval JSON; remove it or pick another --json")
+    if any(doc.get(k) != v for k, v in header.items()):
+        raise ValueError(f"--resume: {path} was written for other data or settings "
+                         f"(data={doc.get('data')!r}, ego_motion_given={doc.get('ego_motion_given')}); "
+                         "remove it or pick another --json")
+    return {r["method"]: EvalReport.from_json(r) for r in doc.get("reports", [])}
+
+
 def run(args) -> int:
     from flowkit import evaluation as E
 
+    if args.resume and not args.json:
+        raise ValueError("--resume needs --json (the file that keeps finished methods)")
     pairs = load_pairs(args.data, args.sim_frames)
     if args.list_pairs:
         for k, p in enumerate(pairs):
             print(f"{k:06d}  {p.name}  points={len(p.pc_t)}")
         return 0
     methods = build_methods(args)
+    header = {"data": args.data, "ego_motion_given": not args.no_ego_motion, "pairs": [p.name for p in pairs]}
+    done = _resumable(Path(args.json), header) if args.resume else {}
     plots = None if args.plots is None else Path(args.plots)
     reports, residuals, first = [], {}, {}
     for name, fn in methods.items():
+        if name in done:
+            print(f"{name}: reusing the result in {args.json} (--resume)")
+            reports.append(done[name])
+            continue
         collect = None
         if plots is not None:
             from flowkit.viz import rotated_residuals
@@ -185,6 +212,8 @@ def run(args) -> int:
                 first.setdefault(name, (pair, comp))
         reports.append(E.evaluate(fn, pairs, name=name, progress=True, on_prediction=collect,
                                   give_ego_motion=not args.no_ego_motion))
+        if args.json:  # after every method, so an interrupted run can --resume
+            _write_json(Path(args.json), {**header, "reports": [r.to_json() for r in reports]})
     points = sum(int(p.eval_mask().sum()) for p in pairs)
     ego = "methods estimate the ego motion" if args.no_ego_motion else "true ego motion given"
     print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box; {ego})\n")
@@ -195,10 +224,12 @@ def run(args) -> int:
         for r in reports:
             print("\n" + r.to_markdown())
     if plots is not None:
-        _write_plots(plots, reports, residuals, first, args.data)
+        fresh = [r for r in reports if r.method in residuals]
+        if len(fresh) < len(reports):
+            print("\nnote: plots cover only the methods run now, not those reused with --resume")
+        if fresh:
+            _write_plots(plots, fresh, residuals, first, args.data)
     if args.json:
-        _write_json(Path(args.json), {"data": args.data, "ego_motion_given": not args.no_ego_motion,
-                                      "pairs": [p.name for p in pairs],
-                                      "reports": [r.to_json() for r in reports]})
+        _write_json(Path(args.json), {**header, "reports": [r.to_json() for r in reports]})
         print(f"\nwrote {args.json}")
     return 0
