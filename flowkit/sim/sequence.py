@@ -119,7 +119,11 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
     assert n_cls == 0 or classes.max(initial=-1) < n_cls
 
     # Intensity (0-255 like AV2): reflectivity times incidence, with speckle.
-    refl = np.where(prim >= 0, prims.reflect[np.maximum(prim, 0)], world.ground_reflect)
+    refl = prims.reflect[np.maximum(prim, 0)] if len(prims) else np.zeros(len(prim))
+    g = prim == GROUND
+    if g.any():
+        refl = np.where(g, 0.0, refl)
+        refl[g] = world.ground_reflectance(pw[g, 0], pw[g, 1])
     cosi = np.abs(np.einsum("ij,ij->i", normal[idx], dirs[idx]))
     intensity = np.clip(255 * refl * (0.2 + 0.8 * cosi) * rng.uniform(0.8, 1.2, len(idx)), 0, 255)
 

@@ -38,6 +38,7 @@ class StreetConfig:
     trees: int = 20            # per 300 m of street
     clutter: float = 1.0       # scales signs, bins, benches, bushes, fences and shelters
     cross_traffic: int = 3     # cars on the cross street: waiting at the junction or turning off
+    cones: int = 4             # construction cones in a row (a labelled class the AV2 metrics ignore)
     ego_speed: float | None = None   # m/s; None draws 5-11 m/s from the seed
     pedestrian_speed: tuple = (0.5, 2.0)
     cyclist_speed: tuple = (3.0, 7.0)
@@ -136,6 +137,13 @@ def _pedestrian_parts(rng, owner):
     return Primitives.concat(parts), np.array([0.5, 0.6, 1.72 * s])
 
 
+def _cone_parts(rng, owner):
+    # A cone as a stack of two cylinders (wide base, narrower top).
+    parts = [make_part(CYLINDER, (0, 0, 0.15), (0.16, 0.16, 0.15), reflect=0.7, owner=owner),
+             make_part(CYLINDER, (0, 0, 0.5), (0.09, 0.09, 0.2), reflect=0.9, owner=owner)]
+    return Primitives.concat(parts), np.array([0.36, 0.36, 0.7])
+
+
 def _cyclist_parts(rng, owner):
     # Bike and rider are one instance, as AV2 labels BICYCLIST.
     parts = [make_part(BOX, (0, 0, 0.5), (0.85, 0.12, 0.38), reflect=0.35, owner=owner),             # bicycle
@@ -148,7 +156,18 @@ class StreetWorld:
     """Everything needed to render sweeps at any time ``t`` in ``[0, duration]``."""
 
     class_names = CLASS_NAMES
-    ground_reflect = 0.15
+
+    def ground_reflectance(self, x, y):
+        """Asphalt, brighter sidewalks, and retro-reflective lane markings (they stand out in intensity)."""
+        ay = np.abs(y)
+        r = np.where(ay > ROAD_HALF, 0.3, 0.12)
+        near_cross = np.abs(x - self.terrain.cross_x) < CROSS_HALF
+        dashed = (np.abs(ay - 3.5) < 0.08) & (np.mod(x, 9.0) < 3.0)      # lane dividers
+        solid = (np.abs(ay - 0.15) < 0.08) | (np.abs(ay - 8.4) < 0.08)    # centre double line, bike lane edge
+        crosswalk = (np.abs(np.abs(x - self.terrain.cross_x) - CROSS_HALF - 2.5) < 2.0) & (ay < ROAD_HALF) \
+            & (np.mod(y, 1.2) < 0.6)
+        marks = ((dashed | solid) & ~near_cross) | crosswalk
+        return np.where(marks, 0.8, r)
 
     def __init__(self, rng: np.random.Generator, duration: float, cfg: StreetConfig = StreetConfig(),
                  horizon: float = 120.0):
@@ -302,10 +321,22 @@ class StreetWorld:
                     self._add("TRUCK", _truck_parts, motion, rng)
                 else:
                     self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
+        # A row of construction cones closing part of a parking lane.
+        if cfg.cones:
+            side = float(rng.choice([-1.0, 1.0]))
+            x0 = rng.uniform(lo, hi)
+            closed = (side, x0 - 4.0, x0 + 3.0 * cfg.cones + 1.0)
+            for k in range(cfg.cones):
+                self._add("CONSTRUCTION_CONE", _cone_parts,
+                          FixedMotion((x0 + 3.0 * k, side * 9.3), 0.0), rng)
+        else:
+            closed = (0.0, 0.0, 0.0)
         # Parked cars in the parking lanes.
         for x, side in zip(self._lane_slots(rng, cfg.parked_cars, lo - 30, hi + 50, 6.0),
                            rng.choice([-1.0, 1.0], cfg.parked_cars)):
             if abs(x - cross_x) < CROSS_HALF + 7:  # keep the junction and its crosswalks clear
+                continue
+            if side == closed[0] and closed[1] < x < closed[2]:  # the coned-off stretch
                 continue
             yaw = 0.0 if side < 0 else np.pi
             self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)

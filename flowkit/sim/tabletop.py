@@ -71,7 +71,10 @@ class _OnTable(Actor):
 
 class TabletopWorld:
     class_names = ("OBJECT",)
-    ground_reflect = 0.4
+
+    @staticmethod
+    def ground_reflectance(x, y):
+        return np.full(np.shape(x), 0.4)
 
     def __init__(self, rng: np.random.Generator, duration: float, cfg: TabletopConfig = TabletopConfig()):
         self.cfg = cfg
