@@ -62,7 +62,13 @@ def load_pairs(spec: str, sim_frames: int = 6) -> list:
             raise ValueError(f"--data {spec!r}: N must be an integer number of sequences") from None
         if count < 1 or sim_frames < 2:
             raise ValueError(f"--data {spec!r}: need N >= 1 sequences and --sim-frames >= 2, got {count}, {sim_frames}")
-        return list(E.pairs_from_sim(parts[1], count, frames=sim_frames))
+        pairs = E.pairs_from_sim(parts[1], count, frames=sim_frames)
+        try:  # rendering takes a while; show it
+            from tqdm import tqdm
+            pairs = tqdm(pairs, desc=f"sim {parts[1]}", unit="pair", total=count * (sim_frames - 1))
+        except ImportError:
+            pass
+        return list(pairs)
     if spec == "real" or spec.startswith("real:"):
         path = spec[5:] or E.DEFAULT_REAL_PAIR
         return list(E.pairs_from_real(path))
