@@ -214,8 +214,10 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert _cli(["--pred-dir", str(tmp_path / "none"), "--data", str(seq)]) == 2
     (tmp_path / "empty").mkdir()
     assert _cli(["--pred-dir", str(tmp_path / "empty"), "--data", str(seq)]) == 2
+    unlabelled = [Frame(points=f.points, pose=f.pose, timestamp=f.timestamp) for f in _frames()]
+    assert _cli(["--method", "zero", "--data", str(write_sequence(tmp_path / "raw", unlabelled))]) == 2
     err = capsys.readouterr().err
-    assert "magic" in err and "nowhere" in err and "missing" in err
+    assert "magic" in err and "nowhere" in err and "missing" in err and "no labelled frame pairs" in err
 
 
 def test_cli_plots(tmp_path, capsys):
