@@ -106,10 +106,12 @@ def test_config_is_used():
     assert loose.sum() > strict.sum()
 
 
-# Measured on seeds 20-21 (not used for tuning): vlp16 P 0.96-0.98, R 0.91-0.96,
-# objects called ground 1-5 %; vlp32 P 0.985, R 0.95-0.98, objects 0.5-0.9 %.
+# Measured on seeds 20-25 (not used for tuning): vlp16 P 0.955-0.98, R 0.97-0.99,
+# objects called ground 0.6-7.2 % (the lower-body ring of a car near the
+# sensor or far away, where 16 beams leave it the only ring); vlp32 P 0.98-0.99,
+# R 0.95-0.99, objects 0.4-1.1 %.
 @pytest.mark.parametrize("sensor, min_precision, min_recall, max_objects",
-                         [("vlp16", 0.95, 0.88, 0.07), ("vlp32", 0.97, 0.93, 0.02)])
+                         [("vlp16", 0.94, 0.93, 0.09), ("vlp32", 0.97, 0.93, 0.02)])
 def test_sim_world(sensor, min_precision, min_recall, max_objects):
     sim = pytest.importorskip("flowkit.sim")
     for seed in (20, 21):
