@@ -16,7 +16,7 @@ What is measured, and how:
   wall time includes waiting for a core; this figure does not, and is close
   to what an idle core takes.
 - **Peak RSS** of one model on one cloud, measured in a fresh subprocess per
-  configuration (``resource.getrusage(RUSAGE_SELF).ru_maxrss``), so one
+  configuration (its VmHWM; see :func:`_peak_rss_mb`), so one
   configuration's memory does not leak into another's figure. It counts
   everything the process holds: Python, numpy, onnxruntime, the model and the
   two input clouds.
@@ -254,20 +254,36 @@ def peak_rss_mb(model, cloud: Cloud, *, threads: int = 2, runs: int = 2) -> dict
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _rss_child(model: str, inputs: str, threads: str, runs: str) -> None:
-    def rss_mb():  # ru_maxrss is in kilobytes on Linux
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def _peak_rss_mb() -> float:
+    """This process's peak resident set size in MB.
 
+    Linux: VmHWM of /proc/self/status, the high-water mark of this program's
+    own memory. ``getrusage``'s ru_maxrss is not used there because Linux
+    carries it across fork + exec, so a child started by a big parent would
+    report the parent's peak.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux, bytes on macOS
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+def _rss_child(model: str, inputs: str, threads: str, runs: str) -> None:
     from flowkit.estimator import Estimator
 
     est = Estimator(model, num_threads=int(threads))
     with np.load(inputs) as d:
         pc_t, pc_t1 = d["pc_t"], d["pc_t1"]
         ego = d["ego_motion"] if "ego_motion" in d else None
-    before = rss_mb()
+    before = _peak_rss_mb()
     for _ in range(int(runs)):
         est.predict(pc_t, pc_t1, ego_motion=ego)
-    print(json.dumps({"rss_before_predict_mb": before, "peak_rss_mb": rss_mb()}))
+    print(json.dumps({"rss_before_predict_mb": before, "peak_rss_mb": _peak_rss_mb()}))
 
 
 # ----------------------------------------------------------------------------- models
