@@ -95,7 +95,12 @@ class EulerFlow:
         return x + self.net_(torch.cat([x, tt, dd], dim=1))
 
     # -- fitting ------------------------------------------------------------
-    def fit(self, clouds, timestamps=None) -> list[np.ndarray]:
+    def fit(self, clouds, timestamps=None, callback=None) -> list[np.ndarray]:
+        """Fit the field; ``callback(epoch, loss)`` (optional) runs after every epoch.
+
+        A callback may call :meth:`current_flows` to watch quality as the fit
+        goes (the benchmark's budget curve does); it must not change the model.
+        """
         cfg = self.config
         if isinstance(clouds, np.ndarray) or len(clouds) < 2:
             raise ValueError("clouds must be a list of at least two (N, 3) arrays")
@@ -106,7 +111,7 @@ class EulerFlow:
                 raise ValueError(f"clouds[{i}] has no finite points ({describe(a)})")
         self.times_ = self._normalized_times(len(arrays), timestamps)
         with torch_threads(cfg.num_threads):
-            flows = self._fit([a[k] for a, k in zip(arrays, keeps)])
+            flows = self._fit([a[k] for a, k in zip(arrays, keeps)], callback)
         out = []
         for a, k, f in zip(arrays[:-1], keeps[:-1], flows):
             full = np.full(a.shape, np.nan, dtype=np.float32)
@@ -134,13 +139,14 @@ class EulerFlow:
             loss = loss + cfg.cycle_weight * (back - x0).norm(dim=1).mean()
         return loss
 
-    def _fit(self, clouds: list[np.ndarray]) -> list[np.ndarray]:
+    def _fit(self, clouds: list[np.ndarray], callback=None) -> list[np.ndarray]:
         cfg = self.config
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rng = seeded(cfg.seed)
         self.net_ = mlp(5, cfg.width, cfg.depth)
         opt = torch.optim.Adam(self.net_.parameters(), lr=cfg.lr)
         targets = [Target(c) for c in clouds]  # one tree per frame, reused all run
+        self._targets = targets
         keeper = BestKeeper(self.net_, cfg.patience, cfg.min_delta)
         self.history_ = []
         t_setup = time.perf_counter() - t0
@@ -156,21 +162,28 @@ class EulerFlow:
             epoch_loss = total / len(targets)
             self.history_.append(epoch_loss)
             bar.update(1, loss=f"{epoch_loss:.4f}")
-            if keeper.update(epoch_loss):
+            stop = keeper.update(epoch_loss)
+            if callback is not None:
+                callback(len(self.history_), epoch_loss)
+            if stop:
                 break
         bar.close()
         keeper.restore()
         t_opt = time.perf_counter() - t0 - t_setup
-        flows = [(batched(lambda x, i=i: self._step(x, i, +1), t.tensor) - t.tensor).numpy()
-                 for i, t in enumerate(targets[:-1])]
+        flows = self.current_flows()
         self.stats_ = {
             "epochs": len(self.history_), "best_epoch": keeper.best_step,
             "steps": len(self.history_) * len(targets),
-            "setup_s": t_setup, "optimize_s": t_opt,
+            "cpu_s": time.process_time() - c0, "setup_s": t_setup, "optimize_s": t_opt,
             "inference_s": time.perf_counter() - t0 - t_setup - t_opt,
             "frames": len(targets), "points": int(sum(len(t) for t in targets)),
         }
         return flows
+
+    def current_flows(self) -> list[np.ndarray]:
+        """Flow of every fitted frame but the last from the field as it is now (finite rows only)."""
+        return [(batched(lambda x, i=i: self._step(x, i, +1), t.tensor) - t.tensor).numpy()
+                for i, t in enumerate(self._targets[:-1])]
 
     # -- tracking -----------------------------------------------------------
     def track(self, points, t_from: int, t_to: int) -> np.ndarray:

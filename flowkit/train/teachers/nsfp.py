@@ -78,7 +78,7 @@ class NSFP:
 
     def _fit(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         cfg = self.config
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rng = seeded(cfg.seed)
         fwd = mlp(3, cfg.width, cfg.depth)
         rev = mlp(3, cfg.width, cfg.depth)
@@ -112,7 +112,7 @@ class NSFP:
         out = batched(fwd, torch.from_numpy(src)).numpy()
         self.stats_ = {
             "iterations": len(self.history_), "best_iteration": keeper.best_step,
-            "setup_s": t_setup, "optimize_s": t_opt,
+            "cpu_s": time.process_time() - c0, "setup_s": t_setup, "optimize_s": t_opt,
             "inference_s": time.perf_counter() - t0 - t_setup - t_opt,
             "points": len(src), "target_points": len(dst),
         }

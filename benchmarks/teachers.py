@@ -1,0 +1,352 @@
+"""Teacher speed and quality: NSFP and EulerFlow against the nearest-neighbour baseline.
+
+Measures, on held-out synthetic test sequences (``flowkit.sim`` test split)
+and on the real Argoverse 2 pair:
+
+- ``quality``: mean Dynamic Normalized EPE and per-class tables for
+  EulerFlow, NSFP, nearest neighbour and zero flow on the same frames.
+- ``real``: NSFP on the real pair a (already ground-removed and compensated).
+- ``length``: EulerFlow quality and time vs sequence length (5, 10, 20 frames).
+- ``budget``: EulerFlow quality and time vs its epoch budget.
+- ``track``: drift of Euler-integrated point tracks on movers over 10+ frames.
+- ``profile``: where the time of one fit goes (cProfile, grouped).
+
+Usage: ``python benchmarks/teachers.py [quality real length budget track profile] [--threads 2]``.
+Times are wall-clock on whatever else the machine is running; each table
+also shows a baseline timed in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flowkit.baselines import nearest_neighbor_flow, zero_flow
+from flowkit.frame import ego_motion
+from flowkit.geometry import transform
+from flowkit.metrics import BucketedEPE
+from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+META_ORDER = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+
+
+def compensated(frame_t, frame_t1, flow):
+    """Object motion in frame t's axes from an AV2-convention flow (``Frame.flow_compensated``'s convention)."""
+    T = ego_motion(frame_t, frame_t1)
+    p = frame_t.xyz.astype(np.float64)
+    return ((flow - (transform(T, p) - p)) @ T[:3, :3]).astype(np.float32)
+
+
+def evaluate(frames, flows, metric=None):
+    """Add frames[t] with AV2-convention ``flows[t]`` to a BucketedEPE (non-ground points, gt labels)."""
+    metric = metric or BucketedEPE(CLASS_NAMES)
+    for t, flow in enumerate(flows):
+        f0, f1 = frames[t], frames[t + 1]
+        pts = transform(ego_motion(f0, f1), f0.xyz.astype(np.float64))
+        mask = ~f0.is_ground & np.isfinite(flow).all(axis=1)
+        metric.update(pts, f0.flow_compensated, compensated(f0, f1, np.nan_to_num(flow)), f0.classes, mask=mask)
+    return metric
+
+
+def baseline_flows(frames, method):
+    return [method(frames[t].xyz, frames[t + 1].xyz, ego_motion=ego_motion(frames[t], frames[t + 1]))
+            for t in range(len(frames) - 1)]
+
+
+def teacher_flows(frames, teacher):
+    from flowkit.train.teachers import label_frames
+
+    t0 = time.perf_counter()
+    labels = label_frames(frames, teacher)
+    return [lab["flow"] for lab in labels], time.perf_counter() - t0
+
+
+def row(name, metric, seconds=None):
+    r = metric.result()
+    per = {k: r.per_class.get(k, {}) for k in META_ORDER}
+    return {"method": name, "mean_dynamic_norm_epe": r.mean_dynamic_norm_epe, "seconds": seconds,
+            "per_class": per, "markdown": r.to_markdown()}
+
+
+def print_rows(title, rows):
+    print(f"\n## {title}\n")
+    print("| method | mean Dynamic Norm. EPE | seconds |")
+    print("| --- | --- | --- |")
+    for r in rows:
+        s = "" if r["seconds"] is None else f"{r['seconds']:.1f}"
+        print(f"| {r['method']} | {r['mean_dynamic_norm_epe']:.4f} | {s} |")
+    for r in rows:
+        print(f"\n### {r['method']}\n\n{r['markdown']}")
+    sys.stdout.flush()
+
+
+# ----------------------------------------------------------------------------- sections
+def ef_config(args, **over):
+    return {"num_threads": args.threads, **over}
+
+
+def quality_and_length(args, out):
+    """One 20-frame test sequence: all methods on the same pairs; EulerFlow on 5/10/20-frame prefixes."""
+    from flowkit.train.teachers import NSFP, EulerFlow
+
+    seed = split_seeds("test", 1)[0]
+    frames = make_sequence(seed, frames=args.frames)
+    pairs = list(range(0, args.frames - 1, args.nsfp_every))  # NSFP is run on these pairs only
+    sub = lambda flows: [flows[t] for t in pairs]  # noqa: E731
+
+    def on_pairs(flows):
+        m = BucketedEPE(CLASS_NAMES)
+        for t in pairs:
+            evaluate(frames[t:t + 2], [flows[t]], m)
+        return m
+
+    rows_all, rows_pairs = [], []
+    t0 = time.perf_counter()
+    nn = baseline_flows(frames, nearest_neighbor_flow)
+    t_nn = time.perf_counter() - t0
+    zero = baseline_flows(frames, zero_flow)
+    ef = EulerFlow(**ef_config(args))
+    ef_flows, t_ef = teacher_flows(frames, ef)
+    out["eulerflow_stats"] = ef.stats_
+    out["eulerflow_history"] = ef.history_
+    nsfp_flows, nsfp_times = {}, []
+    from flowkit.train.teachers import prepare_frames
+    from flowkit.train.teachers.sequence import to_frame_flow
+
+    prep = prepare_frames(frames)
+    nsfp_stats = []
+    for t in pairs:
+        m = NSFP(num_threads=args.threads)
+        t1 = time.perf_counter()
+        motion = m.fit(prep.clouds[t], prep.clouds[t + 1])
+        nsfp_times.append(time.perf_counter() - t1)
+        nsfp_flows[t] = to_frame_flow(prep, t, motion)
+        nsfp_stats.append(m.stats_)
+    out["nsfp_stats"] = nsfp_stats
+    full_nsfp = [nsfp_flows.get(t) for t in range(len(frames) - 1)]
+    rows_pairs = [row(f"EulerFlow ({args.frames} frames)", on_pairs(ef_flows), t_ef / (len(frames) - 1)),
+                  row("NSFP", on_pairs(full_nsfp), float(np.median(nsfp_times))),
+                  row("nearest neighbour", on_pairs(nn), t_nn / (len(frames) - 1)),
+                  row("zero flow (ego motion only)", on_pairs(zero))]
+    print_rows(f"Quality on sim test seed {seed}, pairs {pairs} (seconds = per pair; EulerFlow's is "
+               f"its sequence time / {len(frames) - 1})", rows_pairs)
+    out["quality_pairs"] = rows_pairs
+    print(f"\nEulerFlow {args.frames}-frame sequence: {t_ef:.1f} s total "
+          f"({ef.stats_['epochs']} epochs, best {ef.stats_['best_epoch']}); NSFP median {np.median(nsfp_times):.1f} s/pair; "
+          f"nearest neighbour {t_nn:.2f} s for all pairs")
+    rows_all.append(row(f"EulerFlow, {args.frames} frames", evaluate(frames, ef_flows), t_ef))
+    rows_all.append(row("nearest neighbour", evaluate(frames, nn), t_nn))
+    # Sequence length: fit on prefixes, score on the pairs every prefix covers (0..3) and on all its own.
+    common = range(4)
+    length_rows = []
+    for n in args.lengths:
+        if n == args.frames:
+            flows, secs = ef_flows, t_ef
+        else:
+            flows, secs = teacher_flows(frames[:n], EulerFlow(**ef_config(args)))
+        m = BucketedEPE(CLASS_NAMES)
+        for t in common:
+            evaluate(frames[t:t + 2], [flows[t]], m)
+        own = evaluate(frames[:n], flows)
+        length_rows.append({"frames": n, "seconds": secs, "first4": m.result().mean_dynamic_norm_epe,
+                            "own": own.result().mean_dynamic_norm_epe,
+                            "per_class_first4": m.result().per_class})
+    print("\n## EulerFlow vs sequence length (same sequence, prefixes)\n")
+    print("| frames | seconds | mean Dyn. Norm. EPE, pairs 0-3 | mean Dyn. Norm. EPE, all its pairs |")
+    print("| --- | --- | --- | --- |")
+    for r in length_rows:
+        print(f"| {r['frames']} | {r['seconds']:.1f} | {r['first4']:.4f} | {r['own']:.4f} |")
+    out["length"] = length_rows
+    out["track"] = track_drift(frames, prep, ef)
+
+
+def _box_pose(box):
+    """4x4 ego <- box from an (x y z l w h yaw cls id) row."""
+    from flowkit.geometry import yaw_transform
+
+    return yaw_transform(box[6], box[0], box[1], box[2])
+
+
+def track_drift(frames, prep, ef, horizons=(1, 5, 10, 15)):
+    """Drift of Euler tracks from frame 0 vs the true positions of the same object points."""
+    from flowkit.geometry import invert_rigid
+
+    f0 = frames[0]
+    speed = np.linalg.norm(f0.flow_compensated, axis=1)
+    moving = (f0.instance > 0) & (speed > 0.05) & prep.keep[0]
+    pts0 = f0.xyz[moving]
+    ids = f0.instance[moving]
+    start = transform(prep.to_common[0], pts0.astype(np.float64)).astype(np.float32)
+    last = max(h for h in horizons if h < len(frames))
+    tracks = ef.track(start, 0, last)
+    rows = []
+    for h in horizons:
+        if h > last:
+            continue
+        truth = np.full_like(start, np.nan, dtype=np.float64)
+        for tid in np.unique(ids):
+            b0 = f0.boxes[f0.boxes[:, 8] == tid]
+            bh = frames[h].boxes[frames[h].boxes[:, 8] == tid]
+            if not len(b0) or not len(bh):
+                continue  # object left the scene
+            sel = ids == tid
+            local = transform(invert_rigid(_box_pose(b0[0])), pts0[sel].astype(np.float64))
+            truth[sel] = transform(prep.to_common[h] @ _box_pose(bh[0]), local)
+        ok = np.isfinite(truth).all(axis=1)
+        drift = np.linalg.norm(tracks[h][ok] - truth[ok], axis=1)
+        travelled = np.linalg.norm(truth[ok] - start[ok], axis=1)
+        rows.append({"frames": h, "points": int(ok.sum()), "median_drift_m": float(np.median(drift)),
+                     "mean_drift_m": float(drift.mean()), "median_travelled_m": float(np.median(travelled))})
+    print("\n## EulerFlow point tracks from frame 0 (moving object points)\n")
+    print("| horizon (frames) | points | median drift (m) | mean drift (m) | median distance travelled (m) |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['frames']} | {r['points']} | {r['median_drift_m']:.3f} | {r['mean_drift_m']:.3f} | {r['median_travelled_m']:.2f} |")
+    return rows
+
+
+def budget(args, out):
+    """EulerFlow quality as the epoch budget grows (one fit, scored at checkpoints)."""
+    from flowkit.train.teachers import EulerFlow, prepare_frames
+    from flowkit.train.teachers.sequence import to_frame_flow
+
+    frames = make_sequence(split_seeds("test", 2)[1], frames=args.budget_frames)
+    prep = prepare_frames(frames)
+    ef = EulerFlow(**ef_config(args, max_epochs=max(args.budgets), patience=10 ** 6))
+    rows, t0 = [], time.perf_counter()
+    paused = [0.0]
+
+    def checkpoint(epoch, loss):
+        if epoch in args.budgets:
+            t1 = time.perf_counter()
+            flows = [to_frame_flow(prep, t, f) for t, f in enumerate(ef.current_flows())]
+            r = evaluate(frames, flows).result()
+            rows.append({"epochs": epoch, "seconds": t1 - t0 - paused[0], "loss": loss,
+                         "mean_dynamic_norm_epe": r.mean_dynamic_norm_epe, "per_class": r.per_class})
+            paused[0] += time.perf_counter() - t1
+
+    ef.fit(prep.clouds, callback=checkpoint)
+    print(f"\n## EulerFlow vs epoch budget ({args.budget_frames}-frame test sequence; no early stop; "
+          f"seconds exclude scoring)\n")
+    print("| epochs | optimizer steps | seconds | loss | mean Dyn. Norm. EPE | CAR | PEDESTRIAN | WHEELED_VRU |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        pc = r["per_class"]
+        print(f"| {r['epochs']} | {r['epochs'] * len(frames)} | {r['seconds']:.1f} | {r['loss']:.3f} | "
+              f"{r['mean_dynamic_norm_epe']:.4f} | {pc['CAR'][1]:.3f} | {pc['PEDESTRIAN'][1]:.3f} | {pc['WHEELED_VRU'][1]:.3f} |")
+    out["budget"] = rows
+
+
+def real(args, out):
+    """NSFP on the real pair a (already ground-removed and compensated) vs nearest neighbour."""
+    from flowkit.metrics import AV2_CATEGORIES
+    from flowkit.train.teachers import NSFP
+
+    if not REAL.exists():
+        print(f"\n(real pair not found at {REAL}; skipped)")
+        return
+    with np.load(REAL) as d:
+        data = {k: d[k] for k in d.files}
+
+    def score(pred):
+        m = BucketedEPE(AV2_CATEGORIES)
+        m.update(data["pc0"], data["flow"], pred, data["classes"].astype(np.int64), mask=data["flow_valid"])
+        return m
+
+    rows, times = [], []
+    for rep in range(args.real_runs):
+        m = NSFP(num_threads=args.threads, seed=rep)
+        t0 = time.perf_counter()
+        flow = m.fit(data["pc0"], data["pc1"])
+        times.append(time.perf_counter() - t0)
+        rows.append(row(f"NSFP seed {rep}", score(flow), times[-1]))
+        out.setdefault("real_nsfp_stats", []).append(m.stats_)
+    t0 = time.perf_counter()
+    nn = nearest_neighbor_flow(data["pc0"], data["pc1"], remove_ground=False)
+    rows.append(row("nearest neighbour", score(nn), time.perf_counter() - t0))
+    rows.append(row("zero flow", score(np.zeros_like(data["pc0"]))))
+    print_rows(f"Real AV2 pair a ({len(data['pc0'])} + {len(data['pc1'])} points); NSFP median "
+               f"{np.median(times):.1f} s over {len(times)} runs", rows)
+    out["real"] = rows
+
+
+def profile(args, out):
+    """cProfile of one short EulerFlow fit and one NSFP fit, grouped by where the time goes."""
+    from flowkit.train.teachers import NSFP, EulerFlow, prepare_frames
+
+    frames = make_sequence(split_seeds("test", 3)[2], frames=5)
+    prep = prepare_frames(frames)
+    for name, fn in (("EulerFlow, 5 frames, 5 epochs",
+                      lambda: EulerFlow(**ef_config(args, max_epochs=5, patience=100)).fit(prep.clouds)),
+                     ("NSFP, 100 iterations",
+                      lambda: NSFP(num_threads=args.threads, max_iters=100).fit(prep.clouds[0], prep.clouds[1]))):
+        prof = cProfile.Profile()
+        t0 = time.perf_counter()
+        prof.enable()
+        fn()
+        prof.disable()
+        total = time.perf_counter() - t0
+        stats = pstats.Stats(prof)
+        groups = {"MLP backward (autograd)": ("run_backward",), "KD-tree queries": ("query",),
+                  "KD-tree builds": ("__init__ of cKDTree", "cKDTree"), "MLP forward (linear+relu)": ("linear", "relu"),
+                  "Adam step": ("adam", "_single_tensor_adam", "_multi_tensor_adam"),
+                  "full-resolution inference": ()}
+        spent = {}
+        for (file, _, func), (_, _, tt, _, _) in stats.stats.items():
+            key = "other"
+            label = f"{file}:{func}"
+            if func == "run_backward" or "backward" in func and "torch" in file:
+                key = "MLP backward (autograd)"
+            elif func == "query" or "query" in label and "ckdtree" in label.lower():
+                key = "KD-tree queries"
+            elif "ckdtree" in label.lower() or "cKDTree" in label:
+                key = "KD-tree builds"
+            elif func in ("linear", "relu") or "torch._C._nn" in label:
+                key = "MLP forward (linear+relu)"
+            elif "adam" in label.lower():
+                key = "Adam step"
+            spent[key] = spent.get(key, 0.0) + tt
+        print(f"\n## Profile: {name} ({total:.1f} s wall)\n")
+        print("| part | seconds (self time) | share |")
+        print("| --- | --- | --- |")
+        for k, v in sorted(spent.items(), key=lambda kv: -kv[1]):
+            print(f"| {k} | {v:.2f} | {100 * v / total:.0f}% |")
+        s = io.StringIO()
+        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(8)
+        out.setdefault("profile", {})[name] = {"total_s": total, "groups": spent, "top": s.getvalue()}
+        del groups
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sections", nargs="*", default=["quality", "real", "budget", "profile"],
+                   help="quality (includes length and track), real, budget, profile")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 20])
+    p.add_argument("--nsfp-every", type=int, default=4, help="run NSFP on every k-th pair of the sequence")
+    p.add_argument("--budget-frames", type=int, default=10)
+    p.add_argument("--budgets", type=int, nargs="+", default=[2, 5, 10, 20, 40])
+    p.add_argument("--real-runs", type=int, default=3)
+    p.add_argument("--json", default=None, help="also write all results here")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    out = {"args": vars(args)}
+    for s in args.sections:
+        {"quality": quality_and_length, "real": real, "budget": budget, "profile": profile}[s](args, out)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
