@@ -428,32 +428,53 @@ def common_frame_sequence(frames: int, *, seed: int = 0, sensor: str = "vlp32") 
 
 
 def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, seed: int = 0) -> dict:
-    """Per-frame time of FlowStream.push against pairwise predict on the same common-frame sim frames.
+    """FlowStream.push against pairwise predict on the same common-frame sim frames.
 
-    Each repeat runs the whole sequence; the median over repeats of the mean
-    per-pair time is reported, plus the max abs difference of the two outputs.
+    Each repeat runs the whole sequence both ways (round-robin); reported are
+    the median wall ms per pair with ``threads`` threads, the median process
+    CPU ms per pair with one thread, the speedups, and the max abs difference
+    of the two outputs.
     """
     from flowkit.estimator import Estimator
     from flowkit.stream import FlowStream
 
     seq = common_frame_sequence(frames, seed=seed)
-    est = Estimator(model, num_threads=threads)
-    stream = FlowStream(model, num_threads=threads)
-
-    def pairwise():
-        return [est.predict(a, b) for a, b in zip(seq[:-1], seq[1:])]
-
-    def streamed():
-        stream.reset()
-        return [f for f in (stream.push(pc) for pc in seq) if f is not None]
-
-    tp, ref = time_calls(pairwise, repeats=repeats)
-    ts, got = time_calls(streamed, repeats=repeats)
-    diff = max(float(np.nanmax(np.abs(g - r))) for g, r in zip(got, ref))
     pairs = len(seq) - 1
-    return {"frames": len(seq), "pairwise_ms_per_pair": tp.median_ms / pairs,
-            "stream_ms_per_pair": ts.median_ms / pairs,
-            "speedup": tp.median_ms / ts.median_ms, "max_abs_diff_m": diff}
+
+    def runners(n):
+        est = Estimator(model, num_threads=n)
+        stream = FlowStream(model, num_threads=n)
+
+        def pairwise():
+            return [est.predict(a, b) for a, b in zip(seq[:-1], seq[1:])]
+
+        def streamed():
+            stream.reset()
+            return [f for f in (stream.push(pc) for pc in seq) if f is not None]
+        return pairwise, streamed
+
+    pw, st = runners(threads)
+    pw1, st1 = runners(1)
+    ref, got = pw(), st()
+    pw1(), st1()
+    wall = {"pairwise": [], "stream": []}
+    cpu = {"pairwise": [], "stream": []}
+    for _ in range(repeats):
+        for key, fn, fn1 in (("pairwise", pw, pw1), ("stream", st, st1)):
+            t0 = time.perf_counter()
+            fn()
+            wall[key].append(1e3 * (time.perf_counter() - t0) / pairs)
+            c0 = time.process_time()
+            fn1()
+            cpu[key].append(1e3 * (time.process_time() - c0) / pairs)
+    diff = max(float(np.nanmax(np.abs(g - r))) for g, r in zip(got, ref))
+    med = {k: float(statistics.median(v)) for k, v in wall.items()}
+    med1 = {k: float(statistics.median(v)) for k, v in cpu.items()}
+    return {"frames": len(seq), "points_per_frame": int(np.mean([len(p) for p in seq])),
+            "pairwise_ms_per_pair": med["pairwise"], "stream_ms_per_pair": med["stream"],
+            "speedup": med["pairwise"] / med["stream"],
+            "pairwise_cpu_ms_1t": med1["pairwise"], "stream_cpu_ms_1t": med1["stream"],
+            "speedup_cpu_1t": med1["pairwise"] / med1["stream"], "max_abs_diff_m": diff}
 
 
 def environment(cfg: BenchConfig) -> dict:
@@ -489,11 +510,14 @@ def format_table(result: dict) -> str:
         for r in models:
             lines.append(f"| {r['method']} | {r['cloud']} | " + " | ".join(_fmt(r["stages_ms"][s]) for s in STAGES) + " |")
     if result.get("stream"):
-        lines += ["", "| model | frames | pairwise ms/pair | stream ms/pair | speedup | max abs diff m |",
-                  "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        lines += ["", "Streaming (FlowStream.push) against pairwise predict, common-frame sim frames:", "",
+                  "| model | frames | points/frame | pairwise ms/pair | stream ms/pair | speedup | "
+                  "pairwise CPU ms, 1 thread | stream CPU ms, 1 thread | speedup (CPU) | max abs diff m |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for s in result["stream"]:
-            lines.append(f"| {s['method']} | {s['frames']} | {_fmt(s['pairwise_ms_per_pair'])} | "
-                         f"{_fmt(s['stream_ms_per_pair'])} | {_fmt(s['speedup'], 2)} | {s['max_abs_diff_m']:.2g} |")
+            lines.append(f"| {s['method']} | {s['frames']} | {s['points_per_frame']} | {_fmt(s['pairwise_ms_per_pair'])} | "
+                         f"{_fmt(s['stream_ms_per_pair'])} | {_fmt(s['speedup'], 2)} | {_fmt(s['pairwise_cpu_ms_1t'])} | "
+                         f"{_fmt(s['stream_cpu_ms_1t'])} | {_fmt(s['speedup_cpu_1t'], 2)} | {s['max_abs_diff_m']:.2g} |")
     env = result.get("env", {})
     if env:
         lines += ["", f"{env.get('threads')} threads, median of {env.get('repeats')} runs after {env.get('warmup')} "
