@@ -66,14 +66,18 @@ class GroundConfig:
     def scaled(self, factor: float) -> "GroundConfig":
         """The same filter for a scene ``factor`` times the size of a street.
 
-        All lengths shrink together (cells, layer, heights, steps), so the
+        All lengths shrink together (cells, layer, heights, steps, range), so the
         counts and ratios keep their meaning; e.g. ``scaled(0.1)`` for a depth
         camera over a table, where the default 1 m cells would see one cell.
         """
         if not factor > 0:
             raise ValueError(f"factor must be > 0, got {factor!r}")
-        lengths = ("cell", "layer", "flat_std", "stack_height", "rise", "step", "max_height", "max_height_borrowed")
+        lengths = ("cell", "layer", "flat_std", "stack_height", "rise", "step", "max_height",
+                   "max_height_borrowed", "max_range")
         return replace(self, **{name: getattr(self, name) * factor for name in lengths})
+
+
+_MAX_CELLS = 16_000_000  # 600 x 600 m at 0.15 m cells; the default 1 m cells need 0.36 M at most
 
 
 def _shift_min(a: np.ndarray, r: int, axis: int) -> np.ndarray:
@@ -169,6 +173,9 @@ def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
     H = int(i.max()) + 1
     W = int(j.max()) + 1
     H, W = H + H % 2, W + W % 2
+    if H * W > _MAX_CELLS:  # dense rasters below; refuse instead of exhausting memory
+        raise ValueError(f"ground raster of {H} x {W} cells of {cfg.cell} m is too large "
+                         f"(limit {_MAX_CELLS}); use a larger GroundConfig.cell or a smaller max_range")
     count_grid = np.bincount(i * W + j, minlength=H * W)
     occ = np.flatnonzero(count_grid)  # occupied columns; all statistics live on these
     pos = np.zeros(H * W, dtype=np.int64)

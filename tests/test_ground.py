@@ -148,3 +148,10 @@ def test_scaled_config_for_a_tabletop_depth_camera():
     assert precision >= 0.97 and recall >= 0.95 and false_ground <= 0.01, (precision, recall, false_ground)
     with pytest.raises(ValueError, match="factor"):
         GroundConfig().scaled(0)
+
+
+def test_oversized_raster_is_refused():
+    pts = np.array([[-250.0, -250.0, 0.0], [250.0, 250.0, 0.0]] * 10)
+    with pytest.raises(ValueError, match="raster"):
+        ground_mask(pts, GroundConfig(cell=0.05))
+    assert not ground_mask(pts).any()  # the default cells are fine
