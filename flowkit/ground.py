@@ -44,6 +44,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from flowkit.geometry import as_points
+
 
 @dataclass(frozen=True)
 class GroundConfig:
@@ -262,7 +264,7 @@ def ground_mask(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> np.ndarr
     ``xyz`` is (N, >=3) with z up. Non-finite rows are never ground. Clouds
     whose ground was already removed come back (almost) all False.
     """
-    xyz = np.asarray(xyz)
+    xyz = as_points(xyz, "xyz")
     if len(xyz) == 0:
         return np.zeros(0, dtype=bool)
     height, own = ground_height(xyz, cfg)

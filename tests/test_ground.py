@@ -155,3 +155,11 @@ def test_oversized_raster_is_refused():
     with pytest.raises(ValueError, match="raster"):
         ground_mask(pts, GroundConfig(cell=0.05))
     assert not ground_mask(pts).any()  # the default cells are fine
+
+
+def test_bad_input_names_the_argument():
+    with pytest.raises(ValueError, match=r"xyz.*shape=\(4, 2\)"):
+        ground_mask(np.zeros((4, 2)))
+    with pytest.raises(TypeError, match="xyz"):
+        ground_mask(np.array([["a", "b", "c"]]))
+    assert ground_mask([[0.0, 0.0, 0.0]]).shape == (1,)  # lists are fine
