@@ -1,0 +1,548 @@
+"""ZeroFlow distillation: unlabelled sequences -> teacher pseudo-labels -> FastFlow3D student -> ONNX.
+
+Stages (each resumes where it stopped; every long loop shows a tqdm bar):
+
+1. gather    sequences into the sequence format under ``work/sequences``
+             (sim train split, a user directory, or Argoverse 2 logs)
+2. samples   the runtime's preprocessing (ego compensation, ground removal,
+             crop) per labelled pair, cached under ``work/samples``
+3. labels    teacher pseudo-labels through the store of
+             :mod:`flowkit.train.pseudolabel` (``work/labels/<teacher>``),
+             locally or on Ray
+4. train     the student on the pseudo-labels (:mod:`flowkit.train.train_loop`),
+             checkpoint ``work/checkpoints/<run>.pt``
+5. export    ONNX with metadata and training summary, torch/onnxruntime parity checked
+6. evaluate  the ONNX file on held-out sim TEST sequences and the real pair,
+             next to its teacher, NSFP and the baselines (teacher outputs on
+             the test data are cached in ``work/eval``)
+7. card      ``<out>.md`` + ``<out>.json`` next to the model
+
+Stage 2 runs after stage 3 for each sequence (it needs the labels); the list
+above is the order of the data, not of the code.
+
+Validation: on sim data the held-out validation sequences come from the sim
+VAL split and are scored against its exact flow (a small labelled validation
+set, as ZeroFlow uses AV2 val); it is only logged, never used to pick the
+weights, so the shipped model is the last checkpoint. For user data the last
+sequence(s) are held out and scored against their pseudo-labels.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import platform
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from flowkit.evaluation import DEFAULT_REAL_PAIR
+from flowkit.train import data as D
+from flowkit.train.train_loop import TrainConfig
+
+# Teacher configs the pipeline uses by default. Spelled out in full (not left to
+# the teachers' defaults) so that the pseudo-label store's config hash, and
+# therefore every cached label, survives a change of those defaults.
+TEACHER_CONFIGS = {
+    "eulerflow": dict(width=128, depth=8, window=3, cycle_weight=0.01, lr=1e-3, max_epochs=60,
+                      patience=10, min_delta=1e-4, sample=2048, seed=0),
+    "nsfp": dict(width=128, depth=8, lr=8e-3, max_iters=600, patience=100, min_delta=5e-5, ema=0.9,
+                 sample=8192, seed=0),
+}
+# --quick: a smaller field and budget, only to exercise every stage end to end.
+QUICK_TEACHER_CONFIGS = {
+    "eulerflow": dict(width=64, depth=4, window=3, cycle_weight=0.01, lr=2e-3, max_epochs=15,
+                      patience=5, min_delta=1e-4, sample=1024, seed=0),
+    "nsfp": dict(width=64, depth=4, lr=8e-3, max_iters=150, patience=50, min_delta=5e-5, ema=0.9,
+                 sample=2048, seed=0),
+}
+
+
+@dataclass
+class DistillConfig:
+    out: Path = Path("models/zeroflow.onnx")
+    work: Path = Path("runs/distill")
+    data: Path | None = None          # user sequences; None: the sim train split
+    sim_train: int = 8                # sequences of the sim train split
+    sim_val: int = 2
+    sim_test: int = 3
+    frames: int = D.SIM_FRAMES        # frames per sim sequence
+    train_fraction: float = 1.0       # use the first fraction of the train sequences (data scaling)
+    teacher: str = "eulerflow"
+    teacher_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["eulerflow"]))
+    nsfp_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["nsfp"]))
+    student: object = "cpu"           # a name in flowkit.train.student.CONFIGS or a FastFlow3DConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
+    backend: str = "local"            # pseudo-labelling: "local" or "ray"
+    ray_address: str | None = None
+    label_threads: int = 1
+    real_pair: Path | None = DEFAULT_REAL_PAIR
+    eval_teachers: bool = True        # run the teacher and NSFP on the test data (cached)
+    eval_icp: bool = True
+    nsfp_stride: int = 5              # NSFP on every k-th test pair (0: not at all)
+    card: bool = True
+    progress: bool = True
+    command: str = ""
+
+    @property
+    def run_name(self) -> str:
+        return Path(self.out).stem
+
+
+def _student_config(cfg: DistillConfig):
+    from flowkit.train.student import CONFIGS
+
+    if isinstance(cfg.student, str):
+        if cfg.student not in CONFIGS:
+            raise ValueError(f"student must be one of {sorted(CONFIGS)} or a FastFlow3DConfig, got {cfg.student!r}")
+        return CONFIGS[cfg.student]
+    return cfg.student
+
+
+def _log(msg: str) -> None:
+    print(f"[distill {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# -- stages 1-3 -------------------------------------------------------------------------------------
+def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
+    """Stage 1: ``(train, val, test)`` as ``{name: sequence directory}``."""
+    seq_dir = Path(cfg.work) / "sequences"
+    if cfg.data is not None:
+        found = D.gather_dir(cfg.data)
+        names = sorted(found)
+        n_val = max(1, len(names) // 10) if len(names) >= 2 else 0
+        train = {n: found[n] for n in names[:len(names) - n_val]}
+        val = {n: found[n] for n in names[len(names) - n_val:]}
+    else:
+        train = D.gather_sim("train", cfg.sim_train, seq_dir, cfg.frames, progress=cfg.progress)
+        val = D.gather_sim("val", cfg.sim_val, seq_dir, cfg.frames, progress=cfg.progress)
+    if cfg.train_fraction < 1.0:
+        keep = max(1, int(round(len(train) * cfg.train_fraction)))
+        train = dict(list(train.items())[:keep])
+    test = D.gather_sim("test", cfg.sim_test, seq_dir, cfg.frames, progress=cfg.progress) if cfg.sim_test else {}
+    return train, val, test
+
+
+def label(cfg: DistillConfig, sequences: dict, teacher: str, teacher_config: dict, out_dir) -> None:
+    """Stage 3: pseudo-label ``sequences`` into the store (finished sequences are skipped)."""
+    from flowkit.train.pseudolabel import pseudolabel
+
+    if not sequences:
+        return
+    kwargs = dict(teacher=teacher, out_dir=out_dir, teacher_config=teacher_config, threads=cfg.label_threads,
+                  progress=cfg.progress)
+    if cfg.backend == "ray":
+        pseudolabel(sequences, backend="ray", address=cfg.ray_address, **kwargs)
+    else:
+        pseudolabel(sequences, backend="local", **kwargs)
+
+
+def _stored_key(label_dir: Path) -> str:
+    return json.loads((label_dir / "_done.json").read_text())["key"]
+
+
+def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, grid) -> list:
+    """Stage 2 for each sequence: cached samples from frames + labels (pseudo, or exact when ``label_root`` is None)."""
+    from tqdm.auto import tqdm
+
+    from flowkit.io import read_sequence
+    from flowkit.train.pseudolabel import read_labels
+
+    out = []
+    cache = Path(cfg.work) / "samples"
+    for name, path in tqdm(sequences.items(), desc="preprocess pairs", disable=not cfg.progress):
+        if label_root is None:
+            key = D.sample_key(f"exact:{_hash(json.loads((Path(path) / 'manifest.json').read_text()))}", grid)
+            file = cache / "exact" / f"{name}.npz"
+        else:
+            key = D.sample_key(_stored_key(Path(label_root) / name), grid)
+            file = cache / Path(label_root).name / f"{name}.npz"
+        samples = D.load_samples(file, key)
+        if samples is None:
+            frames = read_sequence(path)
+            if label_root is None:
+                labels = [{"flow": f.flow, "valid": np.isfinite(f.flow).all(axis=1)} for f in frames[:-1]]
+            else:
+                labels = read_labels(Path(label_root) / name)
+            samples = D.samples_from_frames(frames, labels, grid, name)
+            D.save_samples(file, samples, key)
+        out += samples
+    return out
+
+
+# -- stages 4-5 ---------------------------------------------------------------------------------------
+def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str):
+    from flowkit.train.train_loop import train
+
+    student = _student_config(cfg)
+    ckpt = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.pt"
+    log_path = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.val.jsonl"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+
+    def log(v):
+        _log("validation " + ", ".join(f"{k}={v[k]:.4g}" if isinstance(v[k], float) else f"{k}={v[k]}" for k in v))
+        with open(log_path, "a") as fh:
+            fh.write(json.dumps({k: float(x) if isinstance(x, (np.floating, float)) else x for k, x in v.items()}) + "\n")
+
+    return train(train_samples, val_samples, student, cfg.train, ckpt, data_key=data_key,
+                 progress=cfg.progress, log=log)
+
+
+def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> dict:
+    from flowkit.train.export_onnx import export
+
+    verify = cfg.real_pair if cfg.real_pair is not None and Path(cfg.real_pair).exists() else None
+    if verify is None and test_seq:
+        from flowkit.io import read_sequence
+
+        frames = read_sequence(next(iter(test_seq.values())))
+        verify = (frames[0].points[:, :3], frames[1].points[:, :3])
+    return export(model, cfg.out, name=cfg.run_name, training_summary=summary, verify_with=verify)
+
+
+# -- stage 6 --------------------------------------------------------------------------------------------
+class StoredFlow:
+    """A method that answers with flows computed earlier (teacher labels), matched by the input cloud."""
+
+    def __init__(self, name: str):
+        self.__name__ = name
+        self.flows = {}
+
+    @staticmethod
+    def _key(pc_t) -> str:
+        xyz = np.ascontiguousarray(np.asarray(pc_t)[:, :3], dtype=np.float32)
+        return hashlib.sha1(xyz.tobytes()).hexdigest()
+
+    def add(self, pc_t, flow) -> None:
+        self.flows[self._key(pc_t)] = flow
+
+    def __call__(self, pc_t, pc_t1, *, ego_motion=None):
+        try:
+            return self.flows[self._key(pc_t)]
+        except KeyError:
+            raise KeyError(f"{self.__name__}: no stored flow for this cloud") from None
+
+
+def teacher_method(name: str, config: dict):
+    """A teacher as an evaluation method on one pair: ground removal, compensation, fit, AV2 flow."""
+    from flowkit.frame import Frame
+    from flowkit.geometry import invert_rigid
+    from flowkit.train.pseudolabel import make_teacher
+    from flowkit.train.teachers import label_frames
+
+    teacher = make_teacher(name, {**config, "num_threads": 1})
+
+    def method(pc_t, pc_t1, *, ego_motion=None):
+        T = np.eye(4) if ego_motion is None else np.asarray(ego_motion, dtype=np.float64)
+        frames = [Frame(points=pc_t, pose=np.eye(4), timestamp=0.0),
+                  Frame(points=pc_t1, pose=invert_rigid(T), timestamp=0.1)]
+        return label_frames(frames, teacher)[0]["flow"]
+
+    method.__name__ = name
+    return method
+
+
+def _cached_report(cfg: DistillConfig, tag: str, key: str, compute):
+    """An EvalReport from ``work/eval/reports`` when its key matches, else computed and stored."""
+    path = Path(cfg.work) / "eval" / "reports" / f"{tag}.pkl"
+    if path.exists():
+        try:
+            with open(path, "rb") as fh:
+                stored = pickle.load(fh)
+            if stored["key"] == key:
+                return stored["report"]
+        except Exception:
+            pass
+    report = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump({"key": key, "report": report}, fh)
+    tmp.replace(path)
+    return report
+
+
+def _file_hash(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
+    """Stage 6: ``{"sim_test": [EvalReport...], "real": [EvalReport...]}`` for the model and its comparisons."""
+    import flowkit
+    from flowkit import baselines
+    from flowkit.evaluation import evaluate, pairs_from_frames, pairs_from_real
+    from flowkit.io import read_sequence
+    from flowkit.train.pseudolabel import read_labels
+
+    est = flowkit.Estimator(cfg.out, num_threads=2)
+    student_key = _file_hash(cfg.out)
+    student_name = f"{cfg.run_name} (ONNX student)"
+    results = {"sim_test": [], "sim_test_subset": [], "real": []}
+
+    if test_seq:
+        pairs, seq_frames = [], {}
+        for name, path in test_seq.items():
+            seq_frames[name] = read_sequence(path)
+            pairs += list(pairs_from_frames(seq_frames[name], name=name))
+        data_key = _hash(sorted(_hash(json.loads((Path(p) / "manifest.json").read_text())) for p in test_seq.values()))
+        methods = [(student_name, est.predict, student_key)]
+        if cfg.eval_teachers:
+            # The teacher labels each whole test sequence (it is a sequence method) through the store.
+            store = Path(cfg.work) / "eval" / cfg.teacher
+            label(cfg, test_seq, cfg.teacher, cfg.teacher_config, store)
+            stored = StoredFlow(f"{cfg.teacher} (teacher)")
+            for name, frames in seq_frames.items():
+                for t, lab in enumerate(read_labels(store / name)):
+                    stored.add(frames[t].points, lab["flow"])
+            methods.append((stored.__name__, stored, _hash([_stored_key(store / n) for n in test_seq])))
+        methods += [("zero flow", baselines.zero_flow, "zero"), ("nearest neighbour", baselines.nearest_neighbor_flow, "nn")]
+        if cfg.eval_icp:
+            methods.append(("ICP", baselines.icp_flow, "icp"))
+        results["sim_test"] = _eval_set(cfg, "sim", pairs, methods, data_key)
+
+        if cfg.eval_teachers and cfg.teacher != "nsfp" and cfg.nsfp_stride > 0:
+            # NSFP fits every pair from scratch (minutes per pair on a shared 2-core CPU), so it runs on
+            # every ``nsfp_stride``-th pair only, and all methods are scored again on that subset.
+            sub = {f"{name}-{t:06d}": frames[t:t + 2] for name, frames in seq_frames.items()
+                   for t in range(0, len(frames) - 1, cfg.nsfp_stride)}
+            store = Path(cfg.work) / "eval" / "nsfp"
+            label(cfg, sub, "nsfp", cfg.nsfp_config, store)
+            nsfp = StoredFlow("nsfp")
+            for name, frames in sub.items():
+                nsfp.add(frames[0].points, read_labels(store / name)[0]["flow"])
+            sub_pairs = [p for p in pairs if int(p.name.rsplit("/", 1)[1]) % cfg.nsfp_stride == 0]
+            sub_methods = methods + [("nsfp", nsfp, _hash([_stored_key(store / n) for n in sub]))]
+            results["sim_test_subset"] = _eval_set(cfg, f"simsub{cfg.nsfp_stride}", sub_pairs, sub_methods,
+                                                   _hash([data_key, cfg.nsfp_stride]))
+
+    if cfg.real_pair is not None and Path(cfg.real_pair).exists():
+        real = list(pairs_from_real(cfg.real_pair))
+        data_key = _file_hash(cfg.real_pair)
+        methods = [(student_name, est.predict, student_key)]
+        if cfg.eval_teachers:
+            methods.append((f"{cfg.teacher} (teacher, 2 frames)", teacher_method(cfg.teacher, cfg.teacher_config),
+                            _hash([cfg.teacher, cfg.teacher_config])))
+            if cfg.teacher != "nsfp":
+                methods.append(("nsfp", teacher_method("nsfp", cfg.nsfp_config), _hash(["nsfp", cfg.nsfp_config])))
+        methods += [("zero flow", baselines.zero_flow, "zero"), ("nearest neighbour", baselines.nearest_neighbor_flow, "nn")]
+        if cfg.eval_icp:
+            methods.append(("ICP", baselines.icp_flow, "icp"))
+        results["real"] = _eval_set(cfg, "real", real, methods, data_key)
+    return results
+
+
+def _eval_set(cfg: DistillConfig, tag: str, pairs, methods, data_key: str) -> list:
+    from flowkit.evaluation import evaluate
+
+    out = []
+    for mname, fn, key in methods:
+        name = f"{tag}-" + hashlib.sha1(mname.encode()).hexdigest()[:8]
+        out.append(_cached_report(cfg, name, _hash([key, data_key]),
+                                  lambda fn=fn, mname=mname: evaluate(fn, pairs, name=mname, progress=cfg.progress)))
+    return out
+
+
+def latency(cfg: DistillConfig, runs: int = 7) -> dict:
+    """Median ``predict`` time on the real pair (or a sim pair) with 2 threads, and the NN baseline's in the same run."""
+    import flowkit
+    from flowkit import baselines
+
+    if cfg.real_pair is not None and Path(cfg.real_pair).exists():
+        with np.load(cfg.real_pair) as d:
+            a, b, label_ = d["pc0"], d["pc1"], Path(cfg.real_pair).name
+    else:
+        from flowkit.sim import make_sequence
+
+        fr = make_sequence(D.SIM_FRAMES, frames=2)
+        a, b, label_ = fr[0].points, fr[1].points, "sim pair"
+    est = flowkit.Estimator(cfg.out, num_threads=2)
+    est.predict(a, b)  # warm-up: session allocations
+    times, nn_times, stages = [], [], []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        det = est.predict_details(a, b)
+        times.append(time.perf_counter() - t0)
+        stages.append(det.timings)
+        t0 = time.perf_counter()
+        baselines.nearest_neighbor_flow(a, b)
+        nn_times.append(time.perf_counter() - t0)
+    med = float(np.median(times) * 1e3)
+    nn = float(np.median(nn_times) * 1e3)
+    per_stage = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
+    return {"data": label_, "points": int(len(a)), "threads": 2, "runs": runs, "median_ms": med,
+            "nearest_neighbour_median_ms": nn, "ratio_vs_nearest_neighbour": med / nn,
+            "median_ms_per_stage": per_stage,
+            "machine": f"{platform.processor() or platform.machine()}, shared by other jobs while measured"}
+
+
+# -- the whole pipeline --------------------------------------------------------------------------------
+def run(cfg: DistillConfig) -> dict:
+    """All stages; returns the summary that the model card is written from."""
+    from flowkit.train.student import FastFlow3D, count_macs, count_parameters, to_tensors
+
+    t_start = time.perf_counter()
+    times = {}
+    student_cfg = _student_config(cfg)
+    grid = student_cfg.grid
+
+    def lap(name, t0):
+        times[name] = round(time.perf_counter() - t0, 1)
+        _log(f"{name} done in {times[name]:.1f} s")
+
+    t0 = time.perf_counter()
+    train_seq, val_seq, test_seq = gather(cfg)
+    overlap = set(train_seq) & (set(val_seq) | set(test_seq))
+    if overlap:
+        raise ValueError(f"sequences used for training and evaluation: {sorted(overlap)}")
+    lap("gather", t0)
+
+    t0 = time.perf_counter()
+    label_root = Path(cfg.work) / "labels" / cfg.teacher
+    label(cfg, train_seq, cfg.teacher, cfg.teacher_config, label_root)
+    if cfg.data is not None:
+        label(cfg, val_seq, cfg.teacher, cfg.teacher_config, label_root)
+    lap("pseudo-label", t0)
+
+    t0 = time.perf_counter()
+    train_samples = samples_for(cfg, train_seq, label_root, grid)
+    val_samples = samples_for(cfg, val_seq, label_root if cfg.data is not None else None, grid)
+    lap("preprocess", t0)
+    data_key = _hash([_stored_key(label_root / n) for n in train_seq])
+
+    t0 = time.perf_counter()
+    model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
+    lap("train", t0)
+
+    pair0 = D.to_inputs(val_samples[0] if val_samples else train_samples[0], grid)[0]
+    data_summary = {
+        "source": str(cfg.data) if cfg.data is not None else "flowkit.sim train split",
+        "train_sequences": sorted(train_seq), "val_sequences": sorted(val_seq), "test_sequences": sorted(test_seq),
+        "frames_per_sequence": cfg.frames if cfg.data is None else None,
+        "train_pairs": len(train_samples), "val_pairs": len(val_samples),
+        "train_points_per_pair_mean": float(np.mean([len(s.pc_t) for s in train_samples])),
+        "train_fraction": cfg.train_fraction,
+        "validation_target": "pseudo-labels" if cfg.data is not None else "exact sim flow (sim val split)",
+    }
+    summary = {
+        "trained": True, "method": "ZeroFlow distillation (FastFlow3D student on teacher pseudo-labels)",
+        "data": data_summary, "teacher": {"name": cfg.teacher, "config": cfg.teacher_config},
+        "student": {"config": student_cfg.name, "parameters": count_parameters(model),
+                    "macs_per_pair_on_val_pair": count_macs(model, to_tensors(pair0.arrays()))["total"]},
+        "training": {k: v for k, v in train_summary.items() if k != "validation"},
+        "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
+        "command": cfg.command,
+    }
+    t0 = time.perf_counter()
+    meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)
+    lap("export", t0)
+
+    t0 = time.perf_counter()
+    results = evaluate_all(cfg, test_seq)
+    lap("evaluate", t0)
+    t0 = time.perf_counter()
+    lat = latency(cfg)
+    lap("latency", t0)
+    times["total"] = round(time.perf_counter() - t_start, 1)
+    summary.update({"export_check": meta.get("export_check"), "latency": lat, "stage_seconds": times,
+                    "validation_curve": train_summary["validation"]})
+    if cfg.card:
+        from flowkit.train.model_card import write_card
+
+        write_card(cfg, summary, results)
+    _log(f"model {cfg.out} ({Path(cfg.out).stat().st_size / 1e6:.2f} MB), total {times['total']:.0f} s")
+    return {"summary": summary, "results": results}
+
+
+def _jsonable(obj):
+    """Plain JSON types (numpy scalars become floats/ints)."""
+    return json.loads(json.dumps(obj, default=lambda x: x.item() if hasattr(x, "item") else str(x)))
+
+
+# -- command line --------------------------------------------------------------------------------------
+def build_parser():
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="distill_and_export.py",
+        description="Train a FastFlow3D student on teacher pseudo-labels and export it to ONNX (ZeroFlow).")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--data", type=Path, help="directory of sequences (sequence format) or Argoverse 2 logs")
+    src.add_argument("--sim", type=int, metavar="N", help="use N sequences of the sim train split (default 8)")
+    p.add_argument("--sim-val", type=int, default=None, help="sim val sequences for validation (default 2)")
+    p.add_argument("--sim-test", type=int, default=None, help="sim test sequences for evaluation (default 3)")
+    p.add_argument("--frames", type=int, default=None, help=f"frames per sim sequence (default {D.SIM_FRAMES})")
+    p.add_argument("--train-fraction", type=float, default=1.0, help="use the first fraction of the train sequences")
+    p.add_argument("--teacher", choices=sorted(TEACHER_CONFIGS), default="eulerflow")
+    p.add_argument("--teacher-config", type=json.loads, default=None, help="JSON overrides of the teacher config")
+    p.add_argument("--student", choices=("cpu", "paper"), default="cpu")
+    p.add_argument("--out", type=Path, default=Path("models/zeroflow.onnx"))
+    p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--no-speed-weighting", action="store_true")
+    p.add_argument("--no-augment", action="store_true", help="no rotation / flip augmentation")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--real-pair", type=Path, default=DEFAULT_REAL_PAIR)
+    p.add_argument("--no-eval-teachers", action="store_true", help="skip the teacher/NSFP rows of the evaluation")
+    p.add_argument("--no-icp", action="store_true")
+    p.add_argument("--nsfp-stride", type=int, default=5, help="run NSFP on every k-th sim test pair (0: never)")
+    p.add_argument("--no-card", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--quick", action="store_true", help="tiny data, small teacher, few steps (smoke test, <10 min)")
+    return p
+
+
+def config_from_args(args, argv=None) -> DistillConfig:
+    train = TrainConfig(num_threads=args.threads)
+    cfg = DistillConfig(out=args.out, work=args.work, data=args.data, teacher=args.teacher,
+                        teacher_config=dict(TEACHER_CONFIGS[args.teacher]), student=args.student,
+                        backend=args.backend, ray_address=args.ray_address, real_pair=args.real_pair,
+                        eval_teachers=not args.no_eval_teachers, eval_icp=not args.no_icp, nsfp_stride=args.nsfp_stride, card=not args.no_card,
+                        progress=not args.no_progress, train_fraction=args.train_fraction,
+                        command=" ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv)))
+    if args.quick:
+        cfg = replace(cfg, sim_train=2, sim_val=1, sim_test=1, frames=4,
+                      teacher_config=dict(QUICK_TEACHER_CONFIGS[args.teacher]),
+                      nsfp_config=dict(QUICK_TEACHER_CONFIGS["nsfp"]), eval_icp=False)
+        train = replace(train, steps=40, warmup=5, val_every=20, checkpoint_every=20)
+    if args.sim is not None:
+        cfg.sim_train = args.sim
+    for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames)):
+        if value is not None:
+            setattr(cfg, name, value)
+    if args.teacher_config:
+        cfg.teacher_config.update(args.teacher_config)
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr)) if v is not None}
+    if args.no_speed_weighting:
+        overrides["speed_weighting"] = False
+    if args.no_augment:
+        overrides.update(max_yaw_deg=0.0, flip_prob=0.0)
+    cfg.train = replace(train, **overrides)
+    if cfg.frames < 2:
+        raise ValueError(f"--frames must be >= 2, got {cfg.frames}")
+    if not 0 < cfg.train_fraction <= 1:
+        raise ValueError(f"--train-fraction must be in (0, 1], got {cfg.train_fraction}")
+    return cfg
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args, ["python", "export/distill_and_export.py", *argv])
+        run(cfg)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"distill_and_export.py: error: {exc}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,137 @@
+"""Model card (Markdown + JSON) for a distilled student, written next to its ONNX file.
+
+Every number in the card comes from the run's summary and evaluation
+reports; nothing is typed in by hand.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from flowkit.evaluation import comparison_table
+
+
+def _write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def _f(x, digits=3) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def _find(reports, prefix):
+    return next((r for r in reports if r.method.startswith(prefix)), None)
+
+
+def _ratios(reports, student_prefix) -> dict:
+    s = _find(reports, student_prefix)
+    if s is None:
+        return {}
+    base = s.bucketed.mean_dynamic_norm_epe
+    out = {}
+    for r in reports:
+        if r is not s and r.bucketed.mean_dynamic_norm_epe and math.isfinite(r.bucketed.mean_dynamic_norm_epe):
+            out[r.method] = base / r.bucketed.mean_dynamic_norm_epe
+    return out
+
+
+def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
+    out = Path(cfg.out)
+    md_path, json_path = out.with_suffix(".md"), out.with_suffix(".json")
+    student_prefix = f"{cfg.run_name} (ONNX student)"
+    sha = hashlib.sha256(out.read_bytes()).hexdigest()
+    size_mb = out.stat().st_size / 1e6
+    d, tr, lat = summary["data"], summary["training"], summary["latency"]
+    sim, real = results.get("sim_test", []), results.get("real", [])
+    sub = results.get("sim_test_subset", [])
+
+    card = {
+        "model": out.name, "sha256": sha, "size_mb": round(size_mb, 3),
+        "summary": summary,
+        "sim_test": {"reports": [r.to_json() for r in sim], "student_over_other_mean_dynamic_norm_epe": _ratios(sim, student_prefix)},
+        "sim_test_nsfp_subset": {"nsfp_stride": cfg.nsfp_stride, "reports": [r.to_json() for r in sub],
+                                 "student_over_other_mean_dynamic_norm_epe": _ratios(sub, student_prefix)},
+        "real_pair": {"reports": [r.to_json() for r in real], "student_over_other_mean_dynamic_norm_epe": _ratios(real, student_prefix)},
+    }
+    _write(json_path, json.dumps(card, indent=1, default=lambda x: x.item() if hasattr(x, "item") else str(x)) + "\n")
+
+    L = [f"# {out.name}: FastFlow3D student distilled from {summary['teacher']['name']} pseudo-labels", ""]
+    L += [f"- File: `{out.name}`, {size_mb:.2f} MB, sha256 `{sha[:16]}...`; self-describing flowkit ONNX "
+          f"(`flowkit.Estimator('{out.as_posix()}')`).",
+          f"- Student: `{summary['student']['config']}` config, {summary['student']['parameters']:,} parameters, "
+          f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
+          f"- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
+          f"(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
+          f"- Labels: none. Trained only on {summary['teacher']['name']} pseudo-labels (ZeroFlow recipe).", ""]
+    L += ["## Data", "",
+          f"- Source: {d['source']}; {len(d['train_sequences'])} train sequences "
+          f"({d['train_pairs']} pairs, mean {d['train_points_per_pair_mean']:.0f} non-ground points per cloud), "
+          f"{d['frames_per_sequence'] or 'user'} frames each; train fraction {d['train_fraction']}.",
+          f"- Validation: {len(d['val_sequences'])} sequences ({d['val_pairs']} pairs), scored against "
+          f"{d['validation_target']}; logged only, the shipped weights are the last checkpoint.",
+          f"- Test: {len(d['test_sequences'])} sim TEST-split sequences (disjoint seeds, never trained on) and the "
+          f"real Argoverse 2 pair `{Path(cfg.real_pair).name if cfg.real_pair else '-'}`.", ""]
+    L += ["## Teacher and student configs", "",
+          f"- Teacher `{summary['teacher']['name']}`: `{json.dumps(summary['teacher']['config'])}`",
+          f"- Training: `{json.dumps(tr['config'])}`",
+          f"- {tr['steps']} steps x {tr['batch_size']} pairs = {tr['epochs']:.1f} epochs in {tr['train_seconds'] / 60:.1f} min; "
+          f"training loss (speed-weighted EPE, m) {tr['loss_first']:.4f} at the start -> {tr['loss_last']:.4f} at the end.", ""]
+    if summary.get("validation_curve"):
+        L += ["| step | train loss | val EPE (m) | val dynamic EPE (m) |", "| ---: | ---: | ---: | ---: |"]
+        L += [f"| {v['step']} | {_f(v['train_loss'], 4)} | {_f(v['epe'], 4)} | {_f(v['dynamic_epe'], 4)} |"
+              for v in summary["validation_curve"]]
+        L.append("")
+    if sim:
+        L += [f"## Sim test ({sim[0].pairs} pairs; lower is better)", "", comparison_table(sim), ""]
+        rat = card["sim_test"]["student_over_other_mean_dynamic_norm_epe"]
+        if rat:
+            L += ["Student mean Dynamic Normalized EPE divided by each other method's: "
+                  + ", ".join(f"{k} {v:.2f}x" for k, v in rat.items()), ""]
+        s = _find(sim, student_prefix)
+        if s is not None:
+            L += ["Student per class (sim test):", "", s.bucketed.to_markdown(), ""]
+    if sub:
+        L += [f"## Sim test, NSFP subset (every {cfg.nsfp_stride}th pair of each test sequence: {sub[0].pairs} pairs)", "",
+              "NSFP fits each pair from scratch, which costs minutes per pair on a shared 2-core CPU, so it "
+              "runs on this subset; every method is scored again on exactly these pairs.", "",
+              comparison_table(sub), ""]
+        rat = card["sim_test_nsfp_subset"]["student_over_other_mean_dynamic_norm_epe"]
+        if rat:
+            L += ["Student / other on this subset: " + ", ".join(f"{k} {v:.2f}x" for k, v in rat.items()), ""]
+    if real:
+        L += ["## Real Argoverse 2 pair", "", comparison_table(real), ""]
+        s = _find(real, student_prefix)
+        if s is not None:
+            L += ["Student per class (real pair):", "", s.bucketed.to_markdown(), ""]
+    L += ["## Latency", "",
+          f"`Estimator.predict` on {lat['data']} ({lat['points']} points), {lat['threads']} threads, median of "
+          f"{lat['runs']} runs: **{lat['median_ms']:.0f} ms** (nearest-neighbour baseline in the same run: "
+          f"{lat['nearest_neighbour_median_ms']:.0f} ms, ratio {lat['ratio_vs_nearest_neighbour']:.2f}). "
+          f"Per stage (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in lat["median_ms_per_stage"].items())
+          + f". Machine: {lat['machine']}.", ""]
+    if summary.get("export_check"):
+        e = summary["export_check"]
+        L += [f"Export check: torch vs onnxruntime max abs diff {e['max_abs_diff_m']:.2e} m on {e['data']} "
+              f"({e['num_points']} points).", ""]
+    st = summary["stage_seconds"]
+    L += ["## How it was made", "", f"```\n{summary['command']}\n```", "",
+          "Wall time of this invocation per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in st.items())
+          + ". Stages resume: pseudo-labels, samples and checkpoints made by earlier runs with the same "
+            "config are reused, so these times cover only the work left when this invocation started.", ""]
+    L += ["## Limitations", "",
+          "- Trained on synthetic lidar only (flowkit.sim, a VLP-32-like sensor on procedural streets); real "
+          "streets, sensors and clutter differ, see the sim-to-real gap in the tables above.",
+          "- Its quality is bounded by the teacher's pseudo-labels and by the small amount of training data a "
+          "2-core CPU can label; ZeroFlow students need far more data to match or beat their teacher.",
+          "- Ground and out-of-range points get ego-only flow by construction (the runtime's contract).",
+          "- The metrics count only points within 35 m; the 0.4 m pillars of the cpu config blur small objects.",
+          ""]
+    _write(md_path, "\n".join(L))
+    return md_path, json_path

@@ -1,0 +1,213 @@
+"""Student training on pseudo-labels: EPE loss, augmentation, LR schedule, atomic checkpoints, resume.
+
+Loss: mean over labelled points of the L2 end-point error between the
+student's flow and the pseudo-label (ZeroFlow's loss), optionally with
+ZeroFlow's speed weights ``clip(1.8 s - 0.8, 0.1, 1.0)`` (``s`` in m/s),
+which stop the many static points from dominating.
+
+Schedule: AdamW with a linear warm-up and a cosine decay to 5% of the peak
+learning rate. Sampling: each step draws ``batch_size`` pairs from a fresh
+permutation of all training pairs (every pair once per epoch).
+
+A checkpoint (model, optimizer, step, random state, history) is written to a
+temporary file and renamed over the previous one every ``checkpoint_every``
+steps and at the end; :func:`train` continues from it when the config
+matches, so a killed run loses at most that many steps.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowkit import preprocess as pp
+from flowkit.train import data as D
+from flowkit.train.student import FastFlow3D, FastFlow3DConfig, to_tensors
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 4
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 50
+    min_lr_ratio: float = 0.05
+    speed_weighting: bool = True
+    max_yaw_deg: float = 180.0     # 0 turns rotation augmentation off
+    flip_prob: float = 0.5         # 0 turns the mirror augmentation off
+    bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
+    val_every: int = 250
+    checkpoint_every: int = 100
+    seed: int = 0
+    num_threads: int = 2
+
+
+def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
+    """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
+    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "val_every", "checkpoint_every", "num_threads")}
+    text = json.dumps({"student": student.to_dict(), "train": fixed, "data": data_key}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    span = max(1, cfg.steps - cfg.warmup)
+    progress = min(1.0, (step - cfg.warmup) / span)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def batch_tensors(samples, grid: pp.Grid, speed_weighting: bool):
+    """Network inputs, targets and per-point weights for a list of samples."""
+    pairs, targets, weights = [], [], []
+    for s in samples:
+        pair, target = D.to_inputs(s, grid)
+        valid = np.isfinite(target).all(axis=1)
+        w = np.zeros(len(target), np.float32)
+        if speed_weighting:
+            w[valid] = D.speed_weights(target[valid], s.frame_rate_hz)
+        else:
+            w[valid] = 1.0
+        pairs.append(pair)
+        targets.append(np.where(valid[:, None], target, 0.0).astype(np.float32))
+        weights.append(w)
+    inputs = to_tensors(pp.collate(pairs))
+    return inputs, torch.from_numpy(np.concatenate(targets)), torch.from_numpy(np.concatenate(weights))
+
+
+def epe_loss(pred, target, weights):
+    """Mean of ``weights * ||pred - target||`` over the labelled points (weight > 0)."""
+    n = (weights > 0).sum().clamp(min=1)
+    return (weights * torch.linalg.vector_norm(pred - target, dim=1)).sum() / n
+
+
+@torch.no_grad()
+def validate(model: FastFlow3D, samples, grid: pp.Grid) -> dict:
+    """Mean EPE on labelled points, overall and on moving ones (> 0.5 m/s), in eval mode."""
+    was = model.training
+    model.eval()
+    err_sum = err_n = dyn_sum = dyn_n = 0.0
+    for s in samples:
+        pair, target = D.to_inputs(s, grid)
+        valid = np.isfinite(target).all(axis=1)
+        if not valid.any():
+            continue
+        pred = model(**to_tensors(pair.arrays())).numpy()
+        err = np.linalg.norm(pred[valid] - target[valid], axis=1)
+        moving = np.linalg.norm(target[valid], axis=1) * s.frame_rate_hz > 0.5
+        err_sum += err.sum()
+        err_n += len(err)
+        dyn_sum += err[moving].sum()
+        dyn_n += moving.sum()
+    model.train(was)
+    return {"epe": err_sum / max(err_n, 1), "dynamic_epe": dyn_sum / dyn_n if dyn_n else float("nan"),
+            "points": int(err_n), "dynamic_points": int(dyn_n)}
+
+
+def _save(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfig, checkpoint,
+          data_key: str = "", progress: bool = True, log=None, until: int | None = None):
+    """Train (or resume) a student; returns ``(model, summary)``.
+
+    ``checkpoint`` is the checkpoint path; a matching checkpoint is resumed,
+    one from another config raises ValueError (delete it or use another
+    work directory). ``log(dict)`` receives a line per validation.
+    ``until`` stops (after a checkpoint) once that step is reached, leaving
+    the run to be resumed later with the same config.
+    """
+    from tqdm.auto import tqdm
+
+    if not train_samples:
+        raise ValueError("no training samples")
+    checkpoint = Path(checkpoint)
+    key = config_hash(student, cfg, data_key)
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    model = FastFlow3D(student)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    state = {"step": 0, "history": [], "val": [], "order": [], "seconds": 0.0}
+    if checkpoint.exists():
+        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if ck["key"] != key:
+            raise ValueError(f"checkpoint {checkpoint} was made by another student/training config or data; "
+                             f"remove it or use another work directory")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        state = ck["state"]
+
+    def save():
+        _save(checkpoint, {"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                           "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "state": state,
+                           "student": student.to_dict(), "train": asdict(cfg)})
+
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=state["step"], desc="train student", disable=not progress)
+    t0 = time.perf_counter() - state["seconds"]
+    try:
+        while state["step"] < min(cfg.steps, until or cfg.steps):
+            step = state["step"]
+            if len(state["order"]) < cfg.batch_size:
+                state["order"] += rng.permutation(len(train_samples)).tolist()
+            idx, state["order"] = state["order"][:cfg.batch_size], state["order"][cfg.batch_size:]
+            batch = [D.augment(train_samples[i], rng, cfg.max_yaw_deg, cfg.flip_prob) for i in idx]
+            inputs, target, weights = batch_tensors(batch, student.grid, cfg.speed_weighting)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                pred = model(**inputs, batch_size=len(batch))
+            loss = epe_loss(pred.float(), target, weights)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["history"].append(float(loss.detach()))
+            state["step"] = step + 1
+            state["seconds"] = time.perf_counter() - t0
+            bar.update(1)
+            bar.set_postfix(loss=f"{np.mean(state['history'][-20:]):.4f}")
+            done = state["step"] == cfg.steps
+            if val_samples and (state["step"] % cfg.val_every == 0 or done):
+                v = {"step": state["step"], **validate(model, val_samples, student.grid),
+                     "train_loss": float(np.mean(state["history"][-cfg.val_every:]))}
+                state["val"].append(v)
+                if log:
+                    log(v)
+            if state["step"] % cfg.checkpoint_every == 0 or done or state["step"] == until:
+                save()
+    finally:
+        bar.close()
+        torch.set_num_threads(prev_threads)
+    model.eval()
+    hist = state["history"]
+    k = max(1, min(50, len(hist) // 10))
+    summary = {
+        "steps": state["step"], "batch_size": cfg.batch_size, "pairs_seen": state["step"] * cfg.batch_size,
+        "train_pairs": len(train_samples), "epochs": state["step"] * cfg.batch_size / len(train_samples),
+        "loss_first": float(np.mean(hist[:k])), "loss_last": float(np.mean(hist[-k:])),
+        "loss_curve": [float(np.mean(c)) for c in np.array_split(np.asarray(hist), min(20, len(hist)))],
+        "train_seconds": state["seconds"], "validation": state["val"], "config": asdict(cfg),
+    }
+    return model, summary

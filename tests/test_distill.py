@@ -1,0 +1,174 @@
+"""Distillation pipeline: samples, augmentation, loss weights, resume, and a tiny end-to-end run."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("scipy")
+pytest.importorskip("tqdm")
+
+from flowkit import preprocess as pp  # noqa: E402
+from flowkit.sim import make_sequence  # noqa: E402
+from flowkit.train import data as D  # noqa: E402
+from flowkit.train import train_loop as L  # noqa: E402
+from flowkit.train.student import CONFIGS, FastFlow3DConfig  # noqa: E402
+
+torch.set_num_threads(1)
+GRID = CONFIGS["cpu"].grid
+# A 64 x 64 grid student: the same code paths as the shipped configs at a fraction of the cost.
+TINY_STUDENT = FastFlow3DConfig(name="tiny", grid=pp.Grid(x_range=(-12.8, 12.8), y_range=(-12.8, 12.8),
+                                                           pillar_size=(0.4, 0.4)),
+                                pillar_channels=8, encoder_channels=(8, 16, 16), encoder_blocks=(1, 1, 1))
+TINY_TEACHER = dict(width=32, depth=3, window=2, cycle_weight=0.01, lr=2e-3, max_epochs=4, patience=5,
+                    min_delta=1e-4, sample=512, seed=0)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return make_sequence(3, frames=3)
+
+
+@pytest.fixture(scope="module")
+def exact_samples(frames):
+    labels = [{"flow": f.flow, "valid": np.ones(len(f.flow), bool)} for f in frames[:-1]]
+    return D.samples_from_frames(frames, labels, GRID, "s")
+
+
+def test_sample_target_is_object_motion_in_frame_t1(frames, exact_samples):
+    """With exact labels the target is the true object motion: ~0 on static points, |v| on movers."""
+    s = exact_samples[0]
+    a, b = frames[0], frames[1]
+    T = a.ego_motion_to(b)
+    # Match sample rows back to input rows through the compensated coordinates.
+    comp = pp.compensate(a.xyz, T)
+    idx = {tuple(np.round(p, 4)): i for i, p in enumerate(comp)}
+    rows = np.array([idx[tuple(np.round(p, 4))] for p in s.pc_t[:500]])
+    R = T[:3, :3]
+    want = a.flow_compensated[rows] @ R.T  # object motion rotated into frame t+1's axes
+    assert np.abs(s.target[:500] - want).max() < 1e-3
+    static = np.linalg.norm(a.flow_compensated, axis=1) == 0
+    assert not np.any(a.is_ground[rows] & ~static[rows])
+    assert len(s.pc_t1) > 1000 and np.isfinite(s.pc_t1).all()
+
+
+def test_augment_moves_clouds_and_targets_together(exact_samples):
+    s = exact_samples[0]
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        a = D.augment(s, rng)
+        # A linear map A applied to points and flow: A(p) + A(f) = A(p + f), and norms are kept.
+        assert np.allclose(np.linalg.norm(a.target, axis=1), np.linalg.norm(s.target, axis=1), atol=1e-5)
+        assert np.allclose(np.linalg.norm(a.pc_t[:, :2], axis=1), np.linalg.norm(s.pc_t[:, :2], axis=1), atol=1e-3)
+        A, *_ = np.linalg.lstsq(s.pc_t[:200].astype(np.float64), a.pc_t[:200].astype(np.float64), rcond=None)
+        assert np.allclose(s.target[:200] @ A, a.target[:200], atol=1e-4)
+        assert np.allclose(s.pc_t1[:200] @ A, a.pc_t1[:200], atol=1e-3)
+    same = D.augment(s, rng, max_yaw_deg=0.0, flip_prob=0.0)
+    assert np.array_equal(same.pc_t, s.pc_t) and np.array_equal(same.target, s.target)
+
+
+def test_speed_weights_follow_zeroflow_formula():
+    v = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [1.0, 0, 0]], np.float32)  # m/frame at 10 Hz
+    w = D.speed_weights(v, 10.0)
+    assert np.allclose(w, [0.1, np.clip(1.8 * 0.5 - 0.8, 0.1, 1), 1.0, 1.0])
+
+
+def test_samples_cache_round_trip_and_key(tmp_path, exact_samples):
+    path = tmp_path / "s.npz"
+    D.save_samples(path, exact_samples, "k1")
+    back = D.load_samples(path, "k1")
+    assert len(back) == len(exact_samples)
+    for x, y in zip(back, exact_samples):
+        assert np.array_equal(x.pc_t, y.pc_t) and np.array_equal(x.pc_t1, y.pc_t1)
+        assert np.array_equal(x.target, y.target, equal_nan=True)
+    assert D.load_samples(path, "other") is None  # never reused under another key
+    path.write_bytes(b"broken")
+    assert D.load_samples(path, "k1") is None
+
+
+def test_training_resumes_from_checkpoint_exactly(tmp_path, exact_samples):
+    cfg = L.TrainConfig(steps=3, batch_size=2, warmup=1, val_every=100, checkpoint_every=1, num_threads=1,
+                        bf16=False)
+    ck = tmp_path / "ck.pt"
+    _, full = L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=5), tmp_path / "full.pt", progress=False)
+    L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=5), ck, progress=False, until=3)  # "killed"
+    assert torch.load(ck, weights_only=False)["state"]["step"] == 3
+    _, resumed = L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=5), ck, progress=False)
+    a = torch.load(tmp_path / "full.pt", weights_only=False)
+    b = torch.load(ck, weights_only=False)
+    assert b["state"]["step"] == 5
+    # Same data order, augmentation draws and weights as the uninterrupted run.
+    assert np.allclose(a["state"]["history"], b["state"]["history"], rtol=1e-4, atol=1e-6)
+    for k in a["model"]:
+        assert torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-5), k
+    with pytest.raises(ValueError, match="another"):
+        L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=5, lr=1.0), ck, progress=False)
+
+
+def test_stored_flow_method_matches_by_cloud(frames):
+    from flowkit.train.distill import StoredFlow
+
+    m = StoredFlow("t")
+    f = np.ones((len(frames[0].points), 3), np.float32)
+    m.add(frames[0].points, f)
+    assert m(frames[0].points.copy(), frames[1].points) is f
+    with pytest.raises(KeyError):
+        m(frames[1].points, frames[2].points)
+
+
+def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
+    """Sim -> EulerFlow labels via the store -> student -> ONNX -> Estimator, eval and card."""
+    import flowkit
+    from flowkit.train.distill import DistillConfig, run
+
+    out = tmp_path / "tiny.onnx"
+    cfg = DistillConfig(
+        out=out, work=tmp_path / "work", student=TINY_STUDENT, sim_train=1, sim_val=1, sim_test=1, frames=3,
+        teacher_config=dict(TINY_TEACHER), eval_teachers=False, eval_icp=False, progress=False,
+        train=L.TrainConfig(steps=12, batch_size=2, lr=3e-3, warmup=2, max_yaw_deg=0.0, flip_prob=0.0,
+                            val_every=6, checkpoint_every=6, num_threads=1),
+        command="test")
+    res = run(cfg)
+    s = res["summary"]
+    assert s["training"]["loss_last"] < s["training"]["loss_first"]  # it learned something from the labels
+    assert (tmp_path / "work" / "labels" / "eulerflow" / "sim-train-0000000" / "_done.json").exists()
+
+    est = flowkit.Estimator(out, num_threads=1)
+    assert est.meta["training"]["trained"] is True
+    assert est.meta["training"]["teacher"]["config"]["width"] == 32
+    flow = est.predict(real_pair_a["pc0"], real_pair_a["pc1"])
+    assert flow.shape == real_pair_a["pc0"].shape and np.isfinite(flow).all()
+
+    card = json.loads(out.with_suffix(".json").read_text())
+    sim = {r["method"]: r for r in card["sim_test"]["reports"]}
+    assert set(sim) == {"tiny (ONNX student)", "zero flow", "nearest neighbour"}
+    assert sim["zero flow"]["bucketed_epe"]["mean_dynamic_norm_epe"] == pytest.approx(1.0)
+    assert card["summary"]["data"]["test_sequences"] == ["sim-test-2000000"]
+    assert not set(card["summary"]["data"]["train_sequences"]) & set(card["summary"]["data"]["test_sequences"])
+    md = out.with_suffix(".md").read_text()
+    assert card["sha256"][:16] in md and "Real Argoverse 2 pair" in md
+
+    # A second run resumes: labels, samples and checkpoint are reused, training does no step.
+    again = run(cfg)
+    assert again["summary"]["training"]["steps"] == 12
+    assert again["summary"]["stage_seconds"]["pseudo-label"] < 5
+
+
+def test_example_distills_own_unlabelled_logs(tmp_path):
+    import importlib.util
+
+    import flowkit
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "distill_own_logs.py"
+    spec = importlib.util.spec_from_file_location("distill_own_logs", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "mine.onnx"
+    assert mod.main(["--tiny", "--logs", str(tmp_path / "logs"), "--out", str(out)]) == 0
+    est = flowkit.Estimator(out, num_threads=1)
+    assert est.meta["training"]["data"]["validation_target"] == "pseudo-labels"
+    assert len(est.meta["training"]["data"]["train_sequences"]) == 1  # one drive held out for validation
