@@ -163,6 +163,13 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
     else:
         g_src = np.zeros(len(src_all), bool)
         g_dst = np.zeros(len(dst_all), bool)
+    # Work about the source centroid: the rotation is linearised about the
+    # origin, which is badly conditioned for clouds given in map coordinates
+    # (x ~ 1e5 m). T_centred = C T C^-1 with C a translation by -centre.
+    centre = src_all.mean(axis=0)
+    src_all = src_all - centre
+    dst_all = dst_all - centre
+    T[:3, 3] += T[:3, :3] @ centre - centre
     rng = np.random.default_rng(seed)
     total_iters = 0
     info_inliers, info_rmse, weakest = 0.0, float("nan"), 0.0
@@ -233,9 +240,10 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
             if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
                 break
 
-    # Re-orthonormalise: many small updates accumulate rounding.
+    # Re-orthonormalise (many small updates accumulate rounding), then undo the centring.
     u, _, vt = np.linalg.svd(T[:3, :3])
     T[:3, :3] = u @ vt
+    T[:3, 3] += centre - T[:3, :3] @ centre
     if return_info:
         return T, EgoMotionInfo(info_inliers, info_rmse, total_iters, weakest, weakest < 0.005, n_src, n_dst)
     return T

@@ -99,3 +99,18 @@ def test_nan_rows_are_ignored_and_inputs_validated():
         estimate(s0["points"], s1["points"], init=np.ones((4, 4)))
     with pytest.raises(ValueError, match="init"):
         estimate(s0["points"], s1["points"], init=np.eye(3))
+
+
+def test_map_coordinates_and_init_round_trip():
+    # The same pair given in map coordinates (far from the origin) must give
+    # the same motion expressed in those coordinates: T_map = S T S^-1.
+    s0, s1, truth = scan_pair(6)
+    offset = np.array([4.0e5, 5.0e6, 30.0])
+    S = np.eye(4)
+    S[:3, 3] = offset
+    T_map = estimate(s0["points"].astype(np.float64) + offset, s1["points"].astype(np.float64) + offset)
+    t_err, r_err = _errors(invert_rigid(S) @ T_map @ S, truth)
+    assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+    # Starting at the answer stays at the answer.
+    t_err, r_err = _errors(estimate(s0["points"], s1["points"], init=truth), truth)
+    assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
