@@ -148,6 +148,31 @@ def compare(float_path, int8_path, pairs, *, num_threads: int = 2) -> dict:
     return {"max_abs_diff_m": float(d.max()) if d.size else 0.0, "mean_abs_diff_m": float(d.mean()) if d.size else 0.0}
 
 
-def describe_quantization(path) -> str:
-    meta = model_meta.read(path)
-    return json.dumps(meta.get("quantization"), indent=1)
+def quality(float_path, int8_path, *, sequences: int = 2, frames: int = 4, real: bool = True,
+            num_threads: int = 2) -> dict:
+    """Bucket Normalized EPE of both models (flowkit.evaluation) on the sim test split and the real pair a.
+
+    Returns {"sim": [report_fp32, report_int8], "real": [...] or absent} with
+    :class:`flowkit.evaluation.EvalReport` values; the ``test`` split is never
+    used for calibration (that is ``val``).
+    """
+    from flowkit import evaluation as E
+    from flowkit.estimator import Estimator
+
+    methods = {"fp32": Estimator(float_path, num_threads=num_threads).predict,
+               "int8": Estimator(int8_path, num_threads=num_threads).predict}
+    out = {"sim": E.evaluate_many(methods, E.pairs_from_sim("test", sequences, frames=frames))}
+    if real and Path(E.DEFAULT_REAL_PAIR).exists():
+        out["real"] = E.evaluate_many(methods, E.pairs_from_real())
+    return out
+
+
+def quality_table(result: dict) -> str:
+    from flowkit import evaluation as E
+
+    parts = []
+    for key, label in (("sim", "sim test split"), ("real", "real Argoverse 2 pair a")):
+        if key in result:
+            r = result[key]
+            parts += [f"{label} ({r[0].pairs} pair(s)):", "", E.comparison_table(r), ""]
+    return "\n".join(parts).rstrip()

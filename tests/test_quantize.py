@@ -56,3 +56,14 @@ def test_quantize_refuses_bad_requests(quantized, tmp_path, capsys):
     assert "already quantized" in capsys.readouterr().err
     assert main(["quantize", str(src), "-o", str(src)]) == 2
     assert main(["quantize", str(tmp_path / "missing.onnx"), "-o", str(tmp_path / "x.onnx")]) == 2
+
+
+def test_quality_check_scores_both_models(quantized, real_pair_a):
+    from flowkit.quantize import quality, quality_table
+
+    src, out = quantized
+    result = quality(src, out, sequences=1, frames=2)
+    assert [r.method for r in result["sim"]] == ["fp32", "int8"] and result["sim"][0].pairs == 1
+    assert result["real"][1].scored_points > 1000
+    table = quality_table(result)
+    assert "sim test split" in table and "| int8 |" in table and "real Argoverse 2 pair a" in table

@@ -15,8 +15,11 @@ examples:
   flowkit bench --sizes 50k --no-real --baselines nn --repeats 3 --no-memory   # a quick look
 
 Figures are medians of --repeats runs after --warmup runs, on --threads
-onnxruntime threads. Compare methods by the "x NN" column: the nearest
-neighbour baseline is timed in the same run, so machine load cancels out.
+onnxruntime threads; on each cloud all methods are timed round-robin.
+On a busy machine compare methods by the "x NN" column (the nearest
+neighbour baseline is timed in the same run) and by "CPU ms, 1 thread"
+(process CPU time with one thread: close to what an idle core takes).
+Peak RSS is measured in a fresh process per model and cloud.
 Writes bench.md, bench.json and scaling.png into --out.
 """
 

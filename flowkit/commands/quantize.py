@@ -15,7 +15,8 @@ examples:
 Only the U-Net convolutions are quantized (coordinates and the flow head stay
 float32). The output keeps the flowkit metadata, so flowkit.Estimator and
 `flowkit predict --model` load it unchanged. After writing, the command
-compares both models on a held-out sim pair and prints the difference.
+scores both models (Bucket Normalized EPE) on the sim test split and on the
+real pair a, and prints the two tables; calibration uses the val split.
 Speed gains need int8 instructions (AVX-512 VNNI / AMX) on the CPU.
 Needs the onnx package: pip install "flowkit[train]".
 """
@@ -32,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames per calibration sequence (default: %(default)s)")
     p.add_argument("--method", choices=("minmax", "percentile"), default="minmax",
                    help="activation range calibration (default: %(default)s)")
+    p.add_argument("--check-sequences", type=int, default=2, metavar="N",
+                   help="sim test sequences for the float vs int8 quality check (default: %(default)s)")
     p.add_argument("--no-check", action="store_true", help="skip the float vs int8 comparison")
 
 
@@ -54,11 +57,6 @@ def run(args) -> int:
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB, from {src.stat().st_size / 1e6:.2f} MB); "
           f"scheme {meta['quantization']['scheme']}, ops {meta['quantization']['op_types']}")
     if not args.no_check:
-        from flowkit.bench import sim_pair
-        from flowkit.sim import split_seeds
-
-        cloud = sim_pair(50_000, seed=split_seeds("test", 1)[0])
-        d = q.compare(src, dst, [(cloud.pc_t, cloud.pc_t1, cloud.ego_motion)])
-        print(f"check on a held-out sim pair: max |flow_int8 - flow_fp32| = {d['max_abs_diff_m']:.4f} m, "
-              f"mean {d['mean_abs_diff_m']:.4f} m")
+        print("checking: Bucket Normalized EPE of both models on the sim test split and the real pair ...", flush=True)
+        print(q.quality_table(q.quality(src, dst, sequences=args.check_sequences)))
     return 0
