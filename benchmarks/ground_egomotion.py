@@ -233,11 +233,45 @@ def ego_section(quick, runs):
               f"{t_ours[0] / t_base[0]:.2f}, {t_ours[1] / t_base[1]:.2f} | {t_gm[0]:.1f} / {t_gm[1]:.1f} |")
 
 
+def plot_real_pairs(directory: Path):
+    """BEV and side views of both real pairs, flagged ground in red: the way to judge a
+    ground remover where no labels exist (both pairs show no road surface at all)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, file in (("pair_a", "av2_pair_a.npz"), ("pair_b", "av2_pair_b_unlabeled.npz")):
+        pc = np.load(REAL / file)["pc0"][:, :3]
+        m = ground_mask(pc)
+        near = (np.abs(pc[:, 0]) < 60) & (np.abs(pc[:, 1]) < 60)
+        r = np.hypot(pc[:, 0], pc[:, 1])
+        fig, ax = plt.subplots(1, 2, figsize=(16, 7))
+        ax[0].scatter(pc[near & ~m, 0], pc[near & ~m, 1], s=0.2, c=pc[near & ~m, 2], cmap="viridis", vmin=-1, vmax=4)
+        ax[0].scatter(pc[near & m, 0], pc[near & m, 1], s=0.5, c="r")
+        ax[0].set_aspect("equal")
+        ax[0].set_title(f"{name}: BEV, ground_mask in red ({100 * m.mean():.1f} %)")
+        ax[1].scatter(r[near & ~m], pc[near & ~m, 2], s=0.2, c="0.5")
+        ax[1].scatter(r[near & m], pc[near & m, 2], s=0.5, c="r")
+        ax[1].set_ylim(-3, 6)
+        ax[1].set_xlabel("range (m)")
+        ax[1].set_ylabel("z (m)")
+        ax[1].set_title("side view: no road surface to remove")
+        out = directory / f"ground_{name}.png"
+        fig.savefig(out, dpi=70)
+        plt.close(fig)
+        print(f"wrote {out}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer sensors and seeds")
     ap.add_argument("--runs", type=int, default=7, help="timed runs per latency figure")
+    ap.add_argument("--plots", type=Path, help="also write BEV/side-view PNGs of the real pairs here")
     args = ap.parse_args()
+    if args.plots:
+        plot_real_pairs(args.plots)
     methods = {"flowkit.ground_mask": ground_mask, "lowest point per 1 m cell": lowest_point_rule}
     methods.update(optional_methods())
     sensors = ("vlp32", "hdl64") if args.quick else ("vlp16", "vlp32", "hdl64")
