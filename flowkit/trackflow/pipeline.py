@@ -30,7 +30,7 @@ from flowkit.geometry import as_points, as_rigid, invert_rigid
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
-from .rigid import alignment_cost, box_motion, refine_motion, rigid_point_flow
+from .rigid import alignment_costs, box_motion, refine_motions, rigid_point_flow
 from .tracking import Tracker, TrackerConfig
 
 
@@ -74,7 +74,7 @@ class TrackFlow:
 
     # Refinement constants (m): a box motion below _small counts as "barely
     # moved"; if its points then already overlap the next sweep within
-    # _settled on average, ICP is skipped. A motion must also cost less than
+    # _settled on average, it is static. A motion must also cost less than
     # _ratio x the static cost to win.
     _small, _settled, _ratio = 0.05, 0.05, 0.8
     _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: ICP yaw is noise (sim val 0.591 -> 0.559)
@@ -276,38 +276,40 @@ class TrackFlow:
         if len(dst) < 8:
             return M
         tree = cKDTree(dst)
-        out = M.copy()
+        # Each box's points at t (at most 200: plenty for a 4-DoF fit).
+        rng = np.random.default_rng(0)
         order = np.argsort(which0, kind="stable")
         starts = np.searchsorted(which0[order], np.arange(len(boxes_t) + 1))
-        eye = np.eye(4)
-        rng = np.random.default_rng(0)
+        picks = []
         for m in range(len(boxes_t)):
-            src = xyz0[order[starts[m]:starts[m + 1]]]
-            if len(src) < 8:
-                continue
-            if len(src) > 200:  # plenty for a 4-DoF fit; keeps big objects cheap
-                src = src[rng.choice(len(src), 200, replace=False)]
-            static_cost = alignment_cost(src, tree, eye)
-            best, best_cost = eye, static_cost
-            small = np.abs(M[m][:3, 3] - _rot_about_centres(M[m][None], boxes_t.center[m][None])[0]).max() < self._small
-            if small and static_cost < self._settled:
-                out[m] = eye  # the box barely moved and its points already overlap: static, skip ICP
-                continue
-            candidates = [] if small else [M[m]]  # the box motion itself competes too
-            for start in (eye,) if small else (eye, M[m]):
-                R = refine_motion(src, tree, dst, start, rotate=int(boxes_t.label[m]) not in self._translate_only)
-                if R is not None and np.linalg.norm(R[:3, 3] - M[m][:3, 3]) < 1.5:
-                    candidates.append(R)  # else too few matches, or it wandered onto another object
-            for R in candidates:
-                cost = alignment_cost(src, tree, R)
-                if cost < best_cost:
-                    best, best_cost = R, cost
-            # A motion must align the points clearly better than standing still
-            # (by static_margin metres and by 20 %), or it is detector noise.
-            if best_cost < static_cost - self.static_margin and best_cost < self._ratio * static_cost:
-                out[m] = best
-            else:
-                out[m] = eye
+            idx = order[starts[m]:starts[m + 1]]
+            picks.append(idx if len(idx) <= 200 else rng.choice(idx, 200, replace=False))
+        seg = np.repeat(np.arange(len(boxes_t)), [len(p) for p in picks])
+        src = xyz0[np.concatenate(picks)] if len(seg) else np.zeros((0, 3))
+        n = len(boxes_t)
+        eye = np.tile(np.eye(4), (n, 1, 1))
+        static = alignment_costs(src, seg, tree, eye)
+        small = np.abs(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center)).max(axis=1) < self._small
+        rotate = ~np.isin(boxes_t.label, list(self._translate_only))
+        # Candidates: the box motion itself, and ICP from "static" and from it.
+        cands = [(M, ~small)]
+        for start, use in ((eye, np.ones(n, bool)), (M, ~small)):
+            R, ok = refine_motions(src, seg, tree, dst, start, rotate=rotate)
+            # A result far from the box motion wandered onto another object.
+            cands.append((R, use & ok & (np.linalg.norm(R[:, :3, 3] - M[:, :3, 3], axis=1) < 1.5)))
+        best, best_cost = eye.copy(), static.copy()
+        for R, use in cands:
+            cost = np.where(use, alignment_costs(src, seg, tree, R), np.inf)
+            better = cost < best_cost
+            best[better], best_cost[better] = R[better], cost[better]
+        # A motion must align the points clearly better than standing still
+        # (by static_margin metres and by 20 %), or it is detector noise; a
+        # box that barely moved and whose points already overlap is static.
+        wins = (best_cost < static - self.static_margin) & (best_cost < self._ratio * static)
+        wins &= ~(small & (static < self._settled))
+        out = np.where(wins[:, None, None], best, eye)
+        few = np.bincount(seg, minlength=n) < 8
+        out[few] = M[few]  # too few points to judge: keep the box motion
         return out
 
 

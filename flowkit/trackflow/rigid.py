@@ -52,54 +52,70 @@ def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, ma
     return flow.astype(np.float32), which
 
 
-def _fit_yaw_rigid(src: np.ndarray, dst: np.ndarray, rotate: bool = True) -> np.ndarray:
-    """Least-squares rigid motion about z (x, y, yaw, plus dz) taking src to dst."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src[:, :2] - ms[:2], dst[:, :2] - md[:2]
-    # 2D Kabsch: the angle that best aligns the centred point sets.
-    num = np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    den = np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
-    th = np.arctan2(num, den) if rotate else 0.0
-    c, s = np.cos(th), np.sin(th)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:2, 3] = md[:2] - T[:2, :2] @ ms[:2]
-    T[2, 3] = md[2] - ms[2]
-    return T
+def _segment_sum(values: np.ndarray, seg: np.ndarray, n: int) -> np.ndarray:
+    """Per-segment sums of (K,) or (K, D) values."""
+    if values.ndim == 1:
+        return np.bincount(seg, values, minlength=n)
+    return np.stack([np.bincount(seg, values[:, d], minlength=n) for d in range(values.shape[1])], axis=1)
 
 
-def alignment_cost(src: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0.5) -> float:
-    """Mean nearest-neighbour distance of the moved points, each capped at ``cap``."""
-    d, _ = tree.query(src @ M[:3, :3].T + M[:3, 3], distance_upper_bound=cap)
-    return float(np.minimum(d, cap).mean())
+def _move(src: np.ndarray, seg: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Apply each point's own box transform ``M[seg]``."""
+    return np.einsum("nij,nj->ni", M[seg, :3, :3], src) + M[seg, :3, 3]
 
 
-def refine_motion(src: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *, iterations: int = 8,
-                  max_dist: float = 0.5, min_points: int = 8, rotate: bool = True) -> np.ndarray | None:
-    """Refine a box motion by ICP of the box's points at t onto the cloud at t+1.
+def alignment_costs(src: np.ndarray, seg: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0.5) -> np.ndarray:
+    """Per box: mean nearest-neighbour distance of its moved points, each capped at ``cap``.
+
+    ``src`` (K, 3) are the points of all boxes, ``seg`` (K,) their box index,
+    ``M`` (B, 4, 4) one motion per box.
+    """
+    d, _ = tree.query(_move(src, seg, M), distance_upper_bound=cap)
+    n = len(M)
+    count = np.maximum(np.bincount(seg, minlength=n), 1)
+    return np.bincount(seg, np.minimum(d, cap), minlength=n) / count
+
+
+def refine_motions(src: np.ndarray, seg: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *,
+                   rotate=True, iterations: int = 8, max_dist: float = 0.5, min_points: int = 8):
+    """ICP of every box's points at t onto the cloud at t+1, all boxes at once.
 
     Why: a box fitted to a partial view moves with the visible part of the
     object (its centre jumps when a side comes into view), while the points
-    themselves overlap closely between two 10 Hz sweeps. Starting from the
-    tracker's motion ``M0``, each step matches the moved points to their
-    nearest neighbours in ``dst`` (within ``max_dist``, shrinking) and solves
-    the rigid motion about z in closed form (``rotate=False``: translation
-    only, for objects too small for their heading change to be observable).
-    Returns None when too few points match, so the caller keeps ``M0``.
+    themselves overlap closely between two 10 Hz sweeps. Starting from
+    ``M0`` (B, 4, 4), each step matches the moved points to their nearest
+    neighbours in ``dst`` (within ``max_dist``, shrinking to 0.15 m) and
+    solves, per box, the least-squares rigid motion about z (x, y, yaw, dz)
+    in closed form (a 2D Kabsch over per-box sums, so one KD-tree query
+    serves all boxes). ``rotate`` (bool or (B,) bool): False fits translation
+    only, for objects too small for a heading change to be observable.
+    Returns ``(M, ok)``; ``ok`` is False for boxes that ever had fewer than
+    ``min_points`` matches (keep their old motion).
     """
-    if len(src) < min_points:
-        return None
+    n = len(M0)
     M = M0.copy()
+    ok_box = np.ones(n, bool)
+    rot = np.broadcast_to(np.asarray(rotate, bool), (n,))
     radius = max_dist
     for _ in range(iterations):
-        moved = src @ M[:3, :3].T + M[:3, 3]
+        moved = _move(src, seg, M)
         d, j = tree.query(moved, distance_upper_bound=radius)
-        ok = np.isfinite(d)
-        if ok.sum() < min_points:
-            return None
-        step = _fit_yaw_rigid(moved[ok], dst[j[ok]], rotate)
+        hit = np.isfinite(d)
+        sg, a, b = seg[hit], moved[hit], dst[j[hit]]
+        cnt = np.bincount(sg, minlength=n)
+        ok_box &= cnt >= min_points
+        c = np.maximum(cnt, 1)[:, None]
+        ms, md = _segment_sum(a, sg, n) / c, _segment_sum(b, sg, n) / c
+        ac, bc = a[:, :2] - ms[sg, :2], b[:, :2] - md[sg, :2]
+        num = np.bincount(sg, ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0], minlength=n)
+        den = np.bincount(sg, ac[:, 0] * bc[:, 0] + ac[:, 1] * bc[:, 1], minlength=n)
+        th = np.where(rot, np.arctan2(num, den), 0.0)
+        co, si = np.cos(th), np.sin(th)
+        step = np.tile(np.eye(4), (n, 1, 1))
+        step[:, 0, 0], step[:, 0, 1], step[:, 1, 0], step[:, 1, 1] = co, -si, si, co
+        step[:, :2, 3] = md[:, :2] - np.einsum("nij,nj->ni", step[:, :2, :2], ms[:, :2])
+        step[:, 2, 3] = md[:, 2] - ms[:, 2]
+        step[~ok_box] = np.eye(4)
         M = step @ M
         radius = max(0.15, 0.6 * radius)
-        if np.abs(step[:3, 3]).max() < 1e-3 and radius == 0.15:
-            break  # settled at the final matching radius (1 mm steps)
-    return M
+    return M, ok_box
