@@ -215,38 +215,59 @@ class Boxes:
 
         ``margin`` grows every box by that many metres in total length and
         width for the test, as the Argoverse 2 flow labels do; ``margin_z``
-        does the same for the height.
-        Where boxes overlap, the box whose centre is nearest wins. Non-finite
-        points are in no box. Cost is O(N + points near boxes): a KD-tree
-        finds candidates inside each box's bounding sphere.
+        does the same for the height. Where boxes overlap, the box whose
+        centre is nearest in BEV wins. Non-finite points are in no box.
+        Cost: O(N + point-box candidate pairs), no tree: a 1 m BEV grid pairs
+        each point with the boxes whose bounding rectangle covers its cell,
+        and only those pairs get the exact test.
         """
         xyz = as_points(points, name)[:, :3].astype(np.float64, copy=False)
         n = len(xyz)
         out = np.full(n, -1, np.int64)
         if n == 0 or len(self) == 0:
             return out
-        finite = np.isfinite(xyz).all(axis=1)
-        idx_f = np.flatnonzero(finite)
-        from scipy.spatial import cKDTree  # scipy is the trackflow extra
-
-        tree = cKDTree(xyz[idx_f])
+        cell = 1.0
+        rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
         half = (self.size + [margin, margin, margin_z]) * 0.5
-        radius = np.linalg.norm(half, axis=1)
-        best = np.full(n, np.inf)
-        cands = tree.query_ball_point(self.center, radius)
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        for m, cand in enumerate(cands):
-            if not cand:
-                continue
-            gi = idx_f[np.asarray(cand)]
-            d = xyz[gi] - self.center[m]
-            lx = c[m] * d[:, 0] + s[m] * d[:, 1]
-            ly = -s[m] * d[:, 0] + c[m] * d[:, 1]
-            inside = (np.abs(lx) <= half[m, 0]) & (np.abs(ly) <= half[m, 1]) & (np.abs(d[:, 2]) <= half[m, 2])
-            gi, dist = gi[inside], np.einsum("ij,ij->i", d[inside], d[inside])
-            win = dist < best[gi]
-            out[gi[win]] = m
-            best[gi[win]] = dist[win]
+        ext = np.stack([np.abs(c) * half[:, 0] + np.abs(s) * half[:, 1],
+                        np.abs(s) * half[:, 0] + np.abs(c) * half[:, 1]], axis=1)  # BEV half-extent, axis-aligned
+        lo = np.floor((self.center[:, :2] - ext) / cell).astype(np.int64)
+        hi = np.floor((self.center[:, :2] + ext) / cell).astype(np.int64)
+        pc = np.floor(xyz[rows, :2] / cell).astype(np.int64)
+        inside_any = ((pc[:, None, :] >= lo.min(axis=0)) & (pc[:, None, :] <= hi.max(axis=0))).all(axis=(1, 2))
+        rows, pc = rows[inside_any], pc[inside_any]
+        if len(rows) == 0:
+            return out
+        base = lo.min(axis=0)
+        width = int(hi[:, 1].max() - base[1] + 1)
+        # (cell key, box) pairs covering every box's rectangle of cells.
+        nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+        box_of = np.repeat(np.arange(len(self)), nx * ny)
+        k = np.arange(len(box_of)) - np.repeat(np.cumsum(nx * ny) - nx * ny, nx * ny)
+        gx = lo[box_of, 0] + k // ny[box_of] - base[0]
+        gy = lo[box_of, 1] + k % ny[box_of] - base[1]
+        keys = gx * width + gy
+        order = np.argsort(keys, kind="stable")
+        keys, box_of = keys[order], box_of[order]
+        pkey = (pc[:, 0] - base[0]) * width + (pc[:, 1] - base[1])
+        first = np.searchsorted(keys, pkey, "left")
+        count = np.searchsorted(keys, pkey, "right") - first
+        pt = np.repeat(np.arange(len(rows)), count)
+        if len(pt) == 0:
+            return out
+        offs = np.arange(len(pt)) - np.repeat(np.cumsum(count) - count, count)
+        bx = box_of[first[pt] + offs]
+        rel = xyz[rows[pt]] - self.center[bx]
+        lx = c[bx] * rel[:, 0] + s[bx] * rel[:, 1]
+        ly = -s[bx] * rel[:, 0] + c[bx] * rel[:, 1]
+        ok = (np.abs(lx) <= half[bx, 0]) & (np.abs(ly) <= half[bx, 1]) & (np.abs(rel[:, 2]) <= half[bx, 2])
+        pt, bx, d2 = pt[ok], bx[ok], (rel[ok, :2] ** 2).sum(axis=1)
+        pick = np.lexsort((d2, pt))  # by point, nearest centre first
+        pt, bx = pt[pick], bx[pick]
+        lead = np.ones(len(pt), bool)
+        lead[1:] = pt[1:] != pt[:-1]
+        out[rows[pt[lead]]] = bx[lead]
         return out
 
     def contains(self, points, *, margin: float = 0.0) -> np.ndarray:
