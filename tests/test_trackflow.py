@@ -13,7 +13,7 @@ from flowkit.trackflow import (  # noqa: E402
     Boxes, GeometricDetector, OnnxDetector, PrecomputedDetector, TrackFlow, Tracker, box_motion,
     giou_matrix, rigid_point_flow,
 )
-from flowkit.trackflow.boxes import CAR, PEDESTRIAN, UNKNOWN  # noqa: E402
+from flowkit.trackflow.boxes import CAR, PEDESTRIAN  # noqa: E402
 
 
 # ----------------------------------------------------------------- helpers
@@ -150,6 +150,24 @@ def test_missed_detection_is_bridged(metric):
     for _ in range(3):
         tr.update(Boxes.empty())
     assert tr.tracks == []
+
+
+def test_min_hits_hides_one_frame_false_positives():
+    tr = Tracker(min_hits=3)
+    for k in range(8):
+        boxes = [[k * 0.5, 0, 0.8, 4.5, 1.9, 1.6, 0.0]]
+        if k == 5:
+            boxes.append([20.0, 20.0, 0.8, 4.5, 1.9, 1.6, 0.0])  # appears once
+        if k >= 4:
+            boxes.append([-10.0, 5.0, 0.8, 4.5, 1.9, 1.6, 0.0])  # appears at frame 4 and stays
+        out = tr.update(det(boxes))
+        ys = sorted(out.center[:, 1].round().tolist())
+        if k < 3:
+            assert ys == [0.0]  # the first min_hits frames report every track
+        elif k in (4, 5):
+            assert ys == [0.0], f"frame {k}: unconfirmed tracks must not be reported, got {ys}"
+        elif k >= 6:
+            assert ys == [0.0, 5.0]
 
 
 def test_yaw_flip_is_fixed():
