@@ -26,7 +26,7 @@ from flowkit.geometry import as_points, as_rigid, invert_rigid
 LABEL_FIELDS = ("classes", "instance", "boxes", "is_ground", "flow", "flow_compensated")
 
 
-@dataclass
+@dataclass(eq=False)  # arrays have no single truth value; compare fields explicitly
 class Frame:
     points: np.ndarray                 # (N, 3+) float32, ego frame
     pose: np.ndarray                   # (4, 4) float64, world <- ego

@@ -25,7 +25,7 @@ class PathMotion:
 
     def __init__(self, waypoints, speed: float, s0: float = 0.0, wobble: float = 0.0,
                  wobble_period: float = 4.0, phase: float = 0.0, smooth: int = 3,
-                 stop_at: float | None = None, decel: float = 2.5):
+                 stop_at: float | None = None, decel: float = 2.5, lateral: float = 0.0):
         xy = chaikin(np.asarray(waypoints, float), smooth)
         head = xy[1] - xy[0]
         tail = xy[-1] - xy[-2]
@@ -42,6 +42,7 @@ class PathMotion:
         self.wobble = float(wobble)
         self.omega = 2 * np.pi / wobble_period
         self.phase = float(phase)
+        self.lateral = float(lateral)  # walk beside the path, this far to its left (groups side by side)
         # Optional stop (a car waiting at a junction): brake at ``decel`` to rest at arc length ``stop_at``.
         self.stop_at = None if stop_at is None else float(stop_at)
         self.decel = float(decel)
@@ -73,7 +74,10 @@ class PathMotion:
         s = self.arc(t)
         p = self._at(s)
         d = self._at(s + 0.5) - self._at(s - 0.5)
-        return p, float(np.arctan2(d[1], d[0]))
+        yaw = float(np.arctan2(d[1], d[0]))
+        if self.lateral:
+            p = p + self.lateral * np.array([-np.sin(yaw), np.cos(yaw)])
+        return p, yaw
 
 
 class FixedMotion:

@@ -37,7 +37,8 @@ class StreetConfig:
     parked_cars: int = 16
     trees: int = 20            # per 300 m of street
     clutter: float = 1.0       # scales signs, bins, benches, bushes, fences and shelters
-    cross_traffic: int = 3     # cars on the cross street: waiting at the junction or turning off
+    cross_traffic: int = 2     # cars on the cross street that drive up to the junction and wait
+    turning: int = 2           # cars of the outer lane that turn off into the cross street (and leave)
     cones: int = 4             # construction cones in a row (a labelled class the AV2 metrics ignore)
     ego_speed: float | None = None   # m/s; None draws 5-11 m/s from the seed
     pedestrian_speed: tuple = (0.5, 2.0)
@@ -161,11 +162,10 @@ class StreetWorld:
         """Asphalt, brighter sidewalks, and retro-reflective lane markings (they stand out in intensity)."""
         ay = np.abs(y)
         r = np.where(ay > ROAD_HALF, 0.3, 0.12)
-        near_cross = np.abs(x - self.terrain.cross_x) < CROSS_HALF
+        near_cross = np.abs(x - self.cross_x) < CROSS_HALF
         dashed = (np.abs(ay - 3.5) < 0.08) & (np.mod(x, 9.0) < 3.0)      # lane dividers
         solid = (np.abs(ay - 0.15) < 0.08) | (np.abs(ay - 8.4) < 0.08)    # centre double line, bike lane edge
-        crosswalk = (np.abs(np.abs(x - self.terrain.cross_x) - CROSS_HALF - 2.5) < 2.0) & (ay < ROAD_HALF) \
-            & (np.mod(y, 1.2) < 0.6)
+        crosswalk = (np.abs(ay - ROAD_HALF - 1.5) < 1.2) & near_cross & (np.mod(x, 1.2) < 0.6)
         marks = ((dashed | solid) & ~near_cross) | crosswalk
         return np.where(marks, 0.8, r)
 
@@ -176,6 +176,7 @@ class StreetWorld:
         travel = ego_speed * duration
         self.x_lo, self.x_hi = -20.0, travel + 40.0  # where actors are spawned (around the ego's route)
         cross_x = rng.uniform(self.x_lo + 25, self.x_hi + 10)
+        self.cross_x = cross_x
         self.terrain = Terrain(rng, cross_x)
         self.ego = PathMotion([(0.0, -1.75), (travel + 1.0, -1.75)], ego_speed, wobble=0.05,
                               phase=rng.uniform(0, 6.3), smooth=0)
@@ -301,11 +302,12 @@ class StreetWorld:
         cfg, ego_v = self.cfg, self.ego_speed
         lo, hi = self.x_lo, self.x_hi
         # Lanes: (centre y, direction, lane speed). Cars in the ego's lane match its speed.
-        lanes = [(-1.75, 1, ego_v), (-5.25, 1, rng.uniform(6, 13)),
+        lanes = [(-1.75, 1, ego_v), (-5.25, 1, rng.uniform(6, 10)),
                  (1.75, -1, rng.uniform(8, 14)), (5.25, -1, rng.uniform(6, 12))]
         n_cars = cfg.moving_cars
         per_lane = np.bincount(rng.integers(0, 4, n_cars), minlength=4)
         trucks = np.bincount(rng.choice([1, 3], cfg.trucks), minlength=4) if cfg.trucks else np.zeros(4, int)
+        turners = cfg.turning
         for li, (y, direction, v) in enumerate(lanes):
             # Oncoming traffic is spawned further ahead so that it passes the ego during the sequence.
             span = (lo - 30, hi + 60) if direction > 0 else (lo, hi + v * duration + 40)
@@ -313,10 +315,19 @@ class StreetWorld:
             if li == 0:
                 slots = [x for x in slots if abs(x) > 12.0]  # keep clear of the ego itself
             kinds = ["truck"] * min(trucks[li], len(slots)) + ["car"] * len(slots)
+            x_turn = cross_x - 5.25
             for x, kind in zip(slots, kinds):
                 speed = max(0.0, v + rng.uniform(-0.4, 0.4)) if li else v
-                path = [(x, y), (x + direction * 50.0, y)]
-                motion = PathMotion(path, speed, wobble=0.04, phase=rng.uniform(0, 6.3), smooth=0)
+                reaches_turn = x < x_turn - 5 < x + speed * duration
+                if li == 1 and kind == "car" and turners > 0 and reaches_turn:
+                    # Right turn into the cross street; it drives out of the scene there.
+                    turners -= 1
+                    path = [(x, y), (x_turn - 4, y), (x_turn + 1, y - 1.0), (x_turn + 3.3, y - 5),
+                            (x_turn + 3.5, y - 12), (x_turn + 3.5, y - 80)]
+                    motion = PathMotion(path, speed, smooth=4)
+                else:
+                    path = [(x, y), (x + direction * 50.0, y)]
+                    motion = PathMotion(path, speed, wobble=0.04, phase=rng.uniform(0, 6.3), smooth=0)
                 if kind == "truck":
                     self._add("TRUCK", _truck_parts, motion, rng)
                 else:
@@ -340,37 +351,29 @@ class StreetWorld:
                 continue
             yaw = 0.0 if side < 0 else np.pi
             self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
-        # Cyclists in the bike lanes.
-        for _ in range(cfg.cyclists):
-            side = rng.choice([-1.0, 1.0])
+        # Cyclists in the bike lanes: one pace per lane (+-0.3 m/s) and spaced out, so nobody rides through anybody.
+        n_side = np.bincount(rng.integers(0, 2, cfg.cyclists), minlength=2)
+        for side, count in zip((-1.0, 1.0), n_side):
             direction = -side  # right-hand traffic
-            v = rng.uniform(*cfg.cyclist_speed)
-            x = rng.uniform(lo, hi) if direction > 0 else rng.uniform(lo, hi + v * duration)
-            path = [(x, side * 7.6 + rng.normal(0, 0.2)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.2)),
-                    (x + direction * 50, side * 7.6 + rng.normal(0, 0.2))]
-            self._add("BICYCLIST", _cyclist_parts, PathMotion(path, v, wobble=0.05, phase=rng.uniform(0, 6.3)), rng)
-        # Cross-street traffic: cars that drive up and wait at the junction, and cars that turn off the
-        # main road into the cross street (they leave the scene).
-        queue = {-1.0: 0, 1.0: 0}
-        for _ in range(cfg.cross_traffic):
-            if rng.random() < 0.5:
-                side = float(rng.choice([-1.0, 1.0]))
-                # Right-hand traffic: on the cross street a car approaching from +y drives in -y at x = xc - 1.75.
-                x = cross_x - side * 1.75
-                start = side * rng.uniform(25, 60)
-                stop = abs(start) - ROAD_HALF - rng.uniform(1.5, 3.0) - 7.0 * queue[side]
-                queue[side] += 1
-                path = [(x, start), (x, start - side * 60.0)]
-                motion = PathMotion(path, rng.uniform(5, 10), stop_at=max(stop, 0.0), smooth=0)
-            else:
-                y0 = -5.25
-                v = lanes[1][2]
-                x_turn = cross_x - 5.25
-                x_start = x_turn - v * rng.uniform(0.5, 1.0) * duration - rng.uniform(0, 20)
-                path = [(x_start, y0), (x_turn - 4, y0), (x_turn + 1, y0 - 1.0), (x_turn + 3.3, y0 - 5),
-                        (x_turn + 3.5, y0 - 12), (x_turn + 3.5, y0 - 80)]
-                motion = PathMotion(path, min(v, 7.0), smooth=4)
-            self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
+            pace = rng.uniform(*cfg.cyclist_speed)
+            span = (lo, hi) if direction > 0 else (lo, hi + pace * duration)
+            for x in self._lane_slots(rng, int(count), *span, spacing=10.0):
+                v = float(np.clip(pace + rng.uniform(-0.3, 0.3), *cfg.cyclist_speed))
+                path = [(x, side * 7.6 + rng.normal(0, 0.1)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.1)),
+                        (x + direction * 50, side * 7.6 + rng.normal(0, 0.1))]
+                self._add("BICYCLIST", _cyclist_parts, PathMotion(path, v, wobble=0.04, phase=rng.uniform(0, 6.3)), rng)
+        # Cross-street traffic: cars that drive up to the junction and wait there (foreground static
+        # once stopped), queueing behind each other, the stop line behind the crosswalk.
+        for side, count in zip((-1.0, 1.0), np.bincount(rng.integers(0, 2, cfg.cross_traffic), minlength=2)):
+            # Right-hand traffic: on the cross street a car approaching from +y drives in -y at x = xc - 1.75.
+            x = cross_x - side * 1.75
+            start = ROAD_HALF + 6.0
+            for k in range(int(count)):
+                stop_centre = ROAD_HALF + 6.0 + 7.0 * k
+                start = max(start + 8.0, stop_centre + rng.uniform(5.0, 40.0))
+                path = [(x, side * start), (x, side * (start - 60.0))]
+                motion = PathMotion(path, rng.uniform(5, 10), stop_at=start - stop_centre, smooth=0)
+                self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
         # Pedestrians: wandering walkers on the sidewalks, groups, standers and road crossers.
         remaining = cfg.pedestrians
         while remaining > 0:
@@ -388,9 +391,12 @@ class StreetWorld:
                 path, s_start = self._door_path(rng, speed, duration)
             else:
                 path = self._walk_path(rng, crossing, cross_x, speed * duration + 10)
+            flip = rng.choice([-1.0, 1.0])
             for g in range(group):
-                offset = np.array([0.0, 0.0]) if g == 0 else rng.normal(0, 0.25, 2) + [0.0, 0.65 * g]
-                motion = PathMotion(path + offset, speed, s0=s_start - 0.6 * g * rng.random(), wobble=0.1 if speed else 0.0,
+                # Side by side: 0, then 0.7 m to one side, then 0.7 m to the other, a little staggered.
+                lateral = 0.0 if g == 0 else flip * 0.7 * (1 if g == 1 else -1)
+                stagger = 0.0 if g == 0 else rng.uniform(-0.3, 0.3)
+                motion = PathMotion(path, speed, s0=s_start + stagger, wobble=0.1 if speed else 0.0, lateral=lateral,
                                     wobble_period=rng.uniform(1.0, 2.0), phase=rng.uniform(0, 6.3), smooth=3)
                 self._add("PEDESTRIAN", _pedestrian_parts, motion, rng)
 
@@ -418,34 +424,31 @@ class StreetWorld:
         return pts, max(0.0, to_door - speed * rng.uniform(0.3, 0.8) * duration)
 
     def _walk_path(self, rng, crossing, cross_x, length):
-        """A wandering path: heading drifts at random, the walker stays on the sidewalk band."""
+        """A wandering path: heading drifts at random, the walker stays on the sidewalk band.
+
+        Crossers walk to the corner, cross the cross street on its crosswalk
+        (where cars wait behind the stop line), and walk on. The band keeps
+        0.7 m from the sidewalk edges so a group walking abreast stays on it.
+        """
         side = rng.choice([-1.0, 1.0])
+        band = (11.3, 13.7)
         if crossing:
-            x = cross_x + rng.choice([-1, 1]) * rng.uniform(CROSS_HALF + 1, CROSS_HALF + 6)
-            y0 = side * rng.uniform(11, 13.5)
-            pts = [(x, y0), (x + rng.normal(0, 0.5), y0 - side * 5), (x + rng.normal(0, 1.0), 0.0),
-                   (x + rng.normal(0, 1.0), -y0 + side * 2), (x + rng.normal(0, 1.0), -y0)]
-            heading = rng.choice([0.0, np.pi])
-            p = np.array(pts[-1], float)
-            for _ in range(int(length / 2) + 2):
-                heading += rng.normal(0, 0.3)
-                step = 2.0 * np.array([np.cos(heading), 0.4 * np.sin(heading)])
-                p = p + step
-                p[1] = np.clip(p[1], -14.0 if -side < 0 else 11.0, -11.0 if -side < 0 else 14.0)
-                pts.append(tuple(p))
-            return np.array(pts)
-        x = rng.uniform(self.x_lo - 10, self.x_hi + 10)
-        y = side * rng.uniform(11.2, 14.0)
-        heading = rng.choice([0.0, np.pi]) + rng.normal(0, 0.2)
-        pts = [(x, y)]
+            sx = rng.choice([-1.0, 1.0])
+            y = side * (ROAD_HALF + 1.5)
+            start = (cross_x + sx * (CROSS_HALF + rng.uniform(2, 8)), side * rng.uniform(*band))
+            pts = [start, (cross_x + sx * (CROSS_HALF + 0.8), y), (cross_x - sx * (CROSS_HALF + 0.8), y),
+                   (cross_x - sx * (CROSS_HALF + 3.0), side * 12.5)]
+            x, y, heading = pts[-1][0], pts[-1][1], (0.0 if sx < 0 else np.pi)
+        else:
+            x, y = rng.uniform(self.x_lo - 10, self.x_hi + 10), side * rng.uniform(*band)
+            heading = rng.choice([0.0, np.pi]) + rng.normal(0, 0.2)
+            pts = [(x, y)]
         for _ in range(int(length / 2) + 2):
             heading += rng.normal(0, 0.35)
             x += 2.0 * np.cos(heading)
-            y += 2.0 * 0.5 * np.sin(heading)
-            ay = np.clip(abs(y), 11.0, 14.2)
-            y = side * ay
+            y = side * np.clip(abs(y + 2.0 * 0.5 * np.sin(heading)), *band)
             pts.append((x, y))
-        return np.array(pts)
+        return np.array(pts, float)
 
     # --- queries --------------------------------------------------------------------------
     def ego_pose(self, t: float) -> np.ndarray:
