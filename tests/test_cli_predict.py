@@ -47,6 +47,18 @@ def test_predict_npy_matches_the_api(model, clouds, tmp_path):
     assert np.array_equal(flow, flowkit.Estimator(model).predict(a, b))
 
 
+def test_predict_details_file(model, clouds, tmp_path):
+    d, a, b = clouds
+    det = flowkit.Estimator(model).predict_details(a, b)
+    out, extra = tmp_path / "flow.npy", tmp_path / "details.npz"
+    args = ["predict", str(d / "a.npy"), str(d / "b.npy"), "-o", str(out), "--model", str(model), "--details", str(extra)]
+    assert main(args) == 0
+    with np.load(extra) as z:
+        for key in ("flow", "ego_flow", "object_flow", "valid", "ground", "in_range", "predicted"):
+            assert np.array_equal(z[key], getattr(det, key)), key
+        assert np.array_equal(z["ego_motion"], np.eye(4))
+
+
 def test_predict_kitti_bin_and_npz_keys(model, clouds, tmp_path):
     d, a, b = clouds
     ref = flowkit.Estimator(model).predict(a, b)

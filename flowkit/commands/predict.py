@@ -24,6 +24,9 @@ def add_arguments(p):
     p.add_argument("--key-t", default=None, help="array name inside an .npz for pc_t (default: points, then pc0)")
     p.add_argument("--key-t1", default=None, help="array name inside an .npz for pc_t1 (default: points, then pc0)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: one per core)")
+    p.add_argument("--details", default=None, metavar="PATH.npz",
+                   help="also write ego_flow, object_flow, the valid/ground/in_range/predicted masks and "
+                        "the ego motion used to this .npz")
 
 
 def _read_transform(path: str) -> np.ndarray:
@@ -36,12 +39,16 @@ def _read_transform(path: str) -> np.ndarray:
         raise ValueError(f"--ego-motion {p}: cannot read a 4x4 matrix: {exc}") from None
 
 
-def _save_atomic(path: Path, array: np.ndarray) -> None:
+def _save_atomic(path: Path, array=None, **arrays) -> None:
+    """np.save (one array) or np.savez (named arrays) to a temporary file, then rename into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".npy", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.save(f, array)
+            if arrays:
+                np.savez(f, **arrays)
+            else:
+                np.save(f, array)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -66,9 +73,17 @@ def run(args) -> int:
     out = Path(args.output)
     if out.suffix != ".npy":
         raise ValueError(f"--output must end in .npy, got {out}")
+    details = Path(args.details) if args.details else None
+    if details is not None and details.suffix != ".npz":
+        raise ValueError(f"--details must end in .npz, got {details}")
     est = Estimator(model, num_threads=args.threads)
     pred = est.predict_details(pc_t, pc_t1, ego_motion=ego)
     _save_atomic(out, pred.flow)
+    if details is not None:
+        ego_motion = pred.ego_motion if pred.ego_motion is not None else np.eye(4)
+        _save_atomic(details, flow=pred.flow, ego_flow=pred.ego_flow, object_flow=pred.object_flow,
+                     valid=pred.valid, ground=pred.ground, in_range=pred.in_range, predicted=pred.predicted,
+                     ego_motion=ego_motion)
     t = pred.timings_ms
     print(f"{len(pred.flow)} points -> {out}  (network on {int(pred.predicted.sum())}, ground {int(pred.ground.sum())}, "
           f"out of range {int((~pred.in_range & pred.valid).sum())}, invalid {int((~pred.valid).sum())}; "
