@@ -213,3 +213,38 @@ def test_actors_enter_and_leave_the_view():
     frames = make_sequence(12, frames=20, sensor="vlp16")
     seen = [set(np.unique(f.instance[f.instance > 0])) for f in frames]
     assert seen[0] - seen[-1] and seen[-1] - seen[0]  # some leave, some arrive
+
+
+def _footprint(P, length, width):
+    c = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
+    return c @ P[:2, :2].T + P[:2, 3]
+
+
+def _overlap(a, b):
+    """Separating-axis test for two convex quadrilaterals."""
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            n = np.array([-e[1], e[0]])
+            if (a @ n).max() <= (b @ n).min() or (b @ n).max() <= (a @ n).min():
+                return False
+    return True
+
+
+def test_vehicles_and_cyclists_never_drive_through_each_other():
+    road_users = {CLASS_NAMES.index(n) for n in ("REGULAR_VEHICLE", "TRUCK", "BOX_TRUCK", "BUS", "BICYCLIST")}
+    checked = 0
+    for seed in range(8):
+        world, cfg = build_world(seed, 50)
+        idx = [i for i, a in enumerate(world.actors) if a.class_index in road_users]
+        for t in np.arange(0.0, 5.01, 0.25):
+            poses = world.actor_poses(t)
+            for n, i in enumerate(idx):
+                for j in idx[n + 1:]:
+                    if np.hypot(*(poses[i][:2, 3] - poses[j][:2, 3])) > 15:
+                        continue
+                    checked += 1
+                    a = _footprint(poses[i], *world.actors[i].size[:2])
+                    b = _footprint(poses[j], *world.actors[j].size[:2])
+                    assert not _overlap(a, b), (seed, t, i, j)
+    assert checked > 500

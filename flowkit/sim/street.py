@@ -301,6 +301,21 @@ class StreetWorld:
     def _spawn(self, rng, duration, cross_x):
         cfg, ego_v = self.cfg, self.ego_speed
         lo, hi = self.x_lo, self.x_hi
+        # Cyclists in the bike lanes: one pace per lane (+-0.3 m/s) and spaced out, so nobody rides through anybody.
+        right_cyclists = []  # the bike lane a right-turning car crosses
+        n_side = np.bincount(rng.integers(0, 2, cfg.cyclists), minlength=2)
+        for side, count in zip((-1.0, 1.0), n_side):
+            direction = -side  # right-hand traffic
+            pace = rng.uniform(*cfg.cyclist_speed)
+            span = (lo, hi) if direction > 0 else (lo, hi + pace * duration)
+            for x in self._lane_slots(rng, int(count), *span, spacing=10.0):
+                v = float(np.clip(pace + rng.uniform(-0.3, 0.3), *cfg.cyclist_speed))
+                path = [(x, side * 7.6 + rng.normal(0, 0.1)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.1)),
+                        (x + direction * 50, side * 7.6 + rng.normal(0, 0.1))]
+                motion = PathMotion(path, v, wobble=0.04, phase=rng.uniform(0, 6.3))
+                self._add("BICYCLIST", _cyclist_parts, motion, rng)
+                if side < 0:
+                    right_cyclists.append(motion)
         # Lanes: (centre y, direction, lane speed). Cars in the ego's lane match its speed.
         lanes = [(-1.75, 1, ego_v), (-5.25, 1, rng.uniform(6, 10)),
                  (1.75, -1, rng.uniform(8, 14)), (5.25, -1, rng.uniform(6, 12))]
@@ -319,6 +334,11 @@ class StreetWorld:
             for x, kind in zip(slots, kinds):
                 speed = max(0.0, v + rng.uniform(-0.4, 0.4)) if li else v
                 reaches_turn = x < x_turn - 5 < x + speed * duration
+                if li == 1 and kind == "car" and turners > 0 and reaches_turn and speed > 0:
+                    # Turn only when no cyclist is near the turn while the car crosses the bike lane.
+                    t_turn = (x_turn - x) / speed
+                    reaches_turn = all(abs(c.xy_yaw(t)[0][0] - (x_turn + 2.0)) > 7.0
+                                       for c in right_cyclists for t in (t_turn, t_turn + 0.5, t_turn + 1.0))
                 if li == 1 and kind == "car" and turners > 0 and reaches_turn:
                     # Right turn into the cross street; it drives out of the scene there.
                     turners -= 1
@@ -351,29 +371,22 @@ class StreetWorld:
                 continue
             yaw = 0.0 if side < 0 else np.pi
             self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
-        # Cyclists in the bike lanes: one pace per lane (+-0.3 m/s) and spaced out, so nobody rides through anybody.
-        n_side = np.bincount(rng.integers(0, 2, cfg.cyclists), minlength=2)
-        for side, count in zip((-1.0, 1.0), n_side):
-            direction = -side  # right-hand traffic
-            pace = rng.uniform(*cfg.cyclist_speed)
-            span = (lo, hi) if direction > 0 else (lo, hi + pace * duration)
-            for x in self._lane_slots(rng, int(count), *span, spacing=10.0):
-                v = float(np.clip(pace + rng.uniform(-0.3, 0.3), *cfg.cyclist_speed))
-                path = [(x, side * 7.6 + rng.normal(0, 0.1)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.1)),
-                        (x + direction * 50, side * 7.6 + rng.normal(0, 0.1))]
-                self._add("BICYCLIST", _cyclist_parts, PathMotion(path, v, wobble=0.04, phase=rng.uniform(0, 6.3)), rng)
         # Cross-street traffic: cars that drive up to the junction and wait there (foreground static
         # once stopped), queueing behind each other, the stop line behind the crosswalk.
         for side, count in zip((-1.0, 1.0), np.bincount(rng.integers(0, 2, cfg.cross_traffic), minlength=2)):
             # Right-hand traffic: on the cross street a car approaching from +y drives in -y at x = xc - 1.75.
             x = cross_x - side * 1.75
-            start = ROAD_HALF + 6.0
+            starts, stops, prev = [], [], ROAD_HALF + 6.0
             for k in range(int(count)):
-                stop_centre = ROAD_HALF + 6.0 + 7.0 * k
-                start = max(start + 8.0, stop_centre + rng.uniform(5.0, 40.0))
+                stops.append(ROAD_HALF + 6.0 + 7.0 * k)
+                prev = max(prev + 8.0, stops[-1] + rng.uniform(5.0, 40.0))
+                starts.append(prev)
+            # One speed for the queue (slow enough for the shortest stop), so no car catches up with the one ahead.
+            decel = 2.5
+            v = min([rng.uniform(5, 10)] + [np.sqrt(2 * decel * (a - b)) for a, b in zip(starts, stops)])
+            for start, stop in zip(starts, stops):
                 path = [(x, side * start), (x, side * (start - 60.0))]
-                motion = PathMotion(path, rng.uniform(5, 10), stop_at=start - stop_centre, smooth=0)
-                self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
+                self._add("REGULAR_VEHICLE", _car_parts, PathMotion(path, v, stop_at=start - stop, decel=decel, smooth=0), rng)
         # Pedestrians: wandering walkers on the sidewalks, groups, standers and road crossers.
         remaining = cfg.pedestrians
         while remaining > 0:
