@@ -158,15 +158,16 @@ def ego_cases(quick):
     cases = []
     for seed in (0, 1, 2):
         s0, s1, truth = scan_pair(seed, speed=10.0 + 7.5 * seed, yaw_rate=0.2 + 0.3 * seed)
-        cases.append(("ray-cast street", s0["points"], s1["points"], truth))
+        cases.append(("ray-cast street", s0["points"], s1["points"], truth, 0))
     sensors = ("vlp32",) if quick else ("vlp16", "vlp32", "hdl64")
     for sensor in sensors:
         for seed in (10, 11):
             fr = make_sequence(seed, frames=3, sensor=sensor)
             for f0, f1 in zip(fr[:-1], fr[1:]):
-                cases.append((f"sim {sensor}", f0.points, f1.points, f0.ego_motion_to(f1)))
+                cases.append((f"sim {sensor}", f0.points, f1.points, f0.ego_motion_to(f1), 0))
     a = np.load(REAL / "av2_pair_a.npz")
-    cases.append(("real pair a (truth: identity)", a["pc0"], a["pc1"], np.eye(4)))
+    for seed in range(5):  # one pair, five source subsamples: shows the spread on a ground-free cloud
+        cases.append(("real pair a (truth: identity), seeds 0-4", a["pc0"], a["pc1"], np.eye(4), seed))
     return cases
 
 
@@ -175,25 +176,25 @@ def ego_section(quick, runs):
     print("| data | pairs | mean true motion | method | transl. err median / max (cm) | rot. err median / max (deg) | median CPU ms |")
     print("|---|---|---|---|---|---|---|")
     groups = {}
-    for name, a, b, truth in ego_cases(quick):
-        groups.setdefault(name, []).append((a, b, truth))
+    for name, a, b, truth, seed in ego_cases(quick):
+        groups.setdefault(name, []).append((a, b, truth, seed))
 
-    def ours(a, b):
-        return estimate(a, b)
+    def ours(a, b, seed=0):
+        return estimate(a, b, seed=seed)
 
-    def p2p(a, b):
+    def p2p(a, b, seed=0):
         # The baseline on the same inputs: ground removed, then point-to-point ICP.
         xa = np.asarray(a[:, :3], np.float64)
         xb = np.asarray(b[:, :3], np.float64)
-        return icp_transform(xa[~ground_mask(xa)], xb[~ground_mask(xb)])
+        return icp_transform(xa[~ground_mask(xa)], xb[~ground_mask(xb)], seed=seed)
 
     for name, items in groups.items():
-        motion = np.mean([np.linalg.norm(t[:3, 3]) for _, _, t in items])
+        motion = np.mean([np.linalg.norm(t[:3, 3]) for _, _, t, _ in items])
         for mname, fn in (("flowkit.egomotion.estimate", ours), ("baseline point-to-point ICP", p2p)):
             errs, times = [], []
-            for a, b, truth in items:
+            for a, b, truth, seed in items:
                 t0 = time.process_time()
-                T = fn(a, b)
+                T = fn(a, b, seed)
                 times.append(time.process_time() - t0)
                 errs.append(errors(T, truth))
             e = np.array(errs)
