@@ -132,3 +132,17 @@ def test_speeds_match_the_world_description():
         moving = [s for s in speeds if s > 0.0]
         assert len(moving) >= 3
         assert min(moving) >= lo - 0.05 and max(moving) <= hi + 0.05, (CLASS_NAMES[c], moving)
+
+
+def test_depth_camera_noise_grows_with_depth_squared():
+    clean = make_sequence(3, frames=1, scene="tabletop", noise=False)[0]
+    noisy = make_sequence(3, frames=1, scene="tabletop", range_noise=0.002, dropout=0.0)[0]
+    assert len(clean.points) == len(noisy.points)
+    cam = make_sensor("depth_camera")
+    eye = np.array([0, 0, cam.mount_height])
+    r = np.linalg.norm(clean.xyz - eye, axis=1)
+    dr = np.linalg.norm(noisy.xyz - eye, axis=1) - r
+    z = dr / (0.002 * r * r)  # standardized by the model's sigma
+    assert 0.9 < z.std() < 1.1
+    near, far = r < np.percentile(r, 20), r > np.percentile(r, 80)
+    assert dr[far].std() > 2 * dr[near].std()
