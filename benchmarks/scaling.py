@@ -8,7 +8,8 @@ What runs (all through :mod:`flowkit.bench`, the library behind ``flowkit bench`
 
 - the shipped model (``models/zeroflow.onnx``; with ``--model`` another file),
   its int8 copy (``flowkit quantize``, made in a temporary folder) and the
-  paper configuration with random weights (latency does not depend on them), also in int8;
+  paper configuration with random weights (latency does not depend on them; ``--paper-int8``
+  adds its int8 copy);
 - on the real Argoverse 2 pairs and on sim clouds of 10k, 50k, 100k, 300k and
   1M points; median of ``--repeats`` runs after a warm-up, 2 threads,
   methods timed round-robin per cloud, one-thread CPU time alongside;
@@ -34,12 +35,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=str(bench.DEFAULT_MODEL), help="shipped model (default: %(default)s)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper configuration")
-    ap.add_argument("--no-int8", action="store_true", help="skip the int8 copy")
+    ap.add_argument("--no-int8", action="store_true", help="skip the int8 copy of the shipped model")
+    ap.add_argument("--paper-int8", action="store_true", help="also time an int8 copy of the paper config")
     ap.add_argument("--no-stream", action="store_true", help="skip the stream timing")
     ap.add_argument("--sizes", default="10k,50k,100k,300k,1M")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--baselines", default=",".join(bench.BASELINES))
+    ap.add_argument("--no-shipped", action="store_true", help="skip the shipped model (e.g. to time the paper config alone)")
+    ap.add_argument("--stream-frames", type=int, default=8)
+    ap.add_argument("--stream-repeats", type=int, default=None, help="repeats of the stream timing (default: --repeats)")
     ap.add_argument("--quick", action="store_true", help="3 runs, 10k and 100k, no paper config, no NSFP")
     ap.add_argument("--out", default="bench_out")
     args = ap.parse_args(argv)
@@ -51,18 +56,20 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         models = {}
-        if shipped.exists():
+        if args.no_shipped:
+            pass
+        elif shipped.exists():
             models[shipped.stem] = tmp / shipped.name
             shutil.copy(shipped, models[shipped.stem])
         else:
             print(f"NOTE: {shipped} not found; timing a random-weight 'cpu' config export in its place",
                   file=sys.stderr)
             models["cpu-random"] = bench.export_random("cpu", tmp / "cpu-random.onnx")
-        main_label = next(iter(models))
-        if not args.no_stream:
+        main_label = next(iter(models), None)
+        if main_label and not args.no_stream:
             from flowkit.train.export_stream import export_from_onnx
             export_from_onnx(models[main_label])
-        if not args.no_int8:
+        if main_label and not args.no_int8:
             from flowkit.quantize import quantize
             print("quantizing to int8 ...", file=sys.stderr, flush=True)
             models[f"{main_label}.int8"] = tmp / f"{main_label}.int8.onnx"
@@ -70,7 +77,7 @@ def main(argv=None) -> int:
         if not args.no_paper:
             print("exporting the paper configuration (random weights) ...", file=sys.stderr, flush=True)
             models["paper"] = bench.export_random("paper", tmp / "paper.onnx", stream=not args.no_stream)
-            if not args.no_int8:
+            if args.paper_int8:
                 from flowkit.quantize import quantize
                 models["paper.int8"] = tmp / "paper.int8.onnx"
                 quantize(models["paper"], models["paper.int8"], sequences=2)
@@ -78,7 +85,8 @@ def main(argv=None) -> int:
         cfg = bench.BenchConfig(models=models, clouds=clouds,
                                 baselines=tuple(b for b in args.baselines.split(",") if b),
                                 threads=args.threads, repeats=args.repeats,
-                                stream_frames=0 if args.no_stream else 8)
+                                stream_frames=0 if args.no_stream else args.stream_frames,
+                                stream_repeats=args.stream_repeats)
         result = bench.run(cfg)
     result["env"]["command"] = "python benchmarks/scaling.py " + " ".join(argv if argv is not None else sys.argv[1:])
     print(bench.format_table(result))

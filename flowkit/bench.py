@@ -332,6 +332,7 @@ class BenchConfig:
     baseline_max_points: dict = field(default_factory=lambda: {"trackflow": 300_000, "nn": 10 ** 9})
     nsfp_clouds: tuple = ("real_a",)
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
+    stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
     progress: bool = True
 
 
@@ -361,7 +362,9 @@ def run(cfg: BenchConfig) -> dict:
     for cloud in cfg.clouds:
         args = (cloud.pc_t, cloud.pc_t1)
         kw = {"ego_motion": cloud.ego_motion}
-        methods = [(label, "model", est.predict, single[label].predict) for label, est in estimators.items()]
+        # predict() is predict_details().flow, so timing predict_details is timing predict end to end,
+        # and the same call gives the per-stage split.
+        methods = [(label, "model", est.predict_details, single[label].predict) for label, est in estimators.items()]
         methods += [(name, "baseline", fn, baselines_1t[name]) for name, fn in baselines.items()
                     if cloud.points <= cfg.baseline_max_points.get(name, 10 ** 9)
                     and (name != "nsfp" or cloud.name in cfg.nsfp_clouds)]
@@ -376,15 +379,14 @@ def run(cfg: BenchConfig) -> dict:
         for _ in range(cfg.repeats):
             for label, kind, fn, fn1 in methods:
                 t0 = time.perf_counter()
-                fn(*args, **kw)
+                out = fn(*args, **kw)
                 wall[label].append(1e3 * (time.perf_counter() - t0))
+                if kind == "model":
+                    for s in STAGES:
+                        stages[label][s].append(out.timings_ms.get(s, 0.0))
                 c0 = time.process_time()
                 fn1(*args, **kw)
                 cpu[label].append(1e3 * (time.process_time() - c0))
-                if kind == "model":
-                    t = estimators[label].predict_details(*args, **kw).timings_ms
-                    for s in STAGES:
-                        stages[label][s].append(t.get(s, 0.0))
         for label, kind, _, _ in methods:
             row = {"method": label, "kind": kind, "cloud": cloud.name, "points": cloud.points,
                    "median_ms": float(statistics.median(wall[label])), "min_ms": float(min(wall[label])),
@@ -401,7 +403,7 @@ def run(cfg: BenchConfig) -> dict:
             if all(p.exists() for p in _stream_files(path)):
                 _log(cfg, f"[bench] stream vs pairwise for {label}")
                 stream.append({"method": label, **time_stream(path, frames=cfg.stream_frames, threads=cfg.threads,
-                                                              repeats=cfg.repeats)})
+                                                              repeats=cfg.stream_repeats or cfg.repeats)})
     return {"rows": rows, "stream": stream, "env": environment(cfg)}
 
 
@@ -504,7 +506,7 @@ def format_table(result: dict) -> str:
                      f"| {_fmt(r.get('x_nn'), 2)} | {_fmt(r.get('cpu_ms_1t'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
     models = [r for r in rows if r["kind"] == "model"]
     if models:
-        lines += ["", "Per-stage medians (ms) of predict_details:", "",
+        lines += ["", f"Per-stage medians (ms, {result.get('env', {}).get('threads')} threads) from predict_details:", "",
                   "| method | cloud | " + " | ".join(STAGES) + " |",
                   "| --- | --- | " + " | ".join("---:" for _ in STAGES) + " |"]
         for r in models:
