@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from flowkit.sim import CLASS_NAMES, make_sensor, make_sequence
-from flowkit.sim.raycast import BOX, CYLINDER, GROUND, MISS, SPHERE, Primitives, cast, ground_hit, make_part, signed_distance
+from flowkit.sim.raycast import BOX, CYLINDER, MISS, SPHERE, Primitives, cast, ground_hit, make_part, signed_distance
 from flowkit.sim.sensor import VLP32C_ELEVATIONS
 from flowkit.sim.sequence import build_world
 

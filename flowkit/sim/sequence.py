@@ -5,7 +5,6 @@ import numpy as np
 
 from flowkit.frame import Frame
 from flowkit.geometry import invert_rigid
-from flowkit.sim.classes import CLASS_NAMES
 from flowkit.sim.raycast import GROUND, MISS, cast, rotate
 from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
