@@ -110,7 +110,7 @@ def _clean(points, name: str) -> np.ndarray:
     return xyz if finite.all() else xyz[finite]
 
 
-def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.4), gates=(3.0, 0.6),
+def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
              iterations=(12, 10), max_points: int = 2500, ground_weight: float = 1.0,
              remove_ground: bool = True, huber: float = 0.1, seed: int = 0,
              workers: int = 1, return_info: bool = False):

@@ -62,8 +62,8 @@ def test_corridor_is_flagged_degenerate():
 def test_real_pair_a_is_already_compensated(real_pair_a):
     # Both clouds of pair a are in one frame: the right answer is the identity.
     # The ground was removed, so height, roll and pitch rest on few horizontal
-    # surfaces: over 10 subsampling seeds the error is 2.0-8.6 cm (median 4.4),
-    # 0.05-0.19 deg, mostly vertical (horizontal 0.5-2.2 cm).
+    # surfaces: over 10 subsampling seeds the error is 2.0-8.2 cm (median 4.3),
+    # 0.04-0.15 deg, mostly vertical (horizontal at most 2.1 cm).
     for seed in (0, 1):
         T = estimate(real_pair_a["pc0"], real_pair_a["pc1"], seed=seed)
         t_err, r_err = _errors(T, np.eye(4))
