@@ -32,8 +32,12 @@ def test_cpu_config_is_at_least_10x_cheaper(real_pair_a):
     for name, cfg in CONFIGS.items():
         pair = pp.prepare_pair(real_pair_a["pc0"], real_pair_a["pc1"], cfg.grid, remove_ground=False)
         macs[name] = count_macs(cfg, pair.arrays())
-    assert macs["paper"] > 1e11  # the 512^2 U-Net is 100+ GMAC per pair
-    assert macs["paper"] >= 10 * macs["cpu"]
+        assert macs[name]["total"] == macs[name]["conv"] + macs[name]["linear"]
+        assert macs[name]["conv"] > 0.9 * macs[name]["total"]  # the U-Net dominates
+    assert macs["paper"]["total"] > 1e11  # the 512^2 U-Net is 100+ GMAC per pair
+    assert macs["paper"]["total"] >= 10 * macs["cpu"]["total"]
+    model = FastFlow3D(CONFIGS["cpu"])
+    assert count_macs(model, pair.arrays()) == macs["cpu"]  # a model counts like its config
 
 
 def test_config_roundtrip_and_validation():

@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     if args.verify_with:
         xyz_t, xyz_t1, _ = _load_pair(args.verify_with)
         pair = pp.prepare_pair(xyz_t, xyz_t1, cfg.grid, remove_ground=meta["preprocessing"]["ground_removed"])
-        line["gmac_per_pair"] = round(count_macs(cfg, pair.arrays()) / 1e9, 3)
+        line["gmac_per_pair"] = round(count_macs(cfg, pair.arrays())["total"] / 1e9, 3)
         line["export_check"] = meta["export_check"]
     print(json.dumps(line))
     return 0

@@ -259,19 +259,25 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(cfg: FastFlow3DConfig, inputs: dict) -> int:
-    """Multiply-accumulates of one forward pass of a ``cfg`` model on ``inputs`` (batch size 1).
+def count_macs(model_or_cfg, inputs: dict) -> dict:
+    """Multiply-accumulates of one forward pass on ``inputs`` (batch size 1).
 
-    Counted by torch's FlopCounterMode (convolutions and matrix products, 2
-    FLOPs per MAC) on the "meta" device, so nothing is computed and even the
-    paper config takes a moment. Element-wise ops (norms, activations, the
-    pillar average, gathers) are not counted; they are small next to the convolutions.
+    ``model_or_cfg``: a FastFlow3D or its FastFlow3DConfig (MACs do not
+    depend on the weights). Returns ``{"total", "conv", "linear"}``: counted
+    by torch's FlopCounterMode (2 FLOPs per MAC) on a copy of the model on the
+    "meta" device, so nothing is computed and even the paper config takes a
+    moment. Element-wise ops (norms, activations, the pillar average,
+    gathers) are not counted; they are small next to the convolutions.
     """
     from torch.utils.flop_counter import FlopCounterMode
 
+    cfg = model_or_cfg.cfg if isinstance(model_or_cfg, FastFlow3D) else model_or_cfg
     with torch.device("meta"):
         model = FastFlow3D(cfg).eval()
     meta_inputs = {k: torch.as_tensor(v).to("meta") for k, v in inputs.items()}
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         model(**meta_inputs)
-    return counter.get_total_flops() // 2
+    by_op = counter.get_flop_counts().get("Global", {})
+    conv = sum(v for op, v in by_op.items() if "convolution" in str(op)) // 2
+    total = counter.get_total_flops() // 2
+    return {"total": total, "conv": conv, "linear": total - conv}
