@@ -248,3 +248,30 @@ def test_vehicles_and_cyclists_never_drive_through_each_other():
                     b = _footprint(poses[j], *world.actors[j].size[:2])
                     assert not _overlap(a, b), (seed, t, i, j)
     assert checked > 500
+
+
+def test_turning_ego_keeps_exact_ground_truth():
+    world, cfg = build_world(21, 30, sensor="vlp16", ego_route="turn", ego_speed=8.0, noise=False)
+    frames = render(world, cfg, 30, 21)
+    yaw = [np.arctan2(f.pose[1, 0], f.pose[0, 0]) for f in frames]
+    assert np.degrees(abs(yaw[-1] - yaw[0])) > 60  # a right turn, not a lane change
+    for f, g in zip(frames, frames[1:]):
+        T = ego_motion(f, g)
+        assert np.abs(rigid_flow(T, f.xyz.astype(np.float64)) + f.flow_compensated @ T[:3, :3].T - f.flow).max() < 1e-4
+    worst = _surface_errors(world, cfg, frames, MOVING)
+    assert len(worst) > 20 and worst.max() < 1e-3
+
+
+def test_nothing_moves_through_the_ego():
+    from flowkit.sim.street import _footprints_overlap
+    for seed in range(4):
+        for route in ("straight", "turn"):
+            world, _ = build_world(seed, 50, ego_route=route)
+            for t in np.arange(0.0, 5.01, 0.1):
+                exy, eyaw = world.ego.xy_yaw(t)
+                for a in world.actors:
+                    xy, yaw = a.motion.xy_yaw(t)
+                    if np.hypot(*(xy - exy)) < 10:
+                        assert not _footprints_overlap(exy, eyaw, (4.9, 2.0), xy, yaw, a.size[:2]), (seed, route, t)
+    with pytest.raises(ValueError, match="ego_route"):
+        make_sequence(0, frames=1, ego_route="left")

@@ -41,6 +41,7 @@ class StreetConfig:
     turning: int = 2           # cars of the outer lane that turn off into the cross street (and leave)
     cones: int = 4             # construction cones in a row (a labelled class the AV2 metrics ignore)
     ego_speed: float | None = None   # m/s; None draws 5-11 m/s from the seed
+    ego_route: str = "straight"      # "straight", or "turn": right into the cross street (at most 8 m/s)
     pedestrian_speed: tuple = (0.5, 2.0)
     cyclist_speed: tuple = (3.0, 7.0)
     standing_share: float = 0.15     # pedestrians who stand still (foreground static)
@@ -153,6 +154,23 @@ def _cyclist_parts(rng, owner):
     return Primitives.concat(parts), np.array([1.8, 0.6, 1.85])
 
 
+def _footprints_overlap(xy_a, yaw_a, size_a, xy_b, yaw_b, size_b) -> bool:
+    """Separating-axis test of two oriented rectangles (centre, yaw, (length, width))."""
+    def corners(xy, yaw, size):
+        c, s = np.cos(yaw), np.sin(yaw)
+        half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * np.asarray(size) / 2
+        return half @ np.array([[c, s], [-s, c]]) + xy
+
+    a, b = corners(xy_a, yaw_a, size_a), corners(xy_b, yaw_b, size_b)
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            n = np.array([-e[1], e[0]])
+            if (a @ n).max() <= (b @ n).min() or (b @ n).max() <= (a @ n).min():
+                return False
+    return True
+
+
 class StreetWorld:
     """Everything needed to render sweeps at any time ``t`` in ``[0, duration]``."""
 
@@ -172,18 +190,37 @@ class StreetWorld:
     def __init__(self, rng: np.random.Generator, duration: float, cfg: StreetConfig = StreetConfig(),
                  horizon: float = 120.0):
         self.cfg = cfg
+        if cfg.ego_route not in ("straight", "turn"):
+            raise ValueError(f"ego_route must be 'straight' or 'turn', got {cfg.ego_route!r}")
         ego_speed = rng.uniform(5.0, 11.0) if cfg.ego_speed is None else float(cfg.ego_speed)
+        turn = cfg.ego_route == "turn"
+        if turn:
+            ego_speed = min(ego_speed, 8.0)
         travel = ego_speed * duration
         self.x_lo, self.x_hi = -20.0, travel + 40.0  # where actors are spawned (around the ego's route)
         cross_x = rng.uniform(self.x_lo + 25, self.x_hi + 10)
+        self.ego_lane = 1 if turn else 0  # index into the lanes of _spawn
+        self.ego_turn_x = None
+        if turn:
+            # From the outer lane, right into the cross street, a third to a half of the way along.
+            x_turn = max(6.0, travel * rng.uniform(0.3, 0.5))
+            cross_x = x_turn + 5.25
+            self.ego_turn_x = x_turn
         self.cross_x = cross_x
         self.terrain = Terrain(rng, cross_x)
-        self.ego = PathMotion([(0.0, -1.75), (travel + 1.0, -1.75)], ego_speed, wobble=0.05,
-                              phase=rng.uniform(0, 6.3), smooth=0)
+        if turn:
+            y0 = -5.25
+            path = [(0.0, y0), (x_turn - 4, y0), (x_turn + 1, y0 - 1.0), (x_turn + 3.3, y0 - 5),
+                    (x_turn + 3.5, y0 - 12), (x_turn + 3.5, y0 - 300)]
+            self.ego = PathMotion(path, ego_speed, wobble=0.05, phase=rng.uniform(0, 6.3), smooth=4)
+        else:
+            self.ego = PathMotion([(0.0, -1.75), (travel + 1.0, -1.75)], ego_speed, wobble=0.05,
+                                  phase=rng.uniform(0, 6.3), smooth=0)
         self.ego_speed = ego_speed
         self.static = self._static_structure(rng, -horizon - 10, travel + horizon + 10, cross_x)
         self.actors: list[Actor] = []
         self._spawn(rng, duration, cross_x)
+        self._clear_ego_path(duration)
 
     # --- static structure -------------------------------------------------------------
     def _static_structure(self, rng, x0, x1, cross_x):
@@ -287,6 +324,33 @@ class StreetWorld:
         name = out[2] if len(out) > 2 else class_name
         self.actors.append(Actor(owner + 1, class_index(name), parts, size, motion))
 
+    def _clear_ego_path(self, duration, ego_size=(4.9, 2.0), margin: float = 0.3):
+        """Drop actors whose footprint would touch the ego's (nobody drives or walks through the ego)."""
+        times = np.arange(0.0, duration + 0.05, 0.1)
+        ego = [self.ego.xy_yaw(t) for t in times]
+        keep = []
+        for a in self.actors:
+            clash = False
+            for t, (exy, eyaw) in zip(times, ego):
+                xy, yaw = a.motion.xy_yaw(t)
+                if np.hypot(*(xy - exy)) > 10.0:
+                    continue
+                if _footprints_overlap(exy, eyaw, np.add(ego_size, margin), xy, yaw, a.size[:2]):
+                    clash = True
+                    break
+            if not clash:
+                keep.append(a)
+        for i, a in enumerate(keep):  # track id = index + 1, as everywhere else
+            a.track_id = i + 1
+            a.parts.owner[:] = i
+        self.actors = keep
+
+    @staticmethod
+    def _near_turn(cyclist, x_car, v_car, x_turn) -> bool:
+        """Whether a +x cyclist is near a right turn at ``x_turn`` while a car from ``x_car`` makes it."""
+        t_turn = (x_turn - x_car) / max(v_car, 1e-6)
+        return any(abs(cyclist.xy_yaw(t)[0][0] - (x_turn + 2.0)) <= 7.0 for t in (t_turn, t_turn + 0.5, t_turn + 1.0))
+
     def _lane_slots(self, rng, n, lo, hi, spacing):
         """Up to n positions in [lo, hi] at least ``spacing`` apart."""
         xs = []
@@ -313,11 +377,15 @@ class StreetWorld:
                 path = [(x, side * 7.6 + rng.normal(0, 0.1)), (x + direction * 25, side * 7.6 + rng.normal(0, 0.1)),
                         (x + direction * 50, side * 7.6 + rng.normal(0, 0.1))]
                 motion = PathMotion(path, v, wobble=0.04, phase=rng.uniform(0, 6.3))
+                if side < 0 and self.ego_turn_x is not None and self._near_turn(motion, 0.0, ego_v, self.ego_turn_x):
+                    continue  # the ego turns across this bike lane: keep it clear
                 self._add("BICYCLIST", _cyclist_parts, motion, rng)
                 if side < 0:
                     right_cyclists.append(motion)
         # Lanes: (centre y, direction, lane speed). Cars in the ego's lane match its speed.
-        lanes = [(-1.75, 1, ego_v), (-5.25, 1, rng.uniform(6, 10)),
+        v_other = rng.uniform(6, 10)
+        v_inner, v_outer = (ego_v, v_other) if self.ego_lane == 0 else (v_other, ego_v)
+        lanes = [(-1.75, 1, v_inner), (-5.25, 1, v_outer),
                  (1.75, -1, rng.uniform(8, 14)), (5.25, -1, rng.uniform(6, 12))]
         n_cars = cfg.moving_cars
         per_lane = np.bincount(rng.integers(0, 4, n_cars), minlength=4)
@@ -327,18 +395,16 @@ class StreetWorld:
             # Oncoming traffic is spawned further ahead so that it passes the ego during the sequence.
             span = (lo - 30, hi + 60) if direction > 0 else (lo, hi + v * duration + 40)
             slots = self._lane_slots(rng, per_lane[li] + trucks[li], *span, spacing=14.0)
-            if li == 0:
+            if li == self.ego_lane:
                 slots = [x for x in slots if abs(x) > 12.0]  # keep clear of the ego itself
             kinds = ["truck"] * min(trucks[li], len(slots)) + ["car"] * len(slots)
             x_turn = cross_x - 5.25
             for x, kind in zip(slots, kinds):
-                speed = max(0.0, v + rng.uniform(-0.4, 0.4)) if li else v
+                speed = max(0.0, v + rng.uniform(-0.4, 0.4)) if li != self.ego_lane else v
                 reaches_turn = x < x_turn - 5 < x + speed * duration
                 if li == 1 and kind == "car" and turners > 0 and reaches_turn and speed > 0:
                     # Turn only when no cyclist is near the turn while the car crosses the bike lane.
-                    t_turn = (x_turn - x) / speed
-                    reaches_turn = all(abs(c.xy_yaw(t)[0][0] - (x_turn + 2.0)) > 7.0
-                                       for c in right_cyclists for t in (t_turn, t_turn + 0.5, t_turn + 1.0))
+                    reaches_turn = not any(self._near_turn(c, x, speed, x_turn) for c in right_cyclists)
                 if li == 1 and kind == "car" and turners > 0 and reaches_turn:
                     # Right turn into the cross street; it drives out of the scene there.
                     turners -= 1
@@ -356,6 +422,8 @@ class StreetWorld:
         if cfg.cones:
             side = float(rng.choice([-1.0, 1.0]))
             x0 = rng.uniform(lo, hi)
+            if abs(x0 + 1.5 * cfg.cones - cross_x) < CROSS_HALF + 1.5 * cfg.cones + 8:
+                x0 = cross_x + CROSS_HALF + 8  # not in the junction, where cars turn
             closed = (side, x0 - 4.0, x0 + 3.0 * cfg.cones + 1.0)
             for k in range(cfg.cones):
                 self._add("CONSTRUCTION_CONE", _cone_parts,
@@ -446,6 +514,8 @@ class StreetWorld:
         side = rng.choice([-1.0, 1.0])
         band = (11.3, 13.7)
         if crossing:
+            if self.ego_turn_x is not None:
+                side = 1.0  # the ego turns through the crosswalk on the -y side
             sx = rng.choice([-1.0, 1.0])
             y = side * (ROAD_HALF + 1.5)
             start = (cross_x + sx * (CROSS_HALF + rng.uniform(2, 8)), side * rng.uniform(*band))
