@@ -6,12 +6,12 @@ and on the real Argoverse 2 pair:
 - ``quality``: mean Dynamic Normalized EPE and per-class tables for
   EulerFlow, NSFP, nearest neighbour and zero flow on the same frames.
 - ``real``: NSFP on the real pair a (already ground-removed and compensated).
-- ``length``: EulerFlow quality and time vs sequence length (5, 10, 20 frames).
-- ``budget``: EulerFlow quality and time vs its epoch budget.
-- ``track``: drift of Euler-integrated point tracks on movers over 10+ frames.
+- (in ``quality``) EulerFlow quality and time vs sequence length (5, 10, 20 frames).
+- (in ``quality``) EulerFlow quality and time vs its epoch budget, scored during the fit.
+- (in ``quality``) drift of Euler-integrated point tracks on movers over 10+ frames.
 - ``profile``: where the time of one fit goes (cProfile, grouped).
 
-Usage: ``python benchmarks/teachers.py [quality real length budget track profile] [--threads 2]``.
+Usage: ``python benchmarks/teachers.py [profile real quality] [--threads 2] [--json OUT]``.
 Times are wall-clock on whatever else the machine is running; each table
 also shows a baseline timed in the same run.
 """
@@ -89,8 +89,16 @@ def print_rows(title, rows):
 
 
 # ----------------------------------------------------------------------------- sections
+QUICK_EF = dict(width=32, depth=3, max_epochs=3, sample=256)
+QUICK_NSFP = dict(width=32, depth=3, max_iters=5, sample=256)
+
+
 def ef_config(args, **over):
-    return {"num_threads": args.threads, **over}
+    return {"num_threads": args.threads, **(QUICK_EF if args.quick else {}), **over}
+
+
+def nsfp_config(args, **over):
+    return {"num_threads": args.threads, **(QUICK_NSFP if args.quick else {}), **over}
 
 
 def quality_and_length(args, out):
@@ -113,21 +121,41 @@ def quality_and_length(args, out):
     nn = baseline_flows(frames, nearest_neighbor_flow)
     t_nn = time.perf_counter() - t0
     zero = baseline_flows(frames, zero_flow)
-    ef = EulerFlow(**ef_config(args))
-    ef_flows, t_ef = teacher_flows(frames, ef)
-    out["eulerflow_stats"] = ef.stats_
-    out["eulerflow_history"] = ef.history_
-    nsfp_flows, nsfp_times = {}, []
     from flowkit.train.teachers import prepare_frames
     from flowkit.train.teachers.sequence import to_frame_flow
 
+    # The 20-frame fit, timed end to end like label_frames (ground removal, compensation,
+    # fit, conversion), and scored at epoch checkpoints for the budget curve.
+    ef = EulerFlow(**ef_config(args))
+    budget_rows, paused = [], [0.0]
+    t0, c0 = time.perf_counter(), time.process_time()
     prep = prepare_frames(frames)
+
+    def checkpoint(epoch, loss):
+        if epoch in args.budgets:
+            t1, c1 = time.perf_counter(), time.process_time()
+            flows = [to_frame_flow(prep, t, f) for t, f in enumerate(ef.current_flows())]
+            r = evaluate(frames, flows).result()
+            budget_rows.append({"epochs": epoch, "seconds": t1 - t0 - paused[0], "loss": loss,
+                                "mean_dynamic_norm_epe": r.mean_dynamic_norm_epe, "per_class": r.per_class})
+            paused[0] += time.perf_counter() - t1
+
+    motion = ef.fit(prep.clouds, callback=checkpoint)
+    ef_flows = [to_frame_flow(prep, t, f) for t, f in enumerate(motion)]
+    t_ef, cpu_ef = time.perf_counter() - t0 - paused[0], time.process_time() - c0
+    out["eulerflow_stats"] = {**ef.stats_, "wall_s": t_ef, "process_cpu_s": cpu_ef}
+    out["eulerflow_history"] = ef.history_
+    print_budget(budget_rows, len(frames), ef.stats_)
+    out["budget"] = budget_rows
+    nsfp_flows, nsfp_times = {}, []
     nsfp_stats = []
     for t in pairs:
-        m = NSFP(num_threads=args.threads)
+        m = NSFP(**nsfp_config(args))
         t1 = time.perf_counter()
         motion = m.fit(prep.clouds[t], prep.clouds[t + 1])
         nsfp_times.append(time.perf_counter() - t1)
+        print(f"NSFP pair {t}: {nsfp_times[-1]:.1f} s wall, {m.stats_['cpu_s']:.1f} s CPU, "
+              f"{m.stats_['iterations']} iterations (best {m.stats_['best_iteration']})", flush=True)
         nsfp_flows[t] = to_frame_flow(prep, t, motion)
         nsfp_stats.append(m.stats_)
     out["nsfp_stats"] = nsfp_stats
@@ -139,13 +167,13 @@ def quality_and_length(args, out):
     print_rows(f"Quality on sim test seed {seed}, pairs {pairs} (seconds = per pair; EulerFlow's is "
                f"its sequence time / {len(frames) - 1})", rows_pairs)
     out["quality_pairs"] = rows_pairs
-    print(f"\nEulerFlow {args.frames}-frame sequence: {t_ef:.1f} s total "
+    print(f"\nEulerFlow {args.frames}-frame sequence: {t_ef:.1f} s wall, {cpu_ef:.1f} s process CPU "
           f"({ef.stats_['epochs']} epochs, best {ef.stats_['best_epoch']}); NSFP median {np.median(nsfp_times):.1f} s/pair; "
           f"nearest neighbour {t_nn:.2f} s for all pairs")
     rows_all.append(row(f"EulerFlow, {args.frames} frames", evaluate(frames, ef_flows), t_ef))
     rows_all.append(row("nearest neighbour", evaluate(frames, nn), t_nn))
-    # Sequence length: fit on prefixes, score on the pairs every prefix covers (0..3) and on all its own.
-    common = range(4)
+    # Sequence length: fit on prefixes, score on the pairs every prefix covers and on all its own.
+    common = range(min(args.lengths) - 1)
     length_rows = []
     for n in args.lengths:
         if n == args.frames:
@@ -160,7 +188,7 @@ def quality_and_length(args, out):
                             "own": own.result().mean_dynamic_norm_epe,
                             "per_class_first4": m.result().per_class})
     print("\n## EulerFlow vs sequence length (same sequence, prefixes)\n")
-    print("| frames | seconds | mean Dyn. Norm. EPE, pairs 0-3 | mean Dyn. Norm. EPE, all its pairs |")
+    print(f"| frames | seconds | mean Dyn. Norm. EPE, first {len(common)} pairs | mean Dyn. Norm. EPE, all its pairs |")
     print("| --- | --- | --- | --- |")
     for r in length_rows:
         print(f"| {r['frames']} | {r['seconds']:.1f} | {r['first4']:.4f} | {r['own']:.4f} |")
@@ -213,36 +241,16 @@ def track_drift(frames, prep, ef, horizons=(1, 5, 10, 15)):
     return rows
 
 
-def budget(args, out):
-    """EulerFlow quality as the epoch budget grows (one fit, scored at checkpoints)."""
-    from flowkit.train.teachers import EulerFlow, prepare_frames
-    from flowkit.train.teachers.sequence import to_frame_flow
-
-    frames = make_sequence(split_seeds("test", 2)[1], frames=args.budget_frames)
-    prep = prepare_frames(frames)
-    ef = EulerFlow(**ef_config(args, max_epochs=max(args.budgets), patience=10 ** 6))
-    rows, t0 = [], time.perf_counter()
-    paused = [0.0]
-
-    def checkpoint(epoch, loss):
-        if epoch in args.budgets:
-            t1 = time.perf_counter()
-            flows = [to_frame_flow(prep, t, f) for t, f in enumerate(ef.current_flows())]
-            r = evaluate(frames, flows).result()
-            rows.append({"epochs": epoch, "seconds": t1 - t0 - paused[0], "loss": loss,
-                         "mean_dynamic_norm_epe": r.mean_dynamic_norm_epe, "per_class": r.per_class})
-            paused[0] += time.perf_counter() - t1
-
-    ef.fit(prep.clouds, callback=checkpoint)
-    print(f"\n## EulerFlow vs epoch budget ({args.budget_frames}-frame test sequence; no early stop; "
-          f"seconds exclude scoring)\n")
+def print_budget(rows, n_frames, stats):
+    print(f"\n## EulerFlow vs epoch budget ({n_frames}-frame test sequence, scored during the fit; "
+          f"stopped after {stats['epochs']} epochs, best {stats['best_epoch'] + 1}; seconds exclude scoring)\n")
     print("| epochs | optimizer steps | seconds | loss | mean Dyn. Norm. EPE | CAR | PEDESTRIAN | WHEELED_VRU |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         pc = r["per_class"]
-        print(f"| {r['epochs']} | {r['epochs'] * len(frames)} | {r['seconds']:.1f} | {r['loss']:.3f} | "
+        print(f"| {r['epochs']} | {r['epochs'] * n_frames} | {r['seconds']:.1f} | {r['loss']:.3f} | "
               f"{r['mean_dynamic_norm_epe']:.4f} | {pc['CAR'][1]:.3f} | {pc['PEDESTRIAN'][1]:.3f} | {pc['WHEELED_VRU'][1]:.3f} |")
-    out["budget"] = rows
+    sys.stdout.flush()
 
 
 def real(args, out):
@@ -263,7 +271,7 @@ def real(args, out):
 
     rows, times = [], []
     for rep in range(args.real_runs):
-        m = NSFP(num_threads=args.threads, seed=rep)
+        m = NSFP(**nsfp_config(args, seed=rep))
         t0 = time.perf_counter()
         flow = m.fit(data["pc0"], data["pc1"])
         times.append(time.perf_counter() - t0)
@@ -273,8 +281,10 @@ def real(args, out):
     nn = nearest_neighbor_flow(data["pc0"], data["pc1"], remove_ground=False)
     rows.append(row("nearest neighbour", score(nn), time.perf_counter() - t0))
     rows.append(row("zero flow", score(np.zeros_like(data["pc0"]))))
+    cpu = [st["cpu_s"] for st in out["real_nsfp_stats"]]
     print_rows(f"Real AV2 pair a ({len(data['pc0'])} + {len(data['pc1'])} points); NSFP median "
-               f"{np.median(times):.1f} s over {len(times)} runs", rows)
+               f"{np.median(times):.1f} s wall, {np.median(cpu):.1f} s process CPU over {len(times)} run(s), "
+               f"{np.median(times) / rows[-2]['seconds']:.0f}x the nearest-neighbour time", rows)
     out["real"] = rows
 
 
@@ -284,10 +294,11 @@ def profile(args, out):
 
     frames = make_sequence(split_seeds("test", 3)[2], frames=5)
     prep = prepare_frames(frames)
+    EulerFlow(**ef_config(args, max_epochs=1, sample=64)).fit(prep.clouds[:2])  # imports and first-call set-up
     for name, fn in (("EulerFlow, 5 frames, 5 epochs",
                       lambda: EulerFlow(**ef_config(args, max_epochs=5, patience=100)).fit(prep.clouds)),
                      ("NSFP, 100 iterations",
-                      lambda: NSFP(num_threads=args.threads, max_iters=100).fit(prep.clouds[0], prep.clouds[1]))):
+                      lambda: NSFP(**nsfp_config(args, max_iters=100)).fit(prep.clouds[0], prep.clouds[1]))):
         prof = cProfile.Profile()
         t0 = time.perf_counter()
         prof.enable()
@@ -327,25 +338,26 @@ def profile(args, out):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sections", nargs="*", default=["quality", "real", "budget", "profile"],
-                   help="quality (includes length and track), real, budget, profile")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("sections", nargs="*", default=["profile", "real", "quality"],
+                   help="quality (includes the epoch budget, sequence length and tracks), real, profile")
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 20])
-    p.add_argument("--nsfp-every", type=int, default=4, help="run NSFP on every k-th pair of the sequence")
-    p.add_argument("--budget-frames", type=int, default=10)
-    p.add_argument("--budgets", type=int, nargs="+", default=[2, 5, 10, 20, 40])
-    p.add_argument("--real-runs", type=int, default=3)
+    p.add_argument("--nsfp-every", type=int, default=7, help="run NSFP on every k-th pair of the sequence")
+    p.add_argument("--budgets", type=int, nargs="+", default=[2, 5, 10, 20, 30, 40, 60],
+                   help="epochs at which the main EulerFlow fit is scored")
+    p.add_argument("--real-runs", type=int, default=1)
     p.add_argument("--json", default=None, help="also write all results here")
+    p.add_argument("--quick", action="store_true", help="tiny teacher configs: checks the script runs, numbers mean nothing")
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
     out = {"args": vars(args)}
     for s in args.sections:
-        {"quality": quality_and_length, "real": real, "budget": budget, "profile": profile}[s](args, out)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+        {"quality": quality_and_length, "real": real, "profile": profile}[s](args, out)
+        if args.json:  # after every section, so a long run keeps what it has
+            Path(args.json).write_text(json.dumps(out, indent=1, default=float))
 
 
 if __name__ == "__main__":

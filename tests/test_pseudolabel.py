@@ -123,3 +123,23 @@ def test_ray_and_local_give_identical_labels(tmp_path):
     again = pl.pseudolabel(seqs, teacher="eulerflow", teacher_config=cfg, out_dir=tmp_path / "ray",
                            backend="local", progress=False)
     assert again == {"a": "skipped", "b": "skipped"}
+
+
+def test_cli_labels_a_sequence_directory(tmp_path, capsys):
+    from flowkit.cli import main
+    from flowkit.frame import Frame
+    from flowkit.io import write_sequence
+
+    frames, _ = ego_frames(3)
+    write_sequence(tmp_path / "data" / "seq_a", [Frame(points=f.points, pose=f.pose, timestamp=0.1 * i)
+                                                 for i, f in enumerate(frames)])
+    args = ["pseudolabel", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--teacher", "nsfp",
+            "--backend", "local", "--quiet", "--config", '{"width": 16, "depth": 2, "max_iters": 3, "sample": 64}']
+    assert main(args) == 0
+    assert "1 labelled" in capsys.readouterr().out
+    labels = pl.read_labels(tmp_path / "out" / "seq_a")
+    assert len(labels) == 2 and labels[0]["flow"].shape == (len(frames[0].points), 3)
+    assert main(args) == 0 and "1 skipped" in capsys.readouterr().out
+    bad = args[:-1] + ['{"widht": 16}']
+    assert main(bad) == 2 and "widht" in capsys.readouterr().err
+    assert main(["pseudolabel", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2

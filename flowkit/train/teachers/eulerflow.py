@@ -45,12 +45,12 @@ class EulerFlowConfig:
     cycle_weight: float = 0.01    # alpha
     lr: float = 1e-3
     max_epochs: int = 60          # one epoch = one optimizer step per frame
-    patience: int = 10            # epochs without improvement before stopping
+    patience: int = 8             # epochs without improvement before stopping
     min_delta: float = 1e-4
     sample: int = 2048            # points of the anchor frame per step
     truncate: float = TRUNCATE
     seed: int = 0
-    num_threads: int | None = None
+    num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
 
 

@@ -32,14 +32,14 @@ class NSFPConfig:
     width: int = 128
     depth: int = 8
     lr: float = 8e-3
-    max_iters: int = 600          # budget; see docs/teachers.md for the measured convergence
+    max_iters: int = 450          # budget from measured convergence (docs/teachers.md)
     patience: int = 100           # iterations without EMA improvement before stopping
     min_delta: float = 5e-5
     ema: float = 0.9              # smoothing of the subsampled loss for early stopping
-    sample: int = 8192            # points per cloud per iteration for the losses
+    sample: int = 4096            # points per cloud per iteration for the losses
     truncate: float = TRUNCATE
     seed: int = 0
-    num_threads: int | None = None  # torch intra-op threads; None = all CPUs this process may use
+    num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
 
 
