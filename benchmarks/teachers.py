@@ -306,24 +306,31 @@ def profile(args, out):
         prof.disable()
         total = time.perf_counter() - t0
         stats = pstats.Stats(prof)
-        groups = {"MLP backward (autograd)": ("run_backward",), "KD-tree queries": ("query",),
-                  "KD-tree builds": ("__init__ of cKDTree", "cKDTree"), "MLP forward (linear+relu)": ("linear", "relu"),
-                  "Adam step": ("adam", "_single_tensor_adam", "_multi_tensor_adam"),
-                  "full-resolution inference": ()}
         spent = {}
         for (file, _, func), (_, _, tt, _, _) in stats.stats.items():
-            key = "other"
-            label = f"{file}:{func}"
-            if func == "run_backward" or "backward" in func and "torch" in file:
-                key = "MLP backward (autograd)"
-            elif func == "query" or "query" in label and "ckdtree" in label.lower():
+            label = f"{file}:{func}".lower()
+            # scipy's cKDTree is compiled without profiling hooks, so its time shows up
+            # as the self time of the Python function that calls it.
+            if label.endswith("chamfer.py:_nn_sq"):
+                key = "KD-tree queries (self time of _nn_sq)"
+            elif label.endswith("chamfer.py:truncated_chamfer"):
+                key = "KD-tree builds over the moving sample (self time of truncated_chamfer)"
+            elif label.endswith("chamfer.py:__init__"):
+                key = "KD-tree builds of the targets, once"
+            elif "run_backward" in label:
+                key = "MLP backward (autograd engine)"
+            elif "ckdtree" in label and "query" in label:
                 key = "KD-tree queries"
-            elif "ckdtree" in label.lower() or "cKDTree" in label:
+            elif "ckdtree" in label:
                 key = "KD-tree builds"
-            elif func in ("linear", "relu") or "torch._C._nn" in label:
-                key = "MLP forward (linear+relu)"
-            elif "adam" in label.lower():
+            elif "torch._c._nn.linear" in label or "relu" in label or "addmm" in label:
+                key = "MLP forward (linear + relu)"
+            elif "adam" in label:
                 key = "Adam step"
+            elif "numpy" in label and ("choice" in label or "permutation" in label):
+                key = "sampling"
+            else:
+                key = "other (Python glue, loss arithmetic, tensor copies)"
             spent[key] = spent.get(key, 0.0) + tt
         print(f"\n## Profile: {name} ({total:.1f} s wall)\n")
         print("| part | seconds (self time) | share |")
@@ -333,7 +340,6 @@ def profile(args, out):
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(8)
         out.setdefault("profile", {})[name] = {"total_s": total, "groups": spent, "top": s.getvalue()}
-        del groups
 
 
 def main(argv=None):

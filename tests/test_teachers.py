@@ -64,7 +64,7 @@ def test_chamfer_truncates_far_points():
     a = torch.tensor([[0.0, 0, 0], [10.0, 0, 0]], requires_grad=True)
     tgt = Target(np.array([[0.5, 0, 0]], dtype=np.float32))
     loss = truncated_chamfer(a, tgt)  # forward: 0.25 and (9.5^2 -> 0); reverse: 0.25
-    assert float(loss) == pytest.approx(0.25 / 2 + 0.25)
+    assert float(loss.detach()) == pytest.approx(0.25 / 2 + 0.25)
 
 
 # -- NSFP ---------------------------------------------------------------------------
