@@ -122,7 +122,7 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
         Extra columns are ignored; rows with NaN or inf are dropped.
     init : optional 4x4 rigid transform, the starting guess (e.g. the previous
         frame's motion for a constant-velocity prior). Identity by default,
-        which recovers motions up to about 5 m and 15 degrees per frame.
+        which recovers motions up to about 4.5 m and 17 degrees per frame.
     voxels, gates, iterations : per level of the coarse-to-fine schedule: voxel
         size (m), the largest match distance (m) and the number of iterations.
     max_points : at most this many source points per level (random subset).

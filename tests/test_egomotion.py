@@ -36,7 +36,7 @@ def test_sim_sequence_poses():
 
 
 def test_init_extends_the_capture_range():
-    # 8 m in one frame is beyond what the identity start recovers (about 5 m
+    # 8 m in one frame is beyond what the identity start recovers (about 4.5 m
     # here); a rough constant-velocity guess brings it back into range.
     s0, s1, truth = scan_pair(3, speed=80.0, yaw_rate=0.1)
     guess = yaw_transform(0.0, -7.5, 0.0)  # the ego moves +x, so the world moves -x
