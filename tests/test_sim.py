@@ -231,8 +231,8 @@ def _overlap(a, b):
     return True
 
 
-def test_vehicles_and_cyclists_never_drive_through_each_other():
-    road_users = {CLASS_NAMES.index(n) for n in ("REGULAR_VEHICLE", "TRUCK", "BOX_TRUCK", "BUS", "BICYCLIST")}
+def test_road_users_never_move_through_each_other():
+    road_users = {CLASS_NAMES.index(n) for n in ("REGULAR_VEHICLE", "TRUCK", "BOX_TRUCK", "BUS", "BICYCLIST", "PEDESTRIAN")}
     checked = 0
     for seed in range(8):
         world, cfg = build_world(seed, 50)

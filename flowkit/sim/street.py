@@ -32,7 +32,7 @@ CROSS_HALF = 10.4
 class StreetConfig:
     moving_cars: int = 12
     trucks: int = 2            # box trucks, trucks and buses
-    pedestrians: int = 24
+    pedestrians: int = 28       # at most: walkers who would pass through someone are left out
     cyclists: int = 6
     parked_cars: int = 16
     trees: int = 20            # per 300 m of street
@@ -220,6 +220,7 @@ class StreetWorld:
         self.static = self._static_structure(rng, -horizon - 10, travel + horizon + 10, cross_x)
         self.actors: list[Actor] = []
         self._spawn(rng, duration, cross_x)
+        self._drop_pedestrian_overlaps(duration)
         self._clear_ego_path(duration)
 
     # --- static structure -------------------------------------------------------------
@@ -324,6 +325,37 @@ class StreetWorld:
         name = out[2] if len(out) > 2 else class_name
         self.actors.append(Actor(owner + 1, class_index(name), parts, size, motion))
 
+    def _drop_pedestrian_overlaps(self, duration, radius: float = 0.3):
+        """Leave out pedestrians who would walk through another actor (walkers do not steer around each other)."""
+        times = np.arange(0.0, duration + 0.05, 0.2)
+        ped = class_index("PEDESTRIAN")
+        poses = [[a.motion.xy_yaw(t) for t in times] for a in self.actors]
+        xy = np.array([[p for p, _ in row] for row in poses])          # (actors, T, 2)
+        yaw = np.array([[y for _, y in row] for row in poses])         # (actors, T)
+        is_ped = np.array([a.class_index == ped for a in self.actors])
+        half = np.array([a.size[:2] for a in self.actors]) / 2
+        dropped = np.zeros(len(self.actors), bool)
+        for i in np.flatnonzero(is_ped):
+            others = np.flatnonzero(~dropped)
+            others = others[others != i]
+            # Pedestrian i as a disc, everyone else as an oriented rectangle, in the other's frame.
+            d = xy[i][None] - xy[others]                                 # (k, T, 2)
+            c, s_ = np.cos(yaw[others]), np.sin(yaw[others])
+            lx = np.abs(c * d[..., 0] + s_ * d[..., 1])
+            ly = np.abs(-s_ * d[..., 0] + c * d[..., 1])
+            hit = (lx < half[others, 0:1] + radius) & (ly < half[others, 1:2] + radius)
+            # Only pedestrians met later in the list give way, so each pair drops one of the two.
+            if hit.any(axis=1)[others > i].any() or hit.any(axis=1)[(others < i) & ~is_ped[others]].any():
+                dropped[i] = True
+        keep = [a for a, d in zip(self.actors, dropped) if not d]
+        self._renumber(keep)
+
+    def _renumber(self, keep):
+        for i, a in enumerate(keep):  # track id = index + 1, as everywhere else
+            a.track_id = i + 1
+            a.parts.owner[:] = i
+        self.actors = keep
+
     def _clear_ego_path(self, duration, ego_size=(4.9, 2.0), margin: float = 0.3):
         """Drop actors whose footprint would touch the ego's (nobody drives or walks through the ego)."""
         times = np.arange(0.0, duration + 0.05, 0.1)
@@ -340,10 +372,7 @@ class StreetWorld:
                     break
             if not clash:
                 keep.append(a)
-        for i, a in enumerate(keep):  # track id = index + 1, as everywhere else
-            a.track_id = i + 1
-            a.parts.owner[:] = i
-        self.actors = keep
+        self._renumber(keep)
 
     @staticmethod
     def _near_turn(cyclist, x_car, v_car, x_turn) -> bool:
