@@ -63,6 +63,13 @@ def sweep_files(directory: Path) -> list:
     return files
 
 
+def _save(path: Path, array: np.ndarray) -> None:
+    """np.save through a temporary file: a crash never leaves half a file."""
+    tmp = path.with_name(path.stem + ".tmp.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
 def run(directory: Path, out: Path, model: str | None = None, true_poses=None, threads: int = 2) -> dict:
     """Process every consecutive pair in ``directory``; returns a summary (also printed)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -95,10 +102,7 @@ def run(directory: Path, out: Path, model: str | None = None, true_poses=None, t
         # between different lidar samplings of the same surface are noise.
         obj = flow - rigid_flow(ego, prev[:, :3].astype(np.float64))
         movers = int((np.linalg.norm(obj, axis=1) > 0.25).sum())
-        path = out / f"flow_{k - 1:06d}.npy"
-        tmp = path.with_name(path.stem + ".tmp.npy")
-        np.save(tmp, flow.astype(np.float32))
-        os.replace(tmp, path)  # atomic: a crash never leaves half a file
+        _save(out / f"flow_{k - 1:06d}.npy", flow.astype(np.float32))
         row = {"pair": (k - 1, k), "points": len(prev), "ground_share": float(ground.mean()),
                "translation_m": float(np.linalg.norm(ego[:3, 3])),
                "yaw_deg": float(np.degrees(np.arctan2(ego[1, 0], ego[0, 0]))), "movers": movers}
@@ -111,7 +115,7 @@ def run(directory: Path, out: Path, model: str | None = None, true_poses=None, t
         print(line)
         summary["pairs"].append(row)
         prev = cur
-    np.save(out / "poses.npy", np.stack(poses))
+    _save(out / "poses.npy", np.stack(poses))
     summary["poses"] = np.stack(poses)
     print(f"wrote {len(files) - 1} flow files and poses.npy to {out}")
     return summary
