@@ -64,6 +64,8 @@ class GeometricConfig:
     max_range: float = 60.0      # L-inf x/y crop around the sensor; farther points are not clustered
     cell: float = 0.25           # BEV cell / voxel size in x and y
     connectivity: int = 2        # BEV: 1 = 4-neighbours, 2 = 8-neighbours
+    far_range: float = 25.0      # beyond this range (m) ...
+    far_gap: int = 2             # ... clusters up to 2 x far_gap cells (1 m) apart join if car-sized together
     cell_z: float = 0.5          # voxel height when an oversized BEV cluster is split in 3D
     min_points: int = 6
     min_height: float = 0.3
@@ -132,7 +134,7 @@ class GeometricDetector:
         self.config = config if config is not None else GeometricConfig(**options)
         self.last_mask: np.ndarray | None = None
 
-    def _components(self, pts: np.ndarray, three_d: bool):
+    def _components(self, pts: np.ndarray, three_d: bool, bridge: bool = False):
         """Connected components (labels 1..n per point, n) of occupied BEV cells or voxels."""
         cfg = self.config
         if three_d:
@@ -144,6 +146,12 @@ class GeometricDetector:
         ij -= ij.min(axis=0)
         grid = np.zeros(tuple(ij.max(axis=0) + 1), bool)
         grid[tuple(ij.T)] = True
+        if bridge:
+            far = np.linalg.norm(pts[:, :2], axis=1) > cfg.far_range
+            if far.any():
+                g_far = np.zeros_like(grid)
+                g_far[tuple(ij[far].T)] = True
+                grid |= ndimage.binary_dilation(g_far, structure, iterations=cfg.far_gap)
         labels, n = ndimage.label(grid, structure=structure)
         return labels[tuple(ij.T)], n
 
@@ -152,6 +160,32 @@ class GeometricDetector:
         order = np.argsort(comp, kind="stable")
         bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
         return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
+
+    def _join_fragments(self, pts: np.ndarray, groups: list) -> list:
+        """Join far clusters separated by small gaps when the union is vehicle-sized.
+
+        Far away, a side seen at a grazing angle is hit by the scan rings in
+        separate strips up to ~1 m apart, so one car falls apart into
+        pedestrian-sized pieces. Gaps of up to 2 x ``far_gap`` cells beyond
+        ``far_range`` are bridged, but a bridged union is kept only when its
+        box is at most car-sized (6.5 x 2.8 m): two parked cars in a row or a
+        car and a wall stay apart.
+        """
+        bridged, _ = self._components(pts, False, bridge=True)
+        by_label: dict = {}
+        for g in groups:
+            by_label.setdefault(int(bridged[g[0]]), []).append(g)
+        out = []
+        for parts in by_label.values():
+            if len(parts) > 1:
+                idx = np.concatenate(parts)
+                xy = pts[idx[:: max(1, len(idx) // self.config.max_fit_points)], :2]
+                _, _, l, w, _ = fit_box_bev(xy - xy.mean(axis=0), self.config.fit_angles)
+                if l <= 6.5 and w <= 2.8:
+                    out.append(idx)
+                    continue
+            out += parts
+        return out
 
     def __call__(self, points) -> Boxes:
         cfg = self.config
@@ -168,7 +202,10 @@ class GeometricDetector:
             return Boxes.empty()
         rows, labs, scores = [], [], []
         rng = np.random.default_rng(0)  # deterministic subsampling
-        todo = [(idx, False) for idx in self._groups(pts, False)]
+        groups = self._groups(pts, False)
+        if cfg.far_gap > 0:
+            groups = self._join_fragments(pts, groups)
+        todo = [(idx, False) for idx in groups]
         while todo:
             idx, split = todo.pop()
             if len(idx) < cfg.min_points:

@@ -77,6 +77,10 @@ class TrackFlow:
     # _settled on average, it is static. A motion must also cost less than
     # _ratio x the static cost to win.
     _small, _settled, _ratio = 0.05, 0.05, 0.8
+    # A box is "steady" when its length and width change by at most
+    # _steady_tol[0] x size + _steady_tol[1] while its centre moves more than
+    # _steady_shift (m): jitter on static objects stays below that (sim val).
+    _steady_tol, _steady_shift = (0.05, 0.1), 0.3
     _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: ICP yaw is noise (sim val 0.591 -> 0.559)
 
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
@@ -292,11 +296,21 @@ class TrackFlow:
         small = np.abs(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center)).max(axis=1) < self._small
         rotate = ~np.isin(boxes_t.label, list(self._translate_only))
         # Candidates: the box motion itself, and ICP from "static" and from it.
+        # The nearest corner to the sensor is the same part of the object in
+        # both sweeps even when the rest of the box grows as more comes into
+        # view (a car driving away shows its rear first, then its side).
+        anchor = np.tile(np.eye(4), (n, 1, 1))
+        sensor1 = -E[:3, :3].T @ E[:3, 3]  # the t+1 sensor position in the frame of t
+        anchor[:, :2, 3] = _nearest_corner(boxes_t1, sensor1[:2]) - _nearest_corner(boxes_t, np.zeros(2))
+        anchor[:, 2, 3] = M[:, 2, 3]
         cands = [(M, ~small)]
-        for start, use in ((eye, np.ones(n, bool)), (M, ~small)):
+        centre = boxes_t.center
+        for start, use in ((eye, np.ones(n, bool)), (M, ~small), (anchor, ~small)):
             R, ok = refine_motions(src, seg, tree, dst, start, rotate=rotate)
-            # A result far from the box motion wandered onto another object.
-            cands.append((R, use & ok & (np.linalg.norm(R[:, :3, 3] - M[:, :3, 3], axis=1) < 1.5)))
+            # A result that moves the box centre far from where the box
+            # motion takes it wandered onto another object.
+            gap = np.einsum("nij,nj->ni", R[:, :3, :3] - M[:, :3, :3], centre) + R[:, :3, 3] - M[:, :3, 3]
+            cands.append((R, use & ok & (np.linalg.norm(gap, axis=1) < 1.5)))
         best, best_cost = eye.copy(), static.copy()
         for R, use in cands:
             cost = np.where(use, alignment_costs(src, seg, tree, R), np.inf)
@@ -308,9 +322,32 @@ class TrackFlow:
         wins = (best_cost < static - self.static_margin) & (best_cost < self._ratio * static)
         wins &= ~(small & (static < self._settled))
         out = np.where(wins[:, None, None], best, eye)
+        # A box that keeps its size while it moves is a reliable fit. Along a
+        # long flat side (a bus) ICP cannot see motion (the points slide on
+        # the plane and match "static" as well), so there the box motion and
+        # ICP started from it are kept unless they align clearly worse.
+        d0, d1 = boxes_t.size[:, :2], boxes_t1.size[:, :2]
+        shift = np.linalg.norm(boxes_t1.center[:, :2] - boxes_t.center[:, :2], axis=1)
+        steady = (np.abs(d1 - d0) <= self._steady_tol[0] * d0 + self._steady_tol[1]).all(axis=1)
+        steady &= shift > self._steady_shift
+        if steady.any():
+            own, own_cost = M.copy(), np.where(cands[0][1], alignment_costs(src, seg, tree, M), np.inf)
+            R, use = cands[2]
+            cost = np.where(use, alignment_costs(src, seg, tree, R), np.inf)
+            better = cost < own_cost
+            own[better], own_cost[better] = R[better], cost[better]
+            keep = steady & (own_cost <= static + self.static_margin)
+            out[keep] = own[keep]
         few = np.bincount(seg, minlength=n) < 8
         out[few] = M[few]  # too few points to judge: keep the box motion
         return out
+
+
+def _nearest_corner(boxes: Boxes, origin: np.ndarray) -> np.ndarray:
+    """(M, 2) BEV corner of each box nearest to ``origin``."""
+    c = boxes.bev_corners()
+    k = np.argmin(((c - origin) ** 2).sum(axis=2), axis=1)
+    return c[np.arange(len(c)), k]
 
 
 def _rot_about_centres(M: np.ndarray, centres: np.ndarray) -> np.ndarray:
