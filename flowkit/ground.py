@@ -178,11 +178,12 @@ def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
     if H * W > _MAX_CELLS:  # dense rasters below; refuse instead of exhausting memory
         raise ValueError(f"ground raster of {H} x {W} cells of {cfg.cell} m is too large "
                          f"(limit {_MAX_CELLS}); use a larger GroundConfig.cell or a smaller max_range")
-    count_grid = np.bincount(i * W + j, minlength=H * W)
+    flat = i * W + j
+    count_grid = np.bincount(flat, minlength=H * W)
     occ = np.flatnonzero(count_grid)  # occupied columns; all statistics live on these
     pos = np.zeros(H * W, dtype=np.int64)
     pos[occ] = np.arange(len(occ))
-    k = pos[i * W + j]  # compact column index of each point
+    k = pos[flat]  # compact column index of each point
     m = len(occ)
     count = count_grid[occ]
 
