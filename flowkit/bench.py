@@ -529,8 +529,8 @@ def format_table(result: dict) -> str:
 
 
 def plot_scaling(result: dict, path) -> Path:
-    """Scaling curve: median ms against points (log-log) on the sim clouds, one line per method,
-    and the stage breakdown of each model. Needs matplotlib (``flowkit[viz]``)."""
+    """Scaling curves on the sim clouds, one line per method (log-log): wall ms with the benchmark's
+    threads, and one-thread CPU ms; then the stage breakdown of each model. Needs matplotlib."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -538,19 +538,21 @@ def plot_scaling(result: dict, path) -> Path:
     rows = [r for r in result["rows"] if r["cloud"].startswith("sim_")]
     methods = list(dict.fromkeys(r["method"] for r in rows))
     models = [m for m in methods if any(r["kind"] == "model" and r["method"] == m for r in rows)]
-    fig, axes = plt.subplots(1, 1 + len(models), figsize=(5.5 * (1 + len(models)), 4.2), squeeze=False)
-    ax = axes[0, 0]
-    for m in methods:
-        pts = sorted((r["points"], r["median_ms"]) for r in rows if r["method"] == m)
-        ax.plot([p for p, _ in pts], [t for _, t in pts], marker="o", label=m)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("points per cloud")
-    ax.set_ylabel("median ms per pair")
-    ax.set_title(f"predict latency, {result['env'].get('threads')} threads")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    for ax, m in zip(axes[0, 1:], models):
+    fig, axes = plt.subplots(1, 2 + len(models), figsize=(5.2 * (2 + len(models)), 4.2), squeeze=False)
+    for ax, key, ylabel, title in (
+            (axes[0, 0], "median_ms", "median wall ms per pair", f"wall time, {result['env'].get('threads')} threads"),
+            (axes[0, 1], "cpu_ms_1t", "median CPU ms per pair", "CPU time, 1 thread (load-independent)")):
+        for m in methods:
+            pts = sorted((r["points"], r[key]) for r in rows if r["method"] == m and r.get(key))
+            ax.plot([p for p, _ in pts], [t for _, t in pts], marker="o", label=m)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("points per cloud")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax, m in zip(axes[0, 2:], models):
         mr = sorted((r for r in rows if r["method"] == m), key=lambda r: r["points"])
         x = np.arange(len(mr))
         bottom = np.zeros(len(mr))
@@ -559,7 +561,7 @@ def plot_scaling(result: dict, path) -> Path:
             ax.bar(x, v, bottom=bottom, label=s)
             bottom += v
         ax.set_xticks(x, [r["cloud"].replace("sim_", "") for r in mr])
-        ax.set_ylabel("ms (median per stage)")
+        ax.set_ylabel(f"wall ms, median per stage, {result['env'].get('threads')} threads")
         ax.set_title(f"{m}: where the time goes")
         ax.legend(fontsize=8)
     fig.tight_layout()
