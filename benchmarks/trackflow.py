@@ -68,6 +68,8 @@ def _geometric(frames=None):
 def quality(args) -> dict:
     out = {}
     t0 = time.time()
+    if args.real_only:
+        return {**out, **_real_quality(args)}
     sequences = [frames for _, frames in make_split("test", args.sequences, frames=args.frames)]
     pairs = [p for i, frames in enumerate(sequences) for p in pairs_from_frames(frames, name=f"test{i}")]
     print(f"sim test: {len(sequences)} sequences x {args.frames} frames = {len(pairs)} pairs "
@@ -99,7 +101,11 @@ def quality(args) -> dict:
             if r.size is not None:
                 print(f"\nby box volume\n\n{r.size.to_markdown()}")
     out["sim_test"] = {"sequences": args.sequences, "frames": args.frames, "reports": [r.to_json() for r in reports]}
+    return {**out, **_real_quality(args)}
 
+
+def _real_quality(args) -> dict:
+    out = {}
     real = Path(args.real)
     if real.exists():
         pairs = list(pairs_from_real(real))
@@ -111,6 +117,8 @@ def quality(args) -> dict:
                 a, b, ego_motion=ego_motion, remove_ground=False),
             "rigid ICP": lambda a, b, ego_motion=None: baselines.icp_flow(a, b, ego_motion=ego_motion, remove_ground=False),
             "TrackFlow geometric (remove_ground=False)": TrackFlow(GeometricDetector(remove_ground=False)).predict,
+            "TrackFlow geometric (remove_ground=False, far_gap=0)": TrackFlow(
+                GeometricDetector(remove_ground=False, far_gap=0)).predict,
             "TrackFlow geometric (default)": TrackFlow().predict,
         }
         reports = [evaluate(fn, pairs, name=name) for name, fn in methods.items()]
@@ -180,6 +188,7 @@ def main(argv=None) -> int:
     ap.add_argument("--real", default=str(DEFAULT_REAL_PAIR), help="labelled real pair (.npz)")
     ap.add_argument("--out", help="write the numbers as JSON here (atomically)")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--real-only", action="store_true", help="quality: only the real pair")
     args = ap.parse_args(argv)
     result = {"argv": sys.argv[1:]}
     if args.what in ("quality", "all"):
