@@ -6,7 +6,8 @@ endian), Argoverse 2 lidar .feather (needs pyarrow), .txt/.xyz/.csv (one point
 per line). It returns an (N, 3) or (N, 4) float32 array: x, y, z and, when the
 file has it, intensity.
 
-Sequences (see docs/data_format.md) are one .npz per frame plus
+``write_points(path, points)`` writes the same formats (except .feather and
+.npz). Sequences (see docs/data_format.md) are one .npz per frame plus
 ``manifest.json``; every file is written to a temporary name first and then
 renamed, so an interrupted write never leaves a half file under the real name.
 """
@@ -367,6 +368,30 @@ def write_kitti_bin(path, points) -> None:
     if pts.shape[1] == 3:
         pts = np.column_stack([pts, np.zeros(len(pts), np.float32)])
     _atomic_write(Path(path), lambda fh: fh.write(pts[:, :4].astype("<f4").tobytes()))
+
+
+def write_points(path, points) -> None:
+    """Write a cloud in the format its extension names (.npy, .bin, .pcd, .ply, .xyz/.txt/.csv), atomically.
+
+    The inverse of :func:`read_points` for x, y, z [, intensity] clouds.
+    """
+    path = Path(path)
+    pts = np.asarray(as_points(points, "points"), dtype=np.float32)
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        _atomic_write(path, lambda fh: np.save(fh, pts))
+    elif ext == ".bin":
+        write_kitti_bin(path, pts)
+    elif ext == ".pcd":
+        write_pcd(path, pts)
+    elif ext == ".ply":
+        write_ply(path, pts)
+    elif ext in (".xyz", ".txt", ".csv"):
+        sep = "," if ext == ".csv" else " "
+        text = "".join(sep.join(repr(float(v)) for v in row) + "\n" for row in pts[:, :4])
+        _atomic_write(path, lambda fh: fh.write(text.encode()))
+    else:
+        raise ValueError(f"{path}: cannot write extension {ext!r}; use .npy, .bin, .pcd, .ply, .xyz, .txt or .csv")
 
 
 # ---------------------------------------------------------------------------------------------

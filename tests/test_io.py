@@ -41,6 +41,20 @@ def test_round_trip_is_exact(tmp_path, cloud, writer, ext):
     assert back.dtype == np.float32 and np.array_equal(back, cloud)
 
 
+@pytest.mark.parametrize("ext", ["npy", "bin", "pcd", "ply", "xyz", "txt", "csv"])
+def test_write_points_dispatches_by_extension(tmp_path, cloud, ext):
+    io.write_points(tmp_path / f"c.{ext}", cloud)
+    assert np.array_equal(io.read_points(tmp_path / f"c.{ext}"), cloud)
+
+
+def test_write_points_rejects_unknown_extensions_and_bad_arrays(tmp_path, cloud):
+    with pytest.raises(ValueError, match="cannot write extension '.las'"):
+        io.write_points(tmp_path / "c.las", cloud)
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        io.write_points(tmp_path / "c.npy", cloud[:, :2])
+    assert not list(tmp_path.iterdir())
+
+
 def test_xyz_only_clouds_keep_three_columns(tmp_path, cloud):
     for ext, writer in (("pcd", io.write_pcd), ("ply", io.write_ply)):
         writer(tmp_path / f"a.{ext}", cloud[:, :3])
