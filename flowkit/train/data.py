@@ -38,8 +38,11 @@ def sim_name(split: str, seed: int) -> str:
 
 
 def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start: int = 0,
-               progress: bool = True) -> dict:
+               progress: bool = True, indices=None) -> dict:
     """Render ``count`` sequences of a sim split into ``out_dir/<name>``; returns ``{name: path}``.
+
+    ``indices`` (optional) picks sequences of the split by position instead
+    (``count`` and ``start`` are then ignored).
 
     A sequence whose manifest exists is not rendered again (the sim is
     deterministic in the seed, so the files would be identical).
@@ -50,7 +53,11 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     from flowkit.sim import make_sequence, split_seeds
 
     out = {}
-    seeds = split_seeds(split, count, start)
+    if indices is not None:
+        every = split_seeds(split, max(indices) + 1)
+        seeds = [every[i] for i in indices]
+    else:
+        seeds = split_seeds(split, count, start)
     for seed in tqdm(seeds, desc=f"sim {split} sequences", disable=not progress):
         name = sim_name(split, seed)
         path = Path(out_dir) / name

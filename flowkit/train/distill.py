@@ -30,10 +30,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pickle
 import platform
 import shlex
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -68,6 +70,7 @@ class DistillConfig:
     work: Path = Path("runs/distill")
     data: Path | None = None          # user sequences; None: the sim train split
     sim_train: int = 8                # sequences of the sim train split
+    sim_train_indices: tuple | None = None  # or: these positions of the train split
     sim_val: int = 2
     sim_test: int = 3
     frames: int = D.SIM_FRAMES        # frames per sim sequence
@@ -122,13 +125,37 @@ def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
         train = {n: found[n] for n in names[:len(names) - n_val]}
         val = {n: found[n] for n in names[len(names) - n_val:]}
     else:
-        train = D.gather_sim("train", cfg.sim_train, seq_dir, cfg.frames, progress=cfg.progress)
+        train = D.gather_sim("train", cfg.sim_train, seq_dir, cfg.frames, progress=cfg.progress,
+                             indices=cfg.sim_train_indices)
         val = D.gather_sim("val", cfg.sim_val, seq_dir, cfg.frames, progress=cfg.progress)
     if cfg.train_fraction < 1.0:
         keep = max(1, int(round(len(train) * cfg.train_fraction)))
         train = dict(list(train.items())[:keep])
     test = D.gather_sim("test", cfg.sim_test, seq_dir, cfg.frames, progress=cfg.progress) if cfg.sim_test else {}
     return train, val, test
+
+
+def teacher_ground_config(cfg: DistillConfig):
+    """The ground-removal config of the teacher's input, pinned in ``work/ground_config.json`` at first use.
+
+    The store's label hash includes it; pinning keeps finished labels valid
+    when the library's defaults change between two runs of one work directory.
+    """
+    from dataclasses import fields
+
+    from flowkit.ground import GroundConfig
+
+    path = Path(cfg.work) / "ground_config.json"
+    if path.exists():
+        stored = json.loads(path.read_text())
+        known = {f.name for f in fields(GroundConfig)}
+        if set(stored) != known:
+            raise ValueError(f"{path} was written by another flowkit version (fields {sorted(stored)}); "
+                             f"use a new --work directory")
+        return GroundConfig(**stored)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(asdict(GroundConfig()), indent=1))
+    return GroundConfig()
 
 
 def label(cfg: DistillConfig, sequences: dict, teacher: str, teacher_config: dict, out_dir) -> None:
@@ -138,7 +165,7 @@ def label(cfg: DistillConfig, sequences: dict, teacher: str, teacher_config: dic
     if not sequences:
         return
     kwargs = dict(teacher=teacher, out_dir=out_dir, teacher_config=teacher_config, threads=cfg.label_threads,
-                  progress=cfg.progress)
+                  progress=cfg.progress, ground_config=teacher_ground_config(cfg))
     if cfg.backend == "ray":
         pseudolabel(sequences, backend="ray", address=cfg.ray_address, **kwargs)
     else:
@@ -205,7 +232,9 @@ def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> di
 
         frames = read_sequence(next(iter(test_seq.values())))
         verify = (frames[0].points[:, :3], frames[1].points[:, :3])
-    return export(model, cfg.out, name=cfg.run_name, training_summary=summary, verify_with=verify)
+    meta = export(model, cfg.out, name=cfg.run_name, training_summary=summary, verify_with=verify)
+    os.chmod(cfg.out, 0o644)
+    return meta
 
 
 # -- stage 6 --------------------------------------------------------------------------------------------
@@ -263,10 +292,10 @@ def _cached_report(cfg: DistillConfig, tag: str, key: str, compute):
             pass
     report = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as fh:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
         pickle.dump({"key": key, "report": report}, fh)
-    tmp.replace(path)
+    os.replace(tmp, path)  # atomic; runs sharing a work directory may race here harmlessly
     return report
 
 
@@ -370,7 +399,7 @@ def latency(cfg: DistillConfig, runs: int = 7) -> dict:
         t0 = time.perf_counter()
         det = est.predict_details(a, b)
         times.append(time.perf_counter() - t0)
-        stages.append(det.timings)
+        stages.append(det.timings_ms)
         t0 = time.perf_counter()
         baselines.nearest_neighbor_flow(a, b)
         nn_times.append(time.perf_counter() - t0)
@@ -438,7 +467,7 @@ def run(cfg: DistillConfig) -> dict:
                     "macs_per_pair_on_val_pair": count_macs(model, to_tensors(pair0.arrays()))["total"]},
         "training": {k: v for k, v in train_summary.items() if k != "validation"},
         "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
-        "command": cfg.command,
+        "command": cfg.command, "code": _code_version(),
     }
     t0 = time.perf_counter()
     meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)
@@ -461,6 +490,25 @@ def run(cfg: DistillConfig) -> dict:
     return {"summary": summary, "results": results}
 
 
+def _code_version() -> dict:
+    """flowkit version and the git commit of the code that ran (when it is a checkout or a snapshot)."""
+    import subprocess
+
+    import flowkit
+
+    root = Path(flowkit.__file__).resolve().parents[1]
+    commit = None
+    if (root / "SNAPSHOT_COMMIT").exists():  # a copy of a commit (git archive) with this pipeline's files
+        commit = (root / "SNAPSHOT_COMMIT").read_text().strip()
+    else:
+        try:
+            commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                    timeout=10).stdout.strip() or None
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return {"flowkit_version": flowkit.__version__, "commit": commit}
+
+
 def _jsonable(obj):
     """Plain JSON types (numpy scalars become floats/ints)."""
     return json.loads(json.dumps(obj, default=lambda x: x.item() if hasattr(x, "item") else str(x)))
@@ -476,6 +524,7 @@ def build_parser():
     src = p.add_mutually_exclusive_group()
     src.add_argument("--data", type=Path, help="directory of sequences (sequence format) or Argoverse 2 logs")
     src.add_argument("--sim", type=int, metavar="N", help="use N sequences of the sim train split (default 8)")
+    src.add_argument("--sim-seeds", metavar="I,J,...", help="use these positions of the sim train split")
     p.add_argument("--sim-val", type=int, default=None, help="sim val sequences for validation (default 2)")
     p.add_argument("--sim-test", type=int, default=None, help="sim test sequences for evaluation (default 3)")
     p.add_argument("--frames", type=int, default=None, help=f"frames per sim sequence (default {D.SIM_FRAMES})")
@@ -486,6 +535,8 @@ def build_parser():
     p.add_argument("--out", type=Path, default=Path("models/zeroflow.onnx"))
     p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
     p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--minutes", type=float, default=None,
+                   help="training time budget: after 10 steps the step count is cut to what fits")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--no-speed-weighting", action="store_true")
@@ -518,12 +569,20 @@ def config_from_args(args, argv=None) -> DistillConfig:
         train = replace(train, steps=40, warmup=5, val_every=20, checkpoint_every=20)
     if args.sim is not None:
         cfg.sim_train = args.sim
+    if args.sim_seeds:
+        try:
+            cfg.sim_train_indices = tuple(sorted({int(x) for x in args.sim_seeds.split(",")}))
+        except ValueError:
+            raise ValueError(f"--sim-seeds must be comma-separated integers, got {args.sim_seeds!r}") from None
+        if min(cfg.sim_train_indices) < 0:
+            raise ValueError(f"--sim-seeds must be >= 0, got {args.sim_seeds!r}")
     for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames)):
         if value is not None:
             setattr(cfg, name, value)
     if args.teacher_config:
         cfg.teacher_config.update(args.teacher_config)
-    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr)) if v is not None}
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
+                                              ("max_minutes", args.minutes)) if v is not None}
     if args.no_speed_weighting:
         overrides["speed_weighting"] = False
     if args.no_augment:

@@ -19,6 +19,7 @@ def _write(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp makes private files; a model card is meant to be read
     os.replace(tmp, path)
 
 
@@ -62,9 +63,13 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
     }
     _write(json_path, json.dumps(card, indent=1, default=lambda x: x.item() if hasattr(x, "item") else str(x)) + "\n")
 
+    try:
+        shown = out.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        shown = f"models/{out.name}" if out.parent.name == "models" else out.as_posix()
     L = [f"# {out.name}: FastFlow3D student distilled from {summary['teacher']['name']} pseudo-labels", ""]
     L += [f"- File: `{out.name}`, {size_mb:.2f} MB, sha256 `{sha[:16]}...`; self-describing flowkit ONNX "
-          f"(`flowkit.Estimator('{out.as_posix()}')`).",
+          f"(`flowkit.Estimator('{shown}')`).",
           f"- Student: `{summary['student']['config']}` config, {summary['student']['parameters']:,} parameters, "
           f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
           f"- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
@@ -89,7 +94,9 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
               for v in summary["validation_curve"]]
         L.append("")
     if sim:
-        L += [f"## Sim test ({sim[0].pairs} pairs; lower is better)", "", comparison_table(sim), ""]
+        L += [f"## Sim test ({sim[0].pairs} pairs; lower is better)", "", comparison_table(sim), "",
+              "Teacher rows on sim data replay outputs computed earlier through the pseudo-label store, so "
+              "their ms/pair is a lookup, not the teacher's cost (minutes per sequence or pair on 2 cores).", ""]
         rat = card["sim_test"]["student_over_other_mean_dynamic_norm_epe"]
         if rat:
             L += ["Student mean Dynamic Normalized EPE divided by each other method's: "

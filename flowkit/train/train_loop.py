@@ -45,6 +45,7 @@ class TrainConfig:
     max_yaw_deg: float = 180.0     # 0 turns rotation augmentation off
     flip_prob: float = 0.5         # 0 turns the mirror augmentation off
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
+    max_minutes: float | None = None  # time budget: after 10 steps, cut ``steps`` to what fits (then fixed)
     val_every: int = 250
     checkpoint_every: int = 100
     seed: int = 0
@@ -53,15 +54,17 @@ class TrainConfig:
 
 def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
     """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
-    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "val_every", "checkpoint_every", "num_threads")}
+    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
     text = json.dumps({"student": student.to_dict(), "train": fixed, "data": data_key}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def lr_at(step: int, cfg: TrainConfig) -> float:
+def lr_at(step: int, cfg: TrainConfig, total: int | None = None) -> float:
+    """Learning rate at ``step`` of a run of ``total`` steps (default ``cfg.steps``)."""
+    total = cfg.steps if total is None else total
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
-    span = max(1, cfg.steps - cfg.warmup)
+    span = max(1, total - cfg.warmup)
     progress = min(1.0, (step - cfg.warmup) / span)
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
@@ -109,7 +112,7 @@ def validate(model: FastFlow3D, samples, grid: pp.Grid) -> dict:
         dyn_sum += err[moving].sum()
         dyn_n += moving.sum()
     model.train(was)
-    return {"epe": err_sum / max(err_n, 1), "dynamic_epe": dyn_sum / dyn_n if dyn_n else float("nan"),
+    return {"epe": float(err_sum / max(err_n, 1)), "dynamic_epe": float(dyn_sum / dyn_n) if dyn_n else float("nan"),
             "points": int(err_n), "dynamic_points": int(dyn_n)}
 
 
@@ -165,10 +168,13 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
                            "student": student.to_dict(), "train": asdict(cfg)})
 
     model.train()
-    bar = tqdm(total=cfg.steps, initial=state["step"], desc="train student", disable=not progress)
+    state.setdefault("total", cfg.steps)
+    if cfg.max_minutes is None or state["step"] < 10:
+        state["total"] = cfg.steps  # a budget is fixed once measured; a plain run may be extended
+    bar = tqdm(total=state["total"], initial=state["step"], desc="train student", disable=not progress)
     t0 = time.perf_counter() - state["seconds"]
     try:
-        while state["step"] < min(cfg.steps, until or cfg.steps):
+        while state["step"] < min(state["total"], until or state["total"]):
             step = state["step"]
             if len(state["order"]) < cfg.batch_size:
                 state["order"] += rng.permutation(len(train_samples)).tolist()
@@ -176,7 +182,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             batch = [D.augment(train_samples[i], rng, cfg.max_yaw_deg, cfg.flip_prob) for i in idx]
             inputs, target, weights = batch_tensors(batch, student.grid, cfg.speed_weighting)
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg)
+                g["lr"] = lr_at(step, cfg, state["total"])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 pred = model(**inputs, batch_size=len(batch))
             loss = epe_loss(pred.float(), target, weights)
@@ -186,9 +192,14 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             state["history"].append(float(loss.detach()))
             state["step"] = step + 1
             state["seconds"] = time.perf_counter() - t0
+            if cfg.max_minutes is not None and state["step"] == 10 and state["total"] == cfg.steps:
+                # Budget from the measured speed (validation passes included roughly via a 10% margin).
+                fits = int(0.9 * cfg.max_minutes * 60 / (state["seconds"] / 10))
+                state["total"] = max(10, min(cfg.steps, fits))
+                bar.total = state["total"]
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(state['history'][-20:]):.4f}")
-            done = state["step"] == cfg.steps
+            done = state["step"] == state["total"]
             if val_samples and (state["step"] % cfg.val_every == 0 or done):
                 v = {"step": state["step"], **validate(model, val_samples, student.grid),
                      "train_loss": float(np.mean(state["history"][-cfg.val_every:]))}
@@ -204,7 +215,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     hist = state["history"]
     k = max(1, min(50, len(hist) // 10))
     summary = {
-        "steps": state["step"], "batch_size": cfg.batch_size, "pairs_seen": state["step"] * cfg.batch_size,
+        "steps": state["step"], "planned_steps": cfg.steps, "batch_size": cfg.batch_size, "pairs_seen": state["step"] * cfg.batch_size,
         "train_pairs": len(train_samples), "epochs": state["step"] * cfg.batch_size / len(train_samples),
         "loss_first": float(np.mean(hist[:k])), "loss_last": float(np.mean(hist[-k:])),
         "loss_curve": [float(np.mean(c)) for c in np.array_split(np.asarray(hist), min(20, len(hist)))],
