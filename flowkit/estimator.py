@@ -37,6 +37,19 @@ from flowkit import preprocess as pp
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 
 
+def session_options(num_threads: int | None = None):
+    """The onnxruntime SessionOptions the runtime uses (also used by the export check)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3  # onnxruntime warnings would otherwise go to stderr of the host application
+    return so
+
+
 def open_session(path, *, num_threads: int | None = None):
     """onnxruntime CPU session plus validated flowkit metadata for an ONNX file.
 
@@ -52,14 +65,8 @@ def open_session(path, *, num_threads: int | None = None):
         raise ValueError(f"model path is not a file: {path}")
     if num_threads is not None and (not isinstance(num_threads, (int, np.integer)) or num_threads < 1):
         raise ValueError(f"num_threads must be a positive integer or None, got {num_threads!r}")
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3  # onnxruntime warnings would otherwise go to stderr of the host application
     try:
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(str(path), session_options(num_threads), providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
         raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
     meta = model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
@@ -108,6 +115,14 @@ class Estimator:
         self.session, self.meta = open_session(self.path, num_threads=num_threads)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
         pre = self.meta["preprocessing"]
+        if not pre["ego_compensated"]:
+            # predict always moves pc_t into pc_t1's frame before the network; a model trained on
+            # uncompensated pairs would silently get input unlike its training data.
+            raise ValueError(
+                f"{self.path}: the model expects clouds that are not ego-compensated "
+                "(metadata preprocessing.ego_compensated is false); the runtime only supports "
+                "ego_compensated models"
+            )
         self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
         self.num_threads = num_threads
 

@@ -56,7 +56,11 @@ def build(*, name: str, config: dict, grid: Grid, training: dict | None = None,
 
 
 def validate(meta, source: str = "model") -> dict:
-    """Check a metadata dict; raise ValueError naming what is wrong. Returns it unchanged."""
+    """Check a metadata dict; raise ValueError naming what is wrong. Returns it unchanged.
+
+    Every entry is type-checked before it is used, so a hand-edited or foreign
+    document gives a ValueError, never an AttributeError/TypeError/KeyError.
+    """
     if not isinstance(meta, dict):
         raise ValueError(f"{source}: flowkit metadata must be a JSON object, got {type(meta).__name__}")
     missing = [k for k in _REQUIRED if k not in meta]
@@ -69,19 +73,37 @@ def validate(meta, source: str = "model") -> dict:
             f"{source}: metadata format_version {meta['format_version']} is not supported "
             f"by this flowkit (supports {FORMAT_VERSION}); upgrade flowkit or re-export the model"
         )
+    for key in ("model", "grid", "features", "preprocessing", "training"):
+        _need(meta[key], dict, source, key)
+    model = meta["model"]
+    if model.get("architecture") != "FastFlow3D":
+        raise ValueError(f"{source}: model.architecture is {model.get('architecture')!r}, expected 'FastFlow3D'")
+    if not isinstance(model.get("name"), str):
+        raise ValueError(f"{source}: model.name must be a string, got {model.get('name')!r}")
     try:
         Grid.from_dict(meta["grid"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{source}: invalid grid in metadata: {exc}") from None
-    if list(meta["features"].get("layout", [])) != list(FEATURE_LAYOUT):
-        raise ValueError(f"{source}: feature layout {meta['features'].get('layout')} is not the one this flowkit builds")
-    if list(meta["inputs"]) != list(INPUT_NAMES) or list(meta["outputs"]) != list(OUTPUT_NAMES):
+        raise ValueError(f"{source}: invalid grid in metadata: {exc!r}") from None
+    layout = meta["features"].get("layout")
+    if not isinstance(layout, list) or layout != list(FEATURE_LAYOUT):
+        raise ValueError(f"{source}: features.layout {layout!r} is not the one this flowkit builds")
+    _need(meta["inputs"], list, source, "inputs")
+    _need(meta["outputs"], list, source, "outputs")
+    if meta["inputs"] != list(INPUT_NAMES) or meta["outputs"] != list(OUTPUT_NAMES):
         raise ValueError(f"{source}: network inputs/outputs {meta['inputs']} -> {meta['outputs']} are not supported")
     pre = meta["preprocessing"]
     for key in ("ego_compensated", "ground_removed"):
         if not isinstance(pre.get(key), bool):
             raise ValueError(f"{source}: preprocessing.{key} must be true or false")
+    if "export_check" in meta:
+        _need(meta["export_check"], dict, source, "export_check")
     return meta
+
+
+def _need(value, kind, source: str, key: str) -> None:
+    if not isinstance(value, kind):
+        raise ValueError(f"{source}: metadata entry {key!r} must be a JSON {'object' if kind is dict else 'array'}, "
+                         f"got {type(value).__name__}")
 
 
 def dumps(meta: dict) -> str:

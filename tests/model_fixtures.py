@@ -12,7 +12,8 @@ def tiny_config(pillar: float = 1.6):
                             encoder_channels=(8, 8, 8), encoder_blocks=(1, 1, 1), head_hidden=8)
 
 
-def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool = True):
+def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool = True,
+                ego_compensated: bool = True):
     """Export a tiny random model; with ``constant_flow`` (3 numbers) the network outputs exactly that."""
     import torch
 
@@ -27,5 +28,5 @@ def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool
         with torch.no_grad():
             last.weight.zero_()
             last.bias.copy_(torch.tensor(constant_flow, dtype=torch.float32))
-    export(model, path, ground_removed=ground_removed)
+    export(model, path, ground_removed=ground_removed, ego_compensated=ego_compensated)
     return model

@@ -110,3 +110,53 @@ def test_console_script(model, clouds, tmp_path):
                           "--model", str(model), "--threads", "1"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert np.load(out).shape == (len(a), 3)
+
+
+def test_predict_with_malformed_metadata_exits_2(model, clouds, tmp_path, capsys):
+    import json
+
+    import onnx
+
+    d, _, _ = clouds
+    proto = onnx.load(model)
+    for prop in proto.metadata_props:
+        if prop.key == "flowkit":
+            meta = json.loads(prop.value)
+            meta["model"] = "FastFlow3D"  # a string where an object belongs
+            prop.value = json.dumps(meta)
+    bad = tmp_path / "badmeta.onnx"
+    onnx.save(proto, bad)
+    args = ["predict", str(d / "a.npy"), str(d / "b.npy"), "-o", str(tmp_path / "f.npy"), "--model", str(bad)]
+    assert main(args) == 2
+    assert "model" in capsys.readouterr().err
+
+
+def test_output_files_get_umask_permissions(model, clouds, tmp_path):
+    import os
+    import stat
+
+    d, _, _ = clouds
+    out, extra = tmp_path / "flow.npy", tmp_path / "details.npz"
+    old = os.umask(0o022)
+    try:
+        args = ["predict", str(d / "a.npy"), str(d / "b.npy"), "-o", str(out), "--model", str(model),
+                "--details", str(extra)]
+        assert main(args) == 0
+    finally:
+        os.umask(old)
+    for path in (out, extra):
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o644, path
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["details.npz", "flow.npy"]
+
+
+def test_same_npz_twice_reads_pc0_then_pc1(model, clouds, tmp_path, capsys):
+    d, a, b = clouds
+    ref = flowkit.Estimator(model).predict(a[:, :3], b[:, :3])
+    out = tmp_path / "flow.npy"
+    assert main(["predict", str(d / "pair.npz"), str(d / "pair.npz"), "-o", str(out), "--model", str(model)]) == 0
+    assert np.array_equal(np.load(out), ref)
+    # One array named twice would be the flow of a cloud to itself: refused.
+    for extra in ([], ["--key-t", "pc1", "--key-t1", "pc1"]):
+        src = str(d / ("a.npy" if not extra else "pair.npz"))
+        assert main(["predict", src, src, "-o", str(out), "--model", str(model), *extra]) == 2
+        assert "same array" in capsys.readouterr().err

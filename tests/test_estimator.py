@@ -242,3 +242,11 @@ def test_estimate_recovers_a_synthetic_ego_motion(models):
     assert det.ego_motion.shape == (4, 4) and "ego_estimate" in det.timings_ms
     assert np.abs(pc_t + det.flow - pc_t1).max() < 0.05
     assert est.predict(np.zeros((0, 3)), pc_t1, ego_motion="estimate").shape == (0, 3)
+
+
+def test_model_expecting_raw_frames_is_refused(tmp_path):
+    """The runtime always compensates pc_t; a model trained on uncompensated pairs would get wrong input."""
+    path = tmp_path / "raw_frames.onnx"
+    export_tiny(path, ego_compensated=False)
+    with pytest.raises(ValueError, match="ego_compensated"):
+        flowkit.Estimator(path)

@@ -98,3 +98,61 @@ def test_metadata_validation_names_the_problem(tiny_export):
         model_meta.loads("{oops")
     with pytest.raises(ValueError, match="not a flowkit model"):
         model_meta.from_custom_map({}, "x.onnx")
+
+
+def test_export_checks_itself_without_verify_with(tmp_path):
+    torch.manual_seed(0)
+    model = FastFlow3D(tiny_config())
+    meta = export(model, tmp_path / "ok.onnx")
+    check = meta["export_check"]
+    assert check["data"] == "synthetic" and check["num_points"] > 0 and check["max_abs_diff_m"] <= 1e-4
+    assert model_meta.read(tmp_path / "ok.onnx")["export_check"] == check
+    with pytest.raises(RuntimeError, match="export check failed"):
+        export(model, tmp_path / "bad.onnx", tolerance=-1.0)
+    assert not (tmp_path / "bad.onnx").exists()
+
+
+def _broken(meta, path, value):
+    """Copy of ``meta`` with the entry at ``path`` (tuple of keys) replaced by ``value``."""
+    out = json.loads(json.dumps(meta))
+    node = out
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return out
+
+
+@pytest.mark.parametrize("path, value", [
+    (("model",), "FastFlow3D"),
+    (("model",), {"architecture": "FastFlow3D"}),
+    (("model", "name"), 7),
+    (("model", "architecture"), "PointNet"),
+    (("grid",), "big"),
+    (("grid",), {"x_range": [0, 1]}),
+    (("features",), ["x", "y"]),
+    (("features", "layout"), 5),
+    (("inputs",), 5),
+    (("outputs",), None),
+    (("preprocessing",), None),
+    (("preprocessing",), ["ego_compensated"]),
+    (("training",), "none"),
+    (("export_check",), "ok"),
+])
+def test_malformed_metadata_is_a_value_error(tiny_export, path, value):
+    _, _, meta = tiny_export
+    bad = _broken(meta, path, value)
+    with pytest.raises(ValueError, match=path[0]):
+        model_meta.validate(bad)
+    with pytest.raises(ValueError):
+        model_meta.loads(json.dumps(bad))
+
+
+def test_exported_file_gets_umask_permissions(tiny_export):
+    import os
+    import stat
+
+    _, path, _ = tiny_export
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~mask
+    assert [p.name for p in path.parent.iterdir()] == [path.name]

@@ -1,8 +1,7 @@
 """``flowkit predict A B -o flow.npy``: per-point scene flow for one pair of point clouds."""
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,9 @@ def add_arguments(p):
                    help="4x4 rigid transform frame t+1 <- frame t (.npy or whitespace text), or 'estimate'; "
                         "omit when both clouds are in one frame")
     p.add_argument("--key-t", default=None, help="array name inside an .npz for pc_t (default: points, then pc0)")
-    p.add_argument("--key-t1", default=None, help="array name inside an .npz for pc_t1 (default: points, then pc0)")
+    p.add_argument("--key-t1", default=None,
+                   help="array name inside an .npz for pc_t1 (default: points, then pc0; pc1 when pc_t1 is the "
+                        "same .npz as pc_t and holds pc1)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: one per core)")
     p.add_argument("--details", default=None, metavar="PATH.npz",
                    help="also write ego_flow, object_flow, the valid/ground/in_range/predicted masks and "
@@ -40,19 +41,46 @@ def _read_transform(path: str) -> np.ndarray:
 
 
 def _save_atomic(path: Path, array=None, **arrays) -> None:
-    """np.save (one array) or np.savez (named arrays) to a temporary file, then rename into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
+    """np.save (one array) or np.savez (named arrays), written atomically."""
+    from flowkit.fileutil import atomic_write
+
+    buf = io.BytesIO()
+    if arrays:
+        np.savez(buf, **arrays)
+    else:
+        np.save(buf, array)
+    atomic_write(path, buf.getbuffer())
+
+
+def _npz_files(path) -> list:
     try:
-        with os.fdopen(fd, "wb") as f:
-            if arrays:
-                np.savez(f, **arrays)
-            else:
-                np.save(f, array)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        with np.load(path, allow_pickle=False) as d:
+            return list(d.files)
+    except Exception:  # unreadable: read_points reports it with the file name
+        return []
+
+
+def _keys(args) -> tuple:
+    """--key-t / --key-t1, with pc1 as the t+1 default when both clouds come from one .npz.
+
+    ``flowkit predict pair.npz pair.npz`` would otherwise read pc0 twice and
+    return the flow of a cloud to itself; reading one array twice is refused.
+    """
+    key_t, key_t1 = args.key_t, args.key_t1
+    same_file = Path(args.pc_t).resolve() == Path(args.pc_t1).resolve()
+    if not same_file:
+        return key_t, key_t1
+    if Path(args.pc_t).suffix.lower() == ".npz":
+        files = _npz_files(args.pc_t)
+        if key_t1 is None and "pc1" in files and key_t in (None, "pc0") and "points" not in files:
+            key_t1 = "pc1"
+        default = next((k for k in ("points", "pc0") if k in files), files[0] if len(files) == 1 else None)
+        if (key_t or default) != (key_t1 or default):
+            return key_t, key_t1
+    elif key_t != key_t1:
+        return key_t, key_t1
+    raise ValueError(f"pc_t and pc_t1 both name the same array of {args.pc_t}; "
+                     "pass --key-t / --key-t1 to pick two arrays of one .npz")
 
 
 def run(args) -> int:
@@ -65,8 +93,9 @@ def run(args) -> int:
         model = Path(__file__).resolve().parents[2] / DEFAULT_MODEL
     if not model.exists():
         raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file)")
-    pc_t = read_points(args.pc_t, key=args.key_t)
-    pc_t1 = read_points(args.pc_t1, key=args.key_t1)
+    key_t, key_t1 = _keys(args)
+    pc_t = read_points(args.pc_t, key=key_t)
+    pc_t1 = read_points(args.pc_t1, key=key_t1)
     ego = args.ego_motion
     if ego is not None and ego != "estimate":
         ego = _read_transform(ego)

@@ -7,15 +7,15 @@ indices, no reduction), Conv, Resize. No reduction scatter is needed because
 the pillar average is computed from a cumulative sum over pillar-sorted points
 (see :mod:`flowkit.preprocess`).
 
-``export`` checks itself: it runs torch and onnxruntime on the same pair and
-refuses to leave a file behind when they differ by more than ``tolerance``
-metres. The result of that check is stored in the metadata.
+``export`` always checks itself: it runs torch and onnxruntime on the same pair
+(``verify_with`` when given, else the synthetic pair the graph was traced on)
+and refuses to leave a file behind when they differ by more than ``tolerance``
+metres. The result of that check is stored in the metadata (``export_check``).
 """
 from __future__ import annotations
 
 import copy
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -24,6 +24,7 @@ import torch
 
 from flowkit import model_meta
 from flowkit import preprocess as pp
+from flowkit.fileutil import atomic_write
 from flowkit.train.student import FastFlow3D, to_tensors
 
 OPSET = 17
@@ -57,8 +58,10 @@ def _dynamic_axes() -> dict:
 def _load_pair(verify_with):
     """(xyz_t, xyz_t1) from an .npz path with pc0/pc1 or a pair of arrays."""
     if isinstance(verify_with, (str, os.PathLike)):
-        with np.load(verify_with) as d:
-            return d["pc0"][:, :3].astype(np.float32), d["pc1"][:, :3].astype(np.float32), str(verify_with)
+        from flowkit.io import load_real_pair
+
+        d = load_real_pair(verify_with)
+        return d["pc0"][:, :3], d["pc1"][:, :3], str(verify_with)
     a, b = verify_with
     return np.asarray(a, np.float32)[:, :3], np.asarray(b, np.float32)[:, :3], "arrays"
 
@@ -75,10 +78,10 @@ def parity(model: FastFlow3D, onnx_path, pair: pp.PairInputs, num_threads: int =
     """Max abs difference (m) between torch and onnxruntime outputs on one prepared pair."""
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = num_threads
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    from flowkit.estimator import session_options
+
+    # The runtime's options, so the check covers the graph optimizations the runtime applies.
+    sess = ort.InferenceSession(str(onnx_path), session_options(num_threads), providers=["CPUExecutionProvider"])
     arrays = pair.arrays()
     got = sess.run(None, arrays)[0]
     was_training = model.training
@@ -97,9 +100,10 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
     """Write ``model`` to ``path`` as ONNX with flowkit metadata; return the metadata.
 
     ``verify_with``: an .npz path holding ``pc0``/``pc1`` (e.g. the real AV2
-    pair) or a ``(pc_t, pc_t1)`` tuple. When given, torch and onnxruntime must
-    agree within ``tolerance`` metres there, else RuntimeError and no file is
-    written. ``training_summary`` is stored as-is (data, epochs, losses, ...).
+    pair) or a ``(pc_t, pc_t1)`` tuple; without it the check runs on the
+    synthetic pair the graph is traced on. torch and onnxruntime must agree
+    within ``tolerance`` metres, else RuntimeError and no file is written.
+    ``training_summary`` is stored as-is (data, epochs, losses, ...).
     ``ego_compensated`` / ``ground_removed`` state what the model expects as
     input; the runtime applies exactly that preprocessing.
     """
@@ -114,10 +118,8 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
         name=name or cfg.name, config=cfg.to_dict(), grid=cfg.grid, training=training_summary,
         ego_compensated=ego_compensated, ground_removed=ground_removed,
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".onnx.tmp", dir=path.parent)
-    os.close(fd)
-    try:
+
+    def write(tmp):
         graph = _Graph(model).eval()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracer warnings about shape ints; shapes are static per config
@@ -128,24 +130,25 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
         if verify_with is not None:
             xyz_t, xyz_t1, label = _load_pair(verify_with)
             pair = pp.prepare_pair(xyz_t, xyz_t1, cfg.grid, remove_ground=ground_removed)
-            diff = parity(model, tmp, pair)
-            if not diff <= tolerance:
-                raise RuntimeError(
-                    f"export check failed: torch and onnxruntime differ by {diff:.3g} m on {label} "
-                    f"(tolerance {tolerance:g} m); no file written"
-                )
-            meta["export_check"] = {"max_abs_diff_m": diff, "data": Path(label).name,
-                                    "num_points": pair.t.num_points, "tolerance_m": tolerance}
+            label = Path(label).name
+        else:
+            pair, label = trace_pair, "synthetic"
+        diff = parity(model, tmp, pair)
+        if not diff <= tolerance:
+            raise RuntimeError(
+                f"export check failed: torch and onnxruntime differ by {diff:.3g} m on {label} "
+                f"(tolerance {tolerance:g} m); no file written"
+            )
+        meta["export_check"] = {"max_abs_diff_m": diff, "data": label,
+                                "num_points": pair.t.num_points, "tolerance_m": tolerance}
         import onnx
 
         proto = onnx.load(tmp)
         model_meta.write(proto, meta)
         onnx.checker.check_model(proto)
         onnx.save(proto, tmp)
-        os.replace(tmp, path)  # atomic: a reader never sees a half-written model
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+
+    atomic_write(path, write)  # a reader never sees a half-written model
     return meta
 
 
