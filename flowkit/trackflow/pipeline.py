@@ -280,14 +280,14 @@ class TrackFlow:
         if len(dst) < 8:
             return M
         tree = cKDTree(dst)
-        # Each box's points at t (at most 200: plenty for a 4-DoF fit).
+        # Each box's points at t (at most 120: plenty for a 4-DoF fit).
         rng = np.random.default_rng(0)
         order = np.argsort(which0, kind="stable")
         starts = np.searchsorted(which0[order], np.arange(len(boxes_t) + 1))
         picks = []
         for m in range(len(boxes_t)):
             idx = order[starts[m]:starts[m + 1]]
-            picks.append(idx if len(idx) <= 200 else rng.choice(idx, 200, replace=False))
+            picks.append(idx if len(idx) <= 120 else rng.choice(idx, 120, replace=False))
         seg = np.repeat(np.arange(len(boxes_t)), [len(p) for p in picks])
         src = xyz0[np.concatenate(picks)] if len(seg) else np.zeros((0, 3))
         n = len(boxes_t)
@@ -303,10 +303,24 @@ class TrackFlow:
         sensor1 = -E[:3, :3].T @ E[:3, 3]  # the t+1 sensor position in the frame of t
         anchor[:, :2, 3] = _nearest_corner(boxes_t1, sensor1[:2]) - _nearest_corner(boxes_t, np.zeros(2))
         anchor[:, 2, 3] = M[:, 2, 3]
+        # ICP only where the answer is open: not for boxes that barely moved
+        # and already overlap (most of them: static clutter), nor for boxes
+        # with too few points to fit.
+        settled = small & (static < self._settled)
+        need = ~settled & (np.bincount(seg, minlength=n) >= 8)
+        on = need[seg]
+        sub_seg = (np.cumsum(need) - 1)[seg[on]]
+
+        def icp(start):
+            R, ok = start.copy(), np.zeros(n, bool)
+            if need.any():
+                R[need], ok[need] = refine_motions(src[on], sub_seg, tree, dst, start[need], rotate=rotate[need])
+            return R, ok
+
         cands = [(M, ~small)]
         centre = boxes_t.center
         for start, use in ((eye, np.ones(n, bool)), (M, ~small), (anchor, ~small)):
-            R, ok = refine_motions(src, seg, tree, dst, start, rotate=rotate)
+            R, ok = icp(start)
             # A result that moves the box centre far from where the box
             # motion takes it wandered onto another object.
             gap = np.einsum("nij,nj->ni", R[:, :3, :3] - M[:, :3, :3], centre) + R[:, :3, 3] - M[:, :3, 3]
@@ -320,7 +334,7 @@ class TrackFlow:
         # (by static_margin metres and by 20 %), or it is detector noise; a
         # box that barely moved and whose points already overlap is static.
         wins = (best_cost < static - self.static_margin) & (best_cost < self._ratio * static)
-        wins &= ~(small & (static < self._settled))
+        wins &= ~settled
         out = np.where(wins[:, None, None], best, eye)
         # A box that keeps its size while it moves is a reliable fit. Along a
         # long flat side (a bus) ICP cannot see motion (the points slide on

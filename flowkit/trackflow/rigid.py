@@ -77,7 +77,7 @@ def alignment_costs(src: np.ndarray, seg: np.ndarray, tree: cKDTree, M: np.ndarr
 
 
 def refine_motions(src: np.ndarray, seg: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *,
-                   rotate=True, iterations: int = 8, max_dist: float = 0.5, min_points: int = 8):
+                   rotate=True, iterations: int = 6, max_dist: float = 0.5, min_points: int = 8):
     """ICP of every box's points at t onto the cloud at t+1, all boxes at once.
 
     Why: a box fitted to a partial view moves with the visible part of the
