@@ -350,7 +350,7 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 20])
     p.add_argument("--nsfp-every", type=int, default=7, help="run NSFP on every k-th pair of the sequence")
-    p.add_argument("--budgets", type=int, nargs="+", default=[2, 5, 10, 20, 30, 40, 60],
+    p.add_argument("--budgets", type=int, nargs="+", default=[2, 5, 10, 20, 30, 40, 60, 80],
                    help="epochs at which the main EulerFlow fit is scored")
     p.add_argument("--real-runs", type=int, default=1)
     p.add_argument("--json", default=None, help="also write all results here")

@@ -19,7 +19,7 @@ states after 1, 2, 3 steps of one rollout feed the k = 1, 2, 3 terms.
 CPU changes: KD-trees of every frame are built once; each optimizer step
 works on one frame (one step per sliding window, as in the reference
 optimisation) with a random subsample of its points; early stopping on the
-per-epoch loss keeps the best weights; the flow is finally queried at full
+smoothed per-epoch loss keeps the best weights; the flow is finally queried at full
 resolution. The learning rate is higher than the reference's 8e-5 because
 the CPU budget allows tens of epochs, not a thousand (docs/teachers.md).
 """
@@ -44,9 +44,10 @@ class EulerFlowConfig:
     window: int = 3               # W: Chamfer terms for k = +-1 .. +-W
     cycle_weight: float = 0.01    # alpha
     lr: float = 1e-3
-    max_epochs: int = 60          # one epoch = one optimizer step per frame
-    patience: int = 8             # epochs without improvement before stopping
+    max_epochs: int = 80          # one epoch = one optimizer step per frame
+    patience: int = 12            # epochs without improvement of the smoothed loss before stopping
     min_delta: float = 1e-4
+    ema: float = 0.5              # smoothing of the (sampled, noisy) epoch loss for early stopping
     sample: int = 2048            # points of the anchor frame per step
     truncate: float = TRUNCATE
     seed: int = 0
@@ -149,6 +150,7 @@ class EulerFlow:
         self._targets = targets
         keeper = BestKeeper(self.net_, cfg.patience, cfg.min_delta)
         self.history_ = []
+        smooth = None
         t_setup = time.perf_counter() - t0
         bar = progress(cfg.max_epochs, "EulerFlow epochs", cfg.progress)
         for _ in range(cfg.max_epochs):
@@ -162,7 +164,8 @@ class EulerFlow:
             epoch_loss = total / len(targets)
             self.history_.append(epoch_loss)
             bar.update(1, loss=f"{epoch_loss:.4f}")
-            stop = keeper.update(epoch_loss)
+            smooth = epoch_loss if smooth is None else cfg.ema * smooth + (1 - cfg.ema) * epoch_loss
+            stop = keeper.update(smooth)
             if callback is not None:
                 callback(len(self.history_), epoch_loss)
             if stop:
