@@ -52,8 +52,10 @@ from flowkit.train.train_loop import TrainConfig
 TEACHER_CONFIGS = {
     "eulerflow": dict(width=128, depth=8, window=3, cycle_weight=0.01, lr=1e-3, max_epochs=60,
                       patience=10, min_delta=1e-4, sample=2048, seed=0),
-    "nsfp": dict(width=128, depth=8, lr=8e-3, max_iters=600, patience=100, min_delta=5e-5, ema=0.9,
-                 sample=8192, seed=0),
+    # NSFP: the published optimizer settings with the iteration budget and loss sample size
+    # that docs/teachers.md measured to converge on CPU.
+    "nsfp": dict(width=128, depth=8, lr=8e-3, max_iters=450, patience=100, min_delta=5e-5, ema=0.9,
+                 sample=4096, seed=0),
 }
 # --quick: a smaller field and budget, only to exercise every stage end to end.
 QUICK_TEACHER_CONFIGS = {
