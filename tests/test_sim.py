@@ -275,3 +275,16 @@ def test_nothing_moves_through_the_ego():
                         assert not _footprints_overlap(exy, eyaw, (4.9, 2.0), xy, yaw, a.size[:2]), (seed, route, t)
     with pytest.raises(ValueError, match="ego_route"):
         make_sequence(0, frames=1, ego_route="left")
+
+
+def test_shorter_sequences_are_prefixes_and_the_last_flow_is_real():
+    short = make_sequence(13, frames=2, sensor="vlp16")
+    longer = make_sequence(13, frames=4, sensor="vlp16")
+    for a, b in zip(short, longer):
+        for name in ("points", "pose", "instance", "boxes", "flow", "flow_compensated"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    # The short sequence's last flow is the true motion into a frame it never returned.
+    f, g = short[-1], longer[2]
+    T = ego_motion(f, g)
+    assert np.abs(rigid_flow(T, f.xyz.astype(np.float64)) + f.flow_compensated @ T[:3, :3].T - f.flow).max() < 1e-4
+    assert (np.linalg.norm(f.flow_compensated, axis=1) > MOVING).sum() > 100

@@ -10,6 +10,9 @@ from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
 
 
+WORLD_SECONDS = 5.0
+
+
 def _split_options(options: dict, scene_options: set):
     sensor_opts = {k: v for k, v in options.items() if k in SENSOR_OPTIONS and k != "kind"}
     world_opts = {k: v for k, v in options.items() if k in scene_options}
@@ -55,7 +58,10 @@ def build_world(seed: int, frames: int, sensor=None, scene: str = "street", **op
         sensor_opts, world_opts = _split_options(options, STREET_OPTIONS)
         cfg = make_sensor(sensor or "vlp32", **sensor_opts)
         rng = np.random.default_rng([int(seed), 0])
-        world = StreetWorld(rng, (frames + 1) / cfg.rate_hz, StreetConfig(**world_opts), horizon=cfg.max_range)
+        # The world is laid out for at least 5 s, so shorter sequences of one seed are prefixes of
+        # each other (frame k is the same whatever the length asked for).
+        duration = max(WORLD_SECONDS, (frames + 1) / cfg.rate_hz)
+        world = StreetWorld(rng, duration, StreetConfig(**world_opts), horizon=cfg.max_range)
     else:
         raise ValueError(f"scene must be 'street' or 'tabletop', got {scene!r}")
     return world, cfg
