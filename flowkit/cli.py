@@ -2,8 +2,10 @@
 
 Each subcommand lives in its own module under :mod:`flowkit.commands` and
 exposes ``NAME``, ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
-Commands are imported only when they run, so ``flowkit --help`` stays fast and
-a command whose optional dependencies are missing fails alone, with a message.
+Every command module is imported to build the parser, so command modules keep
+heavy imports inside ``run``. A module that fails to import (ImportError, e.g.
+a missing optional dependency) does not break the others: its command is
+still listed and, when run, prints the import error and exits 1.
 
 Exit codes: 0 success, 1 the job failed, 2 bad usage or bad input.
 """
@@ -24,6 +26,18 @@ def _command_modules():
             yield info.name
 
 
+def _unavailable(name: str, exc: ImportError):
+    """A placeholder for a command whose module failed to import: it reports why when run."""
+    def run(args) -> int:
+        print(f"flowkit {name}: unavailable: importing flowkit.commands.{name} failed: {exc}", file=sys.stderr)
+        return 1
+
+    def add_arguments(p):
+        p.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    return f"(unavailable: {exc})", add_arguments, run
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flowkit",
@@ -32,10 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"flowkit {flowkit.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _command_modules():
-        module = importlib.import_module(f"flowkit.commands.{name}")
-        p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
-        module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        try:
+            module = importlib.import_module(f"flowkit.commands.{name}")
+            cmd, help_text, add_arguments, run = module.NAME, module.HELP, module.add_arguments, module.run
+        except ImportError as exc:  # e.g. a missing optional dependency: only this command fails
+            cmd = name
+            help_text, add_arguments, run = _unavailable(name, exc)
+        p = sub.add_parser(cmd, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(_run=run)
     return parser
 
 

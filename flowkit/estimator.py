@@ -10,14 +10,19 @@ What ``predict`` does, in order (every stage is a plain function in
 1. validate both clouds ((N, 3) or (N, >3), float16/32/64 or integer; extra
    columns such as intensity are ignored) and ``ego_motion``;
 2. with ``ego_motion``, move ``pc_t`` into ``pc_t1``'s frame (the ego part of the
-   flow is ``T p - p``); without it both clouds must already share one frame;
-3. remove ground from both clouds (:func:`flowkit.ground.ground_mask`) when the
-   model metadata says the model was trained without ground;
+   flow is ``T p - p``, computed in float64 from the input as given); without
+   it both clouds must already be in ``pc_t1``'s sensor frame (the grid is
+   centred on that sensor; clouds in a map frame fall outside it, which gives a
+   UserWarning and zero flow);
+3. remove ground from both clouds (:func:`flowkit.ground.ground_mask`, on the
+   points inside the grid's x, y footprint) when the model metadata says the
+   model was trained without ground;
 4. crop to the model's grid and voxelize (vectorized numpy);
 5. run the network on the kept points;
 6. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
-   NaN or inf in x, y or z are ignored by the network and come back as NaN rows.
+   NaN or inf in x, y or z are ignored by the network and come back as NaN rows
+   (so are float64 values beyond float32's range, which become inf).
 
 ``predict`` is safe to call from several threads at once: the onnxruntime
 session is shared (onnxruntime allows concurrent ``run`` calls) and nothing
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import importlib
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -165,9 +171,17 @@ class Estimator:
             T = self._ego_motion(ego_motion, xyz_t, xyz_t1)
             timings["validate"] = 1e3 * (time.perf_counter() - t_start)
 
-        pair = pp.prepare_pair(xyz_t, xyz_t1, self.grid, ego_motion=T, remove_ground=self.remove_ground,
-                               timings=timings)
-        ego_flow = pair.xyz_t - xyz_t if T is not None else np.zeros_like(xyz_t)
+        # The original pc_t (not its float32 copy): the ego flow is computed in float64 from it.
+        pair = pp.prepare_pair(pts_t if T is not None else xyz_t, xyz_t1, self.grid, ego_motion=T,
+                               remove_ground=self.remove_ground, timings=timings)
+        if T is None and not pair.in_range_t.any() and valid.any():
+            warnings.warn(
+                f"none of the {int(valid.sum())} finite points of pc_t is inside the model's grid "
+                f"(x {self.grid.x_range}, y {self.grid.y_range}, z {self.grid.z_range} m): the flow is all zeros. "
+                "Without ego_motion both clouds must be in pc_t1's sensor frame, not a map frame; "
+                "pass ego_motion to compensate raw sensor frames",
+                UserWarning, stacklevel=3,
+            )
         object_flow = np.zeros_like(xyz_t)
 
         t0 = time.perf_counter()
@@ -178,7 +192,12 @@ class Estimator:
         timings["network"] = 1e3 * (time.perf_counter() - t0)
 
         t0 = time.perf_counter()
-        flow = ego_flow + object_flow
+        if T is not None:
+            ego_flow = pair.ego_flow_t
+            flow = ego_flow + object_flow
+        else:
+            ego_flow = np.zeros_like(xyz_t)
+            flow = object_flow.copy()
         if not valid.all():
             bad = ~valid
             flow[bad] = np.nan

@@ -6,9 +6,10 @@ the two cannot drift apart.
 
 Steps, each a plain function of arrays:
 
-1. :func:`compensate` - bring ``pc_t`` into ``pc_t1``'s frame with a known ego motion.
-2. ground removal - :func:`flowkit.ground.ground_mask` on both clouds (when the
-   model expects ground-free input).
+1. :func:`compensate` - bring ``pc_t`` into ``pc_t1``'s frame with a known ego motion
+   (float64 arithmetic, :func:`flowkit.geometry.rigid_flow`).
+2. ground removal - :func:`flowkit.ground.ground_mask` on the points of both clouds
+   inside the grid's x, y footprint (when the model expects ground-free input).
 3. :func:`in_range` - finite points inside the model's grid.
 4. :func:`voxelize` - sort the kept points by pillar and build the 9 point
    features (xyz, xyz minus the pillar's mean, xyz minus the pillar's centre)
@@ -28,6 +29,8 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from flowkit.geometry import rigid_flow, xyz32
 
 # Order of the 9 per-point feature columns (recorded in the model metadata).
 FEATURE_LAYOUT = (
@@ -119,7 +122,9 @@ class PairInputs:
 
     ``xyz_t`` is ``pc_t`` in the common frame (after ego compensation);
     ``ground_t`` / ``ground_t1`` are the ground masks (all False when ground
-    removal is off); ``in_range_t`` marks the finite rows of ``xyz_t`` inside the grid.
+    removal is off; only rows inside the grid's x, y footprint can be ground);
+    ``in_range_t`` marks the finite rows of ``xyz_t`` inside the grid;
+    ``ego_flow_t`` is ``T p - p`` per row of ``pc_t`` (float32, None without ego motion).
     """
 
     t: Voxels
@@ -129,6 +134,7 @@ class PairInputs:
     ground_t: np.ndarray
     ground_t1: np.ndarray
     in_range_t: np.ndarray
+    ego_flow_t: np.ndarray | None = None
 
     def arrays(self) -> dict:
         return {
@@ -144,14 +150,18 @@ class PairInputs:
 
 def compensate(xyz: np.ndarray, ego_motion: np.ndarray) -> np.ndarray:
     """Points of frame t expressed in frame t+1 (``ego_motion``: 4x4, t+1 <- t), float32."""
-    R = ego_motion[:3, :3].astype(np.float32)
-    t = ego_motion[:3, 3].astype(np.float32)
-    return xyz @ R.T + t
+    return _compensate(xyz, ego_motion)[0]
 
 
-def _xyz(points) -> np.ndarray:
-    """x, y, z columns as C-contiguous float32 (no copy when they already are)."""
-    return np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+def _compensate(points, ego_motion):
+    """(compensated xyz, ego flow), both float32, from float64 arithmetic on the original values.
+
+    The ego flow is :func:`flowkit.geometry.rigid_flow` of the input as given
+    (float64 input keeps its precision); each result is rounded to float32 once.
+    """
+    p = np.asarray(points)[:, :3].astype(np.float64)
+    ego = rigid_flow(ego_motion, p)
+    return (p + ego).astype(np.float32), ego.astype(np.float32)
 
 
 def in_range(xyz: np.ndarray, grid: Grid) -> np.ndarray:
@@ -171,7 +181,7 @@ def voxelize(xyz: np.ndarray, grid: Grid, keep: np.ndarray | None = None) -> Vox
     Vectorized: one argsort by flat cell, then ``np.add.reduceat`` over the
     sorted segments for the pillar means.
     """
-    xyz = _xyz(xyz)
+    xyz = xyz32(np.asarray(xyz))
     mask = in_range(xyz, grid)
     if keep is not None:
         mask &= keep
@@ -229,8 +239,9 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
                  timings: dict | None = None) -> PairInputs:
     """Network inputs for one pair of clouds.
 
-    ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) float arrays (validated by the
-    caller; only x, y, z are used). ``ego_motion``: optional 4x4 rigid transform (t+1 <- t, already
+    ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) numeric arrays (validated by the
+    caller; only x, y, z are used). Pass ``xyz_t`` in its original dtype: with
+    ``ego_motion`` the ego flow is computed in float64 from it. ``ego_motion``: optional 4x4 rigid transform (t+1 <- t, already
     validated); without it both clouds must be in one frame. Network output
     row i belongs to input row ``result.t.point_index[i]`` of ``xyz_t``; rows
     that are ground, out of range or non-finite get no prediction.
@@ -239,12 +250,16 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     from flowkit.ground import ground_mask  # local: ground.py is replaced independently
 
     clock = _Clock(timings)
-    xyz_t, xyz_t1 = _xyz(xyz_t), _xyz(xyz_t1)
+    ego_flow_t = None
     if ego_motion is not None:
-        xyz_t = compensate(xyz_t, ego_motion)
+        xyz_t, ego_flow_t = _compensate(xyz_t, ego_motion)
+    else:
+        xyz_t = xyz32(np.asarray(xyz_t))
+    xyz_t1 = xyz32(np.asarray(xyz_t1))
     clock.lap("compensate")
     if remove_ground:
-        ground_t, ground_t1 = ground_mask(xyz_t), ground_mask(xyz_t1)
+        ground_t = _ground_in_footprint(xyz_t, grid, ground_mask)
+        ground_t1 = _ground_in_footprint(xyz_t1, grid, ground_mask)
     else:
         ground_t, ground_t1 = np.zeros(len(xyz_t), bool), np.zeros(len(xyz_t1), bool)
     clock.lap("ground")
@@ -252,7 +267,25 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     vox_t = _voxelize_rows(xyz_t, grid, np.flatnonzero(in_range_t & ~ground_t))
     vox_t1 = voxelize(xyz_t1, grid, ~ground_t1)
     clock.lap("voxelize")
-    return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1, in_range_t)
+    return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1, in_range_t, ego_flow_t)
+
+
+def _ground_in_footprint(xyz, grid: Grid, ground_mask) -> np.ndarray:
+    """Ground mask computed on the rows inside the grid's x, y footprint only; False elsewhere.
+
+    Points outside the footprint never reach the network, so classifying them
+    is wasted work (about half the ground time on a real AV2 sweep). z is not
+    cropped: the filter needs the points below and above the grid's z range.
+    """
+    x, y = xyz[:, 0], xyz[:, 1]
+    with np.errstate(invalid="ignore"):
+        foot = (x >= grid.x_range[0]) & (x < grid.x_range[1]) & (y >= grid.y_range[0]) & (y < grid.y_range[1])
+    if foot.all():
+        return ground_mask(xyz)
+    out = np.zeros(len(xyz), bool)
+    if foot.any():
+        out[foot] = ground_mask(np.take(xyz, np.flatnonzero(foot), axis=0))
+    return out
 
 
 class _Clock:

@@ -160,3 +160,24 @@ def test_same_npz_twice_reads_pc0_then_pc1(model, clouds, tmp_path, capsys):
         src = str(d / ("a.npy" if not extra else "pair.npz"))
         assert main(["predict", src, src, "-o", str(out), "--model", str(model), *extra]) == 2
         assert "same array" in capsys.readouterr().err
+
+
+def test_a_command_that_fails_to_import_fails_alone(monkeypatch, capsys):
+    import importlib
+
+    from flowkit import cli
+
+    real = importlib.import_module
+
+    def fake(name, *a, **k):
+        if name == "flowkit.commands.predict":
+            raise ModuleNotFoundError("No module named 'somedep'", name="somedep")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(cli.importlib, "import_module", fake)
+    monkeypatch.setattr(cli, "_command_modules", lambda: iter(["predict"]))
+    parser = cli.build_parser()  # must not raise
+    assert "predict" in parser.format_help()
+    assert cli.main(["predict", "a", "b"]) == 1
+    err = capsys.readouterr().err
+    assert "predict" in err and "somedep" in err

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import threading
+import warnings
 
 import numpy as np
 import pytest
@@ -112,8 +113,18 @@ def test_nan_rows_come_back_as_nan_and_do_not_change_others(est):
     rows[[3, 10, 4000]] = True
     assert np.isnan(det.flow[rows]).all() and not det.valid[rows].any()
     # The other rows only change through the removed points' pillars (they leave the averages).
-    assert np.isfinite(det.flow[~rows]).all()
-    assert np.abs(det.flow[~rows] - ref[~rows]).max() < 1.0
+    # The other rows are exactly what the cloud without those rows gives (NaN rows of pc_t1 are dropped).
+    assert np.array_equal(det.flow[~rows], est.predict(pc_t[~rows], pc_t1))
+    assert np.abs(det.flow[~rows] - ref[~rows]).max() > 0  # the removed points did leave pillar averages
+
+
+def test_rows_beyond_float32_range_are_invalid_rows(est):
+    pc_t, pc_t1 = _scene(seed=5).astype(np.float64), _scene(seed=6)
+    pc_t[7, 0] = 1e39  # finite in float64, inf in float32
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        det = est.predict_details(pc_t, pc_t1)
+    assert not det.valid[7] and np.isnan(det.flow[7]).all() and det.valid.sum() == len(pc_t) - 1
 
 
 def test_empty_clouds(est):
@@ -126,8 +137,15 @@ def test_empty_clouds(est):
     # pc_t1 entirely outside the grid: the network sees an empty t+1 canvas, output stays finite.
     far = pc + 500.0
     assert np.isfinite(est.predict(pc, far)).all()
-    # pc_t entirely outside: no network call, zero flow.
-    assert np.all(est.predict(far, pc) == 0)
+    # pc_t entirely outside: no network call, zero flow, and a warning (clouds in a map frame?).
+    with pytest.warns(UserWarning, match="inside the model's grid"):
+        assert np.all(est.predict(far, pc) == 0)
+    with pytest.warns(UserWarning, match="inside the model's grid"):
+        est.predict(np.c_[far, np.ones(len(far))], pc)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # NaN-only or empty pc_t: nothing to warn about
+        est.predict(np.full((4, 3), np.nan), pc)
+        est.predict(np.zeros((0, 3)), pc)
 
 
 @pytest.mark.parametrize("bad, err, words", [
@@ -250,3 +268,24 @@ def test_model_expecting_raw_frames_is_refused(tmp_path):
     export_tiny(path, ego_compensated=False)
     with pytest.raises(ValueError, match="ego_compensated"):
         flowkit.Estimator(path)
+
+
+def test_ego_flow_is_exact_far_from_origin(models):
+    """T p - p from float64 input in float64: no float32 cancellation at 10 km coordinates."""
+    rng = np.random.default_rng(3)
+    p = np.c_[rng.uniform(-40, 40, (2000, 2)) + 1e4, rng.uniform(-2, 1, 2000)]
+    truth = transform(T, p) - p
+    det = flowkit.Estimator(models / "zero.onnx").predict_details(p, transform(T, p), ego_motion=T)
+    assert np.abs(det.ego_flow - truth).max() < 1e-4 and np.abs(det.flow - truth).max() < 1e-4
+
+
+def test_range_crop_happens_after_ego_compensation(models):
+    """Points at x = 50.5 (in range raw) and x = 52 (out raw): a 2 m shift decides, not the raw position."""
+    est = flowkit.Estimator(models / "const.onnx", remove_ground=False)
+    pc_t = np.concatenate([_scene(seed=14), [[50.5, 0.0, 0.0], [52.0, 0.0, 0.0]]]).astype(np.float32)
+    for tx, want in ((-2.0, True), (2.0, False)):
+        ego = yaw_transform(0.0, tx, 0.0, 0.0)
+        det = est.predict_details(pc_t, _scene(seed=15), ego_motion=ego)
+        assert det.in_range[-2:].tolist() == [want, want], tx
+        assert det.predicted[-2:].tolist() == [want, want], tx
+        assert (det.object_flow[-2:, 0] == 0.5).tolist() == [want, want], tx

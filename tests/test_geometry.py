@@ -48,3 +48,44 @@ def test_transform_and_inverse_roundtrip():
     q = transform(T, p)
     assert np.allclose(transform(invert_rigid(T), q), p)
     assert np.allclose(rigid_flow(T, p), q - p)
+
+
+def test_transform_of_integer_points_is_not_truncated():
+    T = yaw_transform(0.3, 0.25, -0.5, 0.1)
+    p = np.array([[10, 0, 0], [0, 7, 1]], np.int32)
+    want = transform(T, p.astype(np.float64))
+    assert transform(T, p).dtype == np.float64 and np.allclose(transform(T, p), want)
+    assert np.allclose(rigid_flow(T, p), want - p)
+
+
+def test_rigid_flow_is_float64_exact_and_keeps_float32():
+    T = yaw_transform(0.05, 1.2, -0.4, 0.02)
+    p = np.random.default_rng(1).uniform(-40, 40, (500, 3)) + [1e5, 0, 0]
+    exact = p @ T[:3, :3].T + T[:3, 3] - p
+    assert np.abs(rigid_flow(T, p) - exact).max() < 1e-8
+    f32 = rigid_flow(T, p.astype(np.float32))
+    assert f32.dtype == np.float32
+    p32 = p.astype(np.float32).astype(np.float64)
+    assert np.abs(f32 - (p32 @ T[:3, :3].T + T[:3, 3] - p32)).max() < 1e-3  # float32 rounding of ~5 km only
+
+
+def test_as_rigid_tolerance_rejects_small_scales_and_keeps_float32_poses():
+    S = np.eye(4)
+    S[:3, :3] *= 1.0002
+    with pytest.raises(ValueError, match="not orthonormal"):
+        as_rigid(S)
+    T32 = yaw_transform(0.7, 100.0, -50.0, 1.0).astype(np.float32)
+    assert np.allclose(as_rigid(T32), T32)
+
+
+def test_finite_rows_and_xyz32_overflow():
+    from flowkit.geometry import finite_rows, xyz32
+
+    a = np.zeros((4, 4))
+    a[1, 0], a[2, 2], a[3, 3] = np.nan, 1e39, np.inf  # column 3 (intensity) is not looked at
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        x = xyz32(a)
+    assert finite_rows(x).tolist() == [True, False, False, True]

@@ -106,3 +106,27 @@ def test_extra_columns_are_ignored():
     a = pp.prepare_pair(xyz, xyz, GRID, remove_ground=False).arrays()
     b = pp.prepare_pair(with_intensity, with_intensity.astype(np.float64), GRID, remove_ground=False).arrays()
     assert all(np.array_equal(a[k], b[k]) for k in pp.INPUT_NAMES)
+
+
+def test_ground_is_found_inside_the_grid_footprint_only():
+    """Ground removal runs on the grid's x, y footprint (z kept): same mask there, False outside."""
+    from flowkit.ground import ground_mask
+
+    rng = np.random.default_rng(3)
+    ground = np.c_[rng.uniform(-80, 80, (6000, 2)), rng.normal(-1.8, 0.02, 6000)].astype(np.float32)
+    box = np.c_[rng.uniform(5, 9, (500, 2)), rng.uniform(-1.0, 0.5, 500)].astype(np.float32)
+    xyz = np.concatenate([ground, box, [[np.nan, 0, 0]]]).astype(np.float32)
+    pair = pp.prepare_pair(xyz, xyz, GRID, remove_ground=True)
+    inside = (np.abs(xyz[:, 0]) < 51.2) & (np.abs(xyz[:, 1]) < 51.2)
+    assert np.array_equal(pair.ground_t[inside], ground_mask(xyz[inside]))
+    assert not pair.ground_t[~inside].any() and np.array_equal(pair.ground_t, pair.ground_t1)
+
+
+def test_compensate_is_float64_exact():
+    T = yaw_transform(0.05, 1.2, -0.4, 0.02)
+    xyz = (_cloud(200) + np.float32(1e4)).astype(np.float32)
+    comp = pp.compensate(xyz, T)
+    assert comp.dtype == np.float32
+    want = transform(T, xyz.astype(np.float64))
+    # One float32 rounding of the result (~0.5 mm at 10 km), not the ~1 mm+ of a float32 product.
+    assert np.abs(comp - want).max() <= np.spacing(np.float32(1.1e4))
