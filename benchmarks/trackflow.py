@@ -72,8 +72,12 @@ def quality(args) -> dict:
         return {**out, **_real_quality(args)}
     sequences = [frames for _, frames in make_split("test", args.sequences, frames=args.frames)]
     pairs = [p for i, frames in enumerate(sequences) for p in pairs_from_frames(frames, name=f"test{i}")]
-    print(f"sim test: {len(sequences)} sequences x {args.frames} frames = {len(pairs)} pairs "
-          f"(generated in {time.time() - t0:.0f} s)", flush=True)
+    import flowkit.sim
+
+    version = getattr(flowkit.sim, "SIM_VERSION", "?")
+    print(f"sim test (SIM_VERSION {version}): {len(sequences)} sequences x {args.frames} frames = "
+          f"{len(pairs)} pairs (generated in {time.time() - t0:.0f} s)", flush=True)
+    out["sim_version"] = version
 
     # The oracle needs each sequence's boxes; one detector holds them all.
     oracle_boxes = PrecomputedDetector.from_frames([f for frames in sequences for f in frames])
