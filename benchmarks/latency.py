@@ -31,12 +31,26 @@ STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble",
 
 
 def load_pair(path=DEFAULT_PAIR):
-    """(pc_t, pc_t1) float32 from an .npz with pc0 / pc1."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"pair not found: {path}")
-    with np.load(path) as d:
-        return d["pc0"].astype(np.float32), d["pc1"].astype(np.float32)
+    """(pc_t, pc_t1) float32 from an .npz with pc0 / pc1 (read by :func:`flowkit.io.load_real_pair`)."""
+    from flowkit.io import load_real_pair
+
+    d = load_real_pair(path)
+    return d["pc0"], d["pc1"]
+
+
+def parse_models(specs) -> dict:
+    """{name: path} from ``--model NAME=PATH`` values; a bare PATH is named after its file stem."""
+    models = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep:
+            name, path = Path(spec).stem, spec
+        if not name or not path:
+            raise ValueError(f"--model expects NAME=PATH or PATH, got {spec!r}")
+        if name in models:
+            raise ValueError(f"--model name {name!r} given twice; use NAME=PATH to tell them apart")
+        models[name] = path
+    return models
 
 
 def export_configs(names, directory, seed: int = 0) -> dict:
@@ -59,7 +73,8 @@ def export_configs(names, directory, seed: int = 0) -> dict:
 def time_predict(estimator, pc_t, pc_t1, *, runs: int = 5, warmup: int = 1, ego_motion=None) -> dict:
     """Median milliseconds per stage over ``runs`` calls of ``predict_details`` (after ``warmup``).
 
-    Returns {"stages": {stage: median ms}, "total_runs_ms": [...], "points": n, "network_points": m}.
+    Returns {"stages": {stage: median ms}, "wall_ms": median, "runs_ms": [...], "points": n,
+    "network_points": m}.
     """
     for _ in range(warmup):
         estimator.predict_details(pc_t, pc_t1, ego_motion=ego_motion)
@@ -150,7 +165,8 @@ def format_table(results: dict, baseline: str, cpu_ms: dict | None = None) -> st
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--pair", default=str(DEFAULT_PAIR), help="npz with pc0/pc1 (default: real AV2 pair a)")
-    ap.add_argument("--model", action="append", default=[], metavar="NAME=PATH", help="time this ONNX file")
+    ap.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
+                    help="time this ONNX file (a bare PATH is named after its file stem)")
     ap.add_argument("--configs", default="paper,cpu", help="student configs to export when no --model is given")
     ap.add_argument("--baseline", default=None, help="model the ratios refer to (default: the first)")
     ap.add_argument("--threads", type=int, default=2)
@@ -158,12 +174,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--no-cpu-time", action="store_true", help="skip the one-thread CPU-time pass")
     args = ap.parse_args(argv)
+    try:
+        parse_models(args.model)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.runs < 5:
         print("note: fewer than 5 runs; medians are noisy", file=sys.stderr)
     pc_t, pc_t1 = load_pair(args.pair)
     with tempfile.TemporaryDirectory() as tmp:
         if args.model:
-            models = dict(m.split("=", 1) for m in args.model)
+            models = parse_models(args.model)
         else:
             models = export_configs(args.configs.split(","), tmp)
         results = measure(models, pc_t, pc_t1, threads=args.threads, runs=args.runs)

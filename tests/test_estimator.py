@@ -289,3 +289,25 @@ def test_range_crop_happens_after_ego_compensation(models):
         assert det.in_range[-2:].tolist() == [want, want], tx
         assert det.predicted[-2:].tolist() == [want, want], tx
         assert (det.object_flow[-2:, 0] == 0.5).tolist() == [want, want], tx
+
+
+def _latency_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
+    spec = importlib.util.spec_from_file_location("latency_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_latency_benchmark_model_specs_and_pair(real_pair_a):
+    lat = _latency_module()
+    assert lat.parse_models(["a=x/m.onnx", "y/cpu.onnx"]) == {"a": "x/m.onnx", "cpu": "y/cpu.onnx"}
+    for bad in (["=m.onnx"], ["a="], ["m.onnx", "other/m.onnx"]):
+        with pytest.raises(ValueError, match="--model"):
+            lat.parse_models(bad)
+    pc_t, pc_t1 = lat.load_pair()
+    assert pc_t.dtype == np.float32 and np.array_equal(pc_t, real_pair_a["pc0"].astype(np.float32))
+    assert len(pc_t1) == len(real_pair_a["pc1"])
