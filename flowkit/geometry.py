@@ -91,18 +91,30 @@ def transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     return xyz.astype(dt, copy=False) @ T[:3, :3].T.astype(dt) + T[:3, 3].astype(dt)
 
 
-def rigid_flow(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+def rigid_flow(T: np.ndarray, xyz: np.ndarray, dtype=None) -> np.ndarray:
     """Flow that a rigid motion T gives each point: ``T p - p``.
 
     Computed as ``(R - I) p + t`` in float64, whatever the input dtype: the
     subtraction ``T p - p`` in float32 cancels ~1 mm per km of distance from
-    the origin. Returned as float32 for float32 input, float64 otherwise.
+    the origin. Returned as ``dtype``; by default float32 for float32 input,
+    float64 otherwise.
     """
     xyz = np.asarray(xyz)
-    p = xyz.astype(np.float64, copy=False)
     T = np.asarray(T, np.float64)
-    flow = p @ (T[:3, :3] - np.eye(3)).T + T[:3, 3]
-    return flow.astype(np.float32) if xyz.dtype == np.float32 else flow
+    M = T[:3, :3] - np.eye(3)
+    # Column by column: an (N, 3) @ (3, 3) matmul goes through BLAS and took ~6x longer on a
+    # real sweep (and spins BLAS threads), while three scaled column sums are plain vector ops.
+    cols = [xyz[:, j].astype(np.float64) for j in range(3)]
+    flow = np.empty((len(xyz), 3), np.float64)
+    for j in range(3):
+        f = flow[:, j]
+        np.multiply(cols[0], M[j, 0], out=f)
+        f += cols[1] * M[j, 1]
+        f += cols[2] * M[j, 2]
+        f += T[j, 3]
+    if dtype is None:
+        dtype = np.float32 if xyz.dtype == np.float32 else np.float64
+    return flow.astype(dtype, copy=False)
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:

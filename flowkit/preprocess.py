@@ -159,9 +159,12 @@ def _compensate(points, ego_motion):
     The ego flow is :func:`flowkit.geometry.rigid_flow` of the input as given
     (float64 input keeps its precision); each result is rounded to float32 once.
     """
-    p = np.asarray(points)[:, :3].astype(np.float64)
-    ego = rigid_flow(ego_motion, p)
-    return (p + ego).astype(np.float32), ego.astype(np.float32)
+    p = np.asarray(points)[:, :3]
+    ego = rigid_flow(ego_motion, p, dtype=np.float64)
+    comp = np.empty((len(p), 3), np.float32)
+    for j in range(3):  # p + ego summed in float64, stored as float32
+        np.add(p[:, j], ego[:, j], out=comp[:, j], casting="same_kind")
+    return comp, ego.astype(np.float32)
 
 
 def in_range(xyz: np.ndarray, grid: Grid) -> np.ndarray:
