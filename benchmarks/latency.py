@@ -195,8 +195,11 @@ def main(argv=None) -> int:
     print(format_table(results, baseline, cpu_ms))
     print("stage columns: median ms per stage with the same threads; total: median wall ms of predict_details")
     if args.json:
-        Path(args.json).write_text(json.dumps({"pair": str(args.pair), "threads": args.threads, "runs": args.runs,
-                                               "results": results, "cpu_ms_1_thread": cpu_ms}, indent=2))
+        from flowkit.fileutil import atomic_write
+
+        doc = {"pair": str(args.pair), "threads": args.threads, "runs": args.runs,
+               "results": results, "cpu_ms_1_thread": cpu_ms}
+        atomic_write(args.json, json.dumps(doc, indent=2).encode())
     return 0
 
 

@@ -242,10 +242,11 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
                  timings: dict | None = None) -> PairInputs:
     """Network inputs for one pair of clouds.
 
-    ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) numeric arrays (validated by the
-    caller; only x, y, z are used). Pass ``xyz_t`` in its original dtype: with
-    ``ego_motion`` the ego flow is computed in float64 from it. ``ego_motion``: optional 4x4 rigid transform (t+1 <- t, already
-    validated); without it both clouds must be in one frame. Network output
+    ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) numeric arrays (validated by
+    the caller; only x, y, z are used). ``ego_motion``: optional 4x4 rigid
+    transform (t+1 <- t, already validated); without it both clouds must be in
+    ``pc_t1``'s sensor frame. Pass ``xyz_t`` in its original dtype: with
+    ``ego_motion`` the ego flow is computed in float64 from it. Network output
     row i belongs to input row ``result.t.point_index[i]`` of ``xyz_t``; rows
     that are ground, out of range or non-finite get no prediction.
     ``timings``, when given, receives milliseconds per stage.
