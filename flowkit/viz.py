@@ -227,12 +227,11 @@ def class_bar_chart_png(path, results: Mapping, *, classes=DYNAMIC_CLASSES, titl
             ax.text(xi, (vi if math.isfinite(vi) else 0) + 0.01 * finite_max, "n/a" if not math.isfinite(vi) else f"{vi:.2f}",
                     ha="center", va="bottom", fontsize=7, rotation=90 if n > 3 else 0)
         del bars
-    ax.axhline(1.0, color="grey", ls="--", lw=1)
-    ax.text(len(labels) - 0.5, 1.0, " zero flow", color="grey", va="bottom", ha="right", fontsize=8)
+    ax.axhline(1.0, color="grey", ls="--", lw=1, label="zero flow (1.0)")
     ax.set_xticks(x)
     ax.set_xticklabels(labels)
     ax.set_ylim(0, finite_max * 1.18)
     ax.set_ylabel("Dynamic Normalized EPE (lower is better)")
     ax.set_title(title or "Dynamic Normalized EPE per class")
-    ax.legend(fontsize=8, loc="upper left", ncol=min(n, 4))
+    ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0, 1.08), ncol=min(n + 1, 6), frameon=False)
     return _save(fig, path)
