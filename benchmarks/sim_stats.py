@@ -13,7 +13,9 @@ Prints, per sensor preset, for ``--runs`` sequences of ``--frames`` frames
   pedestrians and cyclists are present near the ego;
 - the same class shares on the real Argoverse 2 pair a when it is available
   (that pair is already ground-removed, so compare it with the non-ground
-  column).
+  column);
+- a sweep profile (horizontal range, height, intensity) next to the raw real
+  AV2 sweep of pair b.
 
 Usage: ``python benchmarks/sim_stats.py [--sensors vlp32 av2] [--frames 50] [--runs 3]``.
 Times are wall-clock and CPU time on whatever else the machine is running.
@@ -31,6 +33,7 @@ from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 from flowkit.sim.sequence import build_world, _render_frame
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+REAL_RAW = REAL.with_name("av2_pair_b_unlabeled.npz")
 EVAL_BOX = 35.0
 
 
@@ -127,6 +130,38 @@ def run_sensor(sensor, frames, runs):
                          for f in frames_all])
         print(f"{name} within {EVAL_BOX:.0f} m: {per_frame.mean():.0f} points/frame (median {np.median(per_frame):.0f}), "
               f"{inst.mean():.1f} instances/frame, present in {np.mean(per_frame >= 20):.0%} of frames (>= 20 points)")
+    return [profile(s[0].points) for s in seqs]
+
+
+def profile(points) -> dict:
+    r = np.hypot(points[:, 0], points[:, 1])
+    out = {"points": len(points), "median range m": float(np.median(r)), "within 35 m": float(np.mean(r <= EVAL_BOX)),
+           "beyond 70 m": float(np.mean(r > 70)), "median z m": float(np.median(points[:, 2]))}
+    if points.shape[1] > 3:
+        i = points[:, 3]
+        out.update({"intensity p5/p50/p95": "/".join(f"{v:.0f}" for v in np.percentile(i, [5, 50, 95])),
+                    "intensity > 100": float(np.mean(i > 100))})
+    return out
+
+
+def print_profiles(profiles: dict):
+    keys = list(next(iter(profiles.values()))[0])
+    print("\n## sweep profile (first frame of each sequence, mean of numbers; real: pair b sweep 0)")
+    print("| | " + " | ".join(keys) + " |")
+    print("|" + "---|" * (len(keys) + 1))
+    for name, rows in profiles.items():
+        cells = []
+        for k in keys:
+            vals = [r[k] for r in rows]
+            if isinstance(vals[0], str):
+                cells.append(vals[0] if len(vals) == 1 else " ; ".join(vals))
+            elif k == "points":
+                cells.append(f"{np.mean(vals):.0f}")
+            elif k.endswith(" m m") or k.startswith("median"):
+                cells.append(f"{np.mean(vals):.1f}")
+            else:  # shares
+                cells.append(f"{np.mean(vals):.1%}")
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 def real_shares():
@@ -150,9 +185,14 @@ def main():
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--runs", type=int, default=3)
     args = ap.parse_args()
+    profiles = {}
     for sensor in args.sensors:
-        run_sensor(sensor, args.frames, args.runs)
+        profiles[f"sim {sensor}"] = run_sensor(sensor, args.frames, args.runs)
     real_shares()
+    if REAL_RAW.exists():
+        with np.load(REAL_RAW) as d:
+            profiles["real AV2 (pair b)"] = [profile(d["pc0"])]
+    print_profiles(profiles)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from flowkit.sim.classes import CLASS_NAMES, class_index
 
 # Bumped whenever the same seed and options render different sweeps, so caches
 # of rendered sequences can tell they are stale.
-SIM_VERSION = 9
+SIM_VERSION = 10
 from flowkit.sim.sensor import PRESETS, SensorConfig, make_sensor
 from flowkit.sim.sequence import make_sequence
 from flowkit.sim.splits import SPLITS, make_split, split_seeds

@@ -95,8 +95,10 @@ PRESETS = {
     "vlp32": SensorConfig(elevations=VLP32C_ELEVATIONS),
     # 32 evenly spaced beams over the same field of view.
     "vlp32_uniform": SensorConfig(),
-    # Argoverse 2 roof: two VLP-32C, one flipped, merged into one 64-beam sweep.
-    "av2": SensorConfig(beams=64, fov=(-25.0, 15.0), azimuth_step=0.2, max_range=200.0),
+    # Argoverse 2 roof: two VLP-32C merged into one 64-beam sweep; the second pattern sits
+    # 0.167 deg above the first, so the pair doubles the resolution near the horizon.
+    "av2": SensorConfig(beams=64, elevations=tuple(sorted(VLP32C_ELEVATIONS + tuple(e + 0.167 for e in VLP32C_ELEVATIONS))),
+                        azimuth_step=0.2, max_range=200.0),
     # HDL-64E-like (KITTI): 64 beams, about -24.8 to +2 deg.
     "hdl64": SensorConfig(beams=64, fov=(-24.8, 2.0), azimuth_step=0.17, max_range=120.0),
     # VLS-128-like: 128 beams, -25 to +15 deg.

@@ -11,6 +11,7 @@ from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
 
 
 WORLD_SECONDS = 5.0
+RETRO_REFLECT = 0.8  # reflectivity from which a surface returns like a retro-reflector
 
 
 def _split_options(options: dict, scene_options: set):
@@ -123,14 +124,19 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
         instance[labelled] = tid_of[owner[labelled]]
     assert n_cls == 0 or classes.max(initial=-1) < n_cls
 
-    # Intensity (0-255 like AV2): reflectivity times incidence, with speckle.
+    # Intensity on the VLP-32C scale AV2 stores: 0-100 for diffuse surfaces (reflectivity times
+    # incidence, with speckle), 101-255 for retro-reflectors (lane paint, sign plates).
     refl = prims.reflect[np.maximum(prim, 0)] if len(prims) else np.zeros(len(prim))
     g = prim == GROUND
     if g.any():
         refl = np.where(g, 0.0, refl)
         refl[g] = world.ground_reflectance(pw[g, 0], pw[g, 1])
     cosi = np.abs(np.einsum("ij,ij->i", normal[idx], dirs[idx]))
-    intensity = np.clip(255 * refl * (0.2 + 0.8 * cosi) * rng.uniform(0.8, 1.2, len(idx)), 0, 255)
+    speckle = rng.uniform(0.8, 1.2, len(idx))
+    retro = refl >= RETRO_REFLECT
+    intensity = np.where(retro, 101 + 154 * (0.3 + 0.7 * cosi) * speckle,
+                         100 * refl * (0.2 + 0.8 * cosi) * speckle)
+    intensity = np.clip(intensity, 0, 255)
 
     boxes = []
     for a in np.unique(owner[labelled]):

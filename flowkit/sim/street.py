@@ -101,7 +101,7 @@ def _car_parts(rng, owner):
     l, w = rng.uniform(4.0, 5.0), rng.uniform(1.75, 1.95)
     hb = rng.uniform(0.7, 0.9)
     hc = rng.uniform(0.45, 0.6)
-    refl = rng.uniform(0.3, 0.9)
+    refl = rng.uniform(0.2, 0.75)  # paint; below the retro-reflective range
     parts = [make_part(BOX, (0, 0, 0.2 + hb / 2), (l / 2, w / 2, hb / 2), reflect=refl, owner=owner),
              make_part(BOX, (-0.15 * l, 0, 0.2 + hb + hc / 2), (0.27 * l, w / 2 - 0.12, hc / 2), reflect=refl * 0.6,
                        owner=owner)]
@@ -117,7 +117,7 @@ def _car_parts(rng, owner):
 
 def _truck_parts(rng, owner):
     kind = rng.choice(["BOX_TRUCK", "TRUCK", "BUS"])
-    refl = rng.uniform(0.3, 0.8)
+    refl = rng.uniform(0.25, 0.75)
     if kind == "BUS":
         l, w, h = rng.uniform(10.5, 12.5), 2.55, rng.uniform(3.0, 3.3)
         parts = [make_part(BOX, (0, 0, 0.3 + (h - 0.3) / 2), (l / 2, w / 2, (h - 0.3) / 2), reflect=refl, owner=owner)]
@@ -127,7 +127,7 @@ def _truck_parts(rng, owner):
         parts = [make_part(BOX, (l / 2 - cab / 2, 0, 0.4 + (h * 0.75 - 0.4) / 2), (cab / 2, w / 2 - 0.05, (h * 0.75 - 0.4) / 2),
                            reflect=refl, owner=owner),
                  make_part(BOX, (-cab / 2 - 0.1, 0, 0.8 + (h - 0.8) / 2), ((l - cab - 0.2) / 2, w / 2, (h - 0.8) / 2),
-                           reflect=rng.uniform(0.4, 0.9), owner=owner)]
+                           reflect=rng.uniform(0.3, 0.75), owner=owner)]
     return Primitives.concat(parts), np.array([l, w, h]), kind
 
 
