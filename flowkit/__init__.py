@@ -18,7 +18,7 @@ _LAZY = {
     "Estimator": ("flowkit.estimator", "Estimator"),
     "TrackFlow": ("flowkit.trackflow", "TrackFlow"),
 }
-_SUBMODULES = {"metrics", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow"}
+_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow"}
 
 __all__ = ["__version__", *_LAZY, *sorted(_SUBMODULES)]
 
