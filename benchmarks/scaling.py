@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shipped", action="store_true", help="skip the shipped model (e.g. to time the paper config alone)")
     ap.add_argument("--stream-frames", type=int, default=8)
     ap.add_argument("--stream-repeats", type=int, default=None, help="repeats of the stream timing (default: --repeats)")
+    ap.add_argument("--spin-variants", action="store_true",
+                    help="also time each model with onnxruntime's worker-thread spinning off")
     ap.add_argument("--quick", action="store_true", help="3 runs, 10k and 100k, no paper config, no NSFP")
     ap.add_argument("--out", default="bench_out")
     args = ap.parse_args(argv)
@@ -86,7 +88,7 @@ def main(argv=None) -> int:
                                 baselines=tuple(b for b in args.baselines.split(",") if b),
                                 threads=args.threads, repeats=args.repeats,
                                 stream_frames=0 if args.no_stream else args.stream_frames,
-                                stream_repeats=args.stream_repeats)
+                                stream_repeats=args.stream_repeats, spin_variants=args.spin_variants)
         result = bench.run(cfg)
     result["env"]["command"] = "python benchmarks/scaling.py " + " ".join(argv if argv is not None else sys.argv[1:])
     print(bench.format_table(result))

@@ -315,6 +315,32 @@ def export_random(config: str, path, *, stream: bool = False, seed: int = 0) -> 
     return path
 
 
+def estimator_without_spinning(path, num_threads: int):
+    """An Estimator whose onnxruntime session does not let idle worker threads spin.
+
+    onnxruntime's intra-op workers busy-wait after each run by default. Between
+    runs, ``predict`` does numpy preprocessing on the same cores, and on a
+    machine shared with other processes a spinning worker takes a core that
+    real work needs. The session is rebuilt with the Estimator's own options
+    plus ``session.intra_op.allow_spinning = 0``; everything else is the
+    Estimator's code. (A benchmark variant, to measure the effect.)
+    """
+    import onnxruntime as ort
+
+    from flowkit.estimator import Estimator
+
+    est = Estimator(path, num_threads=num_threads)
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads = int(num_threads)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    est.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return est
+
+
 # ----------------------------------------------------------------------------- the run
 
 @dataclass
@@ -333,6 +359,7 @@ class BenchConfig:
     nsfp_clouds: tuple = ("real_a",)
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
+    spin_variants: bool = False       # also time each model with onnxruntime's thread spinning off
     progress: bool = True
 
 
@@ -354,6 +381,10 @@ def run(cfg: BenchConfig) -> dict:
 
     estimators = {label: Estimator(path, num_threads=cfg.threads) for label, path in cfg.models.items()}
     single = {label: Estimator(path, num_threads=1) for label, path in cfg.models.items()}
+    if cfg.spin_variants:
+        for label, path in list(cfg.models.items()):
+            estimators[f"{label} no-spin"] = estimator_without_spinning(path, cfg.threads)
+            single[f"{label} no-spin"] = estimator_without_spinning(path, 1)
     baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
                  for name in cfg.baselines}
     baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)
@@ -393,7 +424,7 @@ def run(cfg: BenchConfig) -> dict:
                    "cpu_ms_1t": float(statistics.median(cpu[label])), "runs": cfg.repeats}
             if kind == "model":
                 row["stages_ms"] = {s: float(statistics.median(v)) for s, v in stages[label].items()}
-                if cfg.memory:
+                if cfg.memory and label in cfg.models:
                     row.update(peak_rss_mb(cfg.models[label], cloud, threads=cfg.threads))
             rows.append(row)
     _add_ratios(rows)
@@ -445,29 +476,33 @@ def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, s
 
     def runners(n):
         est = Estimator(model, num_threads=n)
-        stream = FlowStream(model, num_threads=n)
+        # Spinning as the Estimator's session does (a like-for-like comparison), and FlowStream's default.
+        streams = {"stream_spin": FlowStream(model, num_threads=n, allow_spinning=True),
+                   "stream": FlowStream(model, num_threads=n)}
 
         def pairwise():
             return [est.predict(a, b) for a, b in zip(seq[:-1], seq[1:])]
 
-        def streamed():
-            stream.reset()
-            return [f for f in (stream.push(pc) for pc in seq) if f is not None]
-        return pairwise, streamed
+        def streamed(stream):
+            def go():
+                stream.reset()
+                return [f for f in (stream.push(pc) for pc in seq) if f is not None]
+            return go
+        return {"pairwise": pairwise, **{k: streamed(v) for k, v in streams.items()}}
 
-    pw, st = runners(threads)
-    pw1, st1 = runners(1)
-    ref, got = pw(), st()
-    pw1(), st1()
-    wall = {"pairwise": [], "stream": []}
-    cpu = {"pairwise": [], "stream": []}
+    fns, fns1 = runners(threads), runners(1)
+    ref, got = fns["pairwise"](), fns["stream"]()
+    for f in fns1.values():
+        f()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeats):
-        for key, fn, fn1 in (("pairwise", pw, pw1), ("stream", st, st1)):
+        for key in fns:
             t0 = time.perf_counter()
-            fn()
+            fns[key]()
             wall[key].append(1e3 * (time.perf_counter() - t0) / pairs)
             c0 = time.process_time()
-            fn1()
+            fns1[key]()
             cpu[key].append(1e3 * (time.process_time() - c0) / pairs)
     diff = max(float(np.nanmax(np.abs(g - r))) for g, r in zip(got, ref))
     med = {k: float(statistics.median(v)) for k, v in wall.items()}
@@ -475,6 +510,7 @@ def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, s
     return {"frames": len(seq), "points_per_frame": int(np.mean([len(p) for p in seq])),
             "pairwise_ms_per_pair": med["pairwise"], "stream_ms_per_pair": med["stream"],
             "speedup": med["pairwise"] / med["stream"],
+            "stream_spin_ms_per_pair": med["stream_spin"], "speedup_spin": med["pairwise"] / med["stream_spin"],
             "pairwise_cpu_ms_1t": med1["pairwise"], "stream_cpu_ms_1t": med1["stream"],
             "speedup_cpu_1t": med1["pairwise"] / med1["stream"], "max_abs_diff_m": diff}
 
@@ -513,11 +549,13 @@ def format_table(result: dict) -> str:
             lines.append(f"| {r['method']} | {r['cloud']} | " + " | ".join(_fmt(r["stages_ms"][s]) for s in STAGES) + " |")
     if result.get("stream"):
         lines += ["", "Streaming (FlowStream.push) against pairwise predict, common-frame sim frames:", "",
-                  "| model | frames | points/frame | pairwise ms/pair | stream ms/pair | speedup | "
+                  "| model | frames | points/frame | pairwise ms/pair | stream ms/pair (spinning on, as pairwise) "
+                  "| speedup | stream ms/pair (default: no spinning) | speedup | "
                   "pairwise CPU ms, 1 thread | stream CPU ms, 1 thread | speedup (CPU) | max abs diff m |",
-                  "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+                  "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for s in result["stream"]:
             lines.append(f"| {s['method']} | {s['frames']} | {s['points_per_frame']} | {_fmt(s['pairwise_ms_per_pair'])} | "
+                         f"{_fmt(s['stream_spin_ms_per_pair'])} | {_fmt(s['speedup_spin'], 2)} | "
                          f"{_fmt(s['stream_ms_per_pair'])} | {_fmt(s['speedup'], 2)} | {_fmt(s['pairwise_cpu_ms_1t'])} | "
                          f"{_fmt(s['stream_cpu_ms_1t'])} | {_fmt(s['speedup_cpu_1t'], 2)} | {s['max_abs_diff_m']:.2g} |")
     env = result.get("env", {})

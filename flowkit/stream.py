@@ -73,7 +73,7 @@ class StreamResult:
     timings_ms: dict
 
 
-def _session(path: Path, num_threads):
+def _session(path: Path, num_threads, allow_spinning: bool):
     import onnxruntime as ort
 
     if not path.exists():
@@ -83,6 +83,9 @@ def _session(path: Path, num_threads):
     so.intra_op_num_threads = int(num_threads or 0)
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
+    # Two sessions take turns here, and numpy preprocessing runs between them: spinning
+    # worker threads of the idle session would take the cores the busy one needs.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     try:
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     except Exception as exc:
@@ -101,14 +104,18 @@ class FlowStream:
     ``model``: the one-graph model path ``X.onnx`` (its ``X.encoder.onnx`` and
     ``X.decoder.onnx`` are loaded), or pass ``encoder=`` and ``decoder=``
     paths. ``num_threads``: onnxruntime intra-op threads per session.
-    ``remove_ground``: None follows the model metadata.
+    ``remove_ground``: None follows the model metadata. ``allow_spinning``:
+    let onnxruntime's worker threads spin after a run (its default); off here,
+    because the encoder and decoder sessions and the numpy preprocessing take
+    turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
+    machine, see docs/speed.md).
 
     ``push`` is serialized by a lock (a stream has one order of frames); use
     one ``FlowStream`` per sensor.
     """
 
     def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
-                 remove_ground: bool | None = None):
+                 remove_ground: bool | None = None, allow_spinning: bool = False):
         if model is None and (encoder is None or decoder is None):
             raise ValueError("FlowStream needs a model path, or both encoder= and decoder= paths")
         if model is not None:
@@ -121,8 +128,8 @@ class FlowStream:
                 raise FileNotFoundError(
                     f"stream model file not found: {p} (write the streaming pair with "
                     f"python -m flowkit.train.export_stream CHECKPOINT -o {model or 'MODEL.onnx'})")
-        self._enc, self.meta, enc_info = _session(self.encoder_path, num_threads)
-        self._dec, dec_meta, dec_info = _session(self.decoder_path, num_threads)
+        self._enc, self.meta, enc_info = _session(self.encoder_path, num_threads, allow_spinning)
+        self._dec, dec_meta, dec_info = _session(self.decoder_path, num_threads, allow_spinning)
         if (enc_info.get("role"), dec_info.get("role")) != ("encoder", "decoder"):
             raise ValueError(f"{self.encoder_path} / {self.decoder_path}: expected an encoder and a decoder graph, "
                              f"got roles {enc_info.get('role')!r} / {dec_info.get('role')!r}")
@@ -170,8 +177,7 @@ class FlowStream:
     def _encode(self, xyz, valid, timings) -> _Frame:
         t = time.perf_counter()
         if self.remove_ground:
-            from flowkit.ground import ground_mask
-            ground = ground_mask(xyz)
+            ground = _frame_ground(xyz, self.grid)
         else:
             ground = np.zeros(len(xyz), bool)
         t = _lap(timings, "ground", t)
@@ -198,6 +204,18 @@ class FlowStream:
         _lap(timings, "assemble", t)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
         return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings)
+
+
+def _frame_ground(xyz: np.ndarray, grid: pp.Grid) -> np.ndarray:
+    """The per-cloud ground step of :func:`flowkit.preprocess.prepare_pair`, for one frame.
+
+    prepare_pair classifies each cloud on its own (only the rows inside the
+    grid's footprint), so one frame's mask serves both pairs it belongs to.
+    """
+    from flowkit.ground import ground_mask
+
+    per_cloud = getattr(pp, "_ground_in_footprint", None)
+    return per_cloud(xyz, grid, ground_mask) if per_cloud is not None else ground_mask(xyz)
 
 
 def _lap(timings: dict, name: str, t0: float) -> float:

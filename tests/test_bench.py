@@ -41,7 +41,8 @@ def test_sim_pair_sizes():
 def test_run_table_memory_and_plot(tmp_path):
     model = cpu_model()
     cfg = bench.BenchConfig(models={"cpu": model}, clouds=[bench.sim_pair(5000), bench.sim_pair(20_000)],
-                            baselines=("nn",), repeats=2, warmup=1, memory=True, stream_frames=3, progress=False)
+                            baselines=("nn",), repeats=2, warmup=1, memory=True, stream_frames=3, progress=False,
+                            spin_variants=True)
     result = bench.run(cfg)
     rows = {(r["method"], r["cloud"]): r for r in result["rows"]}
     r = rows[("cpu", "sim_5k")]
@@ -49,9 +50,10 @@ def test_run_table_memory_and_plot(tmp_path):
     assert r["stages_ms"]["network"] > 0 and r["cpu_ms_1t"] > 0
     assert 0 < r["rss_before_predict_mb"] <= r["peak_rss_mb"]
     assert rows[("nn", "sim_5k")]["x_nn"] == pytest.approx(1.0)
+    assert rows[("cpu no-spin", "sim_5k")]["median_ms"] > 0 and "peak_rss_mb" not in rows[("cpu no-spin", "sim_5k")]
     assert r["x_nn"] == pytest.approx(r["median_ms"] / rows[("nn", "sim_5k")]["median_ms"])
     (s,) = result["stream"]
-    assert s["frames"] == 3 and s["max_abs_diff_m"] <= 1e-5 and s["speedup"] > 0
+    assert s["frames"] == 3 and s["max_abs_diff_m"] <= 1e-5 and s["speedup"] > 0 and s["speedup_spin"] > 0
     table = bench.format_table(result)
     assert "| cpu | sim_20k | 20000 |" in table and "speedup" in table
     paths = bench.write_outputs(result, tmp_path)

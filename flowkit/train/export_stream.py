@@ -229,12 +229,19 @@ def _verify(enc_path, dec_path, enc_args, dec_args, levels_t, flow, tol: float =
 
 
 def _randomize(model: FastFlow3D, seed: int = 0) -> FastFlow3D:
-    """Give every parameter and BatchNorm statistic a distinct random value (see export_from_onnx)."""
+    """Make every weight-derived tensor distinct (see export_from_onnx).
+
+    Convolution and Linear weights and biases are already random from their
+    initializers; BatchNorm starts at ones and zeros, which would collide, so
+    its affine parameters and statistics get mild random values near them.
+    """
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for name, t in list(model.named_parameters()) + list(model.named_buffers()):
-            if t.dtype.is_floating_point:
-                t.copy_(torch.rand(t.shape, generator=g) * 0.5 + (0.5 if "running_var" in name else -0.25))
+        for m in model.modules():
+            if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
+                for t, lo, hi in ((m.weight, 0.8, 1.2), (m.bias, -0.1, 0.1),
+                                  (m.running_mean, -0.1, 0.1), (m.running_var, 0.8, 1.2)):
+                    t.copy_(lo + (hi - lo) * torch.rand(t.shape, generator=g))
     return model.eval()
 
 
@@ -279,7 +286,7 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
     with tempfile.TemporaryDirectory() as tmp:
         ref = _randomize(FastFlow3D(cfg))
         ref_path = Path(tmp) / "ref.onnx"
-        export(ref, ref_path)
+        export(ref, ref_path, tolerance=1e-2)  # only its values matter here; the real check is below
         ref_proto = onnx.load(str(ref_path))
         ref_shapes = {i.name: tuple(i.dims) for i in ref_proto.graph.initializer}
         if ref_shapes != {n: tuple(i.dims) for n, i in shipped_init.items()}:
