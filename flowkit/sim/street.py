@@ -18,6 +18,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from flowkit.geometry import yaw_transform
+from flowkit.sim.actors import Actor, car_parts, cone_parts, cyclist_parts, pedestrian_parts, truck_parts
 from flowkit.sim.classes import CLASS_NAMES, class_index
 from flowkit.sim.motion import FixedMotion, PathMotion
 from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
@@ -82,76 +83,6 @@ class Terrain:
 
     def __call__(self, x, y):
         return self.height(x, y)
-
-
-@dataclass
-class Actor:
-    track_id: int
-    class_index: int
-    parts: Primitives           # in the actor's frame (origin on the ground, under the box centre)
-    size: np.ndarray            # l, w, h of the labelled box
-    motion: object              # PathMotion or FixedMotion
-
-    def pose(self, t: float, terrain: Terrain) -> np.ndarray:
-        p, yaw = self.motion.xy_yaw(t)
-        return yaw_transform(yaw, p[0], p[1], float(terrain(p[0], p[1])))
-
-
-def _car_parts(rng, owner):
-    l, w = rng.uniform(4.0, 5.0), rng.uniform(1.75, 1.95)
-    hb = rng.uniform(0.7, 0.9)
-    hc = rng.uniform(0.45, 0.6)
-    refl = rng.uniform(0.2, 0.75)  # paint; below the retro-reflective range
-    parts = [make_part(BOX, (0, 0, 0.2 + hb / 2), (l / 2, w / 2, hb / 2), reflect=refl, owner=owner),
-             make_part(BOX, (-0.15 * l, 0, 0.2 + hb + hc / 2), (0.27 * l, w / 2 - 0.12, hc / 2), reflect=refl * 0.6,
-                       owner=owner)]
-    # Wheels make the low side of the car visible below the body, as in real sweeps.
-    for sx in (-0.33 * l, 0.33 * l):
-        for sy in (-w / 2 + 0.15, w / 2 - 0.15):
-            wheel = make_part(CYLINDER, (0, 0, 0), (0.33, 0.33, 0.11), reflect=0.1, owner=owner)
-            wheel.R = np.array([[[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]])  # axle along y
-            wheel.c = np.array([[sx, sy, 0.33]])
-            parts.append(wheel)
-    return Primitives.concat(parts), np.array([l, w, 0.2 + hb + hc])
-
-
-def _truck_parts(rng, owner):
-    kind = rng.choice(["BOX_TRUCK", "TRUCK", "BUS"])
-    refl = rng.uniform(0.25, 0.75)
-    if kind == "BUS":
-        l, w, h = rng.uniform(10.5, 12.5), 2.55, rng.uniform(3.0, 3.3)
-        parts = [make_part(BOX, (0, 0, 0.3 + (h - 0.3) / 2), (l / 2, w / 2, (h - 0.3) / 2), reflect=refl, owner=owner)]
-    else:
-        l, w, h = rng.uniform(6.5, 9.0), rng.uniform(2.3, 2.5), rng.uniform(3.0, 3.8)
-        cab = 2.0
-        parts = [make_part(BOX, (l / 2 - cab / 2, 0, 0.4 + (h * 0.75 - 0.4) / 2), (cab / 2, w / 2 - 0.05, (h * 0.75 - 0.4) / 2),
-                           reflect=refl, owner=owner),
-                 make_part(BOX, (-cab / 2 - 0.1, 0, 0.8 + (h - 0.8) / 2), ((l - cab - 0.2) / 2, w / 2, (h - 0.8) / 2),
-                           reflect=rng.uniform(0.3, 0.75), owner=owner)]
-    return Primitives.concat(parts), np.array([l, w, h]), kind
-
-
-def _pedestrian_parts(rng, owner):
-    s = rng.uniform(0.85, 1.1)
-    parts = [make_part(BOX, (0, 0, 0.43 * s), (0.13, 0.18, 0.43 * s), reflect=0.3, owner=owner),       # legs
-             make_part(CYLINDER, (0, 0, 1.15 * s), (0.19, 0.19, 0.3 * s), reflect=0.4, owner=owner),   # torso
-             make_part(SPHERE, (0, 0, 1.58 * s), (0.12 * s,) * 3, reflect=0.35, owner=owner)]          # head
-    return Primitives.concat(parts), np.array([0.5, 0.6, 1.72 * s])
-
-
-def _cone_parts(rng, owner):
-    # A cone as a stack of two cylinders (wide base, narrower top).
-    parts = [make_part(CYLINDER, (0, 0, 0.15), (0.16, 0.16, 0.15), reflect=0.7, owner=owner),
-             make_part(CYLINDER, (0, 0, 0.5), (0.09, 0.09, 0.2), reflect=0.9, owner=owner)]
-    return Primitives.concat(parts), np.array([0.36, 0.36, 0.7])
-
-
-def _cyclist_parts(rng, owner):
-    # Bike and rider are one instance, as AV2 labels BICYCLIST.
-    parts = [make_part(BOX, (0, 0, 0.5), (0.85, 0.12, 0.38), reflect=0.35, owner=owner),             # bicycle
-             make_part(CYLINDER, (-0.1, 0, 1.25), (0.2, 0.2, 0.32), reflect=0.4, owner=owner),        # rider
-             make_part(SPHERE, (0.0, 0, 1.72), (0.13,) * 3, reflect=0.4, owner=owner)]                # head
-    return Primitives.concat(parts), np.array([1.8, 0.6, 1.85])
 
 
 def _footprints_overlap(xy_a, yaw_a, size_a, xy_b, yaw_b, size_b) -> bool:
@@ -408,7 +339,7 @@ class StreetWorld:
                 motion = PathMotion(path, v, wobble=0.04, phase=rng.uniform(0, 6.3))
                 if side < 0 and self.ego_turn_x is not None and self._near_turn(motion, 0.0, ego_v, self.ego_turn_x):
                     continue  # the ego turns across this bike lane: keep it clear
-                self._add("BICYCLIST", _cyclist_parts, motion, rng)
+                self._add("BICYCLIST", cyclist_parts, motion, rng)
                 if side < 0:
                     right_cyclists.append(motion)
         # Lanes: (centre y, direction, lane speed). Cars in the ego's lane match its speed.
@@ -444,9 +375,9 @@ class StreetWorld:
                     path = [(x, y), (x + direction * 50.0, y)]
                     motion = PathMotion(path, speed, wobble=0.04, phase=rng.uniform(0, 6.3), smooth=0)
                 if kind == "truck":
-                    self._add("TRUCK", _truck_parts, motion, rng)
+                    self._add("TRUCK", truck_parts, motion, rng)
                 else:
-                    self._add("REGULAR_VEHICLE", _car_parts, motion, rng)
+                    self._add("REGULAR_VEHICLE", car_parts, motion, rng)
         # A row of construction cones closing part of a parking lane.
         if cfg.cones:
             side = float(rng.choice([-1.0, 1.0]))
@@ -455,7 +386,7 @@ class StreetWorld:
                 x0 = cross_x + CROSS_HALF + 8  # not in the junction, where cars turn
             closed = (side, x0 - 4.0, x0 + 3.0 * cfg.cones + 1.0)
             for k in range(cfg.cones):
-                self._add("CONSTRUCTION_CONE", _cone_parts,
+                self._add("CONSTRUCTION_CONE", cone_parts,
                           FixedMotion((x0 + 3.0 * k, side * 9.3), 0.0), rng)
         else:
             closed = (0.0, 0.0, 0.0)
@@ -467,7 +398,7 @@ class StreetWorld:
             if side == closed[0] and closed[1] < x < closed[2]:  # the coned-off stretch
                 continue
             yaw = 0.0 if side < 0 else np.pi
-            self._add("REGULAR_VEHICLE", _car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
+            self._add("REGULAR_VEHICLE", car_parts, FixedMotion((x, side * 9.3), yaw + rng.normal(0, 0.03)), rng)
         # Cross-street traffic: cars that drive up to the junction and wait there (foreground static
         # once stopped), queueing behind each other, the stop line behind the crosswalk.
         for side, count in zip((-1.0, 1.0), np.bincount(rng.integers(0, 2, cfg.cross_traffic), minlength=2)):
@@ -483,7 +414,7 @@ class StreetWorld:
             v = min([rng.uniform(5, 10)] + [np.sqrt(2 * decel * (a - b)) for a, b in zip(starts, stops)])
             for start, stop in zip(starts, stops):
                 path = [(x, side * start), (x, side * (start - 60.0))]
-                self._add("REGULAR_VEHICLE", _car_parts, PathMotion(path, v, stop_at=start - stop, decel=decel, smooth=0), rng)
+                self._add("REGULAR_VEHICLE", car_parts, PathMotion(path, v, stop_at=start - stop, decel=decel, smooth=0), rng)
         # Pedestrians: wandering walkers on the sidewalks, groups, standers and road crossers.
         remaining = cfg.pedestrians
         while remaining > 0:
@@ -508,7 +439,7 @@ class StreetWorld:
                 stagger = 0.0 if g == 0 else rng.uniform(-0.3, 0.3)
                 motion = PathMotion(path, speed, s0=s_start + stagger, wobble=0.1 if speed else 0.0, lateral=lateral,
                                     wobble_period=rng.uniform(1.0, 2.0), phase=rng.uniform(0, 6.3), smooth=3)
-                self._add("PEDESTRIAN", _pedestrian_parts, motion, rng)
+                self._add("PEDESTRIAN", pedestrian_parts, motion, rng)
 
     def _door_path(self, rng, speed, duration):
         """Out of a doorway onto the sidewalk, or along the sidewalk and in through a door.

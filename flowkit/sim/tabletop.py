@@ -14,7 +14,7 @@ import numpy as np
 
 from flowkit.geometry import yaw_transform
 from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
-from flowkit.sim.street import Actor
+from flowkit.sim.actors import Actor
 
 TABLE_TOP = 0.75
 
