@@ -88,7 +88,14 @@ def transform(T: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points; float32 in gives float32, integers give float64."""
     xyz = np.asarray(xyz)
     dt = _work_dtype(xyz)
-    return xyz.astype(dt, copy=False) @ T[:3, :3].T.astype(dt) + T[:3, 3].astype(dt)
+    x = xyz.astype(dt, copy=False)
+    R, t = T[:3, :3].astype(dt), T[:3, 3].astype(dt)
+    # Three broadcast multiply-adds per column instead of an (N, 3) @ (3, 3)
+    # matmul: BLAS threads cost several times more than the arithmetic here.
+    out = np.empty((len(x), 3), dtype=dt)
+    for i in range(3):
+        out[:, i] = x[:, 0] * R[i, 0] + x[:, 1] * R[i, 1] + x[:, 2] * R[i, 2] + t[i]
+    return out
 
 
 def rigid_flow(T: np.ndarray, xyz: np.ndarray, dtype=None) -> np.ndarray:
