@@ -576,10 +576,16 @@ def plot_scaling(result: dict, path) -> Path:
     rows = [r for r in result["rows"] if r["cloud"].startswith("sim_")]
     methods = list(dict.fromkeys(r["method"] for r in rows))
     models = [m for m in methods if any(r["kind"] == "model" and r["method"] == m for r in rows)]
-    fig, axes = plt.subplots(1, 2 + len(models), figsize=(5.2 * (2 + len(models)), 4.2), squeeze=False)
+    panels = 2 + len(models)
+    ncols = min(3, panels)
+    nrows = -(-panels // ncols)
+    fig, grid = plt.subplots(nrows, ncols, figsize=(5.4 * ncols, 4.3 * nrows), squeeze=False)
+    axes = grid.ravel()
+    for ax in axes[panels:]:
+        ax.axis("off")
     for ax, key, ylabel, title in (
-            (axes[0, 0], "median_ms", "median wall ms per pair", f"wall time, {result['env'].get('threads')} threads"),
-            (axes[0, 1], "cpu_ms_1t", "median CPU ms per pair", "CPU time, 1 thread (load-independent)")):
+            (axes[0], "median_ms", "median wall ms per pair", f"wall time, {result['env'].get('threads')} threads"),
+            (axes[1], "cpu_ms_1t", "median CPU ms per pair", "CPU time, 1 thread (load-independent)")):
         for m in methods:
             pts = sorted((r["points"], r[key]) for r in rows if r["method"] == m and r.get(key))
             ax.plot([p for p, _ in pts], [t for _, t in pts], marker="o", label=m)
@@ -590,7 +596,7 @@ def plot_scaling(result: dict, path) -> Path:
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    for ax, m in zip(axes[0, 2:], models):
+    for ax, m in zip(axes[2:panels], models):
         mr = sorted((r for r in rows if r["method"] == m), key=lambda r: r["points"])
         x = np.arange(len(mr))
         bottom = np.zeros(len(mr))
