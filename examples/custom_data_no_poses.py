@@ -26,7 +26,6 @@ true poses.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 from flowkit import io
 from flowkit.baselines import nearest_neighbor_flow
 from flowkit.egomotion import estimate
+from flowkit.fileutil import atomic_write
 from flowkit.geometry import invert_rigid, rigid_flow
 from flowkit.ground import ground_mask
 
@@ -65,9 +65,11 @@ def sweep_files(directory: Path) -> list:
 
 def _save(path: Path, array: np.ndarray) -> None:
     """np.save through a temporary file: a crash never leaves half a file."""
-    tmp = path.with_name(path.stem + ".tmp.npy")
-    np.save(tmp, array)
-    os.replace(tmp, path)
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            np.save(fh, array)
+
+    atomic_write(path, write)
 
 
 def run(directory: Path, out: Path, model: str | None = None, true_poses=None, threads: int = 2) -> dict:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import atomic_write
 from flowkit.frame import LABEL_FIELDS, Frame
 from flowkit.geometry import as_points
 
@@ -41,17 +42,13 @@ def _existing(path) -> Path:
 
 def _atomic_write(path: Path, write):
     """Call ``write(fileobj)`` on a temporary file next to ``path`` and rename it into place."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    def to_file(tmp):
         with open(tmp, "wb") as fh:
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+    atomic_write(path, to_file)
 
 
 def _columns(path, names, columns) -> np.ndarray:

@@ -23,12 +23,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import atomic_write
 from flowkit.ground import GroundConfig
 
 FORMAT = 1
@@ -81,17 +81,13 @@ def label_key(teacher, frames, ground_config: GroundConfig) -> str:
 
 # -- store ----------------------------------------------------------------------
 def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    def to_file(tmp):
+        with open(tmp, "wb") as fh:
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+    atomic_write(path, to_file)
 
 
 def frame_path(seq_dir: Path, t: int) -> Path:
