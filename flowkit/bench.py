@@ -379,6 +379,7 @@ def run(cfg: BenchConfig) -> dict:
     """
     from flowkit.estimator import Estimator
 
+    env = environment(cfg)  # load average at the start of the run
     estimators = {label: Estimator(path, num_threads=cfg.threads) for label, path in cfg.models.items()}
     single = {label: Estimator(path, num_threads=1) for label, path in cfg.models.items()}
     if cfg.spin_variants:
@@ -435,7 +436,8 @@ def run(cfg: BenchConfig) -> dict:
                 _log(cfg, f"[bench] stream vs pairwise for {label}")
                 stream.append({"method": label, **time_stream(path, frames=cfg.stream_frames, threads=cfg.threads,
                                                               repeats=cfg.stream_repeats or cfg.repeats)})
-    return {"rows": rows, "stream": stream, "env": environment(cfg)}
+    env["time_utc_end"] = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())
+    return {"rows": rows, "stream": stream, "env": env}
 
 
 def _stream_files(path):
@@ -562,7 +564,7 @@ def format_table(result: dict) -> str:
     if env:
         lines += ["", f"{env.get('threads')} threads, median of {env.get('repeats')} runs after {env.get('warmup')} "
                   f"warm-up; load average at start {env.get('load_avg')}; NSFP budget {env.get('nsfp_iterations')} "
-                  f"iterations; {env.get('time_utc')} UTC"]
+                  f"iterations; {env.get('time_utc')} - {env.get('time_utc_end', '?')} UTC"]
     return "\n".join(lines)
 
 
