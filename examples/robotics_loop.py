@@ -15,6 +15,15 @@ yields ``(timestamp, points, pose)`` at the sensor's rate.
     python examples/robotics_loop.py                      # 30 sweeps at 10 Hz
     python examples/robotics_loop.py --frames 6 --rate 5  # short run
     python examples/robotics_loop.py --model my.onnx --threads 2
+    python examples/robotics_loop.py --stream             # reuse each sweep's encoding (FlowStream)
+
+With ``--stream`` the worker uses :class:`flowkit.stream.FlowStream`, which
+encodes each sweep once and reuses it for the next pair. A stream needs its
+sweeps in one coordinate frame, so they are moved into an anchor frame (the
+pose of the sweep that started the stream); the anchor moves on (and the
+stream restarts) when the robot is more than ``REANCHOR_M`` from it, so the
+grid stays centred near the sensor. It needs ``X.encoder.onnx`` /
+``X.decoder.onnx`` next to the model (``python -m flowkit.train.export_stream X.onnx``).
 """
 from __future__ import annotations
 
@@ -32,6 +41,7 @@ import flowkit
 from flowkit.geometry import invert_rigid
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
+REANCHOR_M = 15.0
 
 
 class Sensor:
@@ -96,12 +106,49 @@ def worker(estimator, slot: LatestSlot, stop: threading.Event, stats: dict) -> N
         prev = (arrived, points, pose)
 
 
+class StreamPredictor:
+    """Pairs of consecutive processed sweeps through FlowStream, in a moving anchor frame."""
+
+    def __init__(self, model, threads):
+        from flowkit.stream import FlowStream
+
+        self.stream = FlowStream(model, num_threads=threads)
+        self.anchor = None  # world <- anchor
+
+    def __call__(self, points, pose):
+        """Flow of the previous sweep (anchor-frame axes; static points ~0) or None."""
+        from flowkit.geometry import transform
+
+        if self.anchor is None or np.linalg.norm(pose[:3, 3] - self.anchor[:3, 3]) > REANCHOR_M:
+            self.stream.reset()
+            self.anchor = pose
+        local = transform(invert_rigid(self.anchor) @ pose, points[:, :3].astype(np.float64)).astype(np.float32)
+        return self.stream.push(local)
+
+
+def stream_worker(predict, slot: LatestSlot, stop: threading.Event, stats: dict) -> None:
+    while not (stop.is_set() and slot._q.empty()):
+        try:
+            arrived, points, pose = slot.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        t0 = time.perf_counter()
+        flow = predict(points, pose)
+        done = time.perf_counter()
+        if flow is not None:
+            stats["compute_ms"].append(1e3 * (done - t0))
+            stats["age_ms"].append(1e3 * (done - arrived))
+            stats["moving"].append(int(np.sum(np.linalg.norm(flow, axis=1) > 0.05)))
+        stats["processed"] += 1
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=30, help="sweeps the sensor delivers (default: %(default)s)")
     p.add_argument("--rate", type=float, default=10.0, help="sensor rate in Hz (default: %(default)s)")
     p.add_argument("--model", default=str(DEFAULT_MODEL), help="flowkit ONNX model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
+    p.add_argument("--stream", action="store_true", help="use flowkit.stream.FlowStream (see the module docstring)")
     args = p.parse_args(argv)
     if args.frames < 2 or args.rate <= 0:
         p.error("--frames must be >= 2 and --rate > 0")
@@ -109,12 +156,15 @@ def main(argv=None) -> int:
         print(f"model not found: {args.model} (pass --model PATH)", file=sys.stderr)
         return 1
 
-    estimator = flowkit.Estimator(args.model, num_threads=args.threads)
+    if args.stream:
+        target, first = stream_worker, StreamPredictor(args.model, args.threads)
+    else:
+        target, first = worker, flowkit.Estimator(args.model, num_threads=args.threads)
     print(f"rendering {args.frames} sweeps of a synthetic street ...", flush=True)
     sensor = Sensor(args.frames, args.rate)
     slot, stop = LatestSlot(), threading.Event()
     stats = {"processed": 0, "compute_ms": [], "age_ms": [], "moving": []}
-    thread = threading.Thread(target=worker, args=(estimator, slot, stop, stats), daemon=True)
+    thread = threading.Thread(target=target, args=(first, slot, stop, stats), daemon=True)
     thread.start()
     produced = 0
     for item in sensor:
@@ -123,6 +173,7 @@ def main(argv=None) -> int:
     stop.set()
     thread.join()
 
+    print(f"mode: {'FlowStream (each sweep encoded once)' if args.stream else 'Estimator.predict per pair'}")
     print(f"sensor: {produced} sweeps at {args.rate:g} Hz; processed {stats['processed']}, "
           f"dropped as late {slot.dropped}")
     if stats["compute_ms"]:

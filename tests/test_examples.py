@@ -49,3 +49,13 @@ def test_flow_pictures(tmp_path, capsys):
 def test_examples_report_a_missing_model(tmp_path):
     for name in ("robotics_loop", "flow_pictures"):
         assert _load(name).main(["--model", str(tmp_path / "none.onnx")]) == 1
+
+
+def test_robotics_loop_with_the_stream(capsys):
+    rc = _load("robotics_loop").main(["--frames", "4", "--model", str(cpu_model()), "--threads", "1", "--stream"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "FlowStream" in out
+    m = re.search(r"sensor: (\d+) sweeps .* processed (\d+), dropped as late (\d+)", out)
+    produced, processed, dropped = map(int, m.groups())
+    assert produced == 4 and processed + dropped == 4 and processed >= 2
