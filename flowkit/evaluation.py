@@ -28,9 +28,11 @@ labelled Argoverse 2 pair).
 """
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
@@ -43,7 +45,7 @@ from flowkit.geometry import as_points, as_rigid, describe, rigid_flow, transfor
 # The project's shared fixtures sit next to the checkout; FLOWKIT_REAL_DATA (a folder) overrides.
 DEFAULT_REAL_PAIR = Path(os.environ.get("FLOWKIT_REAL_DATA", Path(__file__).resolve().parents[1].parent / "shared"
                                         / "data" / "real")) / "av2_pair_a.npz"
-DYNAMIC_COLUMNS = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+DYNAMIC_COLUMNS = M.DYNAMIC_META_CLASSES
 
 
 @dataclass
@@ -56,7 +58,10 @@ class Pair:
     ``is_ground`` (N,) marks ground (None: the cloud is already ground-removed);
     ``mask`` (N,) marks points with valid ground truth; ``box_volume_m3`` (N,)
     is the volume of each object point's box (NaN on background; None when
-    unknown) for the size-based metric.
+    unknown) for the size-based metric. ``ground_removed=True`` says the
+    clouds hold no ground at all (like the real pair a): :func:`evaluate` then
+    calls methods that take a ``remove_ground`` keyword with
+    ``remove_ground=False``, so no ground filter eats into the objects.
     """
 
     pc_t: np.ndarray
@@ -70,6 +75,7 @@ class Pair:
     box_volume_m3: np.ndarray | None = None
     name: str = ""
     dt_s: float = 0.1
+    ground_removed: bool = False
 
     def __post_init__(self):
         self.pc_t = as_points(self.pc_t, "pc_t")
@@ -79,9 +85,7 @@ class Pair:
         self.gt_flow = np.asarray(self.gt_flow)
         if self.gt_flow.shape != (n, 3):
             raise ValueError(f"gt_flow must have shape ({n}, 3) to match pc_t, got {describe(self.gt_flow)}")
-        self.classes = np.asarray(self.classes).astype(np.int64)
-        if self.classes.shape != (n,):
-            raise ValueError(f"classes must have shape ({n},), got {describe(self.classes)}")
+        self.classes = _class_ids(self.classes, n)
         self.class_names = tuple(str(c) for c in self.class_names)
         for name in ("is_ground", "mask"):
             v = getattr(self, name)
@@ -109,6 +113,19 @@ class Pair:
         if self.is_ground is not None:
             m &= ~self.is_ground
         return m
+
+
+def _class_ids(classes, n: int) -> np.ndarray:
+    """``classes`` as int64; float ids are accepted only when every value is a whole number."""
+    c = np.asarray(classes)
+    if c.shape != (n,):
+        raise ValueError(f"classes must have shape ({n},), got {describe(c)}")
+    if c.dtype.kind in "iu":
+        return c.astype(np.int64)
+    # Truncating 2.7 to 2 would silently score points as another class.
+    if c.dtype.kind != "f" or not (np.isfinite(c).all() and (c == np.round(c)).all()):
+        raise ValueError(f"classes must be integer class ids (or floats with whole values), got {describe(c)}")
+    return c.astype(np.int64)
 
 
 def compensate(flow, pc_t, ego_motion) -> np.ndarray:
@@ -146,6 +163,9 @@ def pairs_from_frames(frames: Sequence, name: str = "seq") -> Iterable[Pair]:
         if a.flow is None or a.classes is None:
             continue
         dt = b.timestamp - a.timestamp
+        if not dt > 0:
+            warnings.warn(f"{name}: frame {i + 1} has timestamp {b.timestamp!r}, not after frame {i}'s "
+                          f"{a.timestamp!r}; assuming 0.1 s (10 Hz) between them", stacklevel=2)
         yield Pair(
             pc_t=a.points, pc_t1=b.points, ego_motion=a.ego_motion_to(b),
             gt_flow=a.flow, classes=a.classes, class_names=a.class_names or M.AV2_CATEGORIES,
@@ -167,15 +187,23 @@ def pairs_from_real(path: str | Path = DEFAULT_REAL_PAIR) -> Iterable[Pair]:
 
     Its clouds are already ego-compensated into one frame (ego motion =
     identity) and ground-removed; its ``is_ground0`` does not match the
-    geometry, so it is not used. ``flow_valid`` is the evaluation mask.
+    geometry, so it is not used. ``flow_valid`` is the evaluation mask. The
+    pair is marked ``ground_removed``. A file without flow labels, or not a
+    readable pair, raises ``ValueError`` naming it.
     """
+    from flowkit.io import load_real_pair
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"real pair not found: {path}")
-    with np.load(path) as d:
-        yield Pair(pc_t=d["pc0"], pc_t1=d["pc1"], ego_motion=np.eye(4), gt_flow=d["flow"],
-                   classes=d["classes"], class_names=tuple(d["category_names"]), is_ground=None,
-                   mask=d["flow_valid"].astype(bool), name=path.stem)
+    d = load_real_pair(path)
+    missing = [k for k in ("flow", "classes", "category_names", "flow_valid") if k not in d]
+    if missing:
+        raise ValueError(f"{path}: not a labelled pair (missing {', '.join(missing)}); "
+                         "evaluation needs flow, flow_valid, classes and category_names")
+    yield Pair(pc_t=d["pc0"], pc_t1=d["pc1"], ego_motion=np.eye(4), gt_flow=d["flow"],
+               classes=d["classes"], class_names=d["category_names"], is_ground=None,
+               mask=np.asarray(d["flow_valid"]).astype(bool), name=path.stem, ground_removed=True)
 
 
 # ----------------------------------------------------------------------------- report
@@ -241,8 +269,12 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
     ``give_ego_motion=False`` calls ``method(pc_t, pc_t1, ego_motion=None)``:
     the method must then find the ego motion itself (scoring still uses the
     true one), which measures the pose-free path users ask for.
+    On a pair marked ``ground_removed``, a method that takes a
+    ``remove_ground`` keyword (the baselines) is called with
+    ``remove_ground=False``.
     """
     name = name or getattr(method, "__name__", type(method).__name__)
+    takes_ground = _accepts_remove_ground(method)
     it = iter(pairs)
     if progress:
         try:
@@ -271,7 +303,8 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
         for a in args:
             a.flags.writeable = False
         start = time.perf_counter()
-        pred = method(args[0], args[1], ego_motion=args[2] if give_ego_motion else None)
+        extra = {"remove_ground": False} if pair.ground_removed and takes_ground else {}
+        pred = method(args[0], args[1], ego_motion=args[2] if give_ego_motion else None, **extra)
         seconds.append(time.perf_counter() - start)
         pred = np.asarray(pred)
         if pred.shape != (len(pair.pc_t), 3) or pred.dtype.kind != "f":
@@ -306,6 +339,15 @@ def evaluate(method: Callable, pairs: Iterable[Pair], *, name: str | None = None
     return EvalReport(method=name, bucketed=bucketed.result(), threeway=threeway.result(),
                       size=None if size is None else size.result(), pairs=n_pairs, scored_points=scored,
                       nan_rows=nan_scored, nan_rows_total=nan_total, seconds=seconds)
+
+
+def _accepts_remove_ground(method) -> bool:
+    try:
+        params = inspect.signature(method).parameters
+    except (TypeError, ValueError):  # builtins and some callables have no signature
+        return False
+    p = params.get("remove_ground")
+    return p is not None and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
 
 
 def evaluate_many(methods: Mapping[str, Callable], pairs: Iterable[Pair], **kwargs) -> list[EvalReport]:

@@ -63,6 +63,8 @@ AV2_META_CLASSES = {
     "PEDESTRIAN": _PEDESTRIAN,
     "WHEELED_VRU": _WHEELED_VRU,
 }
+# The meta-classes that move: the per-class columns of every comparison table and plot.
+DYNAMIC_META_CLASSES = tuple(k for k in AV2_META_CLASSES if k != BACKGROUND)
 THREEWAY_META_CLASSES = {
     BACKGROUND: (BACKGROUND,),
     "FOREGROUND": _PEDESTRIAN + _WHEELED_VRU + _CAR + _OTHER_VEHICLES,
@@ -95,11 +97,23 @@ def average_epe(pred, gt) -> float:
     return float(e.mean()) if len(e) else math.nan
 
 
+def _positive(value, name: str) -> float:
+    """``value`` as a finite float > 0; numpy scalars are fine, bools and strings are not."""
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    try:
+        r = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}") from None
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return r
+
+
 def speed_bucket_edges(frame_rate_hz: float = 10.0) -> np.ndarray:
     """Bucket edges in meters per frame: linspace(0, 20 m/s, 51) / rate, then +inf."""
-    if not (isinstance(frame_rate_hz, (int, float)) and frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz must be a positive finite number, got {frame_rate_hz!r}")
-    return np.concatenate([np.linspace(0.0, BUCKET_MAX_SPEED_MPS / frame_rate_hz, NUM_BUCKET_EDGES), [np.inf]])
+    rate = _positive(frame_rate_hz, "frame_rate_hz")
+    return np.concatenate([np.linspace(0.0, BUCKET_MAX_SPEED_MPS / rate, NUM_BUCKET_EDGES), [np.inf]])
 
 
 def size_class_ids(class_ids, box_volume_m3) -> np.ndarray:
@@ -329,7 +343,7 @@ class BucketedEPE:
 
     def __init__(self, class_names: Sequence[str], meta_classes: Mapping | None = None,
                  frame_rate_hz: float = 10.0, max_distance_m: float = 35.0):
-        self.frame_rate_hz = frame_rate_hz
+        self.frame_rate_hz = _positive(frame_rate_hz, "frame_rate_hz")
         self._cells = _CellAccumulator(class_names, AV2_META_CLASSES if meta_classes is None else meta_classes,
                                        speed_bucket_edges(frame_rate_hz), max_distance_m)
 
@@ -442,8 +456,10 @@ class ThreewayEPE:
         meta = THREEWAY_META_CLASSES if meta_classes is None else meta_classes
         if len(meta) != 2 or BACKGROUND not in meta:
             raise ValueError(f"ThreewayEPE meta_classes need BACKGROUND and one foreground key, got {list(meta)}")
-        speed_bucket_edges(frame_rate_hz)  # validates the rate
-        edges = [0.0, dynamic_threshold_mps / frame_rate_hz, np.inf]
+        rate = _positive(frame_rate_hz, "frame_rate_hz")
+        # A threshold <= 0 or NaN would silently put every point in one cell.
+        threshold = _positive(dynamic_threshold_mps, "dynamic_threshold_mps")
+        edges = [0.0, threshold / rate, np.inf]
         self._cells = _CellAccumulator(class_names, meta, edges, max_distance_m)
 
     def update(self, points, gt_flow, pred_flow, class_ids, mask=None) -> int:

@@ -17,17 +17,17 @@ display needed and no global pyplot state). Files are written atomically.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
+from flowkit.fileutil import atomic_write
 from flowkit.geometry import as_points, describe
+from flowkit.metrics import DYNAMIC_META_CLASSES, DYNAMIC_THRESHOLD_MPS
 
-MOVING_THRESHOLD_M = 0.05  # m/frame: 0.5 m/s at 10 Hz, the Threeway EPE split
-DYNAMIC_CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+MOVING_THRESHOLD_M = DYNAMIC_THRESHOLD_MPS / 10.0  # m/frame at 10 Hz: the Threeway EPE split
+DYNAMIC_CLASSES = DYNAMIC_META_CLASSES
 
 
 def _figure(width: float, height: float):
@@ -42,18 +42,8 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a plot is meant to be shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    # The temporary name ends in .tmp, so the format must be given, not guessed from it.
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", bbox_inches="tight"))
 
 
 def flow_colors(flow_xy: np.ndarray, max_speed: float, moving_threshold: float = MOVING_THRESHOLD_M) -> np.ndarray:
@@ -99,8 +89,9 @@ def bev_flow_png(path, points, flow, *, ego_motion=None, extent_m: float | None 
     xyz = pts[:, :3].astype(np.float64)
     f = fl.astype(np.float64)
     if ego_motion is not None:
-        from flowkit.geometry import as_rigid, rigid_flow
-        f = f - rigid_flow(as_rigid(ego_motion, "ego_motion"), xyz)
+        from flowkit.evaluation import compensate
+        from flowkit.geometry import as_rigid
+        f = compensate(f, xyz, as_rigid(ego_motion, "ego_motion"))
     ok = np.isfinite(xyz).all(1) & np.isfinite(f).all(1)
     if extent_m is not None:
         ok &= (np.abs(xyz[:, :2]) <= extent_m).all(1)

@@ -142,8 +142,12 @@ def _cases(data_path: Path):
         cases.append({"name": name, "frames": frames, "size": size, "rate": rate})
 
     if data_path.exists():
-        with np.load(data_path) as d:
-            pts, gt, cls, valid = d["pc0"], d["flow"].astype(np.float32), d["classes"], d["flow_valid"]
+        from flowkit.io import load_real_pair
+
+        d = load_real_pair(data_path)
+        if not d["labelled"]:
+            raise SystemExit(f"{data_path}: has no flow labels; give the labelled pair a")
+        pts, gt, cls, valid = d["pc0"], d["flow"].astype(np.float32), d["classes"], d["flow_valid"]
         noisy = (gt + rng.normal(scale=0.05, size=gt.shape)).astype(np.float32)
         rand = rng.normal(scale=0.5, size=gt.shape).astype(np.float32)
         case("real_a_zero", [(pts, gt, np.zeros_like(gt), cls, valid)])

@@ -302,3 +302,85 @@ def test_report_json_round_trip_and_cli_resume(tmp_path, capsys):
     # Other data in the file: refuse rather than mix results.
     assert _cli(["--method", "zero", "--data", str(seq), "--json", str(out), "--resume", "--no-ego-motion"]) == 2
     assert _cli(["--method", "zero", "--data", str(seq), "--resume"]) == 2
+
+
+# ----------------------------------------------------------------------------- ground-removed data
+
+def _spy(seen):
+    def method(pc_t, pc_t1, *, ego_motion=None, remove_ground=True):
+        seen.append(remove_ground)
+        return np.zeros((len(pc_t), 3), np.float32)
+    return method
+
+
+def test_ground_removed_pairs_call_methods_without_ground_filter():
+    (pair,) = _pairs()
+    seen = []
+    E.evaluate(_spy(seen), [pair])
+    pair.ground_removed = True
+    E.evaluate(_spy(seen), [pair])
+    E.evaluate(lambda a, b, ego_motion=None: np.zeros((len(a), 3), np.float32), [pair])  # no keyword: not passed
+    assert seen == [True, False]
+
+
+def test_real_pair_is_ground_removed_and_baselines_skip_ground(real_pair_a):
+    from conftest import REAL_DIR
+
+    (pair,) = E.pairs_from_real(REAL_DIR / "av2_pair_a.npz")
+    assert pair.ground_removed
+    got = E.evaluate(B.nearest_neighbor_flow, [pair])
+    want = E.evaluate(lambda a, b, ego_motion=None: B.nearest_neighbor_flow(a, b, ego_motion=ego_motion,
+                                                                            remove_ground=False), [pair])
+    assert got.bucketed.mean_dynamic_norm_epe == want.bucketed.mean_dynamic_norm_epe
+    assert got.bucketed.mean_static_epe == want.bucketed.mean_static_epe
+
+
+def test_cli_builds_trackflow_and_model_without_ground_filter_on_ground_removed_data():
+    import argparse
+
+    from flowkit.commands.eval import build_methods
+
+    args = argparse.Namespace(model=[], method="trackflow,nn", pred_dir=[], threads=None)
+    on = build_methods(args, ground_removed=True)["trackflow"].__self__
+    off = build_methods(args)["trackflow"].__self__
+    assert on.detector.config.remove_ground is False and off.detector.config.remove_ground is True
+
+
+def test_unlabelled_or_corrupt_real_pair_is_a_value_error(tmp_path):
+    raw = tmp_path / "raw.npz"
+    np.savez(raw, pc0=np.zeros((5, 3), np.float32), pc1=np.zeros((5, 3), np.float32))
+    with pytest.raises(ValueError, match=r"raw\.npz.*not a labelled pair"):
+        list(E.pairs_from_real(raw))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match=r"bad\.npz"):
+        list(E.pairs_from_real(bad))
+    assert _cli(["--method", "zero", "--data", f"real:{raw}"]) == 2
+
+
+def test_cli_json_directory_fails_before_any_work(tmp_path, capsys, monkeypatch):
+    from flowkit.io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", _frames())
+    monkeypatch.setattr(E, "evaluate", lambda *a, **k: pytest.fail("evaluated before checking --json"))
+    assert _cli(["--method", "zero", "--data", str(seq), "--json", str(tmp_path)]) == 2
+    assert "--json" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert _cli(["--method", "zero", "--data", str(seq), "--plots", str(tmp_path / "file")]) == 2
+
+
+def test_float_class_ids_must_be_whole_numbers():
+    kw = dict(pc_t=np.zeros((3, 3)), pc_t1=np.zeros((3, 3)), ego_motion=np.eye(4), gt_flow=np.zeros((3, 3)),
+              class_names=M.AV2_CATEGORIES)
+    assert E.Pair(classes=np.array([-1.0, 2.0, 18.0]), **kw).classes.tolist() == [-1, 2, 18]
+    for bad in (np.array([-1.0, 2.7, 18.0]), np.array([0.0, np.nan, 1.0]), np.array([True, False, True])):
+        with pytest.raises(ValueError, match="classes must be integer"):
+            E.Pair(classes=bad, **kw)
+
+
+def test_non_increasing_timestamps_warn():
+    frames = _frames()
+    frames[1].timestamp = frames[0].timestamp
+    with pytest.warns(UserWarning, match="assuming 0.1 s"):
+        (pair,) = E.pairs_from_frames(frames, name="still")
+    assert pair.dt_s == 0.1

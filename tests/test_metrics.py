@@ -213,3 +213,31 @@ def test_bad_input_is_named():
         m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int))
     # A masked-out NaN row is fine: it is not evaluated.
     assert m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int) - 1, mask=np.array([True, False, True])) == 2
+
+
+def test_frame_rate_accepts_numpy_scalars_and_rejects_bools():
+    ref = M.speed_bucket_edges(10.0)
+    for rate in (np.float32(10), np.int64(10), 10):
+        np.testing.assert_array_equal(M.speed_bucket_edges(rate), ref)
+        assert M.BucketedEPE(NAMES, frame_rate_hz=rate).frame_rate_hz == 10.0
+        M.ThreewayEPE(NAMES, frame_rate_hz=rate)
+    for bad in (True, np.bool_(True), 0, -10.0, float("nan"), float("inf"), "10", None):
+        with pytest.raises(ValueError, match="frame_rate_hz"):
+            M.BucketedEPE(NAMES, frame_rate_hz=bad)
+        with pytest.raises(ValueError, match="frame_rate_hz"):
+            M.ThreewayEPE(NAMES, frame_rate_hz=bad)
+
+
+def test_threeway_dynamic_threshold_must_be_positive_finite():
+    assert M.ThreewayEPE(NAMES, dynamic_threshold_mps=np.float32(0.5)) is not None
+    for bad in (-1.0, 0.0, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="dynamic_threshold_mps"):
+            M.ThreewayEPE(NAMES, dynamic_threshold_mps=bad)
+
+
+def test_dynamic_meta_classes_follow_the_meta_class_table():
+    from flowkit import evaluation, viz
+
+    assert M.DYNAMIC_META_CLASSES == ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+    assert evaluation.DYNAMIC_COLUMNS is M.DYNAMIC_META_CLASSES and viz.DYNAMIC_CLASSES is M.DYNAMIC_META_CLASSES
+    assert viz.MOVING_THRESHOLD_M == pytest.approx(M.DYNAMIC_THRESHOLD_MPS / 10)

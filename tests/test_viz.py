@@ -75,3 +75,18 @@ def test_class_bar_chart_png(tmp_path):
     _read_png(out)
     with pytest.raises(ValueError, match="empty"):
         viz.class_bar_chart_png(tmp_path / "none.png", {})
+
+
+def test_png_is_written_atomically_with_the_umask_permissions(tmp_path):
+    import os
+
+    old = os.umask(0o027)
+    try:
+        rng = np.random.default_rng(0)
+        pts = rng.uniform(-20, 20, (500, 3))
+        path = viz.bev_flow_png(tmp_path / "bars.png", pts, np.c_[np.ones(500), np.zeros((500, 2))])
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o640  # not a hard-coded 0o644
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bars.png"]  # no temporary file left
+    _read_png(path)

@@ -16,8 +16,6 @@ Data:
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +105,13 @@ def saved_flows(directory: str):
     return method
 
 
-def build_methods(args) -> dict:
+def build_methods(args, ground_removed: bool = False) -> dict:
+    """The methods the arguments name, by row name.
+
+    ``ground_removed``: the data holds no ground (the real pair a), so the
+    model and TrackFlow are built without their ground filter; the baselines
+    get ``remove_ground=False`` from :func:`flowkit.evaluation.evaluate`.
+    """
     from flowkit import baselines as B
 
     methods = {}
@@ -116,7 +120,7 @@ def build_methods(args) -> dict:
             raise FileNotFoundError(f"--model {path}: file not found")
         from flowkit.estimator import Estimator
 
-        est = Estimator(path, num_threads=args.threads)
+        est = Estimator(path, num_threads=args.threads, remove_ground=False if ground_removed else None)
         name, k = Path(path).stem, 2
         while name in methods:  # two models with one file name stay two rows
             name, k = f"{Path(path).stem}-{k}", k + 1
@@ -125,9 +129,9 @@ def build_methods(args) -> dict:
         if name not in METHODS:
             raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
         if name == "trackflow":
-            from flowkit.trackflow import TrackFlow
+            from flowkit.trackflow import GeometricDetector, TrackFlow
 
-            methods[name] = TrackFlow().predict
+            methods[name] = TrackFlow(GeometricDetector(remove_ground=not ground_removed)).predict
         else:
             methods[name] = B.BASELINES[name]
     for d in args.pred_dir:
@@ -139,16 +143,27 @@ def build_methods(args) -> dict:
 
 
 def _write_json(path: Path, doc: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1, allow_nan=False)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from flowkit.fileutil import atomic_write
+
+    atomic_write(path, json.dumps(doc, indent=1, allow_nan=False).encode())
+
+
+def _check_output(option: str, value: str | None, *, directory: bool) -> None:
+    """Fail before any work when an output path cannot be written as asked."""
+    if value is None:
+        return
+    path = Path(value)
+    if directory:
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"{option} {value}: exists and is not a directory")
+        return
+    if path.is_dir():
+        raise ValueError(f"{option} {value}: is a directory; give a file name such as {path / 'eval.json'}")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{option} {value}: {parent} is not a directory")
 
 
 def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
@@ -191,12 +206,15 @@ def run(args) -> int:
 
     if args.resume and not args.json:
         raise ValueError("--resume needs --json (the file that keeps finished methods)")
+    _check_output("--json", args.json, directory=False)
+    _check_output("--plots", args.plots, directory=True)
     pairs = load_pairs(args.data, args.sim_frames)
     if args.list_pairs:
         for k, p in enumerate(pairs):
             print(f"{k:06d}  {p.name}  points={len(p.pc_t)}")
         return 0
-    methods = build_methods(args)
+    ground_removed = bool(pairs) and all(p.ground_removed for p in pairs)
+    methods = build_methods(args, ground_removed=ground_removed)
     header = {"data": args.data, "ego_motion_given": not args.no_ego_motion, "pairs": [p.name for p in pairs]}
     done = _resumable(Path(args.json), header) if args.resume else {}
     plots = None if args.plots is None else Path(args.plots)
@@ -222,7 +240,9 @@ def run(args) -> int:
             _write_json(Path(args.json), {**header, "reports": [r.to_json() for r in reports]})
     points = sum(int(p.eval_mask().sum()) for p in pairs)
     ego = "methods estimate the ego motion" if args.no_ego_motion else "true ego motion given"
-    print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box; {ego})\n")
+    ground = "; clouds already ground-removed, methods run with remove_ground=False" if ground_removed else ""
+    print(f"data: {args.data} ({len(pairs)} pairs, {points} valid non-ground points before the 35 m box; "
+          f"{ego}{ground})\n")
     print(E.comparison_table(reports, sort=args.sort))
     print("\nDynamic Normalized EPE per meta-class (lower is better; zero flow = 1.0); Static EPE and "
           "Threeway EPE in m/frame; ms/pair = median method time.")
