@@ -1,16 +1,20 @@
 """TrackFlow quality and latency.
 
-    python benchmarks/trackflow.py quality [--sequences 4 --frames 10 --out results.json]
+    python benchmarks/trackflow.py quality [--split test] [--sequences 4 --frames 10 --out results.json]
+    python benchmarks/trackflow.py quality --split val --variants --sim-only
     python benchmarks/trackflow.py latency [--runs 7]
 
 quality: per-class Bucket Normalized EPE of TrackFlow against the baselines
-(zero flow, nearest neighbour, rigid ICP), on sim *test* sequences (the
-parameters were tuned on the val split) with the geometric detector and with
+(zero flow, nearest neighbour, rigid ICP), on sim sequences of ``--split``
+(default *test*; the parameters were tuned on *val*) with the geometric detector and with
 the ground-truth boxes (the oracle upper bound), and on the real Argoverse 2
 pair a with the geometric detector. TrackFlow runs pair by pair (``predict``,
 a fresh tracker per pair) and as a stream (``predict_sequence``: the Kalman
 filter carries velocity across frames; the flow of frame t is emitted when
-frame t+1 arrives, so it is causal).
+frame t+1 arrives, so it is causal). ``--variants`` adds pairwise rows with
+one design choice switched back through public options (GIoU association,
+no far-fragment join, the old UNKNOWN speed limit, ICP refinement on the
+ground-truth boxes): the ablations the TrackFlow docs quote on the val split.
 
 latency: median per-frame time of TrackFlow's stages (detector, tracker,
 flow) and of the nearest-neighbour baseline, measured in the same run, on the
@@ -26,17 +30,20 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from flowkit import baselines  # noqa: E402
+from flowkit.bench import time_calls  # noqa: E402
 from flowkit.evaluation import (DEFAULT_REAL_PAIR, comparison_table, evaluate, pairs_from_frames,  # noqa: E402
                                 pairs_from_real)
+from flowkit.fileutil import atomic_write  # noqa: E402
+from flowkit.io import load_real_pair  # noqa: E402
 from flowkit.sim import make_split  # noqa: E402
 from flowkit.trackflow import GeometricDetector, PrecomputedDetector, TrackFlow  # noqa: E402
+from flowkit.trackflow.boxes import UNKNOWN  # noqa: E402
 from flowkit.trackflow.detection import fingerprint  # noqa: E402
 
 
@@ -70,13 +77,16 @@ def quality(args) -> dict:
     t0 = time.time()
     if args.real_only:
         return {**out, **_real_quality(args)}
-    sequences = [frames for _, frames in make_split("test", args.sequences, frames=args.frames)]
-    pairs = [p for i, frames in enumerate(sequences) for p in pairs_from_frames(frames, name=f"test{i}")]
+    split = args.split
+    seeded = list(make_split(split, args.sequences, frames=args.frames))
+    sequences = [frames for _, frames in seeded]
+    pairs = [p for i, frames in enumerate(sequences) for p in pairs_from_frames(frames, name=f"{split}{i}")]
     import flowkit.sim
 
     version = getattr(flowkit.sim, "SIM_VERSION", "?")
-    print(f"sim test (SIM_VERSION {version}): {len(sequences)} sequences x {args.frames} frames = "
-          f"{len(pairs)} pairs (generated in {time.time() - t0:.0f} s)", flush=True)
+    seeds = [seed for seed, _ in seeded]
+    print(f"sim {split} (SIM_VERSION {version}, seeds {seeds[0]}-{seeds[-1]}): {len(sequences)} sequences x "
+          f"{args.frames} frames = {len(pairs)} pairs (generated in {time.time() - t0:.0f} s)", flush=True)
     out["sim_version"] = version
 
     # The oracle needs each sequence's boxes; one detector holds them all.
@@ -90,6 +100,13 @@ def quality(args) -> dict:
         "TrackFlow GT boxes, pairwise": TrackFlow(oracle_boxes).predict,
         "TrackFlow GT boxes, stream": StreamFlows(_oracle, sequences),
     }
+    if args.variants:
+        methods.update({
+            "TrackFlow geometric, pairwise, metric=giou": TrackFlow(metric="giou").predict,
+            "TrackFlow geometric, pairwise, far_gap=0": TrackFlow(GeometricDetector(far_gap=0)).predict,
+            "TrackFlow geometric, pairwise, UNKNOWN max_speed 1.0": TrackFlow(max_speed={UNKNOWN: 1.0}).predict,
+            "TrackFlow GT boxes, pairwise, refine=True": TrackFlow(oracle_boxes, refine=True).predict,
+        })
     reports = []
     for name, fn in methods.items():
         r = evaluate(fn, pairs, name=name, progress=args.progress)
@@ -97,15 +114,16 @@ def quality(args) -> dict:
             r.seconds = list(fn.seconds)
         reports.append(r)
         print(f"  {name}: mean dynamic {r.bucketed.mean_dynamic_norm_epe:.3f}", flush=True)
-    print("\n## sim test split: per-class Dynamic Normalized EPE\n")
+    print(f"\n## sim {split} split: per-class Dynamic Normalized EPE\n")
     print(comparison_table(reports))
     for r in reports:
         if r.method.startswith("TrackFlow"):
             print(f"\n### {r.method}\n\n{r.bucketed.to_markdown()}")
             if r.size is not None:
                 print(f"\nby box volume\n\n{r.size.to_markdown()}")
-    out["sim_test"] = {"sequences": args.sequences, "frames": args.frames, "reports": [r.to_json() for r in reports]}
-    return {**out, **_real_quality(args)}
+    out[f"sim_{split}"] = {"sequences": args.sequences, "frames": args.frames, "seeds": seeds,
+                           "reports": [r.to_json() for r in reports]}
+    return out if args.sim_only else {**out, **_real_quality(args)}
 
 
 def _real_quality(args) -> dict:
@@ -137,23 +155,18 @@ def _real_quality(args) -> dict:
     return out
 
 
-def _median_ms(fn, runs: int) -> tuple[float, list]:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    return float(np.median(times)), times
+def _median_ms(fn, runs: int) -> float:
+    timing, _ = time_calls(fn, repeats=runs, warmup=1)
+    return timing.median_ms
 
 
 def latency(args) -> dict:
     cases = []
     real = Path(args.real)
     if real.exists():
-        with np.load(real) as d:
-            cases.append((f"real {real.stem} ({len(d['pc0'])} pts, ground-removed)", d["pc0"], d["pc1"], None,
-                          dict(remove_ground=False)))
+        d = load_real_pair(real)
+        cases.append((f"real {real.stem} ({len(d['pc0'])} pts, ground-removed)", d["pc0"], d["pc1"], None,
+                      dict(remove_ground=False)))
     _, frames = next(make_split("test", 1, frames=2))
     a, b = frames
     cases.append((f"sim test frame ({len(a.points)} pts, with ground)", a.points, b.points, a.ego_motion_to(b), {}))
@@ -170,8 +183,8 @@ def latency(args) -> dict:
             for k in stages:
                 stages[k].append(tf.last_info["timings_ms"][k])
 
-        total, _ = _median_ms(run_tf, args.runs)
-        nn, _ = _median_ms(lambda: baselines.nearest_neighbor_flow(p0, p1, ego_motion=E, **det_opts), args.runs)
+        total = _median_ms(run_tf, args.runs)
+        nn = _median_ms(lambda: baselines.nearest_neighbor_flow(p0, p1, ego_motion=E, **det_opts), args.runs)
         # predict() runs the detector and tracker on both frames; a stream pays them once per
         # frame, so the per-frame cost is one detect + one track + one flow.
         med = {k: float(np.median(v[1:])) for k, v in stages.items()}
@@ -186,7 +199,11 @@ def latency(args) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=["quality", "latency", "all"])
-    ap.add_argument("--sequences", type=int, default=4, help="sim test sequences")
+    ap.add_argument("--split", choices=["val", "test"], default="test",
+                    help="quality: sim split (val = the one the parameters were tuned on)")
+    ap.add_argument("--variants", action="store_true", help="quality: add the ablation rows (pairwise)")
+    ap.add_argument("--sim-only", action="store_true", help="quality: skip the real pair")
+    ap.add_argument("--sequences", type=int, default=4, help="sim sequences")
     ap.add_argument("--frames", type=int, default=10, help="frames per sim sequence")
     ap.add_argument("--runs", type=int, default=7, help="timed runs per latency case")
     ap.add_argument("--real", default=str(DEFAULT_REAL_PAIR), help="labelled real pair (.npz)")
@@ -194,17 +211,17 @@ def main(argv=None) -> int:
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--real-only", action="store_true", help="quality: only the real pair")
     args = ap.parse_args(argv)
+    if args.out and Path(args.out).is_dir():
+        ap.error(f"--out {args.out}: is a directory; give a file name")
+    if args.real_only and args.sim_only:
+        ap.error("--real-only and --sim-only exclude each other")
     result = {"argv": sys.argv[1:]}
     if args.what in ("quality", "all"):
         result.update(quality(args))
     if args.what in ("latency", "all"):
         result.update(latency(args))
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-            json.dump(result, f, indent=1)
-        os.replace(f.name, out)
+        atomic_write(args.out, json.dumps(result, indent=1).encode())
     return 0
 
 

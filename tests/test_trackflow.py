@@ -16,7 +16,7 @@ from flowkit.trackflow import (  # noqa: E402
 from flowkit.trackflow.boxes import CAR, PEDESTRIAN  # noqa: E402
 
 
-# ----------------------------------------------------------------- helpers
+# ----------------------------------------------------------------- scene builders
 def box_surface(params, n, rng):
     """n points on the side faces and top of an oriented box (x,y,z,l,w,h,yaw)."""
     x, y, z, l, w, h, yaw = params
@@ -462,3 +462,52 @@ def test_geometric_detector_on_ray_cast_frame(sim_pair):
     assert near.sum() >= 10
     d = np.linalg.norm(truth.center[near, None, :2] - found.center[None, :, :2], axis=2).min(axis=1)
     assert (d < 1.0).mean() >= 0.75, f"recall within 1 m: {(d < 1.0).mean():.2f}"
+
+
+# ----------------------------------------------------------------- review fixes
+def test_oversized_or_broken_boxes_are_rejected():
+    pts = np.random.default_rng(0).uniform(-10, 10, (1000, 3))
+    huge = np.array([[0, 0, 0, 1e6, 1e6, 2, 0, 1, 2]])
+    with pytest.raises(ValueError, match="above 1000 m"):
+        TrackFlow(lambda p: huge).predict(pts, pts)
+    with pytest.raises(ValueError, match="above 1000 m"):
+        Boxes.from_params(huge[:, :7]).point_box_index(pts)
+    # A Boxes object from a custom detector gets the same checks as an array.
+    for bad, msg in (([[np.nan, 0, 0, 4, 2, 1.5, 0]], "NaN"), ([[0, 0, 0, -4, 2, 1.5, 0]], "non-positive")):
+        with pytest.raises(ValueError, match=msg):
+            TrackFlow(lambda p, b=bad: Boxes.from_params(b)).predict(pts, pts + [0.1, 0, 0])
+    # A 900 m box is allowed and works.
+    assert (Boxes.from_params([[0, 0, 0, 900, 900, 50, 0]]).point_box_index(pts) == 0).all()
+
+
+def test_av2_labels_follow_the_meta_classes():
+    from flowkit.metrics import AV2_CATEGORIES, AV2_META_CLASSES
+    from flowkit.trackflow.boxes import CYCLIST, LARGE_VEHICLE, UNKNOWN, label_of_class_name
+
+    want = {"CAR": CAR, "OTHER_VEHICLES": LARGE_VEHICLE, "PEDESTRIAN": PEDESTRIAN, "WHEELED_VRU": CYCLIST}
+    for name in AV2_CATEGORIES:
+        meta = next((m for m, members in AV2_META_CLASSES.items() if name in members), None)
+        assert label_of_class_name(name) == want.get(meta, UNKNOWN), name
+
+
+def test_giou_matrix_matches_a_dense_reference():
+    from flowkit.trackflow.tracking import _area, _clip, _hull_area
+
+    rng = np.random.default_rng(3)
+    a = Boxes.from_params(np.c_[rng.uniform(-6, 6, (25, 2)), rng.uniform(-0.3, 0.3, 25),
+                                rng.uniform(0.5, 5, (25, 3)), rng.uniform(-3, 3, 25)])
+    b = a.transformed(yaw_transform(0.05, 0.4, 0.2))
+    g = giou_matrix(a, b)
+    ca, cb = a.bev_corners(), b.bev_corners()
+    for i in range(len(a)):
+        for j in range(len(b)):
+            if g[i, j] == -1.0:
+                continue
+            lo = max(a.center[i, 2] - a.size[i, 2] / 2, b.center[j, 2] - b.size[j, 2] / 2)
+            hi = min(a.center[i, 2] + a.size[i, 2] / 2, b.center[j, 2] + b.size[j, 2] / 2)
+            inter = _area(_clip(ca[i], cb[j])) * max(0.0, hi - lo)
+            union = a.volume[i] + b.volume[j] - inter
+            zs = [a.center[i, 2] + s * a.size[i, 2] / 2 for s in (-1, 1)] + [b.center[j, 2] + s * b.size[j, 2] / 2 for s in (-1, 1)]
+            hull = _hull_area(np.concatenate([ca[i], cb[j]])) * (max(zs) - min(zs))
+            assert g[i, j] == pytest.approx(inter / union - (hull - union) / hull, abs=1e-9)
+    assert (np.diag(g) > 0).all() and (g < -0.2).any()

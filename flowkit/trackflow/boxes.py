@@ -12,22 +12,30 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowkit.geometry import as_points, as_rigid, describe
+from flowkit.metrics import AV2_META_CLASSES
 
 # Size-based labels shared by the geometric detector, the tracker's per-label
 # thresholds and the evaluation. ``label_of_class_name`` maps dataset classes.
 PEDESTRIAN, CYCLIST, CAR, LARGE_VEHICLE, UNKNOWN = range(5)
 LABEL_NAMES = ("PEDESTRIAN", "CYCLIST", "CAR", "LARGE_VEHICLE", "UNKNOWN")
 
-_AV2_LABELS = {
-    "REGULAR_VEHICLE": CAR,
-    "PEDESTRIAN": PEDESTRIAN, "STROLLER": PEDESTRIAN, "WHEELCHAIR": PEDESTRIAN,
-    "OFFICIAL_SIGNALER": PEDESTRIAN,
-    "BICYCLE": CYCLIST, "BICYCLIST": CYCLIST, "MOTORCYCLE": CYCLIST, "MOTORCYCLIST": CYCLIST,
-    "WHEELED_DEVICE": CYCLIST, "WHEELED_RIDER": CYCLIST,
-    "BOX_TRUCK": LARGE_VEHICLE, "LARGE_VEHICLE": LARGE_VEHICLE, "RAILED_VEHICLE": LARGE_VEHICLE,
-    "TRUCK": LARGE_VEHICLE, "TRUCK_CAB": LARGE_VEHICLE, "VEHICULAR_TRAILER": LARGE_VEHICLE,
-    "ARTICULATED_BUS": LARGE_VEHICLE, "BUS": LARGE_VEHICLE, "SCHOOL_BUS": LARGE_VEHICLE,
-}
+# AV2 categories by meta-class (the evaluation's table), mapped to TrackFlow labels.
+_LABEL_OF_META = {"CAR": CAR, "OTHER_VEHICLES": LARGE_VEHICLE, "PEDESTRIAN": PEDESTRIAN, "WHEELED_VRU": CYCLIST}
+_AV2_LABELS = {name: label for meta, label in _LABEL_OF_META.items() for name in AV2_META_CLASSES[meta]}
+
+# Larger boxes are not objects but broken input; the point lookup's cell grid would not fit in memory.
+MAX_BOX_SIZE_M = 1000.0
+
+
+def check_box_params(params: np.ndarray, name: str) -> None:
+    """ValueError unless every box is finite with 0 < l, w, h <= :data:`MAX_BOX_SIZE_M`."""
+    if not np.isfinite(params).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    if (params[:, 3:6] <= 0).any():
+        raise ValueError(f"{name} has non-positive l, w or h")
+    if (params[:, 3:6] > MAX_BOX_SIZE_M).any():
+        raise ValueError(f"{name} has a box with l, w or h above {MAX_BOX_SIZE_M:g} m "
+                         f"(largest {params[:, 3:6].max():.3g} m)")
 
 
 def label_of_class_name(name: str) -> int:
@@ -101,8 +109,7 @@ class Boxes:
             raise ValueError(f"{name} must have shape (M, 7..{7 + len(extra)}) for layout {layout!r}, got {describe(arr)}")
         if not np.isfinite(arr).all():
             raise ValueError(f"{name} contains NaN or inf")
-        if (arr[:, 3:6] <= 0).any():
-            raise ValueError(f"{name} has non-positive l, w or h")
+        check_box_params(arr[:, :7].astype(np.float64), name)
         cols = {key: arr[:, 7 + i] for i, key in enumerate(extra) if 7 + i < arr.shape[1]}
         return cls.from_params(arr[:, :7], cols.get("score"), cols.get("label"), cols.get("track"))
 
@@ -227,6 +234,7 @@ class Boxes:
         if n == 0 or len(self) == 0:
             return out
         cell = 1.0
+        check_box_params(self.params, "boxes")
         rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
         half = (self.size + [margin, margin, margin_z]) * 0.5
         c, s = np.cos(self.yaw), np.sin(self.yaw)
@@ -265,9 +273,9 @@ class Boxes:
         pt, bx, d2 = pt[ok], bx[ok], (rel[ok, :2] ** 2).sum(axis=1)
         pick = np.lexsort((d2, pt))  # by point, nearest centre first
         pt, bx = pt[pick], bx[pick]
-        lead = np.ones(len(pt), bool)
-        lead[1:] = pt[1:] != pt[:-1]
-        out[rows[pt[lead]]] = bx[lead]
+        nearest = np.ones(len(pt), bool)  # the first pair of each point holds its nearest box
+        nearest[1:] = pt[1:] != pt[:-1]
+        out[rows[pt[nearest]]] = bx[nearest]
         return out
 
     def contains(self, points, *, margin: float = 0.0) -> np.ndarray:

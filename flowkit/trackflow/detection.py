@@ -19,7 +19,7 @@ from scipy import ndimage
 from flowkit.geometry import as_points, describe
 from flowkit.ground import GroundConfig, ground_mask
 
-from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes
+from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, check_box_params
 
 
 @runtime_checkable
@@ -36,6 +36,8 @@ class Detector(Protocol):
 def as_boxes(result, name: str = "detector output") -> Boxes:
     """Accept a Boxes or an (M, 7..10) array (see ``Boxes.from_array``)."""
     if isinstance(result, Boxes):
+        # Same checks as an array: a NaN or negative size from a custom detector must not reach the flow.
+        check_box_params(result.params, name)
         return result
     return Boxes.from_array(result, name)
 
@@ -273,22 +275,6 @@ class OnnxDetector:
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.preprocess, self.postprocess, self.min_score = preprocess, postprocess, float(min_score)
 
-    def _components(self, pts: np.ndarray):
-        """Connected components of occupied cells (BEV) or voxels (3D)."""
-        cfg = self.config
-        if cfg.cluster == "3d":
-            size = np.array([cfg.cell, cfg.cell, cfg.cell_z])
-            ij = np.floor(pts / size).astype(np.int64)
-        else:
-            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
-        ij -= ij.min(axis=0)
-        shape = tuple(ij.max(axis=0) + 1)
-        grid = np.zeros(shape, bool)
-        grid[tuple(ij.T)] = True
-        structure = ndimage.generate_binary_structure(ij.shape[1], cfg.connectivity if ij.shape[1] == 2 else 3)
-        labels, n = ndimage.label(grid, structure=structure)
-        return labels[tuple(ij.T)], n
-
     def __call__(self, points) -> Boxes:
         points = as_points(points, "points")
         feeds = self.preprocess(points)
@@ -337,22 +323,6 @@ class PrecomputedDetector:
 
     def reset(self) -> None:
         self._cursor = 0
-
-    def _components(self, pts: np.ndarray):
-        """Connected components of occupied cells (BEV) or voxels (3D)."""
-        cfg = self.config
-        if cfg.cluster == "3d":
-            size = np.array([cfg.cell, cfg.cell, cfg.cell_z])
-            ij = np.floor(pts / size).astype(np.int64)
-        else:
-            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
-        ij -= ij.min(axis=0)
-        shape = tuple(ij.max(axis=0) + 1)
-        grid = np.zeros(shape, bool)
-        grid[tuple(ij.T)] = True
-        structure = ndimage.generate_binary_structure(ij.shape[1], cfg.connectivity if ij.shape[1] == 2 else 3)
-        labels, n = ndimage.label(grid, structure=structure)
-        return labels[tuple(ij.T)], n
 
     def __call__(self, points) -> Boxes:
         if self._by_key is not None:

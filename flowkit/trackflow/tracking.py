@@ -77,8 +77,9 @@ def _clip(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
         a, b = clip[i], clip[(i + 1) % len(clip)]
         e = b - a
         side = e[0] * (out[:, 1] - a[1]) - e[1] * (out[:, 0] - a[0])  # >= 0: inside (left of edge)
-        nxt = np.roll(out, -1, axis=0)
-        side_n = np.roll(side, -1)
+        # The next vertex of each vertex, by slicing (cheaper than np.roll on 4-8 rows).
+        nxt = np.concatenate([out[1:], out[:1]])
+        side_n = np.concatenate([side[1:], side[:1]])
         pts = []
         for p, q, sp, sq in zip(out, nxt, side, side_n):
             if sp >= 0:
@@ -94,7 +95,8 @@ def _area(poly: np.ndarray) -> float:
     if len(poly) < 3:
         return 0.0
     x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    # Shoelace formula; the wrap-around term is added explicitly instead of rolling the arrays.
+    return 0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(y[:-1], x[1:]) + x[-1] * y[0] - y[-1] * x[0])
 
 
 def _hull_area(pts: np.ndarray) -> float:
@@ -136,10 +138,13 @@ def giou_matrix(a: Boxes, b: Boxes) -> np.ndarray:
     near = d < 1.5 * (ra[:, None] + rb[None, :]) + 0.5
     za0, za1 = a.center[:, 2] - a.size[:, 2] / 2, a.center[:, 2] + a.size[:, 2] / 2
     zb0, zb1 = b.center[:, 2] - b.size[:, 2] / 2, b.center[:, 2] + b.size[:, 2] / 2
+    # Footprints lie inside their bounding circles: farther apart than ra + rb they cannot
+    # overlap, so the polygon clipping (the costly part) is skipped and only the hull is needed.
+    overlap = d < ra[:, None] + rb[None, :]
     va, vb = a.volume, b.volume
     for i, j in zip(*np.nonzero(near)):
         inter_h = max(0.0, min(za1[i], zb1[j]) - max(za0[i], zb0[j]))
-        inter = _area(_clip(ca[i], cb[j])) * inter_h
+        inter = _area(_clip(ca[i], cb[j])) * inter_h if overlap[i, j] and inter_h > 0 else 0.0
         union = va[i] + vb[j] - inter
         hull = _hull_area(np.concatenate([ca[i], cb[j]])) * (max(za1[i], zb1[j]) - min(za0[i], zb0[j]))
         out[i, j] = inter / union - (hull - union) / hull
