@@ -448,6 +448,11 @@ def run(cfg: DistillConfig) -> dict:
     lap("preprocess", t0)
     data_key = _hash([_stored_key(label_root / n) for n in train_seq])
 
+    # Every invocation that worked on this run's checkpoint, in order (a run may be resumed or extended).
+    history = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.commands.txt"
+    history.parent.mkdir(parents=True, exist_ok=True)
+    with open(history, "a") as fh:
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} | {cfg.command}\n")
     t0 = time.perf_counter()
     model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
     lap("train", t0)
@@ -469,7 +474,7 @@ def run(cfg: DistillConfig) -> dict:
                     "macs_per_pair_on_val_pair": count_macs(model, to_tensors(pair0.arrays()))["total"]},
         "training": {k: v for k, v in train_summary.items() if k != "validation"},
         "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
-        "command": cfg.command, "code": _code_version(),
+        "command": cfg.command, "invocations": history.read_text().splitlines(), "code": _code_version(),
     }
     t0 = time.perf_counter()
     meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)

@@ -128,7 +128,11 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         L += [f"Export check: torch vs onnxruntime max abs diff {e['max_abs_diff_m']:.2e} m on {e['data']} "
               f"({e['num_points']} points).", ""]
     st = summary["stage_seconds"]
-    L += ["## How it was made", "", f"```\n{summary['command']}\n```", "",
+    L += ["## How it was made", "", f"```\n{summary['command']}\n```", ""]
+    if len(summary.get("invocations", [])) > 1:
+        L += ["Invocations that trained this checkpoint (time | command):", "",
+              "```\n" + "\n".join(summary["invocations"]) + "\n```", ""]
+    L += [
           "Wall time of this invocation per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in st.items())
           + ". Stages resume: pseudo-labels, samples and checkpoints made by earlier runs with the same "
             "config are reused, so these times cover only the work left when this invocation started.", ""]
