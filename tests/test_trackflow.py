@@ -361,7 +361,7 @@ def test_stream_matches_world_frame_and_bridges():
         prev_ids = ids
     assert outs[0] is None and all(o is not None for o in outs[1:])
     assert max(errs) < 0.05
-    # the batch helper gives the same flows from poses or from ego motions
+    # predict_sequence gives the same flows from poses or from ego motions
     clouds, poses = [], []
     for k in range(4):
         c = car.copy()
@@ -511,3 +511,23 @@ def test_giou_matrix_matches_a_dense_reference():
             hull = _hull_area(np.concatenate([ca[i], cb[j]])) * (max(zs) - min(zs))
             assert g[i, j] == pytest.approx(inter / union - (hull - union) / hull, abs=1e-9)
     assert (np.diag(g) > 0).all() and (g < -0.2).any()
+
+
+def test_quality_benchmark_runs_on_the_val_split(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "trackflow.py"
+    spec = importlib.util.spec_from_file_location("trackflow_benchmark", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "val.json"
+    assert bench.main(["quality", "--split", "val", "--sequences", "1", "--frames", "2", "--sim-only",
+                       "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert "sim_test" not in doc and "real_pair_a" not in doc
+    assert doc["sim_val"]["seeds"] == [1_000_000] and len(doc["sim_val"]["reports"]) == 7
+    assert "## sim val split" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench.main(["quality", "--out", str(tmp_path)])  # a directory: refused before any work

@@ -81,7 +81,7 @@ class TrackFlow:
     # _steady_tol[0] x size + _steady_tol[1] while its centre moves more than
     # _steady_shift (m): jitter on static objects stays below that (sim val).
     _steady_tol, _steady_shift = (0.05, 0.1), 0.3
-    _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: ICP yaw is noise (sim val 0.591 -> 0.559)
+    _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: the ICP yaw of its few points is noise
 
     def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
                  static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,

@@ -32,8 +32,9 @@ class TrackerConfig:
     """Tracker options (all accepted as keywords by :class:`Tracker` and TrackFlow).
 
     metric: "distance" (BEV centre distance in metres, lower is better; the
-    default, it was better than GIoU on the sim val split with the geometric
-    detector, whose partial-view boxes change shape from frame to frame) or
+    default, chosen on the sim val split with the geometric detector, whose
+    partial-view boxes change shape from frame to frame; on SIM_VERSION 10
+    the two metrics score about the same, see docs/trackflow.md) or
     "giou" (3D generalized IoU, higher is better; AB3DMOT's choice for
     learned detectors). thresholds: {label: value}
     overriding the defaults for that metric. A detection and a track match
