@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stream-frames", type=int, default=8)
     ap.add_argument("--stream-repeats", type=int, default=None, help="repeats of the stream timing (default: --repeats)")
     ap.add_argument("--spin-variants", action="store_true",
-                    help="also time each model with onnxruntime's worker-thread spinning off")
+                    help="also time each model with onnxruntime's worker-thread spinning on (the runtime default is off)")
     ap.add_argument("--quick", action="store_true", help="3 runs, 10k and 100k, no paper config, no NSFP")
     ap.add_argument("--out", default="bench_out")
     args = ap.parse_args(argv)

@@ -315,32 +315,6 @@ def export_random(config: str, path, *, stream: bool = False, seed: int = 0) -> 
     return path
 
 
-def estimator_without_spinning(path, num_threads: int):
-    """An Estimator whose onnxruntime session does not let idle worker threads spin.
-
-    onnxruntime's intra-op workers busy-wait after each run by default. Between
-    runs, ``predict`` does numpy preprocessing on the same cores, and on a
-    machine shared with other processes a spinning worker takes a core that
-    real work needs. The session is rebuilt with the Estimator's own options
-    plus ``session.intra_op.allow_spinning = 0``; everything else is the
-    Estimator's code. (A benchmark variant, to measure the effect.)
-    """
-    import onnxruntime as ort
-
-    from flowkit.estimator import Estimator
-
-    est = Estimator(path, num_threads=num_threads)
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.intra_op_num_threads = int(num_threads)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    est.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    return est
-
-
 # ----------------------------------------------------------------------------- the run
 
 @dataclass
@@ -359,7 +333,7 @@ class BenchConfig:
     nsfp_clouds: tuple = ("real_a",)
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
-    spin_variants: bool = False       # also time each model with onnxruntime's thread spinning off
+    spin_variants: bool = False       # also time each model with onnxruntime's thread spinning on (the runtime default is off)
     progress: bool = True
 
 
@@ -384,8 +358,8 @@ def run(cfg: BenchConfig) -> dict:
     single = {label: Estimator(path, num_threads=1) for label, path in cfg.models.items()}
     if cfg.spin_variants:
         for label, path in list(cfg.models.items()):
-            estimators[f"{label} no-spin"] = estimator_without_spinning(path, cfg.threads)
-            single[f"{label} no-spin"] = estimator_without_spinning(path, 1)
+            estimators[f"{label} spin"] = Estimator(path, num_threads=cfg.threads, allow_spinning=True)
+            single[f"{label} spin"] = Estimator(path, num_threads=1, allow_spinning=True)
     baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
                  for name in cfg.baselines}
     baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)

@@ -43,8 +43,14 @@ from flowkit import preprocess as pp
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 
 
-def session_options(num_threads: int | None = None):
-    """The onnxruntime SessionOptions the runtime uses (also used by the export check)."""
+def session_options(num_threads: int | None = None, allow_spinning: bool = False):
+    """The onnxruntime SessionOptions the runtime uses (also used by the export check).
+
+    Idle intra-op workers do not spin by default: ``predict`` runs numpy stages
+    (ground removal, voxelization) between network runs on the same cores, and a
+    spinning worker takes the core those stages need. On 2 cores this cut the
+    end-to-end median on the real pair from 97.6 to 60.1 ms (docs/speed.md).
+    """
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -53,10 +59,11 @@ def session_options(num_threads: int | None = None):
     so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
     so.inter_op_num_threads = 1
     so.log_severity_level = 3  # onnxruntime warnings would otherwise go to stderr of the host application
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     return so
 
 
-def open_session(path, *, num_threads: int | None = None):
+def open_session(path, *, num_threads: int | None = None, allow_spinning: bool = False):
     """onnxruntime CPU session plus validated flowkit metadata for an ONNX file.
 
     Raises FileNotFoundError for a missing file and ValueError for a file that
@@ -72,7 +79,7 @@ def open_session(path, *, num_threads: int | None = None):
     if num_threads is not None and (not isinstance(num_threads, (int, np.integer)) or num_threads < 1):
         raise ValueError(f"num_threads must be a positive integer or None, got {num_threads!r}")
     try:
-        sess = ort.InferenceSession(str(path), session_options(num_threads), providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(str(path), session_options(num_threads, allow_spinning), providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
         raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
     meta = model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
@@ -114,11 +121,14 @@ class Estimator:
 
     ``num_threads``: onnxruntime intra-op threads (None: one per physical core).
     ``remove_ground``: None follows the model metadata; True/False overrides it.
+    ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
+    default; see :func:`session_options`).
     """
 
-    def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None):
+    def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
+                 allow_spinning: bool = False):
         self.path = Path(path)
-        self.session, self.meta = open_session(self.path, num_threads=num_threads)
+        self.session, self.meta = open_session(self.path, num_threads=num_threads, allow_spinning=allow_spinning)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
         pre = self.meta["preprocessing"]
         if not pre["ego_compensated"]:
@@ -135,6 +145,14 @@ class Estimator:
     @property
     def name(self) -> str:
         return self.meta["model"]["name"]
+
+    def stream(self):
+        """A :class:`flowkit.stream.FlowStream` for this model: ``push(pc)`` returns the previous
+        frame's flow and encodes every frame once. Needs the streaming pair next to the model
+        file (``python -m flowkit.train.export_stream MODEL.onnx`` writes it)."""
+        from flowkit.stream import FlowStream
+
+        return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground)
 
     def __repr__(self) -> str:
         g = self.grid

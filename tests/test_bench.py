@@ -50,7 +50,7 @@ def test_run_table_memory_and_plot(tmp_path):
     assert r["stages_ms"]["network"] > 0 and r["cpu_ms_1t"] > 0
     assert 0 < r["rss_before_predict_mb"] <= r["peak_rss_mb"]
     assert rows[("nn", "sim_5k")]["x_nn"] == pytest.approx(1.0)
-    assert rows[("cpu no-spin", "sim_5k")]["median_ms"] > 0 and "peak_rss_mb" not in rows[("cpu no-spin", "sim_5k")]
+    assert rows[("cpu spin", "sim_5k")]["median_ms"] > 0 and "peak_rss_mb" not in rows[("cpu spin", "sim_5k")]
     assert r["x_nn"] == pytest.approx(r["median_ms"] / rows[("nn", "sim_5k")]["median_ms"])
     (s,) = result["stream"]
     assert s["frames"] == 3 and s["max_abs_diff_m"] <= 1e-5 and s["speedup"] > 0 and s["speedup_spin"] > 0

@@ -106,3 +106,21 @@ def test_stream_pair_from_an_exported_file_alone(model, tmp_path, real_pair_a):
     got = stream.push(real_pair_a["pc1"])
     want = flowkit.Estimator(copy, num_threads=2).predict(real_pair_a["pc0"], real_pair_a["pc1"])
     assert np.nanmax(np.abs(got - want)) <= 1e-5
+
+
+def test_estimator_stream_gives_the_same_flow_as_predict(model):
+    from flowkit.bench import common_frame_sequence
+
+    frames = common_frame_sequence(3, seed=5)
+    est = flowkit.Estimator(model, num_threads=1)
+    stream = est.stream()
+    assert isinstance(stream, FlowStream) and stream.push(frames[0]) is None
+    for k in (1, 2):
+        assert np.nanmax(np.abs(stream.push(frames[k]) - est.predict(frames[k - 1], frames[k]))) <= 1e-5
+
+
+def test_sessions_do_not_spin_unless_asked():
+    from flowkit.estimator import session_options
+
+    assert session_options(2).get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert session_options(2, allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning") == "1"
