@@ -53,3 +53,18 @@ def atomic_write(path, data) -> Path:
         if os.path.exists(tmp):
             os.remove(tmp)
     return path
+
+
+def atomic_write_fileobj(path, write) -> Path:
+    """:func:`atomic_write` for writers that take an open binary file: ``write(fileobj)``.
+
+    The data is flushed and fsync-ed before the rename, so a crash right after
+    the call still leaves the complete file on disk.
+    """
+    def to_file(tmp):
+        with open(tmp, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    return atomic_write(path, to_file)

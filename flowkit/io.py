@@ -14,13 +14,12 @@ renamed, so an interrupted write never leaves a half file under the real name.
 from __future__ import annotations
 
 import json
-import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from flowkit.fileutil import atomic_write
+from flowkit.fileutil import atomic_write_fileobj
 from flowkit.frame import LABEL_FIELDS, Frame
 from flowkit.geometry import as_points
 
@@ -33,6 +32,15 @@ INTENSITY_NAMES = ("intensity", "reflectance", "i", "remission", "scalar_intensi
 # ---------------------------------------------------------------------------------------------
 # helpers
 
+def _load_npz(path: Path) -> dict:
+    """All arrays of an .npz file (no pickles); a ValueError naming the file if it is unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            return {k: d[k] for k in d.files}
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
+
+
 def _existing(path) -> Path:
     path = Path(path)
     if not path.is_file():
@@ -40,15 +48,6 @@ def _existing(path) -> Path:
     return path
 
 
-def _atomic_write(path: Path, write):
-    """Call ``write(fileobj)`` on a temporary file next to ``path`` and rename it into place."""
-    def to_file(tmp):
-        with open(tmp, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    atomic_write(path, to_file)
 
 
 def _columns(path, names, columns) -> np.ndarray:
@@ -276,7 +275,7 @@ def write_pcd(path, points, data: str = "binary") -> None:
         body = pts.astype("<f4").tobytes()
     else:
         raise ValueError(f"data must be 'ascii' or 'binary', got {data!r}")
-    _atomic_write(Path(path), lambda fh: fh.write(header.encode() + body))
+    atomic_write_fileobj(Path(path), lambda fh: fh.write(header.encode() + body))
 
 
 # --- PLY -------------------------------------------------------------------------------------
@@ -356,7 +355,7 @@ def write_ply(path, points, binary: bool = True) -> None:
         body = pts.astype("<f4").tobytes()
     else:
         body = "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in pts).encode()
-    _atomic_write(Path(path), lambda fh: fh.write(header + body))
+    atomic_write_fileobj(Path(path), lambda fh: fh.write(header + body))
 
 
 def write_kitti_bin(path, points) -> None:
@@ -364,7 +363,7 @@ def write_kitti_bin(path, points) -> None:
     pts = np.asarray(as_points(points, "points"), dtype=np.float32)
     if pts.shape[1] == 3:
         pts = np.column_stack([pts, np.zeros(len(pts), np.float32)])
-    _atomic_write(Path(path), lambda fh: fh.write(pts[:, :4].astype("<f4").tobytes()))
+    atomic_write_fileobj(Path(path), lambda fh: fh.write(pts[:, :4].astype("<f4").tobytes()))
 
 
 def write_points(path, points) -> None:
@@ -376,7 +375,7 @@ def write_points(path, points) -> None:
     pts = np.asarray(as_points(points, "points"), dtype=np.float32)
     ext = path.suffix.lower()
     if ext == ".npy":
-        _atomic_write(path, lambda fh: np.save(fh, pts))
+        atomic_write_fileobj(path, lambda fh: np.save(fh, pts))
     elif ext == ".bin":
         write_kitti_bin(path, pts)
     elif ext == ".pcd":
@@ -386,7 +385,7 @@ def write_points(path, points) -> None:
     elif ext in (".xyz", ".txt", ".csv"):
         sep = "," if ext == ".csv" else " "
         text = "".join(sep.join(repr(float(v)) for v in row) + "\n" for row in pts[:, :4])
-        _atomic_write(path, lambda fh: fh.write(text.encode()))
+        atomic_write_fileobj(path, lambda fh: fh.write(text.encode()))
     else:
         raise ValueError(f"{path}: cannot write extension {ext!r}; use .npy, .bin, .pcd, .ply, .xyz, .txt or .csv")
 
@@ -401,11 +400,7 @@ def load_real_pair(path) -> dict:
     checked against their cloud.
     """
     path = _existing(path)
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            out = {k: d[k] for k in d.files}
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
+    out = _load_npz(path)
     for key in ("pc0", "pc1"):
         if key not in out:
             raise ValueError(f"{path}: missing array {key!r} (arrays: {sorted(out)})")
@@ -452,7 +447,7 @@ def write_sequence(directory, frames, compress: bool = False, name: str | None =
         if not isinstance(frame, Frame):
             raise TypeError(f"frames[{k}] must be a flowkit.frame.Frame, got {type(frame).__name__}")
         fname = f"frame_{k:06d}.npz"
-        _atomic_write(directory / fname, lambda fh, f=frame: saver(fh, **_frame_arrays(f)))
+        atomic_write_fileobj(directory / fname, lambda fh, f=frame: saver(fh, **_frame_arrays(f)))
         entries.append({"file": fname, "timestamp": frame.timestamp, "points": int(len(frame.points))})
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": name or directory.name,
                 "frames": entries, "labelled": all(f.labelled for f in frames),
@@ -460,7 +455,7 @@ def write_sequence(directory, frames, compress: bool = False, name: str | None =
     if meta is not None:
         manifest["meta"] = meta
     text = json.dumps(manifest, indent=1).encode()
-    _atomic_write(directory / MANIFEST, lambda fh: fh.write(text))
+    atomic_write_fileobj(directory / MANIFEST, lambda fh: fh.write(text))
     return directory
 
 
@@ -482,11 +477,7 @@ def read_manifest(directory) -> dict:
 def read_frame(path, class_names=()) -> Frame:
     """Read one frame .npz of the sequence format."""
     path = _existing(path)
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            arrays = {k: d[k] for k in d.files}
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
+    arrays = _load_npz(path)
     for key in ("points", "pose"):
         if key not in arrays:
             raise ValueError(f"{path}: missing required array {key!r} (arrays: {sorted(arrays)})")

@@ -59,3 +59,14 @@ def test_failed_writer_leaves_old_file_and_no_tmp(tmp_path):
     with pytest.raises(TypeError, match="bytes or a callable"):
         atomic_write(target, "text")
     assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
+
+
+def test_atomic_write_fileobj_writes_through_a_file_object(tmp_path):
+    import numpy as np
+
+    from flowkit.fileutil import atomic_write_fileobj
+
+    target = tmp_path / "a.npy"
+    atomic_write_fileobj(target, lambda fh: np.save(fh, np.arange(3)))
+    assert np.array_equal(np.load(target), np.arange(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]  # no temporary left behind

@@ -2,15 +2,8 @@
 from __future__ import annotations
 
 # The 30 AV2 Sensor categories, alphabetical: label index i means CLASS_NAMES[i],
-# -1 means background (ground, buildings, poles, vegetation).
-CLASS_NAMES: tuple = (
-    "ANIMAL", "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS",
-    "CONSTRUCTION_BARREL", "CONSTRUCTION_CONE", "DOG", "LARGE_VEHICLE", "MESSAGE_BOARD_TRAILER",
-    "MOBILE_PEDESTRIAN_CROSSING_SIGN", "MOTORCYCLE", "MOTORCYCLIST", "OFFICIAL_SIGNALER",
-    "PEDESTRIAN", "RAILED_VEHICLE", "REGULAR_VEHICLE", "SCHOOL_BUS", "SIGN", "STOP_SIGN",
-    "STROLLER", "TRAFFIC_LIGHT_TRAILER", "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "WHEELCHAIR",
-    "WHEELED_DEVICE", "WHEELED_RIDER",
-)
+# -1 means background (ground, buildings, poles, vegetation). One list, kept in flowkit.metrics.
+from flowkit.metrics import AV2_CATEGORIES as CLASS_NAMES  # noqa: E402
 
 BACKGROUND = -1
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.fileutil import atomic_write
+from flowkit.fileutil import atomic_write_fileobj
 from flowkit.ground import GroundConfig
 
 FORMAT = 1
@@ -80,14 +80,6 @@ def label_key(teacher, frames, ground_config: GroundConfig) -> str:
 
 
 # -- store ----------------------------------------------------------------------
-def _atomic_write(path: Path, write) -> None:
-    def to_file(tmp):
-        with open(tmp, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-
-    atomic_write(path, to_file)
 
 
 def frame_path(seq_dir: Path, t: int) -> Path:
@@ -95,7 +87,7 @@ def frame_path(seq_dir: Path, t: int) -> Path:
 
 
 def write_label(seq_dir: Path, t: int, label: dict, key: str, teacher_json: str) -> None:
-    _atomic_write(frame_path(seq_dir, t), lambda fh: np.savez(
+    atomic_write_fileobj(frame_path(seq_dir, t), lambda fh: np.savez(
         fh, flow=label["flow"], valid=label["valid"], ground=label["ground"],
         key=np.str_(key), teacher=np.str_(teacher_json)))
 
@@ -186,7 +178,7 @@ def label_sequence(name: str, source, teacher, out_dir, ground_config: GroundCon
                                      "ground": prep.ground[t]}, key, teacher_json)
             bar.update(1)
         bar.close()
-    _atomic_write(seq_dir / DONE, lambda fh: fh.write(json.dumps(
+    atomic_write_fileobj(seq_dir / DONE, lambda fh: fh.write(json.dumps(
         {"key": key, "frames": len(frames) - 1, "teacher": json.loads(teacher_json)}, indent=1).encode()))
     return "resumed" if resumed else "labelled"
 
