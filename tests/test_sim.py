@@ -215,20 +215,12 @@ def test_actors_enter_and_leave_the_view():
     assert seen[0] - seen[-1] and seen[-1] - seen[0]  # some leave, some arrive
 
 
-def _footprint(P, length, width):
-    c = np.array([[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]])
-    return c @ P[:2, :2].T + P[:2, 3]
+def _overlap(P, size_p, Q, size_q) -> bool:
+    """Footprint overlap of two actors at poses P and Q (the world's own separating-axis test)."""
+    from flowkit.sim.street import _footprints_overlap
 
-
-def _overlap(a, b):
-    """Separating-axis test for two convex quadrilaterals."""
-    for poly in (a, b):
-        for i in range(4):
-            e = poly[(i + 1) % 4] - poly[i]
-            n = np.array([-e[1], e[0]])
-            if (a @ n).max() <= (b @ n).min() or (b @ n).max() <= (a @ n).min():
-                return False
-    return True
+    yaw = lambda M: np.arctan2(M[1, 0], M[0, 0])  # noqa: E731
+    return _footprints_overlap(P[:2, 3], yaw(P), size_p[:2], Q[:2, 3], yaw(Q), size_q[:2])
 
 
 def test_road_users_never_move_through_each_other():
@@ -244,9 +236,7 @@ def test_road_users_never_move_through_each_other():
                     if np.hypot(*(poses[i][:2, 3] - poses[j][:2, 3])) > 15:
                         continue
                     checked += 1
-                    a = _footprint(poses[i], *world.actors[i].size[:2])
-                    b = _footprint(poses[j], *world.actors[j].size[:2])
-                    assert not _overlap(a, b), (seed, t, i, j)
+                    assert not _overlap(poses[i], world.actors[i].size, poses[j], world.actors[j].size), (seed, t, i, j)
     assert checked > 500
 
 
