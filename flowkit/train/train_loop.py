@@ -45,7 +45,7 @@ class TrainConfig:
     max_yaw_deg: float = 180.0     # 0 turns rotation augmentation off
     flip_prob: float = 0.5         # 0 turns the mirror augmentation off
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
-    max_minutes: float | None = None  # time budget: after 10 steps, cut ``steps`` to what fits (then fixed)
+    max_minutes: float | None = None  # time budget of one invocation: after 10 steps, cut ``steps`` to what fits
     val_every: int = 250
     checkpoint_every: int = 100
     seed: int = 0
@@ -168,14 +168,17 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
                            "student": student.to_dict(), "train": asdict(cfg)})
 
     model.train()
-    state.setdefault("total", cfg.steps)
-    if cfg.max_minutes is None or state["step"] < 10:
-        state["total"] = cfg.steps  # a budget is fixed once measured; a plain run may be extended
+    # The step count of this invocation: cfg.steps, or with a time budget what fits in it at the
+    # speed measured over its first 10 steps (so a resumed run can be given a new budget).
+    state["total"] = cfg.steps
+    first, t_first = state["step"], None
     bar = tqdm(total=state["total"], initial=state["step"], desc="train student", disable=not progress)
     t0 = time.perf_counter() - state["seconds"]
     try:
         while state["step"] < min(state["total"], until or state["total"]):
             step = state["step"]
+            if t_first is None:
+                t_first = time.perf_counter()
             if len(state["order"]) < cfg.batch_size:
                 state["order"] += rng.permutation(len(train_samples)).tolist()
             idx, state["order"] = state["order"][:cfg.batch_size], state["order"][cfg.batch_size:]
@@ -192,10 +195,11 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             state["history"].append(float(loss.detach()))
             state["step"] = step + 1
             state["seconds"] = time.perf_counter() - t0
-            if cfg.max_minutes is not None and state["step"] == 10 and state["total"] == cfg.steps:
-                # Budget from the measured speed (validation passes included roughly via a 10% margin).
-                fits = int(0.9 * cfg.max_minutes * 60 / (state["seconds"] / 10))
-                state["total"] = max(10, min(cfg.steps, fits))
+            if cfg.max_minutes is not None and state["step"] == first + 10:
+                # Budget from the measured speed; the 10% margin roughly covers validation passes.
+                per_step = (time.perf_counter() - t_first) / 10
+                fits = int(0.9 * cfg.max_minutes * 60 / per_step)
+                state["total"] = max(first + 10, min(cfg.steps, first + fits))
                 bar.total = state["total"]
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(state['history'][-20:]):.4f}")
