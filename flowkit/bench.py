@@ -528,7 +528,7 @@ def format_table(result: dict) -> str:
             lines.append(f"| {r['method']} | {r['cloud']} | " + " | ".join(_fmt(r["stages_ms"][s]) for s in STAGES) + " |")
     if result.get("stream"):
         lines += ["", "Streaming (FlowStream.push) against pairwise predict, common-frame sim frames:", "",
-                  "| model | frames | points/frame | pairwise ms/pair | stream ms/pair (spinning on, as pairwise) "
+                  "| model | frames | points/frame | pairwise ms/pair | stream ms/pair (spinning on) "
                   "| speedup | stream ms/pair (default: no spinning) | speedup | "
                   "pairwise CPU ms, 1 thread | stream CPU ms, 1 thread | speedup (CPU) | max abs diff m |",
                   "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
