@@ -172,3 +172,34 @@ def test_example_distills_own_unlabelled_logs(tmp_path):
     est = flowkit.Estimator(out, num_threads=1)
     assert est.meta["training"]["data"]["validation_target"] == "pseudo-labels"
     assert len(est.meta["training"]["data"]["train_sequences"]) == 1  # one drive held out for validation
+
+
+def test_gather_sim_rerenders_stale_cache(tmp_path):
+    """A cached render from another sim version or with another frame count is rendered again."""
+    from flowkit.io import read_manifest
+    from flowkit.sim import SIM_VERSION
+
+    path = D.gather_sim("train", 1, tmp_path, frames=2, progress=False)["sim-train-0000000"]
+    manifest = read_manifest(path)
+    assert manifest["meta"]["sim_version"] == SIM_VERSION and len(manifest["frames"]) == 2
+
+    # An up-to-date cache is reused: the manifest is not rewritten.
+    stamp = (path / "manifest.json").stat().st_mtime_ns
+    D.gather_sim("train", 1, tmp_path, frames=2, progress=False)
+    assert (path / "manifest.json").stat().st_mtime_ns == stamp
+
+    # A manifest from an older sim version is replaced.
+    manifest["meta"]["sim_version"] = SIM_VERSION - 1
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    D.gather_sim("train", 1, tmp_path, frames=2, progress=False)
+    assert read_manifest(path)["meta"]["sim_version"] == SIM_VERSION
+
+    # A legacy manifest without meta is replaced as well.
+    del manifest["meta"]
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    D.gather_sim("train", 1, tmp_path, frames=2, progress=False)
+    assert read_manifest(path)["meta"]["sim_version"] == SIM_VERSION
+
+    # Another frame count renders again.
+    D.gather_sim("train", 1, tmp_path, frames=3, progress=False)
+    assert len(read_manifest(path)["frames"]) == 3

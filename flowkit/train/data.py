@@ -45,12 +45,13 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     (``count`` and ``start`` are then ignored).
 
     A sequence whose manifest exists is not rendered again (the sim is
-    deterministic in the seed, so the files would be identical).
+    deterministic in the seed, so the files would be identical) unless its
+    manifest was written by another sim version or holds another frame count.
     """
     from tqdm.auto import tqdm
 
-    from flowkit.io import MANIFEST, write_sequence
-    from flowkit.sim import make_sequence, split_seeds
+    from flowkit.io import write_sequence
+    from flowkit.sim import SIM_VERSION, make_sequence, split_seeds
 
     out = {}
     if indices is not None:
@@ -61,10 +62,24 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     for seed in tqdm(seeds, desc=f"sim {split} sequences", disable=not progress):
         name = sim_name(split, seed)
         path = Path(out_dir) / name
-        if not (path / MANIFEST).exists():
-            write_sequence(path, make_sequence(seed, frames=frames), name=name)
+        meta = {"sim_version": SIM_VERSION, "seed": int(seed), "frames": int(frames)}
+        if not _cached_sim(path, meta):
+            write_sequence(path, make_sequence(seed, frames=frames), name=name, meta=meta)
         out[name] = path
     return out
+
+
+def _cached_sim(path: Path, meta: dict) -> bool:
+    """True when ``path`` holds a complete render with exactly this sim version, seed and frame count."""
+    from flowkit.io import MANIFEST, read_manifest
+
+    if not (path / MANIFEST).exists():
+        return False
+    try:
+        manifest = read_manifest(path)
+    except ValueError:
+        return False  # unreadable or foreign manifest: render again
+    return manifest.get("meta") == meta and len(manifest["frames"]) == meta["frames"]
 
 
 def gather_dir(data_dir) -> dict:
