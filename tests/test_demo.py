@@ -34,3 +34,10 @@ def test_demo_without_the_default_model_says_so_and_fails(tmp_path, monkeypatch,
 def test_demo_bad_arguments(tmp_path):
     assert main(["demo", "--frames", "1"]) == 2
     assert main(["demo", "--model", str(tmp_path / "nope.onnx")]) == 2
+
+
+def test_demo_rejects_a_seed_outside_the_test_split(tmp_path, capsys):
+    for seed in ("-1", "1000000"):
+        assert main(["demo", "--seed", seed, "--no-trackflow", "--out", str(tmp_path)]) == 2
+        assert "--seed" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing was rendered or written

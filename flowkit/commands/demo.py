@@ -57,6 +57,8 @@ def run(args) -> int:
 
     if args.frames < 2 or args.threads < 1:
         raise ValueError("--frames must be >= 2 and --threads >= 1")
+    if args.seed < 0:  # an index into the test split; a negative one would count from the end
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     model_path = Path(args.model) if args.model else DEFAULT_MODEL
     if args.model and not model_path.exists():
         raise FileNotFoundError(f"--model {model_path}: file not found")
@@ -72,7 +74,10 @@ def run(args) -> int:
         from flowkit.sim import split_seeds
         from flowkit.sim import make_sequence
 
-        seed = split_seeds("test", args.seed + 1)[-1]
+        try:
+            seed = split_seeds("test", 1, start=args.seed)[0]
+        except ValueError as exc:  # past the end of the split
+            raise ValueError(f"--seed {args.seed}: {exc}") from None
         step(f"building a synthetic street: test-split scene {args.seed} (seed {seed}), {args.frames} lidar frames")
         pairs = list(E.pairs_from_frames(make_sequence(seed, frames=args.frames), name=f"sim-test-{seed}"))
     print(f"      {len(pairs)} pair(s), {len(pairs[0].pc_t)} points in the first cloud", flush=True)
