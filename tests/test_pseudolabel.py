@@ -64,6 +64,7 @@ def test_key_changes_with_config_and_input():
 def test_other_config_is_never_reused_silently(tmp_path):
     frames, _ = ego_frames(3)
     pl.label_sequence("s", frames, CountingTeacher((0.2, 0, 0)), tmp_path)
+    before = pl.read_labels(tmp_path / "s")
     other = CountingTeacher((0.5, 0, 0))
     with pytest.raises(pl.LabelMismatchError, match="another teacher config"):
         pl.label_sequence("s", frames, other, tmp_path)
@@ -72,8 +73,15 @@ def test_other_config_is_never_reused_silently(tmp_path):
     labels = pl.read_labels(tmp_path / "s", key=pl.label_key(other, frames, GroundConfig()))
     with pytest.raises(pl.LabelMismatchError):
         pl.read_labels(tmp_path / "s", key="0" * 64)
-    fresh = pl.read_labels(tmp_path / "s")
-    assert np.array_equal(labels[1]["flow"], fresh[1]["flow"])
+    # The overwrite stored the new teacher's flow, not the earlier labels.
+    from flowkit.train.teachers import label_frames
+
+    expected = label_frames(frames, ConstantTeacher((0.5, 0, 0)))
+    for old, new, want in zip(before, labels, expected):
+        ok = new["valid"]
+        assert ok.any()
+        np.testing.assert_allclose(new["flow"][ok], want["flow"][ok], atol=1e-5)
+        assert np.abs(new["flow"][ok] - old["flow"][ok]).max() > 0.2
 
 
 def test_killed_run_resumes(tmp_path):
@@ -142,4 +150,10 @@ def test_cli_labels_a_sequence_directory(tmp_path, capsys):
     assert main(args) == 0 and "1 skipped" in capsys.readouterr().out
     bad = args[:-1] + ['{"widht": 16}']
     assert main(bad) == 2 and "widht" in capsys.readouterr().err
+    # Values that would make the fit meaningless stop the run before any label is stored.
+    for config, field in (('{"max_iters": -1}', "max_iters"), ('{"width": "x"}', "width")):
+        out = tmp_path / f"bad-{field}"
+        assert main(args[:3] + [str(out)] + args[4:-1] + [config]) == 2
+        assert field in capsys.readouterr().err
+        assert not (out / "seq_a" / "_done.json").exists()
     assert main(["pseudolabel", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2

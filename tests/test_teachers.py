@@ -221,3 +221,30 @@ def test_label_frames_converts_to_next_ego_frame():
         moving = ~g & ok
         assert np.allclose(lab["flow"][moving], expected[moving], atol=1e-4)
     assert not labels[0]["valid"][5] and np.isnan(labels[0]["flow"][5]).all()
+
+
+@pytest.mark.parametrize("teacher", [NSFP, EulerFlow])
+@pytest.mark.parametrize("field, value", [
+    ("width", "x"), ("width", 0), ("depth", 2.5), ("sample", -3), ("patience", 0), ("lr", 0.0), ("lr", -1e-3),
+    ("lr", float("nan")), ("min_delta", -1.0), ("ema", 1.0), ("truncate", 0), ("seed", -1), ("num_threads", 0),
+    ("progress", "yes"), ("width", True)])
+def test_invalid_config_is_rejected_naming_the_field(teacher, field, value):
+    with pytest.raises(ValueError, match=rf"\.{field} must be"):
+        teacher(**{field: value})
+
+
+@pytest.mark.parametrize("teacher, field", [(NSFP, "max_iters"), (EulerFlow, "max_epochs"), (EulerFlow, "window"),
+                                            (EulerFlow, "cycle_weight")])
+def test_invalid_teacher_specific_config_is_rejected(teacher, field):
+    with pytest.raises(ValueError, match=rf"\.{field} must be"):
+        teacher(**{field: -1})
+
+
+def test_valid_configs_are_kept_as_given():
+    """Validation converts nothing, so the stored config (and its hash) of a valid config is unchanged."""
+    from dataclasses import asdict
+
+    from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
+
+    assert NSFP(lr=1, num_threads=None).config_dict() == {**asdict(NSFPConfig()), "lr": 1, "num_threads": None}
+    assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**asdict(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}

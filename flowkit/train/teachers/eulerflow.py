@@ -34,6 +34,7 @@ import torch
 from flowkit.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
+from .nsfp import check_config
 from .prior import BestKeeper, batched, mlp, progress, seeded, torch_threads
 
 
@@ -54,6 +55,10 @@ class EulerFlowConfig:
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
 
+    def __post_init__(self):
+        check_config(self, counts=("width", "depth", "window", "max_epochs", "patience", "sample"),
+                     positive=("lr", "truncate"), non_negative=("cycle_weight", "min_delta"), fractions=("ema",))
+
 
 class EulerFlow:
     """``EulerFlow(**config).fit(clouds, timestamps=None) -> list of (N_t, 3) flows``.
@@ -69,8 +74,6 @@ class EulerFlow:
 
     def __init__(self, **config):
         self.config = EulerFlowConfig(**config)
-        if self.config.window < 1:
-            raise ValueError(f"window must be >= 1, got {self.config.window}")
         self.net_ = None
 
     def config_dict(self) -> dict:

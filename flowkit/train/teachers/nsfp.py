@@ -15,8 +15,10 @@ average of it and the best-scoring weights are the ones returned.
 """
 from __future__ import annotations
 
+import math
+import numbers
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch
@@ -41,6 +43,49 @@ class NSFPConfig:
     seed: int = 0
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
+
+    def __post_init__(self):
+        check_config(self, counts=("width", "depth", "max_iters", "patience", "sample"),
+                     positive=("lr", "truncate"), non_negative=("min_delta",), fractions=("ema",))
+
+
+def check_config(cfg, counts=(), positive=(), non_negative=(), fractions=()) -> None:
+    """Reject a teacher config whose values would make the fit meaningless, naming the field.
+
+    Without this a JSON config such as ``{"max_iters": -1}`` runs zero
+    optimizer steps and stores the untrained network's output as labels.
+    ``counts`` are ints >= 1, ``positive`` numbers > 0, ``non_negative``
+    numbers >= 0, ``fractions`` numbers in [0, 1); ``seed`` (int >= 0),
+    ``num_threads`` (None or int >= 1) and ``progress`` (bool) are checked
+    for every config. Values are not converted, so a valid config keeps its hash.
+    """
+    name = type(cfg).__name__
+
+    def bad(field, value, want):
+        raise ValueError(f"{name}.{field} must be {want}, got {value!r} ({type(value).__name__})")
+
+    def is_int(v):
+        return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+    def is_number(v):
+        return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name in counts and not (is_int(v) and v >= 1):
+            bad(f.name, v, "an int >= 1")
+        elif f.name in positive and not (is_number(v) and v > 0):
+            bad(f.name, v, "a finite number > 0")
+        elif f.name in non_negative and not (is_number(v) and v >= 0):
+            bad(f.name, v, "a finite number >= 0")
+        elif f.name in fractions and not (is_number(v) and 0 <= v < 1):
+            bad(f.name, v, "a number in [0, 1)")
+        elif f.name == "seed" and not (is_int(v) and v >= 0):
+            bad(f.name, v, "an int >= 0")
+        elif f.name == "num_threads" and not (v is None or (is_int(v) and v >= 1)):
+            bad(f.name, v, "None or an int >= 1")
+        elif f.name == "progress" and not isinstance(v, bool):
+            bad(f.name, v, "true or false")
 
 
 class NSFP:
