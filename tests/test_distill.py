@@ -203,3 +203,61 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     # Another frame count renders again.
     D.gather_sim("train", 1, tmp_path, frames=3, progress=False)
     assert len(read_manifest(path)["frames"]) == 3
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--teacher-config", "[1]"], "must be a JSON object"),
+    (["--teacher-config", '{"bogus": 1}'], "bogus"),
+    (["--teacher", "nsfp", "--teacher-config", '{"max_epochs": 3}'], "max_epochs"),
+    (["--teacher-config", '{"max_epochs": -1}'], "max_epochs"),
+    (["--steps", "-5"], "--steps"), (["--steps", "0"], "--steps"), (["--batch-size", "0"], "--batch-size"),
+    (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes")])
+def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
+    from flowkit.train import distill
+
+    args = distill.build_parser().parse_args(argv + ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "m.onnx")])
+    with pytest.raises(ValueError, match=message):
+        distill.config_from_args(args)
+
+
+def test_distill_main_reports_bad_input_as_exit_2(tmp_path, monkeypatch, capsys):
+    from flowkit.train import distill
+
+    base = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "m.onnx")]
+    assert distill.main(["--teacher-config", "[1]", *base]) == 2
+    assert "--teacher-config" in capsys.readouterr().err
+
+    def fail(cfg):
+        raise TypeError("wrong type somewhere")
+
+    monkeypatch.setattr(distill, "run", fail)
+    assert distill.main(base) == 2
+    assert "wrong type somewhere" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
+def test_distill_cli_keeps_valid_teacher_overrides(tmp_path):
+    from flowkit.train import distill
+
+    args = distill.build_parser().parse_args(["--teacher-config", '{"max_epochs": 7}', "--minutes", "2"])
+    cfg = distill.config_from_args(args)
+    assert cfg.teacher_config == {**distill.TEACHER_CONFIGS["eulerflow"], "max_epochs": 7}
+    assert cfg.train.max_minutes == 2
+
+
+def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):
+    import flowkit.sim
+    from flowkit.sim import split_seeds
+    from flowkit.train.distill import DistillConfig, latency
+
+    seen = []
+
+    def record(seed, **kw):
+        seen.append(seed)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(flowkit.sim, "make_sequence", record)
+    cfg = DistillConfig(out=tmp_path / "m.onnx", work=tmp_path / "w", real_pair=None)
+    with pytest.raises(RuntimeError, match="stop here"):
+        latency(cfg)
+    assert seen == [split_seeds("test", 1)[0]]

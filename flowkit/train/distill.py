@@ -390,10 +390,10 @@ def latency(cfg: DistillConfig, runs: int = 7) -> dict:
         with np.load(cfg.real_pair) as d:
             a, b, label_ = d["pc0"], d["pc1"], Path(cfg.real_pair).name
     else:
-        from flowkit.sim import make_sequence
+        from flowkit.sim import make_sequence, split_seeds
 
-        fr = make_sequence(D.SIM_FRAMES, frames=2)
-        a, b, label_ = fr[0].points, fr[1].points, "sim pair"
+        fr = make_sequence(split_seeds("test", 1)[0], frames=2)  # a test-split scene, never a training one
+        a, b, label_ = fr[0].points, fr[1].points, "sim test pair"
     est = flowkit.Estimator(cfg.out, num_threads=2)
     est.predict(a, b)  # warm-up: session allocations
     times, nn_times, stages = [], [], []
@@ -586,14 +586,19 @@ def config_from_args(args, argv=None) -> DistillConfig:
     for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames)):
         if value is not None:
             setattr(cfg, name, value)
-    if args.teacher_config:
-        cfg.teacher_config.update(args.teacher_config)
+    if args.teacher_config is not None:
+        cfg.teacher_config.update(_teacher_overrides(args.teacher, args.teacher_config))
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
                                               ("max_minutes", args.minutes)) if v is not None}
     if args.no_speed_weighting:
         overrides["speed_weighting"] = False
     if args.no_augment:
         overrides.update(max_yaw_deg=0.0, flip_prob=0.0)
+    # Checked before any data is gathered: a zero or negative value here would
+    # either fail deep inside training or (--minutes) silently train nothing useful.
+    for flag, key in (("--steps", "steps"), ("--batch-size", "batch_size"), ("--lr", "lr"), ("--minutes", "max_minutes")):
+        if key in overrides and not overrides[key] > 0:
+            raise ValueError(f"{flag} must be > 0, got {overrides[key]}")
     cfg.train = replace(train, **overrides)
     if cfg.frames < 2:
         raise ValueError(f"--frames must be >= 2, got {cfg.frames}")
@@ -602,13 +607,34 @@ def config_from_args(args, argv=None) -> DistillConfig:
     return cfg
 
 
+def _teacher_overrides(teacher: str, overrides) -> dict:
+    """``--teacher-config`` as given, after checking it names only fields of the teacher's config with valid values."""
+    from dataclasses import fields
+
+    from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
+
+    config_class = {"eulerflow": EulerFlowConfig, "nsfp": NSFPConfig}[teacher]
+    if not isinstance(overrides, dict):
+        raise ValueError(f"--teacher-config must be a JSON object, got {type(overrides).__name__} {overrides!r}")
+    known = {f.name for f in fields(config_class)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"--teacher-config: unknown field(s) {unknown} for teacher {teacher!r}; "
+                         f"known: {sorted(known)}")
+    try:
+        config_class(**{**TEACHER_CONFIGS[teacher], **overrides})  # raises ValueError naming a bad value
+    except ValueError as exc:
+        raise ValueError(f"--teacher-config: {exc}") from None
+    return overrides
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(args, ["python", "export/distill_and_export.py", *argv])
         run(cfg)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"distill_and_export.py: error: {exc}", file=sys.stderr)
         return 2
     return 0
