@@ -56,6 +56,14 @@ def test_quantize_refuses_bad_requests(quantized, tmp_path, capsys):
     assert "already quantized" in capsys.readouterr().err
     assert main(["quantize", str(src), "-o", str(src)]) == 2
     assert main(["quantize", str(tmp_path / "missing.onnx"), "-o", str(tmp_path / "x.onnx")]) == 2
+    capsys.readouterr()
+    # A check that cannot run is refused before any model is written.
+    for n in ("0", "-1"):
+        target = tmp_path / f"check{n}.onnx"
+        assert main(["quantize", str(src), "-o", str(target), "--sequences", "1", "--frames", "2",
+                     "--check-sequences", n]) == 2
+        assert "--check-sequences" in capsys.readouterr().err
+        assert not target.exists()
 
 
 def test_quality_check_scores_both_models(quantized, real_pair_a):

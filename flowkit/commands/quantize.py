@@ -43,6 +43,9 @@ def run(args) -> int:
 
     if args.sequences < 1 or args.frames < 2:
         raise ValueError("--sequences must be >= 1 and --frames >= 2")
+    # Checked before quantizing, so a bad value does not leave a written model behind an exit 2.
+    if not args.no_check and args.check_sequences < 1:
+        raise ValueError(f"--check-sequences must be >= 1 (or pass --no-check), got {args.check_sequences}")
     src, dst = Path(args.model), Path(args.output)
     if src.resolve() == dst.resolve():
         raise ValueError("--output must differ from the input model")
