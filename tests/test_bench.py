@@ -24,7 +24,8 @@ def test_time_calls_counts_runs_and_returns_the_median():
     calls = []
     timing, result = bench.time_calls(lambda: calls.append(1) or len(calls), repeats=7, warmup=2)
     assert len(calls) == 9 and result == 9 and len(timing.runs_ms) == 7
-    assert timing.min_ms <= timing.median_ms <= max(timing.runs_ms)
+    assert timing.median_ms == pytest.approx(float(np.median(timing.runs_ms)))
+    assert timing.min_ms == min(timing.runs_ms)
     with pytest.raises(ValueError):
         bench.time_calls(lambda: None, repeats=0)
 

@@ -148,7 +148,14 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert set(sim) == {"tiny (ONNX student)", "zero flow", "nearest neighbour"}
     assert sim["zero flow"]["bucketed_epe"]["mean_dynamic_norm_epe"] == pytest.approx(1.0)
     assert card["summary"]["data"]["test_sequences"] == ["sim-test-2000000"]
-    assert not set(card["summary"]["data"]["train_sequences"]) & set(card["summary"]["data"]["test_sequences"])
+    # Names alone could be disjoint while the seeds overlap: check each seed lies in its split's block.
+    from flowkit.sim.splits import _BLOCK, SPLITS
+
+    for split, key in (("train", "train_sequences"), ("test", "test_sequences")):
+        names = card["summary"]["data"][key]
+        assert names and all(n.startswith(f"sim-{split}-") for n in names)
+        seeds = [int(n.rsplit("-", 1)[1]) for n in names]
+        assert all(SPLITS[split] <= s < SPLITS[split] + _BLOCK for s in seeds), (split, seeds)
     md = out.with_suffix(".md").read_text()
     assert card["sha256"][:16] in md and "Real Argoverse 2 pair" in md
 
