@@ -108,7 +108,6 @@ def quality_and_length(args, out):
     seed = split_seeds("test", 1)[0]
     frames = make_sequence(seed, frames=args.frames)
     pairs = list(range(0, args.frames - 1, args.nsfp_every))  # NSFP is run on these pairs only
-    sub = lambda flows: [flows[t] for t in pairs]  # noqa: E731
 
     def on_pairs(flows):
         m = BucketedEPE(CLASS_NAMES)
@@ -133,7 +132,7 @@ def quality_and_length(args, out):
 
     def checkpoint(epoch, loss):
         if epoch in args.budgets:
-            t1, c1 = time.perf_counter(), time.process_time()
+            t1 = time.perf_counter()
             flows = [to_frame_flow(prep, t, f) for t, f in enumerate(ef.current_flows())]
             r = evaluate(frames, flows).result()
             budget_rows.append({"epochs": epoch, "seconds": t1 - t0 - paused[0], "loss": loss,

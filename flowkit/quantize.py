@@ -20,7 +20,6 @@ like any other model. Needs the ``onnx`` package (``flowkit[train]``).
 """
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from pathlib import Path

@@ -224,8 +224,9 @@ def run(args) -> int:
             print(f"{name}: reusing the result in {args.json} (--resume)")
             reports.append(done[name])
             continue
-        collect = None
-        if plots is not None:
+        if plots is None:
+            collect = None
+        else:
             from flowkit.viz import rotated_residuals
 
             residuals[name] = []

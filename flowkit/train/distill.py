@@ -309,7 +309,7 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     """Stage 6: ``{"sim_test": [EvalReport...], "real": [EvalReport...]}`` for the model and its comparisons."""
     import flowkit
     from flowkit import baselines
-    from flowkit.evaluation import evaluate, pairs_from_frames, pairs_from_real
+    from flowkit.evaluation import pairs_from_frames, pairs_from_real
     from flowkit.io import read_sequence
     from flowkit.train.pseudolabel import read_labels
 

@@ -72,8 +72,8 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           f"(`flowkit.Estimator('{shown}')`).",
           f"- Student: `{summary['student']['config']}` config, {summary['student']['parameters']:,} parameters, "
           f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
-          f"- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
-          f"(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
+          "- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
+          "(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
           f"- Labels: none. Trained only on {summary['teacher']['name']} pseudo-labels (ZeroFlow recipe).", ""]
     L += ["## Data", "",
           f"- Source: {d['source']}; {len(d['train_sequences'])} train sequences "
