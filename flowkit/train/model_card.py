@@ -143,6 +143,9 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           "2-core CPU can label; ZeroFlow students need far more data to match or beat their teacher.",
           "- Ground and out-of-range points get ego-only flow by construction (the runtime's contract).",
           "- The metrics count only points within 35 m; the 0.4 m pillars of the cpu config blur small objects.",
+          "- The teachers' default budgets (EulerFlow epochs, NSFP iterations) were chosen from measurements on "
+          "sim test seed 2000000 and on the real pair a (docs/teachers.md), so the TEACHER rows on those data are "
+          "not clean held-out numbers. The student was never trained or selected on test data.",
           ""]
     _write(md_path, "\n".join(L))
     return md_path, json_path
