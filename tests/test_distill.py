@@ -77,6 +77,25 @@ def test_speed_weights_follow_zeroflow_formula():
     assert np.allclose(w, [0.1, np.clip(1.8 * 0.5 - 0.8, 0.1, 1), 1.0, 1.0])
 
 
+def test_static_threshold_zeroes_only_slow_label_vectors(exact_samples):
+    s = exact_samples[0]
+    _, target, _ = L.batch_tensors([s], GRID, True)
+    _, snapped, weights = L.batch_tensors([s], GRID, True, static_threshold_mps=0.5)
+    speed = torch.linalg.vector_norm(target, dim=1) * s.frame_rate_hz
+    slow, fast = speed < 0.5, speed >= 0.5
+    assert slow.any() and fast.any() and (target[slow] != 0).any()
+    assert torch.all(snapped[slow] == 0)
+    assert torch.equal(snapped[fast], target[fast])
+    assert np.allclose(weights[slow].numpy(), 0.1)
+
+
+def test_config_hash_ignores_unset_later_fields():
+    # A checkpoint made before static_threshold_mps existed hashed the other fields only.
+    base = L.TrainConfig()
+    assert L.config_hash(TINY_STUDENT, base, "k") == L.config_hash(TINY_STUDENT, replace(base, static_threshold_mps=0.0), "k")
+    assert L.config_hash(TINY_STUDENT, base, "k") != L.config_hash(TINY_STUDENT, replace(base, static_threshold_mps=0.5), "k")
+
+
 def test_samples_cache_round_trip_and_key(tmp_path, exact_samples):
     path = tmp_path / "s.npz"
     D.save_samples(path, exact_samples, "k1")

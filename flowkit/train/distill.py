@@ -547,6 +547,8 @@ def build_parser():
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--no-speed-weighting", action="store_true")
+    p.add_argument("--static-threshold", type=float, metavar="MPS",
+                   help="set pseudo-label vectors slower than MPS m/s to zero before the loss (default 0: off)")
     p.add_argument("--no-augment", action="store_true", help="no rotation / flip augmentation")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
@@ -592,6 +594,10 @@ def config_from_args(args, argv=None) -> DistillConfig:
                                               ("max_minutes", args.minutes)) if v is not None}
     if args.no_speed_weighting:
         overrides["speed_weighting"] = False
+    if args.static_threshold is not None:
+        if not args.static_threshold >= 0:
+            raise ValueError(f"--static-threshold must be >= 0 m/s, got {args.static_threshold}")
+        overrides["static_threshold_mps"] = args.static_threshold
     if args.no_augment:
         overrides.update(max_yaw_deg=0.0, flip_prob=0.0)
     # Checked before any data is gathered: a zero or negative value here would

@@ -5,6 +5,10 @@ student's flow and the pseudo-label (ZeroFlow's loss), optionally with
 ZeroFlow's speed weights ``clip(1.8 s - 0.8, 0.1, 1.0)`` (``s`` in m/s),
 which stop the many static points from dominating.
 
+Optionally (``static_threshold_mps``), label vectors slower than a threshold
+are set to zero first, so the teacher's small phantom motion on static
+structure is not learnt as noise.
+
 Schedule: AdamW with a linear warm-up and a cosine decay to 5% of the peak
 learning rate. Sampling: each step draws ``batch_size`` pairs from a fresh
 permutation of all training pairs (every pair once per epoch).
@@ -42,6 +46,10 @@ class TrainConfig:
     warmup: int = 50
     min_lr_ratio: float = 0.05
     speed_weighting: bool = True
+    # Pseudo-label vectors slower than this (m/s) become zero before the loss: the teacher's
+    # small phantom motion on static structure would otherwise be learnt as noise. 0 keeps the
+    # labels as they are. 0.5 m/s is the evaluation's own static/dynamic split.
+    static_threshold_mps: float = 0.0
     max_yaw_deg: float = 180.0     # 0 turns rotation augmentation off
     flip_prob: float = 0.5         # 0 turns the mirror augmentation off
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
@@ -55,6 +63,9 @@ class TrainConfig:
 def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
     """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
     fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
+    # Fields added later hash only when set, so checkpoints made before they existed still resume.
+    if not fixed["static_threshold_mps"]:
+        del fixed["static_threshold_mps"]
     text = json.dumps({"student": student.to_dict(), "train": fixed, "data": data_key}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -69,12 +80,15 @@ def lr_at(step: int, cfg: TrainConfig, total: int | None = None) -> float:
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def batch_tensors(samples, grid: pp.Grid, speed_weighting: bool):
+def batch_tensors(samples, grid: pp.Grid, speed_weighting: bool, static_threshold_mps: float = 0.0):
     """Network inputs, targets and per-point weights for a list of samples."""
     pairs, targets, weights = [], [], []
     for s in samples:
         pair, target = D.to_inputs(s, grid)
         valid = np.isfinite(target).all(axis=1)
+        if static_threshold_mps > 0:
+            slow = valid & (np.linalg.norm(np.where(valid[:, None], target, 0.0), axis=1) * s.frame_rate_hz < static_threshold_mps)
+            target = np.where(slow[:, None], 0.0, target)
         w = np.zeros(len(target), np.float32)
         if speed_weighting:
             w[valid] = D.speed_weights(target[valid], s.frame_rate_hz)
@@ -183,7 +197,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
                 state["order"] += rng.permutation(len(train_samples)).tolist()
             idx, state["order"] = state["order"][:cfg.batch_size], state["order"][cfg.batch_size:]
             batch = [D.augment(train_samples[i], rng, cfg.max_yaw_deg, cfg.flip_prob) for i in idx]
-            inputs, target, weights = batch_tensors(batch, student.grid, cfg.speed_weighting)
+            inputs, target, weights = batch_tensors(batch, student.grid, cfg.speed_weighting, cfg.static_threshold_mps)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg, state["total"])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
