@@ -237,7 +237,8 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     (["--teacher", "nsfp", "--teacher-config", '{"max_epochs": 3}'], "max_epochs"),
     (["--teacher-config", '{"max_epochs": -1}'], "max_epochs"),
     (["--steps", "-5"], "--steps"), (["--steps", "0"], "--steps"), (["--batch-size", "0"], "--batch-size"),
-    (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes")])
+    (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes"),
+    (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw")])
 def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
     from flowkit.train import distill
 

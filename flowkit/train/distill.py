@@ -550,6 +550,8 @@ def build_parser():
     p.add_argument("--static-threshold", type=float, metavar="MPS",
                    help="set pseudo-label vectors slower than MPS m/s to zero before the loss (default 0: off)")
     p.add_argument("--no-augment", action="store_true", help="no rotation / flip augmentation")
+    p.add_argument("--max-yaw", type=float, metavar="DEG",
+                   help="rotation augmentation: uniform yaw in +-DEG degrees (default 180; 0: mirror only)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
     p.add_argument("--ray-address", default=None)
@@ -598,6 +600,10 @@ def config_from_args(args, argv=None) -> DistillConfig:
         if not args.static_threshold >= 0:
             raise ValueError(f"--static-threshold must be >= 0 m/s, got {args.static_threshold}")
         overrides["static_threshold_mps"] = args.static_threshold
+    if args.max_yaw is not None:
+        if not 0 <= args.max_yaw <= 180:
+            raise ValueError(f"--max-yaw must be in [0, 180] degrees, got {args.max_yaw}")
+        overrides["max_yaw_deg"] = args.max_yaw
     if args.no_augment:
         overrides.update(max_yaw_deg=0.0, flip_prob=0.0)
     # Checked before any data is gathered: a zero or negative value here would
