@@ -6,6 +6,9 @@ the train fraction or one recipe switch differs, and all train the same number o
 
     f25 / f50 / f100   the first 25 / 50 / 100 % of the labelled train sequences
     f100_noaug         100 %, no rotation/flip augmentation
+    f100_yaw30         100 %, rotations within +-30 deg (and the mirror) instead of +-180 deg
+    f100_noaug_snap    100 %, no augmentation, label vectors below 0.5 m/s set to zero
+    f25_noaug / f50_noaug   data scaling again without augmentation
     f100_nosw          100 %, no speed weighting (plain mean EPE)
 
     python benchmarks/distill_ablation.py --work /data/runs/zf40 --sim 40 --steps 600 --out-dir /data/runs/abl
@@ -30,6 +33,10 @@ VARIANTS = {
     "f50": ["--train-fraction", "0.5"],
     "f100": [],
     "f100_noaug": ["--no-augment"],
+    "f100_yaw30": ["--max-yaw", "30"],
+    "f100_noaug_snap": ["--no-augment", "--static-threshold", "0.5"],
+    "f25_noaug": ["--train-fraction", "0.25", "--no-augment"],
+    "f50_noaug": ["--train-fraction", "0.5", "--no-augment"],
     "f100_nosw": ["--no-speed-weighting"],
 }
 CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
