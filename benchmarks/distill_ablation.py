@@ -4,12 +4,13 @@ Every variant is one ``export/distill_and_export.py`` run on the same work direc
 share the pseudo-labels (labelled once), the sim val/test sequences and the real pair; only
 the train fraction or one recipe switch differs, and all train the same number of steps:
 
-    f25 / f50 / f100   the first 25 / 50 / 100 % of the labelled train sequences
-    f100_noaug         100 %, no rotation/flip augmentation
-    f100_yaw30         100 %, rotations within +-30 deg (and the mirror) instead of +-180 deg
-    f100_noaug_snap    100 %, no augmentation, label vectors below 0.5 m/s set to zero
-    f25_noaug / f50_noaug   data scaling again without augmentation
+    f25 / f50 / f100   the first 25 / 50 / 100 % of the labelled train sequences (default recipe:
+                       no augmentation, speed-weighted EPE)
+    f100_aug180        100 %, rotations within +-180 deg and a mirror of y (--augment)
+    f100_aug30         100 %, rotations within +-30 deg and the mirror (--max-yaw 30)
+    f100_snap          100 %, label vectors below 0.5 m/s set to zero (--static-threshold 0.5)
     f100_nosw          100 %, no speed weighting (plain mean EPE)
+    f25_aug180 / f50_aug180   data scaling with the +-180 deg augmentation
 
     python benchmarks/distill_ablation.py --work /data/runs/zf40 --sim 40 --steps 600 --out-dir /data/runs/abl
     python benchmarks/distill_ablation.py --out-dir /data/runs/abl --table-only   # tabulate finished runs
@@ -32,12 +33,12 @@ VARIANTS = {
     "f25": ["--train-fraction", "0.25"],
     "f50": ["--train-fraction", "0.5"],
     "f100": [],
-    "f100_noaug": ["--no-augment"],
-    "f100_yaw30": ["--max-yaw", "30"],
-    "f100_noaug_snap": ["--no-augment", "--static-threshold", "0.5"],
-    "f25_noaug": ["--train-fraction", "0.25", "--no-augment"],
-    "f50_noaug": ["--train-fraction", "0.5", "--no-augment"],
+    "f100_aug180": ["--augment"],
+    "f100_aug30": ["--max-yaw", "30"],
+    "f100_snap": ["--static-threshold", "0.5"],
     "f100_nosw": ["--no-speed-weighting"],
+    "f25_aug180": ["--train-fraction", "0.25", "--augment"],
+    "f50_aug180": ["--train-fraction", "0.5", "--augment"],
 }
 CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
 
@@ -66,7 +67,7 @@ def _cls(report, name):
 
 def table(out_dir: Path, names) -> str:
     head = ("| run | train seqs (pairs) | steps | epochs | " + " | ".join(f"sim {c}" for c in CLASSES)
-            + " | **sim mean Dyn. Norm. EPE** | sim Static EPE | val dyn. EPE (m) | real CAR | real mean |")
+            + " | **sim mean Dyn. Norm. EPE** | sim Static EPE | val dyn. EPE (m) | real CAR | real OTHER_VEH. | real PED. | real mean |")
     rows = [head, "| --- |" + " ---: |" * (head.count("|") - 2)]
     for name in names:
         path = out_dir / f"{name}.json"
@@ -82,7 +83,8 @@ def table(out_dir: Path, names) -> str:
                     + " | ".join(_cls(sim, c) for c in CLASSES)
                     + f" | **{b['mean_dynamic_norm_epe']:.3f}** | {b['mean_static_epe']:.4f} | "
                     + (f"{val:.4f}" if val is not None else "-") + " | "
-                    + (f"{_cls(real, 'CAR')} | {real['bucketed_epe']['mean_dynamic_norm_epe']:.3f} |" if real else "- | - |"))
+                    + (" | ".join(_cls(real, c) for c in CLASSES[:3]) + f" | {real['bucketed_epe']['mean_dynamic_norm_epe']:.3f} |"
+                       if real else "- | - | - | - |"))
     return "\n".join(rows)
 
 
@@ -93,7 +95,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--out-dir", default="runs/ablation")
     ap.add_argument("--real-pair", default=None)
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
+    ap.add_argument("--variants", default="f25,f50,f100,f100_aug180,f100_aug30,f100_snap", help="comma-separated subset of " + ",".join(VARIANTS))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--table-only", action="store_true")
     args = ap.parse_args(argv)

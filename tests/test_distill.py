@@ -238,7 +238,8 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     (["--teacher-config", '{"max_epochs": -1}'], "max_epochs"),
     (["--steps", "-5"], "--steps"), (["--steps", "0"], "--steps"), (["--batch-size", "0"], "--batch-size"),
     (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes"),
-    (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw")])
+    (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw"),
+    (["--max-yaw", "30", "--no-augment"], "--max-yaw")])
 def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
     from flowkit.train import distill
 
@@ -270,6 +271,16 @@ def test_distill_cli_keeps_valid_teacher_overrides(tmp_path):
     cfg = distill.config_from_args(args)
     assert cfg.teacher_config == {**distill.TEACHER_CONFIGS["eulerflow"], "max_epochs": 7}
     assert cfg.train.max_minutes == 2
+
+
+@pytest.mark.parametrize("argv, yaw, flip", [
+    ([], 0.0, 0.0), (["--no-augment"], 0.0, 0.0), (["--augment"], 180.0, 0.5),
+    (["--max-yaw", "30"], 30.0, 0.5), (["--augment", "--max-yaw", "15"], 15.0, 0.5)])
+def test_distill_cli_augmentation_flags(argv, yaw, flip):
+    from flowkit.train import distill
+
+    cfg = distill.config_from_args(distill.build_parser().parse_args(argv))
+    assert (cfg.train.max_yaw_deg, cfg.train.flip_prob) == (yaw, flip)
 
 
 def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):

@@ -549,9 +549,12 @@ def build_parser():
     p.add_argument("--no-speed-weighting", action="store_true")
     p.add_argument("--static-threshold", type=float, metavar="MPS",
                    help="set pseudo-label vectors slower than MPS m/s to zero before the loss (default 0: off)")
-    p.add_argument("--no-augment", action="store_true", help="no rotation / flip augmentation")
+    aug = p.add_mutually_exclusive_group()
+    aug.add_argument("--augment", action="store_true",
+                     help="random rotation about z (+-180 deg, see --max-yaw) and a mirror of y with p=0.5")
+    aug.add_argument("--no-augment", action="store_true", help="no rotation / mirror augmentation (the default)")
     p.add_argument("--max-yaw", type=float, metavar="DEG",
-                   help="rotation augmentation: uniform yaw in +-DEG degrees (default 180; 0: mirror only)")
+                   help="rotation range of the augmentation, +-DEG degrees (implies --augment)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
     p.add_argument("--ray-address", default=None)
@@ -601,10 +604,13 @@ def config_from_args(args, argv=None) -> DistillConfig:
             raise ValueError(f"--static-threshold must be >= 0 m/s, got {args.static_threshold}")
         overrides["static_threshold_mps"] = args.static_threshold
     if args.max_yaw is not None:
+        if args.no_augment:
+            raise ValueError("--max-yaw sets the augmentation's rotation range; it cannot go with --no-augment")
         if not 0 <= args.max_yaw <= 180:
             raise ValueError(f"--max-yaw must be in [0, 180] degrees, got {args.max_yaw}")
-        overrides["max_yaw_deg"] = args.max_yaw
-    if args.no_augment:
+    if args.augment or args.max_yaw is not None:
+        overrides.update(max_yaw_deg=180.0 if args.max_yaw is None else args.max_yaw, flip_prob=0.5)
+    elif args.no_augment:
         overrides.update(max_yaw_deg=0.0, flip_prob=0.0)
     # Checked before any data is gathered: a zero or negative value here would
     # either fail deep inside training or (--minutes) silently train nothing useful.

@@ -50,8 +50,11 @@ class TrainConfig:
     # small phantom motion on static structure would otherwise be learnt as noise. 0 keeps the
     # labels as they are. 0.5 m/s is the evaluation's own static/dynamic split.
     static_threshold_mps: float = 0.0
-    max_yaw_deg: float = 180.0     # 0 turns rotation augmentation off
-    flip_prob: float = 0.5         # 0 turns the mirror augmentation off
+    # Augmentation is off by default: on sim driving data in the sensor frame, where most motion
+    # runs along the ego heading, +-180 deg rotations with mirroring doubled the student's error
+    # at an equal step budget (docs/distillation.md, "Recipe ablations").
+    max_yaw_deg: float = 0.0       # random rotation about z within +-max_yaw_deg; 0: none
+    flip_prob: float = 0.0         # probability of mirroring y; 0: never
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
     max_minutes: float | None = None  # time budget of one invocation: after 10 steps, cut ``steps`` to what fits
     val_every: int = 250
