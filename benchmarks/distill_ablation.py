@@ -8,6 +8,8 @@ the train fraction or one recipe switch differs, and all train the same number o
                        no augmentation, speed-weighted EPE)
     f100_aug180        100 %, rotations within +-180 deg and a mirror of y (--augment)
     f100_aug30         100 %, rotations within +-30 deg and the mirror (--max-yaw 30)
+    f100_aug10         100 %, rotations within +-10 deg and the mirror (--max-yaw 10)
+    f100_flip          100 %, the mirror of y only (--max-yaw 0)
     f100_snap          100 %, label vectors below 0.5 m/s set to zero (--static-threshold 0.5)
     f100_nosw          100 %, no speed weighting (plain mean EPE)
     f25_aug180 / f50_aug180   data scaling with the +-180 deg augmentation
@@ -35,6 +37,8 @@ VARIANTS = {
     "f100": [],
     "f100_aug180": ["--augment"],
     "f100_aug30": ["--max-yaw", "30"],
+    "f100_aug10": ["--max-yaw", "10"],
+    "f100_flip": ["--max-yaw", "0"],
     "f100_snap": ["--static-threshold", "0.5"],
     "f100_nosw": ["--no-speed-weighting"],
     "f25_aug180": ["--train-fraction", "0.25", "--augment"],
