@@ -262,8 +262,8 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     xyz_t1 = xyz32(np.asarray(xyz_t1))
     clock.lap("compensate")
     if remove_ground:
-        ground_t = _ground_in_footprint(xyz_t, grid, ground_mask)
-        ground_t1 = _ground_in_footprint(xyz_t1, grid, ground_mask)
+        ground_t = ground_in_footprint(xyz_t, grid, ground_mask)
+        ground_t1 = ground_in_footprint(xyz_t1, grid, ground_mask)
     else:
         ground_t, ground_t1 = np.zeros(len(xyz_t), bool), np.zeros(len(xyz_t1), bool)
     clock.lap("ground")
@@ -274,8 +274,13 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1, in_range_t, ego_flow_t)
 
 
-def _ground_in_footprint(xyz, grid: Grid, ground_mask) -> np.ndarray:
+def ground_in_footprint(xyz, grid: Grid, ground_mask) -> np.ndarray:
     """Ground mask computed on the rows inside the grid's x, y footprint only; False elsewhere.
+
+    The per-cloud ground step of :func:`prepare_pair` (each cloud is classified
+    on its own), so a caller that keeps one frame's mask for two pairs, such
+    as :class:`flowkit.stream.FlowStream`, gets exactly the same rows.
+    ``ground_mask`` is the classifier, :func:`flowkit.ground.ground_mask`.
 
     Points outside the footprint never reach the network, so classifying them
     is wasted work (about half the ground time on a real AV2 sweep). z is not

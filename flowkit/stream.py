@@ -214,8 +214,7 @@ def _frame_ground(xyz: np.ndarray, grid: pp.Grid) -> np.ndarray:
     """
     from flowkit.ground import ground_mask
 
-    per_cloud = getattr(pp, "_ground_in_footprint", None)
-    return per_cloud(xyz, grid, ground_mask) if per_cloud is not None else ground_mask(xyz)
+    return pp.ground_in_footprint(xyz, grid, ground_mask)
 
 
 def _lap(timings: dict, name: str, t0: float) -> float:
