@@ -87,6 +87,13 @@ def test_static_threshold_zeroes_only_slow_label_vectors(exact_samples):
     assert torch.all(snapped[slow] == 0)
     assert torch.equal(snapped[fast], target[fast])
     assert np.allclose(weights[slow].numpy(), 0.1)
+    # An unlabelled (NaN) row stays unlabelled: zero target, zero weight.
+    target = s.target.copy()
+    target[0] = np.nan
+    _, t_nan, w_nan = L.batch_tensors([D.Sample(s.pc_t, s.pc_t1, target, s.frame_rate_hz, s.name)], GRID, True,
+                                      static_threshold_mps=0.5)
+    row = int(np.flatnonzero(D.to_inputs(s, GRID)[0].t.point_index == 0)[0])
+    assert w_nan[row] == 0 and torch.all(t_nan[row] == 0) and torch.isfinite(t_nan).all()
 
 
 def test_config_hash_ignores_unset_later_fields():

@@ -51,8 +51,8 @@ class TrainConfig:
     # labels as they are. 0.5 m/s is the evaluation's own static/dynamic split.
     static_threshold_mps: float = 0.0
     # Augmentation is off by default: on sim driving data in the sensor frame, where most motion
-    # runs along the ego heading, +-180 deg rotations with mirroring doubled the student's error
-    # at an equal step budget (docs/distillation.md, "Recipe ablations").
+    # runs along the ego heading, +-180 deg rotations with mirroring made the student's sim test
+    # error 1.7x larger at an equal step budget (docs/distillation.md, "Recipe ablations").
     max_yaw_deg: float = 0.0       # random rotation about z within +-max_yaw_deg; 0: none
     flip_prob: float = 0.0         # probability of mirroring y; 0: never
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
@@ -90,7 +90,8 @@ def batch_tensors(samples, grid: pp.Grid, speed_weighting: bool, static_threshol
         pair, target = D.to_inputs(s, grid)
         valid = np.isfinite(target).all(axis=1)
         if static_threshold_mps > 0:
-            slow = valid & (np.linalg.norm(np.where(valid[:, None], target, 0.0), axis=1) * s.frame_rate_hz < static_threshold_mps)
+            # NaN rows compare False, so unlabelled rows stay unlabelled.
+            slow = np.linalg.norm(target, axis=1) * s.frame_rate_hz < static_threshold_mps
             target = np.where(slow[:, None], 0.0, target)
         w = np.zeros(len(target), np.float32)
         if speed_weighting:
