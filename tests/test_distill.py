@@ -156,7 +156,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
         out=out, work=tmp_path / "work", student=TINY_STUDENT, sim_train=1, sim_val=1, sim_test=1, frames=3,
         teacher_config=dict(TINY_TEACHER), eval_teachers=False, eval_icp=False, progress=False,
         train=L.TrainConfig(steps=12, batch_size=2, lr=3e-3, warmup=2, max_yaw_deg=0.0, flip_prob=0.0,
-                            val_every=6, checkpoint_every=6, num_threads=1),
+                            val_every=6, checkpoint_every=6, num_threads=1, ema_decay=0.9),
         command="test")
     res = run(cfg)
     s = res["summary"]
@@ -184,6 +184,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
         assert all(SPLITS[split] <= s < SPLITS[split] + _BLOCK for s in seeds), (split, seeds)
     md = out.with_suffix(".md").read_text()
     assert card["sha256"][:16] in md and "Real Argoverse 2 pair" in md
+    assert s["training"]["weights"] == "moving average" and "raw val EPE" in md
 
     # A second run resumes: labels, samples and checkpoint are reused, training does no step.
     again = run(cfg)
@@ -246,7 +247,7 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     (["--steps", "-5"], "--steps"), (["--steps", "0"], "--steps"), (["--batch-size", "0"], "--batch-size"),
     (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes"),
     (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw"),
-    (["--max-yaw", "30", "--no-augment"], "--max-yaw")])
+    (["--max-yaw", "30", "--no-augment"], "--max-yaw"), (["--ema", "1"], "--ema"), (["--ema", "0"], "--ema")])
 def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
     from flowkit.train import distill
 
@@ -306,3 +307,34 @@ def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="stop here"):
         latency(cfg)
     assert seen == [split_seeds("test", 1)[0]]
+
+
+def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
+    # decay 0.5: the average after steps 1..3 is w1, then (w1 + w2) / 2, then its mean with w3.
+    cfg = L.TrainConfig(steps=3, batch_size=2, warmup=1, val_every=100, checkpoint_every=1, num_threads=1,
+                        bf16=False, ema_decay=0.5)
+    ck = tmp_path / "ck.pt"
+    raw, avg = [], []
+    for until in (1, 2, 3):  # each invocation resumes the previous one
+        model, summary = L.train(exact_samples, exact_samples[:1], TINY_STUDENT, cfg, ck, progress=False, until=until)
+        c = torch.load(ck, weights_only=False)
+        raw.append(c["model"])
+        avg.append({k[len("module."):]: v for k, v in c["ema"].items() if k.startswith("module.")})
+    expected = dict(raw[0])
+    for w in raw[1:]:
+        expected = {k: 0.5 * expected[k] + 0.5 * w[k] if w[k].is_floating_point() else w[k] for k in w}
+    for k, v in expected.items():
+        if v.is_floating_point():
+            assert torch.allclose(avg[-1][k], v, atol=1e-6), k
+    # The returned model is the average, not the last step's weights, and it is what was validated.
+    returned = model.state_dict()
+    name = next(k for k, v in raw[-1].items() if v.is_floating_point() and not torch.equal(v, expected[k]))
+    assert torch.allclose(returned[name], expected[name], atol=1e-6)
+    assert summary["weights"] == "moving average"
+    v = summary["validation"][-1]
+    assert v["epe"] != v["raw_epe"] and "raw_dynamic_epe" in v
+    # Turning the average on or off is another run: the checkpoint is not reused.
+    with pytest.raises(ValueError, match="another"):
+        L.train(exact_samples, [], TINY_STUDENT, replace(cfg, ema_decay=0.0), ck, progress=False)
+    assert L.config_hash(TINY_STUDENT, L.TrainConfig(), "k") == L.config_hash(
+        TINY_STUDENT, replace(L.TrainConfig(), ema_decay=0.0), "k")

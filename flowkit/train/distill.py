@@ -549,6 +549,9 @@ def build_parser():
     p.add_argument("--no-speed-weighting", action="store_true")
     p.add_argument("--static-threshold", type=float, metavar="MPS",
                    help="set pseudo-label vectors slower than MPS m/s to zero before the loss (default 0: off)")
+    p.add_argument("--ema", type=float, metavar="DECAY",
+                   help="keep a moving average of the weights with this decay per step (e.g. 0.999) "
+                        "and validate and export it (default: off, the last step's weights)")
     aug = p.add_mutually_exclusive_group()
     aug.add_argument("--augment", action="store_true",
                      help="random rotation about z (+-180 deg, see --max-yaw) and a mirror of y with p=0.5")
@@ -603,6 +606,10 @@ def config_from_args(args, argv=None) -> DistillConfig:
         if not args.static_threshold >= 0:
             raise ValueError(f"--static-threshold must be >= 0 m/s, got {args.static_threshold}")
         overrides["static_threshold_mps"] = args.static_threshold
+    if args.ema is not None:
+        if not 0 < args.ema < 1:
+            raise ValueError(f"--ema must be in (0, 1), got {args.ema}")
+        overrides["ema_decay"] = args.ema
     if args.max_yaw is not None:
         if args.no_augment:
             raise ValueError("--max-yaw sets the augmentation's rotation range; it cannot go with --no-augment")

@@ -13,6 +13,11 @@ Schedule: AdamW with a linear warm-up and a cosine decay to 5% of the peak
 learning rate. Sampling: each step draws ``batch_size`` pairs from a fresh
 permutation of all training pairs (every pair once per epoch).
 
+Optionally (``ema_decay``) an exponential moving average of the weights and
+BatchNorm statistics is kept next to them. It is what gets validated and
+returned; the raw weights' validation is logged beside it, so one run shows
+what the average changes.
+
 A checkpoint (model, optimizer, step, random state, history) is written to a
 temporary file and renamed over the previous one every ``checkpoint_every``
 steps and at the end; :func:`train` continues from it when the config
@@ -55,6 +60,9 @@ class TrainConfig:
     # error 1.7x larger at an equal step budget (docs/distillation.md, "Recipe ablations").
     max_yaw_deg: float = 0.0       # random rotation about z within +-max_yaw_deg; 0: none
     flip_prob: float = 0.0         # probability of mirroring y; 0: never
+    # Exponential moving average of the weights, updated after every step (torch's AveragedModel);
+    # 0: off. With it, validation and the returned model use the averaged weights.
+    ema_decay: float = 0.0
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
     max_minutes: float | None = None  # time budget of one invocation: after 10 steps, cut ``steps`` to what fits
     val_every: int = 250
@@ -67,8 +75,9 @@ def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> s
     """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
     fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
     # Fields added later hash only when set, so checkpoints made before they existed still resume.
-    if not fixed["static_threshold_mps"]:
-        del fixed["static_threshold_mps"]
+    for later in ("static_threshold_mps", "ema_decay"):
+        if not fixed[later]:
+            del fixed[later]
     text = json.dumps({"student": student.to_dict(), "train": fixed, "data": data_key}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -167,6 +176,13 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     torch.manual_seed(cfg.seed)
     model = FastFlow3D(student)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = None
+    if cfg.ema_decay:
+        if not 0 < cfg.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in (0, 1), got {cfg.ema_decay}")
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
     rng = np.random.default_rng(cfg.seed)
     state = {"step": 0, "history": [], "val": [], "order": [], "seconds": 0.0}
     if checkpoint.exists():
@@ -176,6 +192,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
                              f"remove it or use another work directory")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
+        if ema is not None:
+            ema.load_state_dict(ck["ema"])
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
         state = ck["state"]
@@ -183,7 +201,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     def save():
         _save(checkpoint, {"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
                            "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "state": state,
-                           "student": student.to_dict(), "train": asdict(cfg)})
+                           "ema": ema.state_dict() if ema is not None else None, "student": student.to_dict(), "train": asdict(cfg)})
 
     model.train()
     # The step count of this invocation: cfg.steps, or with a time budget what fits in it at the
@@ -210,6 +228,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             state["history"].append(float(loss.detach()))
             state["step"] = step + 1
             state["seconds"] = time.perf_counter() - t0
@@ -223,8 +243,11 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             bar.set_postfix(loss=f"{np.mean(state['history'][-20:]):.4f}")
             done = state["step"] == state["total"]
             if val_samples and (state["step"] % cfg.val_every == 0 or done):
-                v = {"step": state["step"], **validate(model, val_samples, student.grid),
+                v = {"step": state["step"], **validate(model if ema is None else ema.module, val_samples, student.grid),
                      "train_loss": float(np.mean(state["history"][-cfg.val_every:]))}
+                if ema is not None:
+                    raw = validate(model, val_samples, student.grid)
+                    v.update(raw_epe=raw["epe"], raw_dynamic_epe=raw["dynamic_epe"])
                 state["val"].append(v)
                 if log:
                     log(v)
@@ -233,6 +256,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     finally:
         bar.close()
         torch.set_num_threads(prev_threads)
+    if ema is not None:
+        model = ema.module
     model.eval()
     hist = state["history"]
     k = max(1, min(50, len(hist) // 10))
@@ -241,6 +266,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
         "train_pairs": len(train_samples), "epochs": state["step"] * cfg.batch_size / len(train_samples),
         "loss_first": float(np.mean(hist[:k])), "loss_last": float(np.mean(hist[-k:])),
         "loss_curve": [float(np.mean(c)) for c in np.array_split(np.asarray(hist), min(20, len(hist)))],
-        "train_seconds": state["seconds"], "validation": state["val"], "config": asdict(cfg),
+        "train_seconds": state["seconds"],
+        "weights": "moving average" if ema is not None else "last step", "validation": state["val"], "config": asdict(cfg),
     }
     return model, summary
