@@ -29,11 +29,12 @@ import tempfile
 from pathlib import Path
 
 from flowkit import bench
+from flowkit.paths import default_model
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--model", default=str(bench.DEFAULT_MODEL), help="shipped model (default: %(default)s)")
+    ap.add_argument("--model", default=str(default_model()), help="shipped model (default: %(default)s)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper configuration")
     ap.add_argument("--no-int8", action="store_true", help="skip the int8 copy of the shipped model")
     ap.add_argument("--paper-int8", action="store_true", help="also time an int8 copy of the paper config")

@@ -26,13 +26,13 @@ import flowkit
 from flowkit import evaluation as E
 from flowkit import viz
 from flowkit.baselines import nearest_neighbor_flow, zero_flow
+from flowkit.paths import default_model
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="Write BEV flow, residual and per-class pictures for one pair.")
-    p.add_argument("--model", default=str(DEFAULT_MODEL), help="flowkit ONNX model (default: the shipped one)")
+    p.add_argument("--model", default=str(default_model()), help="flowkit ONNX model (default: the shipped one)")
     p.add_argument("--real", action="store_true", help="use the real AV2 pair a instead of a sim pair")
     p.add_argument("--frames", type=int, default=2, help="sim frames (pairs = frames - 1; default: %(default)s)")
     p.add_argument("--out", default="pictures", help="output folder (default: %(default)s)")

@@ -39,8 +39,8 @@ import numpy as np
 
 import flowkit
 from flowkit.geometry import invert_rigid
+from flowkit.paths import default_model
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
 REANCHOR_M = 15.0
 
 
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=30, help="sweeps the sensor delivers (default: %(default)s)")
     p.add_argument("--rate", type=float, default=10.0, help="sensor rate in Hz (default: %(default)s)")
-    p.add_argument("--model", default=str(DEFAULT_MODEL), help="flowkit ONNX model (default: the shipped one)")
+    p.add_argument("--model", default=str(default_model()), help="flowkit ONNX model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
     p.add_argument("--stream", action="store_true", help="use flowkit.stream.FlowStream (see the module docstring)")
     args = p.parse_args(argv)

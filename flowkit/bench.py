@@ -49,7 +49,6 @@ from pathlib import Path
 import numpy as np
 
 REAL_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
 DEFAULT_SIZES = (10_000, 50_000, 100_000, 300_000, 1_000_000)
 STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")

@@ -5,7 +5,6 @@ import pytest
 
 from random_models import cpu_model
 
-from flowkit import bench
 from flowkit.cli import main
 
 
@@ -23,7 +22,7 @@ def test_demo_short_run(tmp_path, capsys):
 
 
 def test_demo_without_the_default_model_says_so_and_fails(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(bench, "DEFAULT_MODEL", tmp_path / "models" / "zeroflow.onnx")
+    monkeypatch.setenv("FLOWKIT_MODEL", str(tmp_path / "models" / "zeroflow.onnx"))
     rc = main(["demo", "--frames", "2", "--no-trackflow", "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert rc == 1

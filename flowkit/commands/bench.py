@@ -25,12 +25,13 @@ Writes bench.md, bench.json and scaling.png into --out.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from flowkit.bench import BASELINES, DEFAULT_MODEL, NSFP_ITERATIONS
+    from flowkit.bench import BASELINES, NSFP_ITERATIONS
+    from flowkit.paths import MODEL_ENV, MODEL_NAME
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
     p.add_argument("--model", action="append", metavar="PATH",
-                   help=f"ONNX model to time (repeatable; default {DEFAULT_MODEL.relative_to(DEFAULT_MODEL.parents[1])})")
+                   help=f"ONNX model to time (repeatable; default ${MODEL_ENV}, else {MODEL_NAME} here or in the source checkout)")
     p.add_argument("--paper", action="store_true",
                    help="also time the paper configuration (6.8M parameters), exported with random weights")
     p.add_argument("--sizes", default="10k,50k,100k,300k,1M", metavar="LIST",
@@ -52,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from flowkit import bench
+    from flowkit.paths import default_model
 
     if args.repeats < 1 or args.threads < 1 or args.warmup < 0:
         raise ValueError("--repeats and --threads must be >= 1 and --warmup >= 0")
@@ -60,7 +62,7 @@ def run(args) -> int:
         if b not in bench.BASELINES:
             raise ValueError(f"unknown baseline {b!r}; choose from {', '.join(bench.BASELINES)}")
     sizes = [bench.parse_size(s) for s in args.sizes.split(",") if s.strip()]
-    paths = [Path(m) for m in (args.model or [bench.DEFAULT_MODEL])]
+    paths = [Path(m) for m in args.model] if args.model else [default_model()]
     for p in paths:
         if not p.exists():
             raise FileNotFoundError(f"model file not found: {p}")

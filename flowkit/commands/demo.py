@@ -25,12 +25,12 @@ file is missing (the other methods still run), 2 bad arguments.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from flowkit.bench import DEFAULT_MODEL
+    from flowkit.paths import MODEL_ENV, MODEL_NAME
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
     p.add_argument("--model", default=None, metavar="PATH",
-                   help=f"flowkit ONNX model (default: the shipped {DEFAULT_MODEL.parent.name}/{DEFAULT_MODEL.name})")
+                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else the shipped {MODEL_NAME} here or in the source checkout)")
     p.add_argument("--real", nargs="?", const="", default=None, metavar="NPZ",
                    help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim")
     p.add_argument("--frames", type=int, default=3, help="synthetic frames, giving frames-1 pairs (default: %(default)s)")
@@ -53,13 +53,13 @@ class _Steps:
 
 def run(args) -> int:
     from flowkit import evaluation as E
-    from flowkit.bench import DEFAULT_MODEL
+    from flowkit.paths import default_model
 
     if args.frames < 2 or args.threads < 1:
         raise ValueError("--frames must be >= 2 and --threads >= 1")
     if args.seed < 0:  # an index into the test split; a negative one would count from the end
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    model_path = Path(args.model) if args.model else DEFAULT_MODEL
+    model_path = Path(args.model) if args.model else default_model()
     if args.model and not model_path.exists():
         raise FileNotFoundError(f"--model {model_path}: file not found")
     out = Path(args.out)

@@ -6,17 +6,18 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.paths import MODEL_ENV, MODEL_NAME, default_model
+
 NAME = "predict"
 HELP = "Predict per-point scene flow from cloud A (time t) to cloud B (time t+1) with an ONNX model."
-DEFAULT_MODEL = "models/zeroflow.onnx"
 
 
 def add_arguments(p):
     p.add_argument("pc_t", help="cloud at time t (.npy, .npz, KITTI .bin, .pcd, .ply, ...)")
     p.add_argument("pc_t1", help="cloud at time t+1")
     p.add_argument("-o", "--output", required=True, help="where to write the (N, 3) float32 flow (.npy)")
-    p.add_argument("--model", default=DEFAULT_MODEL,
-                   help=f"flowkit ONNX model (default: {DEFAULT_MODEL}, in the working directory or the source checkout)")
+    p.add_argument("--model", default=None,
+                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here or in the source checkout)")
     p.add_argument("--ego-motion", default=None,
                    help="4x4 rigid transform frame t+1 <- frame t (.npy or whitespace text), or 'estimate'; "
                         "omit when both clouds are in one frame")
@@ -87,10 +88,7 @@ def run(args) -> int:
     from flowkit.estimator import Estimator
     from flowkit.io import read_points
 
-    model = Path(args.model)
-    if args.model == DEFAULT_MODEL and not model.exists():
-        # A source checkout (pip install -e .) ships the default model next to the package.
-        model = Path(__file__).resolve().parents[2] / DEFAULT_MODEL
+    model = Path(args.model) if args.model else default_model()
     if not model.exists():
         raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file)")
     key_t, key_t1 = _keys(args)
