@@ -190,6 +190,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     again = run(cfg)
     assert again["summary"]["training"]["steps"] == 12
     assert again["summary"]["stage_seconds"]["pseudo-label"] < 5
+    assert len(s["invocations"]) == 1 and s["invocations"][0].endswith("| test")
+    assert len(again["summary"]["invocations"]) == 2  # both invocations trained (or reused) this checkpoint
 
 
 def test_example_distills_own_unlabelled_logs(tmp_path):
@@ -316,7 +318,8 @@ def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
     ck = tmp_path / "ck.pt"
     raw, avg = [], []
     for until in (1, 2, 3):  # each invocation resumes the previous one
-        model, summary = L.train(exact_samples, exact_samples[:1], TINY_STUDENT, cfg, ck, progress=False, until=until)
+        model, summary = L.train(exact_samples, exact_samples[:1], TINY_STUDENT, cfg, ck, progress=False, until=until,
+                                 invocation=f"call {until}")
         c = torch.load(ck, weights_only=False)
         raw.append(c["model"])
         avg.append({k[len("module."):]: v for k, v in c["ema"].items() if k.startswith("module.")})
@@ -333,8 +336,9 @@ def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
     assert summary["weights"] == "moving average"
     v = summary["validation"][-1]
     assert v["epe"] != v["raw_epe"] and "raw_dynamic_epe" in v
-    # Turning the average on or off is another run: the checkpoint is not reused.
+    # Turning the average on or off is another run: the checkpoint is not reused, nor listed as trained by it.
     with pytest.raises(ValueError, match="another"):
-        L.train(exact_samples, [], TINY_STUDENT, replace(cfg, ema_decay=0.0), ck, progress=False)
+        L.train(exact_samples, [], TINY_STUDENT, replace(cfg, ema_decay=0.0), ck, progress=False, invocation="other")
+    assert torch.load(ck, weights_only=False)["state"]["invocations"] == ["call 1", "call 2", "call 3"]
     assert L.config_hash(TINY_STUDENT, L.TrainConfig(), "k") == L.config_hash(
         TINY_STUDENT, replace(L.TrainConfig(), ema_decay=0.0), "k")

@@ -215,14 +215,18 @@ def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str)
     ckpt = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.pt"
     log_path = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.val.jsonl"
     log_path.parent.mkdir(parents=True, exist_ok=True)
+    if not ckpt.exists():
+        log_path.unlink(missing_ok=True)  # a fresh run: lines left by an earlier run under this name are not its own
 
     def log(v):
         _log("validation " + ", ".join(f"{k}={v[k]:.4g}" if isinstance(v[k], float) else f"{k}={v[k]}" for k in v))
         with open(log_path, "a") as fh:
             fh.write(json.dumps({k: float(x) if isinstance(x, (np.floating, float)) else x for k, x in v.items()}) + "\n")
 
+    # The checkpoint keeps every invocation that trained it (a run may be resumed or extended).
+    invocation = f"{time.strftime('%Y-%m-%d %H:%M:%S')} | {cfg.command}"
     return train(train_samples, val_samples, student, cfg.train, ckpt, data_key=data_key,
-                 progress=cfg.progress, log=log)
+                 progress=cfg.progress, log=log, invocation=invocation)
 
 
 def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> dict:
@@ -448,11 +452,6 @@ def run(cfg: DistillConfig) -> dict:
     lap("preprocess", t0)
     data_key = _hash([_stored_key(label_root / n) for n in train_seq])
 
-    # Every invocation that worked on this run's checkpoint, in order (a run may be resumed or extended).
-    history = Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.commands.txt"
-    history.parent.mkdir(parents=True, exist_ok=True)
-    with open(history, "a") as fh:
-        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} | {cfg.command}\n")
     t0 = time.perf_counter()
     model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
     lap("train", t0)
@@ -472,9 +471,9 @@ def run(cfg: DistillConfig) -> dict:
         "data": data_summary, "teacher": {"name": cfg.teacher, "config": cfg.teacher_config},
         "student": {"config": student_cfg.name, "parameters": count_parameters(model),
                     "macs_per_pair_on_val_pair": count_macs(model, to_tensors(pair0.arrays()))["total"]},
-        "training": {k: v for k, v in train_summary.items() if k != "validation"},
+        "training": {k: v for k, v in train_summary.items() if k not in ("validation", "invocations")},
         "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
-        "command": cfg.command, "invocations": history.read_text().splitlines(), "code": _code_version(),
+        "command": cfg.command, "invocations": train_summary["invocations"], "code": _code_version(),
     }
     t0 = time.perf_counter()
     meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)

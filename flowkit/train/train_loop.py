@@ -156,14 +156,17 @@ def _save(path: Path, state: dict) -> None:
 
 
 def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfig, checkpoint,
-          data_key: str = "", progress: bool = True, log=None, until: int | None = None):
+          data_key: str = "", progress: bool = True, log=None, until: int | None = None,
+          invocation: str | None = None):
     """Train (or resume) a student; returns ``(model, summary)``.
 
     ``checkpoint`` is the checkpoint path; a matching checkpoint is resumed,
     one from another config raises ValueError (delete it or use another
     work directory). ``log(dict)`` receives a line per validation.
     ``until`` stops (after a checkpoint) once that step is reached, leaving
-    the run to be resumed later with the same config.
+    the run to be resumed later with the same config. ``invocation`` (e.g.
+    the command line) is appended to the run's ``invocations``, kept in the
+    checkpoint, so a resumed run lists exactly the invocations that trained it.
     """
     from tqdm.auto import tqdm
 
@@ -197,6 +200,9 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
         state = ck["state"]
+    state.setdefault("invocations", [])  # checkpoints made before the field existed
+    if invocation is not None:
+        state["invocations"].append(invocation)
 
     def save():
         _save(checkpoint, {"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
@@ -266,7 +272,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
         "train_pairs": len(train_samples), "epochs": state["step"] * cfg.batch_size / len(train_samples),
         "loss_first": float(np.mean(hist[:k])), "loss_last": float(np.mean(hist[-k:])),
         "loss_curve": [float(np.mean(c)) for c in np.array_split(np.asarray(hist), min(20, len(hist)))],
-        "train_seconds": state["seconds"],
+        "train_seconds": state["seconds"], "invocations": list(state["invocations"]),
         "weights": "moving average" if ema is not None else "last step", "validation": state["val"], "config": asdict(cfg),
     }
     return model, summary
