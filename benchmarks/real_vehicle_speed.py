@@ -18,9 +18,10 @@ import numpy as np
 
 def main(argv=None) -> int:
     from flowkit.evaluation import DEFAULT_REAL_PAIR
+    from flowkit.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="models/zeroflow.onnx")
+    ap.add_argument("--model", default=str(default_model()))
     ap.add_argument("--pair", default=str(DEFAULT_REAL_PAIR))
     ap.add_argument("--samples", default=None, help="folder of cached training samples (*.npz with 'target')")
     args = ap.parse_args(argv)

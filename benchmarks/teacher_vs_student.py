@@ -30,8 +30,10 @@ def fit_teacher(seed: int, frames: int) -> tuple:
 
 
 def main(argv=None) -> int:
+    from flowkit.paths import default_model
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="models/zeroflow.onnx")
+    ap.add_argument("--model", default=str(default_model()))
     ap.add_argument("--sequences", type=int, default=3)
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)

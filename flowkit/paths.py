@@ -7,9 +7,10 @@ first match wins:
 1. ``$FLOWKIT_MODEL``, when set (returned even when missing, so the error
    names the file the user asked for);
 2. ``models/zeroflow.onnx`` under the current directory;
-3. ``models/zeroflow.onnx`` of the source checkout this package runs from.
+3. ``models/zeroflow.onnx`` of the source checkout this package runs from
+   (an editable install); an installed wheel has no checkout.
 
-When nothing exists, the checkout path is returned and the caller's
+When nothing exists, the last candidate is returned and the caller's
 "file not found" message names it.
 """
 from __future__ import annotations
@@ -19,7 +20,9 @@ from pathlib import Path
 
 MODEL_ENV = "FLOWKIT_MODEL"
 MODEL_NAME = Path("models") / "zeroflow.onnx"
-CHECKOUT_MODEL = Path(__file__).resolve().parents[1] / MODEL_NAME
+_ROOT = Path(__file__).resolve().parents[1]
+# In a checkout the package sits next to models/ and pyproject.toml; installed, _ROOT is site-packages.
+CHECKOUT_MODEL = _ROOT / MODEL_NAME if (_ROOT / "pyproject.toml").exists() else None
 
 
 def default_model() -> Path:
@@ -28,4 +31,4 @@ def default_model() -> Path:
     if env:
         return Path(env)
     here = Path.cwd() / MODEL_NAME
-    return here if here.exists() else CHECKOUT_MODEL
+    return here if here.exists() or CHECKOUT_MODEL is None else CHECKOUT_MODEL

@@ -97,10 +97,17 @@ def test_static_threshold_zeroes_only_slow_label_vectors(exact_samples):
 
 
 def test_config_hash_ignores_unset_later_fields():
-    # A checkpoint made before static_threshold_mps existed hashed the other fields only.
+    # Checkpoints made before static_threshold_mps and ema_decay existed hashed the other fields only.
+    import hashlib
+    from dataclasses import asdict
+
     base = L.TrainConfig()
-    assert L.config_hash(TINY_STUDENT, base, "k") == L.config_hash(TINY_STUDENT, replace(base, static_threshold_mps=0.0), "k")
-    assert L.config_hash(TINY_STUDENT, base, "k") != L.config_hash(TINY_STUDENT, replace(base, static_threshold_mps=0.5), "k")
+    skip = ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads", "static_threshold_mps", "ema_decay")
+    old = json.dumps({"student": TINY_STUDENT.to_dict(), "train": {k: v for k, v in asdict(base).items() if k not in skip},
+                      "data": "k"}, sort_keys=True, default=str)
+    assert L.config_hash(TINY_STUDENT, base, "k") == hashlib.sha256(old.encode()).hexdigest()
+    for later in ({"static_threshold_mps": 0.5}, {"ema_decay": 0.99}):
+        assert L.config_hash(TINY_STUDENT, base, "k") != L.config_hash(TINY_STUDENT, replace(base, **later), "k")
 
 
 def test_samples_cache_round_trip_and_key(tmp_path, exact_samples):
@@ -340,5 +347,13 @@ def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
     with pytest.raises(ValueError, match="another"):
         L.train(exact_samples, [], TINY_STUDENT, replace(cfg, ema_decay=0.0), ck, progress=False, invocation="other")
     assert torch.load(ck, weights_only=False)["state"]["invocations"] == ["call 1", "call 2", "call 3"]
-    assert L.config_hash(TINY_STUDENT, L.TrainConfig(), "k") == L.config_hash(
-        TINY_STUDENT, replace(L.TrainConfig(), ema_decay=0.0), "k")
+    # A call on the finished run trains nothing but is still recorded in the checkpoint.
+    _, again = L.train(exact_samples, [], TINY_STUDENT, cfg, ck, progress=False, invocation="call 4")
+    assert again["steps"] == 3 and again["invocations"][-1] == "call 4"
+    assert torch.load(ck, weights_only=False)["state"]["invocations"] == ["call 1", "call 2", "call 3", "call 4"]
+
+    # The streaming export of this checkpoint uses the average too, like the one-graph export.
+    from flowkit.train.export_stream import load_student
+
+    streamed = load_student(ck).state_dict()
+    assert torch.allclose(streamed[name], expected[name], atol=1e-6)

@@ -19,6 +19,13 @@ def test_default_model_lookup_order(tmp_path, monkeypatch):
     assert paths.default_model() == tmp_path / "mine.onnx"  # named, even while missing
 
 
+def test_installed_package_without_a_checkout_looks_in_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.delenv(paths.MODEL_ENV, raising=False)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(paths, "CHECKOUT_MODEL", None)
+    assert paths.default_model() == tmp_path / "models" / "zeroflow.onnx"  # missing: the error names it
+
+
 def test_predict_names_the_missing_default_model(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv(paths.MODEL_ENV, str(tmp_path / "absent.onnx"))
     cloud = tmp_path / "c.npy"

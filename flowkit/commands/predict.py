@@ -90,7 +90,8 @@ def run(args) -> int:
 
     model = Path(args.model) if args.model else default_model()
     if not model.exists():
-        raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file)")
+        raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file, "
+                                f"or set ${MODEL_ENV})")
     key_t, key_t1 = _keys(args)
     pc_t = read_points(args.pc_t, key=key_t)
     pc_t1 = read_points(args.pc_t1, key=key_t1)

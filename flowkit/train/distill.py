@@ -23,7 +23,8 @@ above is the order of the data, not of the code.
 Validation: on sim data the held-out validation sequences come from the sim
 VAL split and are scored against its exact flow (a small labelled validation
 set, as ZeroFlow uses AV2 val); it is only logged, never used to pick the
-weights, so the shipped model is the last checkpoint. For user data the last
+weights, so the shipped model is the last step's weights (or their moving
+average with ``--ema``). For user data the last
 sequence(s) are held out and scored against their pseudo-labels.
 """
 from __future__ import annotations
@@ -549,8 +550,9 @@ def build_parser():
     p.add_argument("--static-threshold", type=float, metavar="MPS",
                    help="set pseudo-label vectors slower than MPS m/s to zero before the loss (default 0: off)")
     p.add_argument("--ema", type=float, metavar="DECAY",
-                   help="keep a moving average of the weights with this decay per step (e.g. 0.999) "
-                        "and validate and export it (default: off, the last step's weights)")
+                   help="keep a moving average of the weights with this decay per step and validate and export it; "
+                        "1/(1-DECAY) should be well below the step count, e.g. 0.999 for several thousand steps "
+                        "(default: off, the last step's weights)")
     aug = p.add_mutually_exclusive_group()
     aug.add_argument("--augment", action="store_true",
                      help="random rotation about z (+-180 deg, see --max-yaw) and a mirror of y with p=0.5")

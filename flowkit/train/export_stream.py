@@ -370,7 +370,11 @@ def main(argv=None) -> int:
 
 
 def load_student(checkpoint) -> FastFlow3D:
-    """A student from a config name (random weights, seeded) or a checkpoint file."""
+    """A student from a config name (random weights, seeded) or a checkpoint file.
+
+    A checkpoint trained with a moving average of the weights gives the average,
+    as the pipeline's one-graph export does.
+    """
     from flowkit.train.student import CONFIGS, FastFlow3DConfig
 
     if str(checkpoint) in CONFIGS:
@@ -383,7 +387,12 @@ def load_student(checkpoint) -> FastFlow3D:
         raise ValueError(f"{checkpoint}: expected a training checkpoint with 'student' (config) and 'model' (state dict)")
     cfg = FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
     model = FastFlow3D(cfg)
-    model.load_state_dict(state["model"])
+    if state.get("ema"):
+        # Trained with a moving average (--ema): that average is what the one-graph export holds.
+        prefix = "module."
+        model.load_state_dict({k[len(prefix):]: v for k, v in state["ema"].items() if k.startswith(prefix)})
+    else:
+        model.load_state_dict(state["model"])
     return model.eval()
 
 

@@ -80,7 +80,7 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           f"({d['train_pairs']} pairs, mean {d['train_points_per_pair_mean']:.0f} non-ground points per cloud), "
           f"{d['frames_per_sequence'] or 'user'} frames each; train fraction {d['train_fraction']}.",
           f"- Validation: {len(d['val_sequences'])} sequences ({d['val_pairs']} pairs), scored against "
-          f"{d['validation_target']}; logged only, the shipped weights are the last checkpoint.",
+          f"{d['validation_target']}; logged only, the shipped weights are the last step's (their moving average with `--ema`).",
           f"- Test: {len(d['test_sequences'])} sim TEST-split sequences (disjoint seeds, never trained on) and the "
           f"real Argoverse 2 pair `{Path(cfg.real_pair).name if cfg.real_pair else '-'}`.", ""]
     L += ["## Teacher and student configs", "",

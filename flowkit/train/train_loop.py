@@ -61,7 +61,9 @@ class TrainConfig:
     max_yaw_deg: float = 0.0       # random rotation about z within +-max_yaw_deg; 0: none
     flip_prob: float = 0.0         # probability of mirroring y; 0: never
     # Exponential moving average of the weights, updated after every step (torch's AveragedModel);
-    # 0: off. With it, validation and the returned model use the averaged weights.
+    # 0: off. With it, validation and the returned model use the averaged weights. The average
+    # starts from the first step's weights with no warm-up: choose 1 / (1 - decay) well below the
+    # step count (0.999 for runs of several thousand steps, 0.99 for a few hundred).
     ema_decay: float = 0.0
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
     max_minutes: float | None = None  # time budget of one invocation: after 10 steps, cut ``steps`` to what fits
@@ -185,6 +187,9 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             raise ValueError(f"ema_decay must be in (0, 1), got {cfg.ema_decay}")
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+        # use_buffers: BatchNorm running statistics are averaged too. Its integer num_batches_tracked
+        # becomes meaningless in the average; harmless because every BatchNorm here uses a fixed momentum
+        # and never reads it (nor does the ONNX export).
         ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
     rng = np.random.default_rng(cfg.seed)
     state = {"step": 0, "history": [], "val": [], "order": [], "seconds": 0.0}
@@ -240,7 +245,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             state["step"] = step + 1
             state["seconds"] = time.perf_counter() - t0
             if cfg.max_minutes is not None and state["step"] == first + 10:
-                # Budget from the measured speed; the 10% margin roughly covers validation passes.
+                # Budget from the measured speed; the 10% margin roughly covers validation passes
+                # (with ema_decay each validation runs twice, so such runs end a little later).
                 per_step = (time.perf_counter() - t_first) / 10
                 fits = int(0.9 * cfg.max_minutes * 60 / per_step)
                 state["total"] = max(first + 10, min(cfg.steps, first + fits))
@@ -262,6 +268,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     finally:
         bar.close()
         torch.set_num_threads(prev_threads)
+    if invocation is not None and state["step"] == first:
+        save()  # no step ran (the run was complete): the loop saved nothing, so record the invocation here
     if ema is not None:
         model = ema.module
     model.eval()
