@@ -24,6 +24,7 @@ def main(argv=None) -> int:
     from flowkit import evaluation as E
     from flowkit.train.export_onnx import export
     from flowkit.train.student import FastFlow3D, FastFlow3DConfig
+    from flowkit.train.train_loop import averaged_weights
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, type=Path)
@@ -33,12 +34,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    if not ck.get("ema"):
+    average = averaged_weights(ck)
+    if average is None:
         print(f"{args.checkpoint}: trained without a moving average; nothing to compare", file=sys.stderr)
         return 2
     cfg = FastFlow3DConfig.from_dict(ck["student"])
-    weights = {"average": {k[len("module."):]: v for k, v in ck["ema"].items() if k.startswith("module.")},
-               "last step": ck["model"]}
+    weights = {"average": average, "last step": ck["model"]}
     torch.set_num_threads(2)
     print(f"checkpoint step {ck['state']['step']} of {ck['state']['total']}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -29,7 +29,6 @@ from flowkit.baselines import nearest_neighbor_flow, zero_flow
 from flowkit.paths import default_model
 
 
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="Write BEV flow, residual and per-class pictures for one pair.")
     p.add_argument("--model", default=str(default_model()), help="flowkit ONNX model (default: the shipped one)")

@@ -376,6 +376,7 @@ def load_student(checkpoint) -> FastFlow3D:
     as the pipeline's one-graph export does.
     """
     from flowkit.train.student import CONFIGS, FastFlow3DConfig
+    from flowkit.train.train_loop import averaged_weights
 
     if str(checkpoint) in CONFIGS:
         torch.manual_seed(0)
@@ -387,12 +388,8 @@ def load_student(checkpoint) -> FastFlow3D:
         raise ValueError(f"{checkpoint}: expected a training checkpoint with 'student' (config) and 'model' (state dict)")
     cfg = FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
     model = FastFlow3D(cfg)
-    if state.get("ema"):
-        # Trained with a moving average (--ema): that average is what the one-graph export holds.
-        prefix = "module."
-        model.load_state_dict({k[len(prefix):]: v for k, v in state["ema"].items() if k.startswith(prefix)})
-    else:
-        model.load_state_dict(state["model"])
+    # Trained with a moving average (--ema): that average is what the one-graph export holds.
+    model.load_state_dict(averaged_weights(state) or state["model"])
     return model.eval()
 
 

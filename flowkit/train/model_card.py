@@ -89,18 +89,14 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           f"- {tr['steps']} steps x {tr['batch_size']} pairs = {tr['epochs']:.1f} epochs in {tr['train_seconds'] / 60:.1f} min; "
           f"training loss (speed-weighted EPE, m) {tr['loss_first']:.4f} at the start -> {tr['loss_last']:.4f} at the end.", ""]
     curve = summary.get("validation_curve")
-    if curve and "raw_epe" in curve[0]:
-        # A moving average of the weights was validated (and exported); the raw weights' figures sit beside it.
-        L += ["The model is the moving average of the weights; the raw columns validate the last step's weights.", "",
-              "| step | train loss | val EPE (m) | val dynamic EPE (m) | raw val EPE (m) | raw val dynamic EPE (m) |",
-              "| ---: | ---: | ---: | ---: | ---: | ---: |"]
-        L += [f"| {v['step']} | {_f(v['train_loss'], 4)} | {_f(v['epe'], 4)} | {_f(v['dynamic_epe'], 4)} "
-              f"| {_f(v['raw_epe'], 4)} | {_f(v['raw_dynamic_epe'], 4)} |" for v in curve]
-        L.append("")
-    elif curve:
-        L += ["| step | train loss | val EPE (m) | val dynamic EPE (m) |", "| ---: | ---: | ---: | ---: |"]
-        L += [f"| {v['step']} | {_f(v['train_loss'], 4)} | {_f(v['epe'], 4)} | {_f(v['dynamic_epe'], 4)} |"
-              for v in curve]
+    if curve:
+        cols = [("train loss", "train_loss"), ("val EPE (m)", "epe"), ("val dynamic EPE (m)", "dynamic_epe")]
+        if "raw_epe" in curve[0]:
+            # A moving average of the weights was validated (and exported); the raw weights' figures sit beside it.
+            L += ["The model is the moving average of the weights; the raw columns validate the last step's weights.", ""]
+            cols += [("raw val EPE (m)", "raw_epe"), ("raw val dynamic EPE (m)", "raw_dynamic_epe")]
+        L += ["| step | " + " | ".join(c for c, _ in cols) + " |", "| ---: " * (len(cols) + 1) + "|"]
+        L += [f"| {v['step']} | " + " | ".join(_f(v[k], 4) for _, k in cols) + " |" for v in curve]
         L.append("")
     if sim:
         L += [f"## Sim test ({sim[0].pairs} pairs; lower is better)", "", comparison_table(sim), "",

@@ -145,6 +145,15 @@ def validate(model: FastFlow3D, samples, grid: pp.Grid) -> dict:
             "points": int(err_n), "dynamic_points": int(dyn_n)}
 
 
+def averaged_weights(checkpoint: dict) -> dict | None:
+    """The moving-average state dict of a loaded checkpoint (``ema_decay`` runs), as the plain model's keys; else None."""
+    avg = checkpoint.get("ema")
+    if not avg:
+        return None
+    # AveragedModel wraps the model as ``module`` and adds its own ``n_averaged`` counter.
+    return {k[len("module."):]: v for k, v in avg.items() if k.startswith("module.")}
+
+
 def _save(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
