@@ -525,6 +525,8 @@ def _jsonable(obj):
 def build_parser():
     import argparse
 
+    from flowkit.train.student import CONFIGS
+
     p = argparse.ArgumentParser(
         prog="distill_and_export.py",
         description="Train a FastFlow3D student on teacher pseudo-labels and export it to ONNX (ZeroFlow).")
@@ -538,7 +540,8 @@ def build_parser():
     p.add_argument("--train-fraction", type=float, default=1.0, help="use the first fraction of the train sequences")
     p.add_argument("--teacher", choices=sorted(TEACHER_CONFIGS), default="eulerflow")
     p.add_argument("--teacher-config", type=json.loads, default=None, help="JSON overrides of the teacher config")
-    p.add_argument("--student", choices=("cpu", "paper"), default="cpu")
+    p.add_argument("--student", choices=sorted(CONFIGS), default="cpu",
+                   help="student size (flowkit.train.student.CONFIGS; default cpu)")
     p.add_argument("--out", type=Path, default=Path("models/zeroflow.onnx"))
     p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
     p.add_argument("--steps", type=int, default=None)

@@ -108,6 +108,27 @@ CONFIGS = {
         head_hidden=32,
         activation="relu",
     ),
+    # Larger CPU students, for the quality/latency trade-off: "cpu" with two stride-1
+    # blocks per stage (a wider receptive field, ~1.2x the training step time on 2 cores),
+    # and "cpu" at twice the width (~4x the convolution MACs, ~3x the step time).
+    "cpu-deep": FastFlow3DConfig(
+        name="cpu-deep",
+        grid=Grid(pillar_size=(0.4, 0.4)),
+        pillar_channels=8,
+        encoder_channels=(16, 32, 64),
+        encoder_blocks=(2, 2, 2),
+        head_hidden=32,
+        activation="relu",
+    ),
+    "cpu-wide": FastFlow3DConfig(
+        name="cpu-wide",
+        grid=Grid(pillar_size=(0.4, 0.4)),
+        pillar_channels=16,
+        encoder_channels=(32, 64, 128),
+        encoder_blocks=(1, 1, 1),
+        head_hidden=32,
+        activation="relu",
+    ),
 }
 
 
