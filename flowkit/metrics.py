@@ -277,6 +277,27 @@ class BucketedResult:
                                 nan(doc["mean_epe"]), nan(doc["mean_speed"]))
 
     @classmethod
+    def pool(cls, results: Sequence["BucketedResult"]) -> "BucketedResult":
+        """One result over all the points of several results, as if one accumulator had seen them all.
+
+        The metric is not a mean of per-result scores (each cell is a ratio of
+        pooled means), so per-sequence results are pooled here from their counts;
+        a bootstrap over sequences resamples them this way.
+        """
+        results = list(results)
+        if not results:
+            raise ValueError("pool() needs at least one result")
+        first = results[0]
+        for r in results[1:]:
+            if r.class_names != first.class_names or not np.array_equal(r.bucket_edges, first.bucket_edges):
+                raise ValueError("can only pool results with the same classes and speed buckets")
+        counts = sum(r.counts for r in results)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means = [np.where(counts > 0, sum(np.where(r.counts > 0, r.counts * getattr(r, key), 0.0) for r in results)
+                              / np.maximum(counts, 1), np.nan) for key in ("mean_epe", "mean_speed")]
+        return cls._from_arrays(first.class_names, first.bucket_edges.copy(), counts, *means)
+
+    @classmethod
     def _from_arrays(cls, names, edges, counts, mean_epe, mean_speed) -> "BucketedResult":
         norm = mean_epe.copy()
         norm[:, 1:] = mean_epe[:, 1:] / mean_speed[:, 1:]

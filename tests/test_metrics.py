@@ -140,6 +140,28 @@ def test_accumulation_is_count_weighted():
     a.update(p1, g1, q1, c1)
     b.update(p2, g2, q2, c2)
     np.testing.assert_allclose(a.merge(b).result().mean_dynamic_norm_epe, r.mean_dynamic_norm_epe, rtol=1e-12)
+    # pool() of the two frames' results is the same again, though neither frame's score is the pooled one.
+    ra, rb = M.BucketedEPE(NAMES), M.BucketedEPE(NAMES)
+    ra.update(p1, g1, q1, c1)
+    rb.update(p2, g2, q2, c2)
+    pooled = M.BucketedResult.pool([ra.result(), rb.result()])
+    np.testing.assert_array_equal(pooled.counts, r.counts)
+    for name in r.per_class:
+        np.testing.assert_allclose(pooled.per_class[name], r.per_class[name], rtol=1e-12, equal_nan=True)
+    assert abs(ra.result().mean_dynamic_norm_epe - r.mean_dynamic_norm_epe) > 1e-3
+    np.testing.assert_allclose(M.BucketedResult.pool([ra.result()]).mean_dynamic_norm_epe,
+                               ra.result().mean_dynamic_norm_epe, rtol=1e-12)
+
+
+def test_pool_checks_its_inputs():
+    with pytest.raises(ValueError, match="at least one"):
+        M.BucketedResult.pool([])
+    p, g, c = _scene(5, 200)
+    a = _bucketed(p, g, g, c)
+    other = M.BucketedEPE(NAMES, frame_rate_hz=20.0)
+    other.update(p, g, g, c)
+    with pytest.raises(ValueError, match="same classes and speed buckets"):
+        M.BucketedResult.pool([a, other.result()])
 
 
 def test_custom_meta_classes_and_size_variant():

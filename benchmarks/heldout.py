@@ -1,0 +1,148 @@
+"""Score student models on many held-out sim sequences, with bootstrap intervals over sequences.
+
+    python benchmarks/heldout.py --work WORK --models A.onnx [B.onnx ...] [--val 10] [--test 12]
+
+A model card scores its student on 3 sim test sequences (27 pairs); with one or two
+objects of a class per sequence, that is too few to tell two recipes apart. This
+script renders (or reuses, from ``WORK/sequences``) the first ``--val`` sequences of
+the sim VAL split and the first ``--test`` of the TEST split, scores every model on
+each sequence against the exact flow, and pools the sequences the way the metric
+pools pairs. The VAL split is the one to choose a recipe on; the TEST split is
+for reporting. The teacher's row uses the test sequences the distillation's
+evaluation has labelled (``WORK/eval/<teacher>``; label more with
+``--label-teacher``, minutes per sequence), and every ratio to the teacher is
+taken over exactly those sequences.
+
+Intervals: a bootstrap over sequences (resampled with replacement, the same draw for
+every model), 5th to 95th percentile. "vs first" is each model's pooled score over
+the first model's on the same draw: an interval that excludes 1.0 is a difference
+the sequences support.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+
+
+def per_sequence(method, sequences: dict, name: str, frames_of) -> list:
+    """One BucketedResult per sequence (in ``sequences`` order)."""
+    from flowkit.evaluation import evaluate, pairs_from_frames
+
+    return [evaluate(method, list(pairs_from_frames(frames_of(seq), name=seq)), name=name).bucketed
+            for seq in sequences]
+
+
+def bootstrap(results: dict, draws: int, seed: int = 0) -> dict:
+    """``{name: array of pooled scores, one per draw}``, the same sequence draws for every name."""
+    from flowkit.metrics import BucketedResult
+
+    n = len(next(iter(results.values())))
+    idx = np.random.default_rng(seed).integers(0, n, size=(draws, n))
+    return {k: np.array([BucketedResult.pool([r[i] for i in draw]).mean_dynamic_norm_epe for draw in idx])
+            for k, r in results.items()}
+
+
+def interval(x: np.ndarray) -> str:
+    lo, hi = np.nanpercentile(x, [5, 95])
+    return f"[{lo:.2f}, {hi:.2f}]"
+
+
+def stored_teacher(work: Path, teacher: str, names: list, frames_of):
+    """The teacher's stored flows on ``names`` as an evaluation method, and the names it covers."""
+    from flowkit.train.distill import StoredFlow
+    from flowkit.train.pseudolabel import read_labels
+
+    store = work / "eval" / teacher
+    done = [n for n in names if (store / n / "_done.json").exists()]
+    method = StoredFlow(f"{teacher} (teacher)")
+    for n in done:
+        for frame, lab in zip(frames_of(n), read_labels(store / n)):
+            method.add(frame.points, lab["flow"])
+    return method, done
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", required=True, type=Path, help="a distillation work directory (--work)")
+    ap.add_argument("--models", nargs="+", required=True, help="ONNX students; the first is the reference")
+    ap.add_argument("--val", type=int, default=10, help="sim VAL sequences (default %(default)s)")
+    ap.add_argument("--test", type=int, default=12, help="sim TEST sequences (default %(default)s)")
+    ap.add_argument("--teacher", default="eulerflow")
+    ap.add_argument("--label-teacher", action="store_true",
+                    help="label the test sequences the teacher has not labelled yet (minutes each)")
+    ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    for flag in ("val", "test", "bootstrap"):
+        if getattr(args, flag) < 1:
+            ap.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
+    missing = [m for m in args.models if not Path(m).is_file()]
+    if missing:
+        ap.error(f"no such model file(s): {missing}")
+
+    import flowkit
+    from flowkit.io import read_sequence
+    from flowkit.metrics import BucketedResult
+    from flowkit.train import data as D
+
+    seq_dir = args.work / "sequences"
+    splits = {"val": D.gather_sim("val", args.val, seq_dir), "test": D.gather_sim("test", args.test, seq_dir)}
+    cache = {}
+
+    def frames_of(name):
+        if name not in cache:
+            cache[name] = read_sequence(splits["val"].get(name) or splits["test"][name])
+        return cache[name]
+
+    if args.label_teacher:
+        from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label
+
+        cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True)
+        label(cfg, splits["test"], args.teacher, dict(TEACHER_CONFIGS[args.teacher]), args.work / "eval" / args.teacher)
+
+    names = {m: Path(m).stem for m in args.models}
+    if len(set(names.values())) < len(names):
+        names = {m: m for m in args.models}
+    for split, seqs in splits.items():
+        results = {names[m]: per_sequence(flowkit.Estimator(m, num_threads=args.threads).predict, seqs, names[m], frames_of)
+                   for m in args.models}
+        teacher_seqs = []
+        if split == "test":
+            method, teacher_seqs = stored_teacher(args.work, args.teacher, list(seqs), frames_of)
+        print(f"\n### sim {split.upper()}: {len(seqs)} sequences ({sum(len(frames_of(s)) - 1 for s in seqs)} pairs), "
+              f"exact flow; 90 % intervals from {args.bootstrap} bootstrap draws over sequences\n")
+        boot = bootstrap(results, args.bootstrap)
+        ref = next(iter(boot.values()))
+        print("| model | " + " | ".join(CLASSES) + " | **mean Dyn. Norm. EPE** | interval | vs first | Static EPE (m) |")
+        print("| --- |" + " ---: |" * (len(CLASSES) + 5))
+        for k, r in results.items():
+            p = BucketedResult.pool(r)
+            cells = " | ".join(f"{p.per_class[c][1]:.3f}" for c in CLASSES)
+            vs = "-" if boot[k] is ref else interval(boot[k] / ref)
+            print(f"| {k} | {cells} | **{p.mean_dynamic_norm_epe:.3f}** | {interval(boot[k])} | {vs} | {p.mean_static_epe:.4f} |")
+        if teacher_seqs:
+            # Every model again on the teacher's sequences only, so the ratios compare like with like.
+            keep = [i for i, s in enumerate(seqs) if s in teacher_seqs]
+            sub = {k: [r[i] for i in keep] for k, r in results.items()}
+            sub[method.__name__] = per_sequence(method, teacher_seqs, method.__name__, frames_of)
+            tboot = bootstrap(sub, args.bootstrap, seed=1)
+            teacher = BucketedResult.pool(sub[method.__name__])
+            print(f"\nOn the {len(teacher_seqs)} test sequences the teacher has labelled: "
+                  f"teacher {teacher.mean_dynamic_norm_epe:.3f} ("
+                  + ", ".join(f"{c} {teacher.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
+            print("| model | mean Dyn. Norm. EPE | / teacher | interval |")
+            print("| --- | ---: | ---: | ---: |")
+            for k in results:
+                p = BucketedResult.pool(sub[k])
+                ratio = p.mean_dynamic_norm_epe / teacher.mean_dynamic_norm_epe
+                print(f"| {k} | {p.mean_dynamic_norm_epe:.3f} | {ratio:.2f}x | "
+                      f"{interval(tboot[k] / tboot[method.__name__])} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
