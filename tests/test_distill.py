@@ -300,6 +300,19 @@ def test_distill_cli_augmentation_flags(argv, yaw, flip):
     assert (cfg.train.max_yaw_deg, cfg.train.flip_prob) == (yaw, flip)
 
 
+def test_distill_cli_offers_every_student_preset(capsys):
+    from flowkit.train import distill
+
+    for name in CONFIGS:
+        cfg = distill.config_from_args(distill.build_parser().parse_args(["--student", name]))
+        assert distill._student_config(cfg) == CONFIGS[name]
+    assert CONFIGS["cpu-wide"].encoder_channels == tuple(2 * c for c in CONFIGS["cpu"].encoder_channels)
+    assert CONFIGS["cpu-deep"].grid == CONFIGS["cpu"].grid  # the same pillar samples serve all CPU presets
+    with pytest.raises(SystemExit):
+        distill.build_parser().parse_args(["--student", "huge"])
+    assert "invalid choice: 'huge'" in capsys.readouterr().err
+
+
 def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):
     import flowkit.sim
     from flowkit.sim import split_seeds
