@@ -1,9 +1,10 @@
 """Score student models on many held-out sim sequences, with bootstrap intervals over sequences.
 
     python benchmarks/heldout.py --work WORK --models A.onnx [B.onnx ...] [--val 10] [--test 12]
+    python benchmarks/heldout.py --work WORK --models A.onnx A.onnx+B.onnx --real-pair PAIR.npz
 
-A model card scores its student on 3 sim test sequences (27 pairs); with one or two
-objects of a class per sequence, that is too few to tell two recipes apart. This
+The distillation's card scores on ``--sim-test`` sequences (3 by default, 27 pairs); with one
+or two objects of a class per sequence, that is too few to tell two recipes apart. This
 script renders (or reuses, from ``WORK/sequences``) the first ``--val`` sequences of
 the sim VAL split and the first ``--test`` of the TEST split, scores every model on
 each sequence against the exact flow, and pools the sequences the way the metric
@@ -17,6 +18,14 @@ Intervals: a bootstrap over sequences (resampled with replacement, the same draw
 every model), 5th to 95th percentile. "vs first" is each model's pooled score over
 the first model's on the same draw: an interval that excludes 1.0 is a difference
 the sequences support.
+
+A model written ``A.onnx+B.onnx`` is the ensemble of those students: the mean of
+their ``predict`` outputs (a measurement of what averaging would give; each member
+runs its own preprocessing, so its latency is the sum of the members').
+``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
+the first N TRAIN sequences too, with the pseudo-labels themselves as the teacher row:
+a student that matches its labels there but not on TEST generalises, rather than fits,
+badly.
 """
 from __future__ import annotations
 
@@ -26,6 +35,20 @@ from pathlib import Path
 import numpy as np
 
 CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+
+
+def load_method(spec: str, threads: int):
+    """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``."""
+    import flowkit
+
+    members = [flowkit.Estimator(p, num_threads=threads) for p in spec.split("+")]
+    if len(members) == 1:
+        return members[0].predict
+
+    def mean_flow(pc_t, pc_t1, *, ego_motion=None):
+        return np.mean([m.predict(pc_t, pc_t1, ego_motion=ego_motion) for m in members], axis=0)
+
+    return mean_flow
 
 
 def per_sequence(method, sequences: dict, name: str, frames_of) -> list:
@@ -46,17 +69,20 @@ def bootstrap(results: dict, draws: int, seed: int = 0) -> dict:
             for k, r in results.items()}
 
 
+def _cell(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.3f}"
+
+
 def interval(x: np.ndarray) -> str:
     lo, hi = np.nanpercentile(x, [5, 95])
     return f"[{lo:.2f}, {hi:.2f}]"
 
 
-def stored_teacher(work: Path, teacher: str, names: list, frames_of):
-    """The teacher's stored flows on ``names`` as an evaluation method, and the names it covers."""
+def stored_teacher(store: Path, teacher: str, names: list, frames_of):
+    """The teacher's flows stored under ``store`` for ``names`` as an evaluation method, and the names it covers."""
     from flowkit.train.distill import StoredFlow
     from flowkit.train.pseudolabel import read_labels
 
-    store = work / "eval" / teacher
     done = [n for n in names if (store / n / "_done.json").exists()]
     method = StoredFlow(f"{teacher} (teacher)")
     for n in done:
@@ -68,51 +94,62 @@ def stored_teacher(work: Path, teacher: str, names: list, frames_of):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True, type=Path, help="a distillation work directory (--work)")
-    ap.add_argument("--models", nargs="+", required=True, help="ONNX students; the first is the reference")
+    ap.add_argument("--models", nargs="+", required=True,
+                    help="ONNX students (A.onnx+B.onnx: their ensemble); the first is the reference")
     ap.add_argument("--val", type=int, default=10, help="sim VAL sequences (default %(default)s)")
     ap.add_argument("--test", type=int, default=12, help="sim TEST sequences (default %(default)s)")
+    ap.add_argument("--train", type=int, default=0,
+                    help="also score the first N TRAIN sequences against their labels' quality (a fit check, not a test)")
     ap.add_argument("--teacher", default="eulerflow")
     ap.add_argument("--label-teacher", action="store_true",
                     help="label the test sequences the teacher has not labelled yet (minutes each)")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")
     args = ap.parse_args(argv)
+    if args.train < 0:
+        ap.error(f"--train must be >= 0, got {args.train}")
     for flag in ("val", "test", "bootstrap"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
-    missing = [m for m in args.models if not Path(m).is_file()]
+    missing = [p for m in args.models for p in m.split("+") if not Path(p).is_file()]
     if missing:
         ap.error(f"no such model file(s): {missing}")
 
-    import flowkit
     from flowkit.io import read_sequence
     from flowkit.metrics import BucketedResult
     from flowkit.train import data as D
 
     seq_dir = args.work / "sequences"
     splits = {"val": D.gather_sim("val", args.val, seq_dir), "test": D.gather_sim("test", args.test, seq_dir)}
+    if args.train:
+        # Training data, to tell generalisation from fitting; never a test figure.
+        splits["train"] = D.gather_sim("train", args.train, seq_dir)
     cache = {}
 
     def frames_of(name):
         if name not in cache:
-            cache[name] = read_sequence(splits["val"].get(name) or splits["test"][name])
+            cache[name] = read_sequence(next(s[name] for s in splits.values() if name in s))
         return cache[name]
 
+    if args.real_pair is not None and not args.real_pair.is_file():
+        ap.error(f"no such real pair: {args.real_pair}")
     if args.label_teacher:
         from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label
 
         cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True)
         label(cfg, splits["test"], args.teacher, dict(TEACHER_CONFIGS[args.teacher]), args.work / "eval" / args.teacher)
 
-    names = {m: Path(m).stem for m in args.models}
+    names = {m: "+".join(Path(p).stem for p in m.split("+")) for m in args.models}
     if len(set(names.values())) < len(names):
         names = {m: m for m in args.models}
     for split, seqs in splits.items():
-        results = {names[m]: per_sequence(flowkit.Estimator(m, num_threads=args.threads).predict, seqs, names[m], frames_of)
-                   for m in args.models}
+        results = {names[m]: per_sequence(load_method(m, args.threads), seqs, names[m], frames_of) for m in args.models}
         teacher_seqs = []
-        if split == "test":
-            method, teacher_seqs = stored_teacher(args.work, args.teacher, list(seqs), frames_of)
+        if split != "val":
+            # Test: the evaluation's teacher outputs; train: the pseudo-labels the students learnt from.
+            store = args.work / ("eval" if split == "test" else "labels") / args.teacher
+            method, teacher_seqs = stored_teacher(store, args.teacher, list(seqs), frames_of)
         print(f"\n### sim {split.upper()}: {len(seqs)} sequences ({sum(len(frames_of(s)) - 1 for s in seqs)} pairs), "
               f"exact flow; 90 % intervals from {args.bootstrap} bootstrap draws over sequences\n")
         boot = bootstrap(results, args.bootstrap)
@@ -131,7 +168,7 @@ def main(argv=None) -> int:
             sub[method.__name__] = per_sequence(method, teacher_seqs, method.__name__, frames_of)
             tboot = bootstrap(sub, args.bootstrap, seed=1)
             teacher = BucketedResult.pool(sub[method.__name__])
-            print(f"\nOn the {len(teacher_seqs)} test sequences the teacher has labelled: "
+            print(f"\nOn the {len(teacher_seqs)} {split} sequences the teacher has labelled: "
                   f"teacher {teacher.mean_dynamic_norm_epe:.3f} ("
                   + ", ".join(f"{c} {teacher.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
             print("| model | mean Dyn. Norm. EPE | / teacher | interval |")
@@ -141,6 +178,17 @@ def main(argv=None) -> int:
                 ratio = p.mean_dynamic_norm_epe / teacher.mean_dynamic_norm_epe
                 print(f"| {k} | {p.mean_dynamic_norm_epe:.3f} | {ratio:.2f}x | "
                       f"{interval(tboot[k] / tboot[method.__name__])} |")
+    if args.real_pair is not None:
+        from flowkit.evaluation import evaluate, pairs_from_real
+
+        pairs = list(pairs_from_real(args.real_pair))
+        print(f"\n### real pair {args.real_pair.name}\n")
+        print("| model | " + " | ".join(CLASSES) + " | **mean Dyn. Norm. EPE** |")
+        print("| --- |" + " ---: |" * (len(CLASSES) + 1))
+        for m in args.models:
+            r = evaluate(load_method(m, args.threads), pairs, name=names[m]).bucketed
+            print(f"| {names[m]} | " + " | ".join(_cell(r.per_class[c][1]) for c in CLASSES)
+                  + f" | **{r.mean_dynamic_norm_epe:.3f}** |")
     return 0
 
 

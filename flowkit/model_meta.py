@@ -10,6 +10,7 @@ Schema (format version 1)::
     {
       "format": "flowkit-sceneflow", "format_version": 1, "flowkit_version": "0.1.0",
       "model": {"architecture": "FastFlow3D", "name": "...", "config": {...}},
+                 (+ "members": k for the mean of k students of that config in one graph)
       "grid": {"x_range": [lo, hi], "y_range": [...], "z_range": [...], "pillar_size": [sx, sy]},
       "features": {"layout": ["x", "y", "z", ...], "uses_intensity": false},
       "inputs": ["points_t", ...], "outputs": ["flow"],
@@ -33,15 +34,22 @@ _REQUIRED = ("format", "format_version", "model", "grid", "features", "inputs", 
 
 
 def build(*, name: str, config: dict, grid: Grid, training: dict | None = None,
-          ego_compensated: bool = True, ground_removed: bool = True) -> dict:
-    """Metadata for a FastFlow3D export (``config``: ``FastFlow3DConfig.to_dict()``)."""
+          ego_compensated: bool = True, ground_removed: bool = True, members: int = 1) -> dict:
+    """Metadata for a FastFlow3D export (``config``: ``FastFlow3DConfig.to_dict()``).
+
+    ``members`` > 1: the graph is the mean of that many students of ``config``
+    (``flowkit.train.student.StudentEnsemble``); single students leave the entry out.
+    """
     import flowkit
 
+    model = {"architecture": "FastFlow3D", "name": name, "config": config}
+    if members != 1:
+        model["members"] = int(members)
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "flowkit_version": flowkit.__version__,
-        "model": {"architecture": "FastFlow3D", "name": name, "config": config},
+        "model": model,
         "grid": grid.to_dict(),
         "features": {"layout": list(FEATURE_LAYOUT), "uses_intensity": False},
         "inputs": list(INPUT_NAMES),
@@ -80,6 +88,9 @@ def validate(meta, source: str = "model") -> dict:
         raise ValueError(f"{source}: model.architecture is {model.get('architecture')!r}, expected 'FastFlow3D'")
     if not isinstance(model.get("name"), str):
         raise ValueError(f"{source}: model.name must be a string, got {model.get('name')!r}")
+    members = model.get("members", 1)
+    if not isinstance(members, int) or isinstance(members, bool) or members < 1:
+        raise ValueError(f"{source}: model.members must be a whole number >= 1, got {members!r}")
     try:
         Grid.from_dict(meta["grid"])
     except (KeyError, TypeError, ValueError) as exc:

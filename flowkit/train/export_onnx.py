@@ -25,7 +25,7 @@ import torch
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.fileutil import atomic_write
-from flowkit.train.student import FastFlow3D, to_tensors
+from flowkit.train.student import FastFlow3D, members_of, to_tensors
 
 OPSET = 17
 DEFAULT_TOLERANCE = 1e-4  # metres
@@ -97,7 +97,7 @@ def parity(model: FastFlow3D, onnx_path, pair: pp.PairInputs, num_threads: int =
 def export(model: FastFlow3D, path, *, name: str | None = None, training_summary: dict | None = None,
            verify_with=None, tolerance: float = DEFAULT_TOLERANCE,
            ego_compensated: bool = True, ground_removed: bool = True) -> dict:
-    """Write ``model`` to ``path`` as ONNX with flowkit metadata; return the metadata.
+    """Write ``model`` (a FastFlow3D or a StudentEnsemble) to ``path`` as ONNX with flowkit metadata; return the metadata.
 
     ``verify_with``: an .npz path holding ``pc0``/``pc1`` (e.g. the real AV2
     pair) or a ``(pc_t, pc_t1)`` tuple; without it the check runs on the
@@ -116,7 +116,7 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
 
     meta = model_meta.build(
         name=name or cfg.name, config=cfg.to_dict(), grid=cfg.grid, training=training_summary,
-        ego_compensated=ego_compensated, ground_removed=ground_removed,
+        ego_compensated=ego_compensated, ground_removed=ground_removed, members=len(members_of(model)),
     )
 
     def write(tmp):

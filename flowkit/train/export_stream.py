@@ -47,7 +47,7 @@ from torch import nn
 
 from flowkit import model_meta
 from flowkit.stream import STREAM_KEY, stream_paths
-from flowkit.train.student import FastFlow3D
+from flowkit.train.student import FastFlow3D, StudentEnsemble, members_of
 
 STREAM_FORMAT = 1
 
@@ -74,6 +74,18 @@ class FrameEncoder(nn.Module):
             x = stage(x)
             levels.append(x)
         return tuple(levels)
+
+
+class EnsembleFrameEncoder(nn.Module):
+    """An ensemble's pyramid: each level is its members' levels joined along the channels."""
+
+    def __init__(self, model: StudentEnsemble):
+        super().__init__()
+        self.parts = nn.ModuleList(FrameEncoder(m) for m in model.members)
+
+    def forward(self, points, pillar_offsets, pillar_cells):
+        pyramids = [part(points, pillar_offsets, pillar_cells) for part in self.parts]
+        return tuple(torch.cat(levels, dim=1) for levels in zip(*pyramids))
 
 
 class PairDecoder(nn.Module):
@@ -104,9 +116,31 @@ class PairDecoder(nn.Module):
         return last(act(hidden))
 
 
-def level_names(model: FastFlow3D, suffix: str = "") -> list[str]:
+class EnsemblePairDecoder(nn.Module):
+    """Splits each joined level back into its members' channels, decodes each member, averages the flows."""
+
+    def __init__(self, model: StudentEnsemble):
+        super().__init__()
+        self.parts = nn.ModuleList(PairDecoder(m) for m in model.members)
+        self.levels = self.parts[0].levels
+
+    def forward(self, *args):
+        k, n = self.levels, len(self.parts)
+        per_member = [torch.chunk(level, n, dim=1) for level in args[:2 * k]]
+        flows = [part(*(chunks[i] for chunks in per_member), *args[2 * k:]) for i, part in enumerate(self.parts)]
+        return torch.stack(flows).mean(dim=0)
+
+
+def stream_modules(model) -> tuple[nn.Module, nn.Module]:
+    """The encoder and decoder wrappers of a student or of an ensemble (same inputs and outputs either way)."""
+    if isinstance(model, StudentEnsemble):
+        return EnsembleFrameEncoder(model), EnsemblePairDecoder(model)
+    return FrameEncoder(model), PairDecoder(model)
+
+
+def level_names(model, suffix: str = "") -> list[str]:
     """Names of the pyramid tensors: level0 (pseudo-image) .. levelK (last encoder stage)."""
-    return [f"level{i}{suffix}" for i in range(len(model.unet.encoder) + 1)]
+    return [f"level{i}{suffix}" for i in range(len(members_of(model)[0].unet.encoder) + 1)]
 
 
 def weights_fingerprint(model: nn.Module) -> str:
@@ -140,10 +174,11 @@ def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -
     """
     if model_path.exists():
         meta = model_meta.read(model_path)
-        if meta["model"]["config"] != model.cfg.to_dict():
+        if meta["model"]["config"] != model.cfg.to_dict() or meta["model"].get("members", 1) != len(members_of(model)):
             raise ValueError(f"{model_path} holds a different model config than the weights being exported")
         return meta
-    return model_meta.build(name=model.cfg.name, config=model.cfg.to_dict(), grid=model.cfg.grid, training=training)
+    return model_meta.build(name=model.cfg.name, config=model.cfg.to_dict(), grid=model.cfg.grid, training=training,
+                            members=len(members_of(model)))
 
 
 def _save(onnx_path: Path, meta: dict, role: str, fingerprint: str, levels: int) -> None:
@@ -187,7 +222,7 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     base = _base_metadata(model, model_path, training)
     pair = _example_inputs(model)
     arrays = {k: torch.from_numpy(v) for k, v in pair.arrays().items()}
-    encoder, decoder = FrameEncoder(model).eval(), PairDecoder(model).eval()
+    encoder, decoder = (m.eval() for m in stream_modules(model))
     enc_args = (arrays["points_t"], arrays["pillar_offsets_t"], arrays["pillar_cells_t"])
     with torch.no_grad():
         levels_t = encoder(*enc_args)
@@ -280,11 +315,13 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
     model_path = Path(model_path)
     meta = model_meta.read(model_path)
     cfg = FastFlow3DConfig.from_dict(meta["model"]["config"])
+    members = meta["model"].get("members", 1)
     shipped = onnx.load(str(model_path))
     shipped_init = {i.name: i for i in shipped.graph.initializer}
     enc_path, dec_path = stream_paths(model_path)
     with tempfile.TemporaryDirectory() as tmp:
-        ref = _randomize(FastFlow3D(cfg))
+        # One randomization over all members: every member's values differ from every other's.
+        ref = _randomize(FastFlow3D(cfg) if members == 1 else StudentEnsemble([FastFlow3D(cfg) for _ in range(members)]))
         ref_path = Path(tmp) / "ref.onnx"
         export(ref, ref_path, tolerance=1e-2)  # only its values matter here; the real check is below
         ref_proto = onnx.load(str(ref_path))

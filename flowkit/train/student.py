@@ -271,6 +271,45 @@ class FastFlow3D(nn.Module):
         return last(act(hidden))
 
 
+class StudentEnsemble(nn.Module):
+    """The mean flow of several FastFlow3D students of one config, as one network.
+
+    Every member sees the same inputs (one voxelization serves all), so the
+    exported graph has the single-student signature and the runtime needs no
+    change; the cost is one U-Net per member. Students trained on different data
+    or augmentation make partly independent errors on unseen scenes, and their
+    mean is measured to be better than either (docs/distillation.md, "Held-out
+    sequences"). Weights averaged across such students do not work: they sit in
+    different minima (measured: about zero flow).
+    """
+
+    input_names = INPUT_NAMES
+
+    def __init__(self, members):
+        super().__init__()
+        members = list(members)
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 students, got {len(members)}")
+        cfg = members[0].cfg
+        for i, m in enumerate(members[1:], 1):
+            if not isinstance(m, FastFlow3D):
+                raise TypeError(f"ensemble member {i} must be a FastFlow3D, got {type(m).__name__}")
+            if m.cfg != cfg:
+                raise ValueError(f"ensemble members must share one config (grid and sizes): member {i} is "
+                                 f"{m.cfg.name!r} {m.cfg.to_dict()}, member 0 {cfg.name!r} {cfg.to_dict()}")
+        self.cfg = cfg
+        self.members = nn.ModuleList(members)
+
+    def forward(self, *inputs, batch_size: int = 1, **named):
+        flows = [m(*inputs, batch_size=batch_size, **named) for m in self.members]
+        return torch.stack(flows).mean(dim=0)
+
+
+def members_of(model: nn.Module) -> list:
+    """The FastFlow3D students of ``model``: its members for an ensemble, else ``[model]``."""
+    return list(model.members) if isinstance(model, StudentEnsemble) else [model]
+
+
 def to_tensors(arrays: dict) -> dict:
     """numpy network inputs (``PairInputs.arrays()`` or ``collate``) -> torch tensors."""
     return {name: torch.from_numpy(arrays[name]) for name in INPUT_NAMES}
@@ -283,8 +322,8 @@ def count_parameters(model: nn.Module) -> int:
 def count_macs(model_or_cfg, inputs: dict) -> dict:
     """Multiply-accumulates of one forward pass on ``inputs`` (batch size 1).
 
-    ``model_or_cfg``: a FastFlow3D or its FastFlow3DConfig (MACs do not
-    depend on the weights). Returns ``{"total", "conv", "linear"}``: counted
+    ``model_or_cfg``: a FastFlow3D, a StudentEnsemble (the sum over its
+    members) or a FastFlow3DConfig (MACs do not depend on the weights). Returns ``{"total", "conv", "linear"}``: counted
     by torch's FlopCounterMode (2 FLOPs per MAC) on a copy of the model on the
     "meta" device, so nothing is computed and even the paper config takes a
     moment. Element-wise ops (norms, activations, the pillar average,
@@ -292,6 +331,9 @@ def count_macs(model_or_cfg, inputs: dict) -> dict:
     """
     from torch.utils.flop_counter import FlopCounterMode
 
+    if isinstance(model_or_cfg, StudentEnsemble):
+        one = count_macs(model_or_cfg.cfg, inputs)
+        return {k: v * len(model_or_cfg.members) for k, v in one.items()}
     cfg = model_or_cfg.cfg if isinstance(model_or_cfg, FastFlow3D) else model_or_cfg
     with torch.device("meta"):
         model = FastFlow3D(cfg).eval()
