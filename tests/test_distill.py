@@ -200,6 +200,27 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert len(s["invocations"]) == 1 and s["invocations"][0].endswith("| test")
     assert len(again["summary"]["invocations"]) == 2  # both invocations trained (or reused) this checkpoint
 
+    # Another run (another seed) exported together with the first run's student: one graph, their mean flow.
+    from dataclasses import replace
+
+    from flowkit.train.export_onnx import export
+    from flowkit.train.export_stream import load_student
+
+    first_ck = tmp_path / "work" / "checkpoints" / "tiny.pt"
+    cfg2 = replace(cfg, out=tmp_path / "tiny2.onnx", train=replace(cfg.train, seed=1), ensemble_with=(first_ck,))
+    both = run(cfg2)["summary"]
+    assert both["ensemble"]["members"] == 2 and both["ensemble"]["others"][0]["steps"] == 12
+    assert both["student"]["parameters"] == 2 * s["student"]["parameters"]
+    pair = (real_pair_a["pc0"], real_pair_a["pc1"])
+    alone = tmp_path / "tiny2_alone.onnx"
+    export(load_student(tmp_path / "work" / "checkpoints" / "tiny2.pt"), alone)
+    want = (est.predict(*pair) + flowkit.Estimator(alone, num_threads=1).predict(*pair)) / 2
+    got = flowkit.Estimator(cfg2.out, num_threads=1)
+    assert got.meta["model"]["members"] == 2
+    assert np.abs(got.predict(*pair) - want).max() <= 1e-5
+    md2 = cfg2.out.with_suffix(".md").read_text()
+    assert "## Ensemble" in md2 and str(first_ck) in md2 and "the mean of 2 `tiny` students" in md2
+
 
 def test_example_distills_own_unlabelled_logs(tmp_path):
     import importlib.util
@@ -311,6 +332,8 @@ def test_distill_cli_offers_every_student_preset(capsys):
     with pytest.raises(SystemExit):
         distill.build_parser().parse_args(["--student", "huge"])
     assert "invalid choice: 'huge'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--ensemble-with: no such checkpoint"):
+        distill.config_from_args(distill.build_parser().parse_args(["--ensemble-with", "/nonexistent/run.pt"]))
 
 
 def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):

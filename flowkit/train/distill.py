@@ -82,6 +82,9 @@ class DistillConfig:
     teacher_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["eulerflow"]))
     nsfp_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["nsfp"]))
     student: object = "cpu"           # a name in flowkit.train.student.CONFIGS or a FastFlow3DConfig
+    # Finished training checkpoints of other runs (same student config) whose students join this
+    # run's in one exported graph that outputs their mean flow; () exports this run's student alone.
+    ensemble_with: tuple = ()
     train: TrainConfig = field(default_factory=TrainConfig)
     backend: str = "local"            # pseudo-labelling: "local" or "ray"
     ray_address: str | None = None
@@ -228,6 +231,30 @@ def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str)
     invocation = f"{time.strftime('%Y-%m-%d %H:%M:%S')} | {cfg.command}"
     return train(train_samples, val_samples, student, cfg.train, ckpt, data_key=data_key,
                  progress=cfg.progress, log=log, invocation=invocation)
+
+
+def ensemble(model, checkpoints) -> tuple:
+    """This run's student joined by the students of ``checkpoints``; returns ``(StudentEnsemble, info per checkpoint)``.
+
+    A checkpoint trained with a moving average contributes the average, as its own export would.
+    """
+    import torch
+
+    from flowkit.train.export_stream import load_student
+    from flowkit.train.student import StudentEnsemble
+
+    others, info = [], []
+    for path in checkpoints:
+        path = Path(path)
+        others.append(load_student(path))
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        info.append({"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state["state"]["step"],
+                     "weights": "moving average" if state.get("ema") else "last step",
+                     "train_config": state.get("train"), "invocations": state["state"].get("invocations", [])})
+    try:
+        return StudentEnsemble([model, *others]), info
+    except ValueError as exc:
+        raise ValueError(f"--ensemble-with: {exc}") from None
 
 
 def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> dict:
@@ -456,6 +483,9 @@ def run(cfg: DistillConfig) -> dict:
     t0 = time.perf_counter()
     model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
     lap("train", t0)
+    members = []
+    if cfg.ensemble_with:
+        model, members = ensemble(FastFlow3D(student_cfg) if model is None else model, cfg.ensemble_with)
 
     pair0 = D.to_inputs(val_samples[0] if val_samples else train_samples[0], grid)[0]
     data_summary = {
@@ -476,6 +506,8 @@ def run(cfg: DistillConfig) -> dict:
         "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
         "command": cfg.command, "invocations": train_summary["invocations"], "code": _code_version(),
     }
+    if members:
+        summary["ensemble"] = {"members": 1 + len(members), "others": members}
     t0 = time.perf_counter()
     meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)
     lap("export", t0)
@@ -542,6 +574,9 @@ def build_parser():
     p.add_argument("--teacher-config", type=json.loads, default=None, help="JSON overrides of the teacher config")
     p.add_argument("--student", choices=sorted(CONFIGS), default="cpu",
                    help="student size (flowkit.train.student.CONFIGS; default cpu)")
+    p.add_argument("--ensemble-with", type=Path, nargs="+", metavar="CHECKPOINT", default=None,
+                   help="finished training checkpoints (same --student) whose students join this run's: the "
+                        "exported graph outputs their mean flow (one U-Net per member)")
     p.add_argument("--out", type=Path, default=Path("models/zeroflow.onnx"))
     p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
     p.add_argument("--steps", type=int, default=None)
@@ -629,6 +664,11 @@ def config_from_args(args, argv=None) -> DistillConfig:
         if key in overrides and not overrides[key] > 0:
             raise ValueError(f"{flag} must be > 0, got {overrides[key]}")
     cfg.train = replace(train, **overrides)
+    if args.ensemble_with:
+        missing = [str(p) for p in args.ensemble_with if not Path(p).is_file()]
+        if missing:
+            raise ValueError(f"--ensemble-with: no such checkpoint file(s): {missing}")
+        cfg.ensemble_with = tuple(Path(p) for p in args.ensemble_with)
     if cfg.frames < 2:
         raise ValueError(f"--frames must be >= 2, got {cfg.frames}")
     if not 0 < cfg.train_fraction <= 1:

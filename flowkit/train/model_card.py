@@ -43,6 +43,12 @@ def _ratios(reports, student_prefix) -> dict:
     return out
 
 
+def _student_words(summary: dict) -> str:
+    name = summary["student"]["config"]
+    ens = summary.get("ensemble")
+    return f"`{name}` config" if not ens else f"the mean of {ens['members']} `{name}` students (see Ensemble)"
+
+
 def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
     out = Path(cfg.out)
     md_path, json_path = out.with_suffix(".md"), out.with_suffix(".json")
@@ -70,7 +76,7 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
     L = [f"# {out.name}: FastFlow3D student distilled from {summary['teacher']['name']} pseudo-labels", ""]
     L += [f"- File: `{out.name}`, {size_mb:.2f} MB, sha256 `{sha[:16]}...`; self-describing flowkit ONNX "
           f"(`flowkit.Estimator('{shown}')`).",
-          f"- Student: `{summary['student']['config']}` config, {summary['student']['parameters']:,} parameters, "
+          f"- Student: {_student_words(summary)}, {summary['student']['parameters']:,} parameters, "
           f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
           "- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
           "(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
@@ -98,6 +104,16 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         L += ["| step | " + " | ".join(c for c, _ in cols) + " |", "| ---: " * (len(cols) + 1) + "|"]
         L += [f"| {v['step']} | " + " | ".join(_f(v[k], 4) for _, k in cols) + " |" for v in curve]
         L.append("")
+    ens = summary.get("ensemble")
+    if ens:
+        L += ["## Ensemble", "",
+              f"The graph outputs the mean flow of {ens['members']} students of the `{summary['student']['config']}` "
+              "config, run on the same voxelized input. The Data, Training and validation entries above "
+              "describe this run's own student; the others come from these finished checkpoints:", ""]
+        for o in ens["others"]:
+            L += [f"- `{o['checkpoint']}` (sha256 `{o['sha256']}...`): {o['steps']} steps, {o['weights']} weights, "
+                  f"training config `{json.dumps(o['train_config'])}`. Invocations that trained it (time | command):",
+                  "", "```\n" + ("\n".join(o["invocations"]) or "(not recorded)") + "\n```", ""]
     if sim:
         L += [f"## Sim test ({sim[0].pairs} pairs; lower is better)", "", comparison_table(sim), "",
               "Teacher rows on sim data replay outputs computed earlier through the pseudo-label store, so "
