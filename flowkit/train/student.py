@@ -33,7 +33,7 @@ points / pixels of the batch, so batches of several pairs train best.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 from torch import nn
@@ -91,44 +91,24 @@ class FastFlow3DConfig:
         return cls(**d)
 
 
+# CPU class: 0.4 m pillars (256^2, a car is still ~11x5 pillars), a quarter of the
+# encoder width, one stride-1 block per stage: ~88x fewer MACs than "paper"
+# on the real AV2 pair. Widths are multiples of 8 because onnxruntime's
+# CPU convolutions work on blocks of 8/16 channels. ReLU instead of GELU:
+# onnxruntime fuses it into the convolution (measured ~12% less network time).
+_CPU = FastFlow3DConfig(name="cpu", grid=Grid(pillar_size=(0.4, 0.4)), pillar_channels=8,
+                        encoder_channels=(16, 32, 64), encoder_blocks=(1, 1, 1), head_hidden=32, activation="relu")
+
 CONFIGS = {
     # REFERENCE: 0.2 m pillars on a 102.4 m square (512^2), 32 pillar channels, 6,815,619 parameters.
     "paper": FastFlow3DConfig(),
-    # CPU class: 0.4 m pillars (256^2, a car is still ~11x5 pillars), a quarter of the
-    # encoder width, one stride-1 block per stage: ~88x fewer MACs than "paper"
-    # on the real AV2 pair. Widths are multiples of 8 because onnxruntime's
-    # CPU convolutions work on blocks of 8/16 channels. ReLU instead of GELU:
-    # onnxruntime fuses it into the convolution (measured ~12% less network time).
-    "cpu": FastFlow3DConfig(
-        name="cpu",
-        grid=Grid(pillar_size=(0.4, 0.4)),
-        pillar_channels=8,
-        encoder_channels=(16, 32, 64),
-        encoder_blocks=(1, 1, 1),
-        head_hidden=32,
-        activation="relu",
-    ),
-    # Larger CPU students, for the quality/latency trade-off: "cpu" with two stride-1
-    # blocks per stage (a wider receptive field, ~1.2x the training step time on 2 cores),
-    # and "cpu" at twice the width (~4x the convolution MACs, ~3x the step time).
-    "cpu-deep": FastFlow3DConfig(
-        name="cpu-deep",
-        grid=Grid(pillar_size=(0.4, 0.4)),
-        pillar_channels=8,
-        encoder_channels=(16, 32, 64),
-        encoder_blocks=(2, 2, 2),
-        head_hidden=32,
-        activation="relu",
-    ),
-    "cpu-wide": FastFlow3DConfig(
-        name="cpu-wide",
-        grid=Grid(pillar_size=(0.4, 0.4)),
-        pillar_channels=16,
-        encoder_channels=(32, 64, 128),
-        encoder_blocks=(1, 1, 1),
-        head_hidden=32,
-        activation="relu",
-    ),
+    "cpu": _CPU,
+    # Larger CPU students on the same grid (so one cache of training samples serves all three):
+    # two stride-1 blocks per stage (a wider receptive field, ~1.2x the training step time), and
+    # twice the width (~4x the convolution MACs, ~3x the step time). Neither scored better than
+    # "cpu" on held-out sim data at 600 steps (docs/distillation.md, "Held-out sequences").
+    "cpu-deep": replace(_CPU, name="cpu-deep", encoder_blocks=(2, 2, 2)),
+    "cpu-wide": replace(_CPU, name="cpu-wide", pillar_channels=16, encoder_channels=(32, 64, 128)),
 }
 
 
