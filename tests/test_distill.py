@@ -332,6 +332,11 @@ def test_distill_cli_offers_every_student_preset(capsys):
     with pytest.raises(SystemExit):
         distill.build_parser().parse_args(["--student", "huge"])
     assert "invalid choice: 'huge'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--teacher model needs the model file"):
+        distill.config_from_args(distill.build_parser().parse_args(["--teacher", "model"]))
+    with pytest.raises(ValueError, match="no such model file"):
+        distill.config_from_args(distill.build_parser().parse_args(
+            ["--teacher", "model", "--teacher-config", '{"path": "/nonexistent/m.onnx"}']))
     with pytest.raises(ValueError, match="--ensemble-with: no such checkpoint"):
         distill.config_from_args(distill.build_parser().parse_args(["--ensemble-with", "/nonexistent/run.pt"]))
 

@@ -248,3 +248,41 @@ def test_valid_configs_are_kept_as_given():
 
     assert NSFP(lr=1, num_threads=None).config_dict() == {**asdict(NSFPConfig()), "lr": 1, "num_threads": None}
     assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**asdict(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}
+
+
+def test_model_teacher_labels_match_the_model_on_each_pair(tmp_path):
+    """A flowkit model as teacher: each pair is labelled in frame t+1, as Estimator.predict would run it."""
+    pytest.importorskip("onnx")
+    from random_models import cpu_model
+
+    import flowkit
+    from flowkit.train.teachers import ModelTeacher
+
+    model = cpu_model()
+    frames, _ = ego_frames()
+    labels = label_frames(frames, ModelTeacher(path=str(model)))
+    est = flowkit.Estimator(model, num_threads=1)
+    moved = 0
+    for t, lab in enumerate(labels):
+        step = invert_rigid(frames[t + 1].pose) @ frames[t].pose
+        want = est.predict_details(frames[t].points, frames[t + 1].points, ego_motion=step)
+        # Points both sides treat as non-ground (the two ground masks are computed on the same frame).
+        keep = ~lab["ground"] & want.predicted & lab["valid"]
+        assert keep.sum() > 100
+        np.testing.assert_allclose(lab["flow"][keep], want.flow[keep], atol=1e-4)
+        moved += int((np.linalg.norm(want.object_flow[keep], axis=1) > 1e-3).sum())
+    assert moved > 0  # the random network moves points, so the rotation back into each frame is exercised
+
+
+def test_model_teacher_config_is_checked(tmp_path):
+    from flowkit.train.teachers import ModelTeacher
+
+    with pytest.raises(ValueError, match="'path' must name"):
+        ModelTeacher()
+    with pytest.raises(ValueError, match="no such model file"):
+        ModelTeacher(path=str(tmp_path / "missing.onnx"))
+    f = tmp_path / "m.onnx"
+    f.write_bytes(b"x")
+    with pytest.raises(ValueError, match="not the configured"):
+        ModelTeacher(path=str(f), sha256="0" * 64)
+    assert ModelTeacher(path=str(f)).config_dict()["sha256"] == __import__("hashlib").sha256(b"x").hexdigest()

@@ -57,6 +57,9 @@ TEACHER_CONFIGS = {
     # that docs/teachers.md measured to converge on CPU.
     "nsfp": dict(width=128, depth=8, lr=8e-3, max_iters=450, patience=100, min_delta=5e-5, ema=0.9,
                  sample=4096, seed=0),
+    # A flowkit ONNX model as the teacher (self-training); its file is named with
+    # --teacher-config '{"path": "models/zeroflow_ensemble.onnx"}'.
+    "model": dict(),
 }
 # --quick: a smaller field and budget, only to exercise every stage end to end.
 QUICK_TEACHER_CONFIGS = {
@@ -64,6 +67,7 @@ QUICK_TEACHER_CONFIGS = {
                       patience=5, min_delta=1e-4, sample=1024, seed=0),
     "nsfp": dict(width=64, depth=4, lr=8e-3, max_iters=150, patience=50, min_delta=5e-5, ema=0.9,
                  sample=2048, seed=0),
+    "model": dict(),
 }
 
 
@@ -637,6 +641,8 @@ def config_from_args(args, argv=None) -> DistillConfig:
             setattr(cfg, name, value)
     if args.teacher_config is not None:
         cfg.teacher_config.update(_teacher_overrides(args.teacher, args.teacher_config))
+    elif args.teacher == "model":
+        raise ValueError("--teacher model needs the model file: --teacher-config '{\"path\": \"M.onnx\"}'")
     overrides = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
                                               ("max_minutes", args.minutes)) if v is not None}
     if args.no_speed_weighting:
@@ -680,9 +686,9 @@ def _teacher_overrides(teacher: str, overrides) -> dict:
     """``--teacher-config`` as given, after checking it names only fields of the teacher's config with valid values."""
     from dataclasses import fields
 
-    from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
+    from flowkit.train.teachers import EulerFlowConfig, ModelTeacherConfig, NSFPConfig
 
-    config_class = {"eulerflow": EulerFlowConfig, "nsfp": NSFPConfig}[teacher]
+    config_class = {"eulerflow": EulerFlowConfig, "nsfp": NSFPConfig, "model": ModelTeacherConfig}[teacher]
     if not isinstance(overrides, dict):
         raise ValueError(f"--teacher-config must be a JSON object, got {type(overrides).__name__} {overrides!r}")
     known = {f.name for f in fields(config_class)}

@@ -83,6 +83,14 @@ def label_frames(frames, teacher, ground_config: GroundConfig | None = None, tim
     n = len(prep.clouds)
     if getattr(teacher, "name", None) == "eulerflow":
         motion = teacher.fit(prep.clouds, timestamps=timestamps)
+    elif getattr(teacher, "sensor_frame", False):
+        # A network trained in the sensor frame of t+1 (a flowkit model) sees each pair there;
+        # its motion vectors are rotated back into the common frame's axes.
+        motion = []
+        for t in range(n - 1):
+            to_t1 = invert_rigid(prep.to_common[t + 1])
+            m = teacher.fit(transform(to_t1, prep.clouds[t]), transform(to_t1, prep.clouds[t + 1]))
+            motion.append(np.asarray(m, dtype=np.float64) @ prep.to_common[t + 1][:3, :3].T)
     else:
         # Pair teachers see each pair in one frame; its coordinates are the
         # common frame's, which only differs from frame t's by a rigid motion.
