@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-CLASSES = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
+from flowkit.metrics import DYNAMIC_META_CLASSES as CLASSES
+
 
 
 def load_method(spec: str, threads: int):
@@ -81,12 +82,15 @@ def interval(x: np.ndarray) -> str:
 def stored_teacher(store: Path, teacher: str, names: list, frames_of):
     """The teacher's flows stored under ``store`` for ``names`` as an evaluation method, and the names it covers."""
     from flowkit.train.distill import StoredFlow
-    from flowkit.train.pseudolabel import read_labels
+    from flowkit.train.pseudolabel import DONE, read_labels
 
-    done = [n for n in names if (store / n / "_done.json").exists()]
+    done = [n for n in names if (store / n / DONE).exists()]
     method = StoredFlow(f"{teacher} (teacher)")
     for n in done:
-        for frame, lab in zip(frames_of(n), read_labels(store / n)):
+        frames, labels = frames_of(n), read_labels(store / n)
+        if len(labels) != len(frames) - 1:
+            raise ValueError(f"{store / n}: {len(labels)} labelled frames for a sequence of {len(frames)}")
+        for frame, lab in zip(frames, labels):
             method.add(frame.points, lab["flow"])
     return method, done
 
@@ -100,9 +104,12 @@ def main(argv=None) -> int:
     ap.add_argument("--test", type=int, default=12, help="sim TEST sequences (default %(default)s)")
     ap.add_argument("--train", type=int, default=0,
                     help="also score the first N TRAIN sequences against their labels' quality (a fit check, not a test)")
-    ap.add_argument("--teacher", default="eulerflow")
+    ap.add_argument("--teacher", default="eulerflow", choices=("eulerflow", "nsfp", "model"))
+    ap.add_argument("--frames", type=int, default=None,
+                    help="frames per sim sequence, as the work directory was made with (default: the pipeline's)")
     ap.add_argument("--label-teacher", action="store_true",
-                    help="label the test sequences the teacher has not labelled yet (minutes each)")
+                    help="label the test sequences the teacher has not labelled yet (minutes each), with the "
+                         "pipeline's default config for that teacher")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")
@@ -115,16 +122,20 @@ def main(argv=None) -> int:
     missing = [p for m in args.models for p in m.split("+") if not Path(p).is_file()]
     if missing:
         ap.error(f"no such model file(s): {missing}")
+    if args.real_pair is not None and not args.real_pair.is_file():
+        ap.error(f"no such real pair: {args.real_pair}")
+    if args.frames is not None and args.frames < 2:
+        ap.error(f"--frames must be >= 2, got {args.frames}")
 
     from flowkit.io import read_sequence
     from flowkit.metrics import BucketedResult
     from flowkit.train import data as D
 
+    # The frame count must be the work directory's: another count would render its sequences again.
+    frames = D.SIM_FRAMES if args.frames is None else args.frames
     seq_dir = args.work / "sequences"
-    splits = {"val": D.gather_sim("val", args.val, seq_dir), "test": D.gather_sim("test", args.test, seq_dir)}
-    if args.train:
-        # Training data, to tell generalisation from fitting; never a test figure.
-        splits["train"] = D.gather_sim("train", args.train, seq_dir)
+    counts = {"val": args.val, "test": args.test, "train": args.train}  # train: a fit check, never a test figure
+    splits = {split: D.gather_sim(split, n, seq_dir, frames) for split, n in counts.items() if n}
     cache = {}
 
     def frames_of(name):
@@ -132,8 +143,6 @@ def main(argv=None) -> int:
             cache[name] = read_sequence(next(s[name] for s in splits.values() if name in s))
         return cache[name]
 
-    if args.real_pair is not None and not args.real_pair.is_file():
-        ap.error(f"no such real pair: {args.real_pair}")
     if args.label_teacher:
         from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label
 
@@ -155,7 +164,7 @@ def main(argv=None) -> int:
         boot = bootstrap(results, args.bootstrap)
         ref = next(iter(boot.values()))
         print("| model | " + " | ".join(CLASSES) + " | **mean Dyn. Norm. EPE** | interval | vs first | Static EPE (m) |")
-        print("| --- |" + " ---: |" * (len(CLASSES) + 5))
+        print("| --- |" + " ---: |" * (len(CLASSES) + 4))
         for k, r in results.items():
             p = BucketedResult.pool(r)
             cells = " | ".join(f"{p.per_class[c][1]:.3f}" for c in CLASSES)

@@ -288,7 +288,7 @@ def _rss_child(model: str, inputs: str, threads: str, runs: str) -> None:
 # ----------------------------------------------------------------------------- models
 
 def export_random(config: str, path, *, stream: bool = False, seed: int = 0) -> Path:
-    """Export a FastFlow3D ``config`` ('paper', 'cpu') with random weights to ``path`` (needs torch).
+    """Export a FastFlow3D ``config`` (a name in ``flowkit.train.student.CONFIGS``) with random weights to ``path`` (needs torch).
 
     For latency and memory the weights do not matter, only the architecture.
     BatchNorm statistics are randomized too, so the graph is not degenerate.

@@ -220,6 +220,11 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert np.abs(got.predict(*pair) - want).max() <= 1e-5
     md2 = cfg2.out.with_suffix(".md").read_text()
     assert "## Ensemble" in md2 and str(first_ck) in md2 and "the mean of 2 `tiny` students" in md2
+    # A member of another student config is refused before any work is done.
+    other = replace(cfg2, out=tmp_path / "tiny3.onnx", student=replace(TINY_STUDENT, name="tiny3", head_hidden=16))
+    with pytest.raises(ValueError, match="--ensemble-with: .* holds a 'tiny' student"):
+        run(other)
+    assert not (tmp_path / "work" / "checkpoints" / "tiny3.pt").exists()
 
 
 def test_example_distills_own_unlabelled_logs(tmp_path):

@@ -86,6 +86,8 @@ def test_ensemble_size_and_checks():
         StudentEnsemble([a, _student(3, "cpu-deep")])
     with pytest.raises(TypeError, match="member 1 must be a FastFlow3D"):
         StudentEnsemble([a, torch.nn.Linear(3, 3)])
+    with pytest.raises(TypeError, match="member 0 must be a FastFlow3D, got StudentEnsemble"):
+        StudentEnsemble([ens, a])
 
 
 def test_metadata_members_must_be_a_count(files):

@@ -237,6 +237,19 @@ def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str)
                  progress=cfg.progress, log=log, invocation=invocation)
 
 
+def _checkpoint_student(path):
+    """The FastFlow3DConfig a training checkpoint holds (ValueError naming the file when it holds none)."""
+    import torch
+
+    from flowkit.train.student import FastFlow3DConfig
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = (ck.get("student") or ck.get("config")) if isinstance(ck, dict) else None
+    if cfg is None:
+        raise ValueError(f"--ensemble-with: {path} is not a training checkpoint (no student config)")
+    return FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
+
+
 def ensemble(model, checkpoints) -> tuple:
     """This run's student joined by the students of ``checkpoints``; returns ``(StudentEnsemble, info per checkpoint)``.
 
@@ -251,10 +264,11 @@ def ensemble(model, checkpoints) -> tuple:
     for path in checkpoints:
         path = Path(path)
         others.append(load_student(path))
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        info.append({"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state["state"]["step"],
-                     "weights": "moving average" if state.get("ema") else "last step",
-                     "train_config": state.get("train"), "invocations": state["state"].get("invocations", [])})
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        state = ck.get("state") or {}  # exported-weights files carry no training state
+        info.append({"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state.get("step"),
+                     "weights": "moving average" if ck.get("ema") else "last step",
+                     "train_config": ck.get("train"), "invocations": state.get("invocations", [])})
     try:
         return StudentEnsemble([model, *others]), info
     except ValueError as exc:
@@ -453,7 +467,7 @@ def latency(cfg: DistillConfig, runs: int = 7) -> dict:
 # -- the whole pipeline --------------------------------------------------------------------------------
 def run(cfg: DistillConfig) -> dict:
     """All stages; returns the summary that the model card is written from."""
-    from flowkit.train.student import FastFlow3D, count_macs, count_parameters, to_tensors
+    from flowkit.train.student import count_macs, count_parameters, to_tensors
 
     t_start = time.perf_counter()
     times = {}
@@ -464,6 +478,11 @@ def run(cfg: DistillConfig) -> dict:
         times[name] = round(time.perf_counter() - t0, 1)
         _log(f"{name} done in {times[name]:.1f} s")
 
+    for path in cfg.ensemble_with:  # before any work: a member of another config could only fail after training
+        member_cfg = _checkpoint_student(path)
+        if member_cfg != student_cfg:
+            raise ValueError(f"--ensemble-with: {path} holds a {member_cfg.name!r} student "
+                             f"({member_cfg.to_dict()}), not this run's {student_cfg.name!r} ({student_cfg.to_dict()})")
     t0 = time.perf_counter()
     train_seq, val_seq, test_seq = gather(cfg)
     overlap = set(train_seq) & (set(val_seq) | set(test_seq))
@@ -489,7 +508,7 @@ def run(cfg: DistillConfig) -> dict:
     lap("train", t0)
     members = []
     if cfg.ensemble_with:
-        model, members = ensemble(FastFlow3D(student_cfg) if model is None else model, cfg.ensemble_with)
+        model, members = ensemble(model, cfg.ensemble_with)
 
     pair0 = D.to_inputs(val_samples[0] if val_samples else train_samples[0], grid)[0]
     data_summary = {
@@ -513,7 +532,7 @@ def run(cfg: DistillConfig) -> dict:
     if members:
         summary["ensemble"] = {"members": 1 + len(members), "others": members}
     t0 = time.perf_counter()
-    meta = export_model(cfg, FastFlow3D(student_cfg) if model is None else model, _jsonable(summary), test_seq)
+    meta = export_model(cfg, model, _jsonable(summary), test_seq)
     lap("export", t0)
 
     t0 = time.perf_counter()

@@ -390,7 +390,7 @@ def main(argv=None) -> int:
                     "for flowkit.stream.FlowStream.")
     parser.add_argument("source", help="an exported model X.onnx (its weights are carried over; writes next to it), "
                         "a training checkpoint (.pt, flowkit.train.train_loop), or a config name "
-                        "('paper', 'cpu') for random weights")
+                        "(a name in flowkit.train.student.CONFIGS, e.g. 'cpu') for random weights")
     parser.add_argument("-o", "--output", help="path of the one-graph model the pair belongs to, e.g. "
                         "models/zeroflow.onnx (needed unless SOURCE is an .onnx file)")
     args = parser.parse_args(argv)

@@ -270,10 +270,11 @@ class StudentEnsemble(nn.Module):
         members = list(members)
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least 2 students, got {len(members)}")
+        for i, m in enumerate(members):
+            if not isinstance(m, FastFlow3D):  # also refuses a nested ensemble
+                raise TypeError(f"ensemble member {i} must be a FastFlow3D, got {type(m).__name__}")
         cfg = members[0].cfg
         for i, m in enumerate(members[1:], 1):
-            if not isinstance(m, FastFlow3D):
-                raise TypeError(f"ensemble member {i} must be a FastFlow3D, got {type(m).__name__}")
             if m.cfg != cfg:
                 raise ValueError(f"ensemble members must share one config (grid and sizes): member {i} is "
                                  f"{m.cfg.name!r} {m.cfg.to_dict()}, member 0 {cfg.name!r} {cfg.to_dict()}")
