@@ -220,6 +220,20 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert np.abs(got.predict(*pair) - want).max() <= 1e-5
     md2 = cfg2.out.with_suffix(".md").read_text()
     assert "## Ensemble" in md2 and str(first_ck) in md2 and "the mean of 2 `tiny` students" in md2
+    # Self-training: the first run's model labels the data; EulerFlow's stored test outputs stay in the table.
+    from flowkit.train.distill import gather, label
+
+    test_seq = gather(cfg)[2]
+    label(cfg, test_seq, "eulerflow", dict(TINY_TEACHER), tmp_path / "work" / "eval" / "eulerflow")
+    cfg4 = replace(cfg, out=tmp_path / "tiny_self.onnx", teacher="model", teacher_config={"path": str(out)},
+                   eval_teachers=True, nsfp_stride=0, real_pair=None)
+    run(cfg4)
+    card4 = json.loads(cfg4.out.with_suffix(".json").read_text())
+    rows = {r["method"] for r in card4["sim_test"]["reports"]}
+    assert {"tiny_self (ONNX student)", "model (teacher)", "eulerflow (stored)"} <= rows
+    assert card4["summary"]["teacher"]["config"]["path"] == str(out)
+    assert (tmp_path / "work" / "labels" / "model" / "sim-train-0000000" / "_done.json").exists()
+
     # A member of another student config is refused before any work is done.
     other = replace(cfg2, out=tmp_path / "tiny3.onnx", student=replace(TINY_STUDENT, name="tiny3", head_hidden=16))
     with pytest.raises(ValueError, match="--ensemble-with: .* holds a 'tiny' student"):

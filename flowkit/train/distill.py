@@ -361,7 +361,7 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     from flowkit import baselines
     from flowkit.evaluation import pairs_from_frames, pairs_from_real
     from flowkit.io import read_sequence
-    from flowkit.train.pseudolabel import read_labels
+    from flowkit.train.pseudolabel import DONE, read_labels
 
     est = flowkit.Estimator(cfg.out, num_threads=2)
     student_key = _file_hash(cfg.out)
@@ -384,6 +384,17 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
                 for t, lab in enumerate(read_labels(store / name)):
                     stored.add(frames[t].points, lab["flow"])
             methods.append((stored.__name__, stored, _hash([_stored_key(store / n) for n in test_seq])))
+            if cfg.teacher == "model":
+                # Self-training: the model that labelled was itself distilled, so EulerFlow's outputs on
+                # the same test data, where the work directory has them, stay the reference the student
+                # is judged against. Nothing new is fitted for them.
+                ref_store = Path(cfg.work) / "eval" / "eulerflow"
+                if all((ref_store / n / DONE).exists() for n in test_seq):
+                    ref_flow = StoredFlow("eulerflow (stored)")
+                    for name, frames in seq_frames.items():
+                        for t, lab in enumerate(read_labels(ref_store / name)):
+                            ref_flow.add(frames[t].points, lab["flow"])
+                    methods.append((ref_flow.__name__, ref_flow, _hash([_stored_key(ref_store / n) for n in test_seq])))
         methods += [("zero flow", baselines.zero_flow, "zero"), ("nearest neighbour", baselines.nearest_neighbor_flow, "nn")]
         if cfg.eval_icp:
             methods.append(("ICP", baselines.icp_flow, "icp"))
