@@ -232,6 +232,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     rows = {r["method"] for r in card4["sim_test"]["reports"]}
     assert {"tiny_self (ONNX student)", "model (teacher)", "eulerflow (stored)"} <= rows
     assert card4["summary"]["teacher"]["config"]["path"] == str(out)
+    assert "distilled from `tiny.onnx` (a flowkit model as teacher: self-training) pseudo-labels" in \
+        cfg4.out.with_suffix(".md").read_text()
     assert (tmp_path / "work" / "labels" / "model" / "sim-train-0000000" / "_done.json").exists()
 
     # A member of another student config is refused before any work is done.

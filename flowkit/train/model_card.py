@@ -43,6 +43,12 @@ def _ratios(reports, student_prefix) -> dict:
     return out
 
 
+def _teacher_words(teacher: dict) -> str:
+    if teacher["name"] != "model":
+        return teacher["name"]
+    return f"`{Path(teacher['config']['path']).name}` (a flowkit model as teacher: self-training)"
+
+
 def _student_words(summary: dict) -> str:
     name = summary["student"]["config"]
     ens = summary.get("ensemble")
@@ -73,14 +79,15 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         shown = out.resolve().relative_to(Path.cwd().resolve()).as_posix()
     except ValueError:
         shown = f"models/{out.name}" if out.parent.name == "models" else out.as_posix()
-    L = [f"# {out.name}: FastFlow3D student distilled from {summary['teacher']['name']} pseudo-labels", ""]
+    teacher = _teacher_words(summary["teacher"])
+    L = [f"# {out.name}: FastFlow3D student distilled from {teacher} pseudo-labels", ""]
     L += [f"- File: `{out.name}`, {size_mb:.2f} MB, sha256 `{sha[:16]}...`; self-describing flowkit ONNX "
           f"(`flowkit.Estimator('{shown}')`).",
           f"- Student: {_student_words(summary)}, {summary['student']['parameters']:,} parameters, "
           f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
           "- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
           "(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
-          f"- Labels: none. Trained only on {summary['teacher']['name']} pseudo-labels (ZeroFlow recipe).", ""]
+          f"- Labels: none. Trained only on {teacher} pseudo-labels (ZeroFlow recipe).", ""]
     L += ["## Data", "",
           f"- Source: {d['source']}; {len(d['train_sequences'])} train sequences "
           f"({d['train_pairs']} pairs, mean {d['train_points_per_pair_mean']:.0f} non-ground points per cloud), "
