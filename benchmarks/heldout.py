@@ -81,18 +81,11 @@ def interval(x: np.ndarray) -> str:
 
 def stored_teacher(store: Path, teacher: str, names: list, frames_of):
     """The teacher's flows stored under ``store`` for ``names`` as an evaluation method, and the names it covers."""
-    from flowkit.train.distill import StoredFlow
-    from flowkit.train.pseudolabel import DONE, read_labels
+    from flowkit.train.distill import stored_method
+    from flowkit.train.pseudolabel import DONE
 
     done = [n for n in names if (store / n / DONE).exists()]
-    method = StoredFlow(f"{teacher} (teacher)")
-    for n in done:
-        frames, labels = frames_of(n), read_labels(store / n)
-        if len(labels) != len(frames) - 1:
-            raise ValueError(f"{store / n}: {len(labels)} labelled frames for a sequence of {len(frames)}")
-        for frame, lab in zip(frames, labels):
-            method.add(frame.points, lab["flow"])
-    return method, done
+    return stored_method(f"{teacher} (teacher)", store, {n: frames_of(n) for n in done})[1], done
 
 
 def main(argv=None) -> int:

@@ -237,42 +237,33 @@ def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str)
                  progress=cfg.progress, log=log, invocation=invocation)
 
 
-def _checkpoint_student(path):
-    """The FastFlow3DConfig a training checkpoint holds (ValueError naming the file when it holds none)."""
-    import torch
+def ensemble_members(checkpoints, student_cfg) -> tuple:
+    """The students of ``checkpoints`` and a summary of each: ``([FastFlow3D], [info])``.
 
-    from flowkit.train.student import FastFlow3DConfig
-
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = (ck.get("student") or ck.get("config")) if isinstance(ck, dict) else None
-    if cfg is None:
-        raise ValueError(f"--ensemble-with: {path} is not a training checkpoint (no student config)")
-    return FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
-
-
-def ensemble(model, checkpoints) -> tuple:
-    """This run's student joined by the students of ``checkpoints``; returns ``(StudentEnsemble, info per checkpoint)``.
-
-    A checkpoint trained with a moving average contributes the average, as its own export would.
+    Loaded before any work, so a member of another config than ``student_cfg``
+    is refused up front. A checkpoint trained with a moving average contributes
+    the average, as its own export would.
     """
     import torch
 
-    from flowkit.train.export_stream import load_student
-    from flowkit.train.student import StudentEnsemble
+    from flowkit.train.export_stream import student_from_checkpoint
 
-    others, info = [], []
-    for path in checkpoints:
-        path = Path(path)
-        others.append(load_student(path))
+    students, info = [], []
+    for path in map(Path, checkpoints):
         ck = torch.load(path, map_location="cpu", weights_only=False)
+        try:
+            student = student_from_checkpoint(ck, path)
+        except ValueError as exc:
+            raise ValueError(f"--ensemble-with: {exc}") from None
+        if student.cfg != student_cfg:
+            raise ValueError(f"--ensemble-with: {path} holds a {student.cfg.name!r} student "
+                             f"({student.cfg.to_dict()}), not this run's {student_cfg.name!r} ({student_cfg.to_dict()})")
         state = ck.get("state") or {}  # exported-weights files carry no training state
+        students.append(student)
         info.append({"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state.get("step"),
                      "weights": "moving average" if ck.get("ema") else "last step",
                      "train_config": ck.get("train"), "invocations": state.get("invocations", [])})
-    try:
-        return StudentEnsemble([model, *others]), info
-    except ValueError as exc:
-        raise ValueError(f"--ensemble-with: {exc}") from None
+    return students, info
 
 
 def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> dict:
@@ -331,6 +322,20 @@ def teacher_method(name: str, config: dict):
     return method
 
 
+def stored_method(name: str, store: Path, seq_frames: dict) -> tuple:
+    """``(name, StoredFlow, cache key)`` replaying the labels in ``store`` for the sequences ``seq_frames``."""
+    from flowkit.train.pseudolabel import read_labels
+
+    stored = StoredFlow(name)
+    for seq, frames in seq_frames.items():
+        labels = read_labels(store / seq)
+        if len(labels) != len(frames) - 1:
+            raise ValueError(f"{store / seq}: {len(labels)} labelled frames for a sequence of {len(frames)}")
+        for frame, lab in zip(frames, labels):
+            stored.add(frame.points, lab["flow"])
+    return name, stored, _hash([_stored_key(store / n) for n in seq_frames])
+
+
 def _cached_report(cfg: DistillConfig, tag: str, key: str, compute):
     """An EvalReport from ``work/eval/reports`` when its key matches, else computed and stored."""
     path = Path(cfg.work) / "eval" / "reports" / f"{tag}.pkl"
@@ -379,22 +384,13 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
             # The teacher labels each whole test sequence (it is a sequence method) through the store.
             store = Path(cfg.work) / "eval" / cfg.teacher
             label(cfg, test_seq, cfg.teacher, cfg.teacher_config, store)
-            stored = StoredFlow(f"{cfg.teacher} (teacher)")
-            for name, frames in seq_frames.items():
-                for t, lab in enumerate(read_labels(store / name)):
-                    stored.add(frames[t].points, lab["flow"])
-            methods.append((stored.__name__, stored, _hash([_stored_key(store / n) for n in test_seq])))
-            if cfg.teacher == "model":
+            methods.append(stored_method(f"{cfg.teacher} (teacher)", store, seq_frames))
+            ref_store = Path(cfg.work) / "eval" / "eulerflow"
+            if cfg.teacher == "model" and all((ref_store / n / DONE).exists() for n in test_seq):
                 # Self-training: the model that labelled was itself distilled, so EulerFlow's outputs on
                 # the same test data, where the work directory has them, stay the reference the student
                 # is judged against. Nothing new is fitted for them.
-                ref_store = Path(cfg.work) / "eval" / "eulerflow"
-                if all((ref_store / n / DONE).exists() for n in test_seq):
-                    ref_flow = StoredFlow("eulerflow (stored)")
-                    for name, frames in seq_frames.items():
-                        for t, lab in enumerate(read_labels(ref_store / name)):
-                            ref_flow.add(frames[t].points, lab["flow"])
-                    methods.append((ref_flow.__name__, ref_flow, _hash([_stored_key(ref_store / n) for n in test_seq])))
+                methods.append(stored_method("eulerflow (stored)", ref_store, seq_frames))
         methods += [("zero flow", baselines.zero_flow, "zero"), ("nearest neighbour", baselines.nearest_neighbor_flow, "nn")]
         if cfg.eval_icp:
             methods.append(("ICP", baselines.icp_flow, "icp"))
@@ -489,11 +485,7 @@ def run(cfg: DistillConfig) -> dict:
         times[name] = round(time.perf_counter() - t0, 1)
         _log(f"{name} done in {times[name]:.1f} s")
 
-    for path in cfg.ensemble_with:  # before any work: a member of another config could only fail after training
-        member_cfg = _checkpoint_student(path)
-        if member_cfg != student_cfg:
-            raise ValueError(f"--ensemble-with: {path} holds a {member_cfg.name!r} student "
-                             f"({member_cfg.to_dict()}), not this run's {student_cfg.name!r} ({student_cfg.to_dict()})")
+    others, members = ensemble_members(cfg.ensemble_with, student_cfg)
     t0 = time.perf_counter()
     train_seq, val_seq, test_seq = gather(cfg)
     overlap = set(train_seq) & (set(val_seq) | set(test_seq))
@@ -517,9 +509,10 @@ def run(cfg: DistillConfig) -> dict:
     t0 = time.perf_counter()
     model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
     lap("train", t0)
-    members = []
-    if cfg.ensemble_with:
-        model, members = ensemble(model, cfg.ensemble_with)
+    if others:
+        from flowkit.train.student import StudentEnsemble
+
+        model = StudentEnsemble([model, *others])
 
     pair0 = D.to_inputs(val_samples[0] if val_samples else train_samples[0], grid)[0]
     data_summary = {

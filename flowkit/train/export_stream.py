@@ -412,17 +412,23 @@ def load_student(checkpoint) -> FastFlow3D:
     A checkpoint trained with a moving average of the weights gives the average,
     as the pipeline's one-graph export does.
     """
-    from flowkit.train.student import CONFIGS, FastFlow3DConfig
-    from flowkit.train.train_loop import averaged_weights
+    from flowkit.train.student import CONFIGS
 
     if str(checkpoint) in CONFIGS:
         torch.manual_seed(0)
         return FastFlow3D(str(checkpoint)).eval()
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    return student_from_checkpoint(torch.load(checkpoint, map_location="cpu", weights_only=False), checkpoint)
+
+
+def student_from_checkpoint(state, source) -> FastFlow3D:
+    """The student of a loaded checkpoint dict (``source`` names it in errors)."""
+    from flowkit.train.student import FastFlow3DConfig
+    from flowkit.train.train_loop import averaged_weights
+
     # Training checkpoints (flowkit.train.train_loop) store the config under "student".
     cfg = (state.get("student") or state.get("config")) if isinstance(state, dict) else None
     if cfg is None or "model" not in state:
-        raise ValueError(f"{checkpoint}: expected a training checkpoint with 'student' (config) and 'model' (state dict)")
+        raise ValueError(f"{source}: expected a training checkpoint with 'student' (config) and 'model' (state dict)")
     cfg = FastFlow3DConfig.from_dict(cfg) if isinstance(cfg, dict) else cfg
     model = FastFlow3D(cfg)
     # Trained with a moving average (--ema): that average is what the one-graph export holds.

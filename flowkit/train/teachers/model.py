@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.geometry import as_points, finite_rows
+from flowkit.geometry import as_points, describe, finite_rows
 
 
 @dataclass
@@ -38,7 +38,7 @@ class ModelTeacherConfig:
         if self.sha256 is not None and self.sha256 != digest:
             raise ValueError(f"model teacher: {self.path} has sha256 {digest[:16]}..., "
                              f"not the configured {self.sha256[:16]}...")
-        # The hash, not the path, is what identifies the labels' source.
+        # Stored with the config, so the label hash changes when the file does.
         self.sha256 = digest
         self.path = str(self.path)
 
@@ -63,8 +63,8 @@ class ModelTeacher:
             # The clouds arrive with the ground already removed, as the model's own input would be.
             self._est = flowkit.Estimator(self.config.path, num_threads=self.config.num_threads, remove_ground=False)
         src = as_points(pc_t, "pc_t")[:, :3].astype(np.float32)
-        dst = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
-        dst = dst[finite_rows(dst)]
+        dst_all = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
+        dst = dst_all[finite_rows(dst_all)]
         if len(dst) == 0:
-            raise ValueError(f"pc_t1 has no finite points (shape {np.shape(pc_t1)})")
+            raise ValueError(f"pc_t1 has no finite points ({describe(dst_all)})")
         return self._est.predict(src, dst)
