@@ -103,6 +103,8 @@ def main(argv=None) -> int:
     ap.add_argument("--label-teacher", action="store_true",
                     help="label the test sequences the teacher has not labelled yet (minutes each), with the "
                          "pipeline's default config for that teacher")
+    ap.add_argument("--backend", choices=("local", "ray"), default="local",
+                    help="--label-teacher's pseudo-labelling backend (ray: one worker per core)")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")
@@ -139,7 +141,7 @@ def main(argv=None) -> int:
     if args.label_teacher:
         from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label
 
-        cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True)
+        cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True, backend=args.backend)
         label(cfg, splits["test"], args.teacher, dict(TEACHER_CONFIGS[args.teacher]), args.work / "eval" / args.teacher)
 
     names = {m: "+".join(Path(p).stem for p in m.split("+")) for m in args.models}
