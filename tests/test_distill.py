@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -244,14 +243,10 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
 
 
 def test_example_distills_own_unlabelled_logs(tmp_path):
-    import importlib.util
-
     import flowkit
+    from scripts import load_script
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "distill_own_logs.py"
-    spec = importlib.util.spec_from_file_location("distill_own_logs", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("examples/distill_own_logs.py")
     out = tmp_path / "mine.onnx"
     assert mod.main(["--tiny", "--logs", str(tmp_path / "logs"), "--out", str(out)]) == 0
     est = flowkit.Estimator(out, num_threads=1)

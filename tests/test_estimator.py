@@ -292,14 +292,9 @@ def test_range_crop_happens_after_ego_compensation(models):
 
 
 def _latency_module():
-    import importlib.util
-    from pathlib import Path
+    from scripts import load_script
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
-    spec = importlib.util.spec_from_file_location("latency_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/latency.py")
 
 
 def test_latency_benchmark_model_specs_and_pair(real_pair_a):

@@ -1,22 +1,15 @@
 """The custom-data example runs end to end on files written like a logger's (no poses)."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from flowkit.geometry import invert_rigid, rigid_flow
-
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "custom_data_no_poses.py"
+from scripts import load_script
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("custom_data_no_poses", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("examples/custom_data_no_poses.py")
 
 
 def test_kitti_bin_drive_with_baseline(tmp_path, capsys):

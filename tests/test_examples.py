@@ -1,22 +1,16 @@
 """The examples run, made short through their command-line arguments."""
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
 from random_models import cpu_model
-
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+from scripts import load_script
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"examples/{name}.py")
 
 
 def test_robotics_loop_counts_every_sweep(capsys):

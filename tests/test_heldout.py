@@ -1,22 +1,16 @@
 """benchmarks/heldout.py: the held-out scoring script runs end to end and its ratios mean what they say."""
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
 from random_models import cpu_model
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "heldout.py"
+from scripts import load_script
 
 
 def _heldout():
-    spec = importlib.util.spec_from_file_location("heldout", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/heldout.py")
 
 
 def test_heldout_scores_models_and_ensembles_on_val_and_test(tmp_path, capsys):

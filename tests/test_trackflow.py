@@ -514,14 +514,11 @@ def test_giou_matrix_matches_a_dense_reference():
 
 
 def test_quality_benchmark_runs_on_the_val_split(tmp_path, capsys):
-    import importlib.util
     import json
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "trackflow.py"
-    spec = importlib.util.spec_from_file_location("trackflow_benchmark", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    from scripts import load_script
+
+    bench = load_script("benchmarks/trackflow.py")
     out = tmp_path / "val.json"
     assert bench.main(["quality", "--split", "val", "--sequences", "1", "--frames", "2", "--sim-only",
                        "--out", str(out)]) == 0
