@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -414,3 +415,28 @@ def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
 
     streamed = load_student(ck).state_dict()
     assert torch.allclose(streamed[name], expected[name], atol=1e-6)
+
+
+def test_time_budget_follows_the_speed_after_a_slow_start(tmp_path, exact_samples, monkeypatch):
+    # A fake clock advanced by each step's batch: seconds per step from a schedule.
+    clock = {"t": 0.0, "steps": 0, "cost": None}
+    real_batch = L.batch_tensors
+
+    def timed_batch(*args, **kwargs):
+        clock["t"] += clock["cost"](clock["steps"])
+        clock["steps"] += 1
+        return real_batch(*args, **kwargs)
+
+    monkeypatch.setattr(L, "batch_tensors", timed_batch)
+    monkeypatch.setattr(L, "time", SimpleNamespace(perf_counter=lambda: clock["t"]))
+    cfg = L.TrainConfig(steps=150, batch_size=1, warmup=1, val_every=1000, checkpoint_every=1000, num_threads=1,
+                        bf16=False, max_minutes=1.0)
+    # The first 10 steps take 1 s each (a busy machine), the rest 0.01 s. Judged by the first 10
+    # alone, the 1-minute budget fits 54 steps; at the mean speed after 30 it fits all 150.
+    clock["cost"] = lambda k: 1.0 if k < 10 else 0.01
+    _, summary = L.train(exact_samples, [], TINY_STUDENT, cfg, tmp_path / "ck.pt", progress=False)
+    assert summary["steps"] == 150
+    # A speed that cannot meet the budget still stops the run early: 0.5 s per step throughout.
+    clock.update(t=0.0, steps=0, cost=lambda k: 0.5)
+    _, summary = L.train(exact_samples, [], TINY_STUDENT, cfg, tmp_path / "ck2.pt", progress=False)
+    assert summary["steps"] == int(0.9 * 60 / 0.5)

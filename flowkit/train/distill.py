@@ -608,7 +608,8 @@ def build_parser():
     p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--minutes", type=float, default=None,
-                   help="training time budget: after 10 steps the step count is cut to what fits")
+                   help="training time budget: the step count is cut to what fits at the measured speed "
+                        "(re-estimated every 10 steps)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--no-speed-weighting", action="store_true")

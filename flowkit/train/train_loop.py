@@ -10,7 +10,8 @@ are set to zero first, so the teacher's small phantom motion on static
 structure is not learnt as noise.
 
 Schedule: AdamW with a linear warm-up and a cosine decay to 5% of the peak
-learning rate. Sampling: each step draws ``batch_size`` pairs from a fresh
+learning rate, over the invocation's step count (with a time budget, its running
+estimate). Sampling: each step draws ``batch_size`` pairs from a fresh
 permutation of all training pairs (every pair once per epoch).
 
 Optionally (``ema_decay``) an exponential moving average of the weights and
@@ -66,7 +67,7 @@ class TrainConfig:
     # step count (0.999 for runs of several thousand steps, 0.99 for a few hundred).
     ema_decay: float = 0.0
     bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
-    max_minutes: float | None = None  # time budget of one invocation: after 10 steps, cut ``steps`` to what fits
+    max_minutes: float | None = None  # time budget of one invocation: ``steps`` cut to what fits, re-estimated every 10 steps
     val_every: int = 250
     checkpoint_every: int = 100
     seed: int = 0
@@ -225,7 +226,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
 
     model.train()
     # The step count of this invocation: cfg.steps, or with a time budget what fits in it at the
-    # speed measured over its first 10 steps (so a resumed run can be given a new budget).
+    # speed measured since its first step (so a resumed run can be given a new budget).
     state["total"] = cfg.steps
     first, t_first = state["step"], None
     bar = tqdm(total=state["total"], initial=state["step"], desc="train student", disable=not progress)
@@ -253,12 +254,15 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             state["history"].append(float(loss.detach()))
             state["step"] = step + 1
             state["seconds"] = time.perf_counter() - t0
-            if cfg.max_minutes is not None and state["step"] == first + 10:
-                # Budget from the measured speed; the 10% margin roughly covers validation passes
-                # (with ema_decay each validation runs twice, so such runs end a little later).
-                per_step = (time.perf_counter() - t_first) / 10
+            done_here = state["step"] - first
+            if cfg.max_minutes is not None and done_here % 10 == 0:
+                # Budget from the mean speed of this invocation so far, every 10 steps: on a shared
+                # machine the first steps alone can be several times slower or faster than the
+                # rest. The 10% margin roughly covers validation passes (with ema_decay each
+                # validation runs twice, so such runs end a little later).
+                per_step = (time.perf_counter() - t_first) / done_here
                 fits = int(0.9 * cfg.max_minutes * 60 / per_step)
-                state["total"] = max(first + 10, min(cfg.steps, first + fits))
+                state["total"] = max(state["step"], min(cfg.steps, first + fits))
                 bar.total = state["total"]
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(state['history'][-20:]):.4f}")
