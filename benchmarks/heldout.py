@@ -22,7 +22,10 @@ the sequences support.
 A model written ``A.onnx+B.onnx`` is the ensemble of those students: the mean of
 their ``predict`` outputs (a measurement of what averaging would give; each member
 runs its own preprocessing, so its latency is the sum of the members').
-``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
+``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
+sequences whose NSFP fits the distillation's evaluation has stored
+(``WORK/eval/nsfp``, the pipeline's ``--nsfp-stride``), with an interval over
+those sequences. ``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
 the first N TRAIN sequences too, with the pseudo-labels themselves as the teacher row:
 a student that matches its labels there but not on TEST generalises, rather than fits,
 badly.
@@ -52,12 +55,14 @@ def load_method(spec: str, threads: int):
     return mean_flow
 
 
-def per_sequence(method, sequences: dict, name: str, frames_of) -> list:
-    """One BucketedResult per sequence (in ``sequences`` order)."""
+def per_sequence(method, sequences, name: str, frames_of, stride: int = 1) -> list:
+    """One BucketedResult per sequence (in ``sequences`` order), on every ``stride``-th pair."""
     from flowkit.evaluation import evaluate, pairs_from_frames
 
-    return [evaluate(method, list(pairs_from_frames(frames_of(seq), name=seq)), name=name).bucketed
-            for seq in sequences]
+    def pairs(seq):
+        return [p for p in pairs_from_frames(frames_of(seq), name=seq) if int(p.name.rsplit("/", 1)[1]) % stride == 0]
+
+    return [evaluate(method, pairs(seq), name=name).bucketed for seq in sequences]
 
 
 def bootstrap(results: dict, draws: int, seed: int = 0) -> dict:
@@ -88,6 +93,36 @@ def stored_teacher(store: Path, teacher: str, names: list, frames_of):
     return stored_method(f"{teacher} (teacher)", store, {n: frames_of(n) for n in done})[1], done
 
 
+def stored_nsfp(store: Path, names: list, frames_of, stride: int):
+    """NSFP's stored fits on every ``stride``-th pair as an evaluation method, and the sequences it covers."""
+    from flowkit.train.distill import StoredFlow
+    from flowkit.train.pseudolabel import DONE, read_labels
+
+    nsfp, done = StoredFlow("nsfp"), []
+    for n in names:
+        frames = frames_of(n)
+        keys = [f"{n}-{t:06d}" for t in range(0, len(frames) - 1, stride)]
+        if all((store / k / DONE).exists() for k in keys):  # the pipeline stores one pair per entry
+            done.append(n)
+            for k, t in zip(keys, range(0, len(frames) - 1, stride)):
+                nsfp.add(frames[t].points, read_labels(store / k)[0]["flow"])
+    return nsfp, done
+
+
+def ratio_table(results: dict, ref_name: str, draws: int) -> None:
+    """Each model's pooled score over the reference method's, with a bootstrap interval over sequences."""
+    from flowkit.metrics import BucketedResult
+
+    boot = bootstrap(results, draws, seed=1)
+    ref = BucketedResult.pool(results[ref_name]).mean_dynamic_norm_epe
+    print(f"| model | mean Dyn. Norm. EPE | / {ref_name} | interval |")
+    print("| --- | ---: | ---: | ---: |")
+    for k, r in results.items():
+        if k != ref_name:
+            p = BucketedResult.pool(r).mean_dynamic_norm_epe
+            print(f"| {k} | {p:.3f} | {p / ref:.2f}x | {interval(boot[k] / boot[ref_name])} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True, type=Path, help="a distillation work directory (--work)")
@@ -105,12 +140,16 @@ def main(argv=None) -> int:
                          "pipeline's default config for that teacher")
     ap.add_argument("--backend", choices=("local", "ray"), default="local",
                     help="--label-teacher's pseudo-labelling backend (ray: one worker per core)")
+    ap.add_argument("--nsfp-stride", type=int, default=0,
+                    help="also compare with NSFP's stored fits on every K-th test pair (the pipeline's "
+                         "--nsfp-stride, 5 by default there); 0: off")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")
     args = ap.parse_args(argv)
-    if args.train < 0:
-        ap.error(f"--train must be >= 0, got {args.train}")
+    for flag in ("train", "nsfp_stride"):
+        if getattr(args, flag) < 0:
+            ap.error(f"--{flag.replace('_', '-')} must be >= 0, got {getattr(args, flag)}")
     for flag in ("val", "test", "bootstrap"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
@@ -170,18 +209,25 @@ def main(argv=None) -> int:
             keep = [i for i, s in enumerate(seqs) if s in teacher_seqs]
             sub = {k: [r[i] for i in keep] for k, r in results.items()}
             sub[method.__name__] = per_sequence(method, teacher_seqs, method.__name__, frames_of)
-            tboot = bootstrap(sub, args.bootstrap, seed=1)
             teacher = BucketedResult.pool(sub[method.__name__])
             print(f"\nOn the {len(teacher_seqs)} {split} sequences the teacher has labelled: "
                   f"teacher {teacher.mean_dynamic_norm_epe:.3f} ("
                   + ", ".join(f"{c} {teacher.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
-            print("| model | mean Dyn. Norm. EPE | / teacher | interval |")
-            print("| --- | ---: | ---: | ---: |")
-            for k in results:
-                p = BucketedResult.pool(sub[k])
-                ratio = p.mean_dynamic_norm_epe / teacher.mean_dynamic_norm_epe
-                print(f"| {k} | {p.mean_dynamic_norm_epe:.3f} | {ratio:.2f}x | "
-                      f"{interval(tboot[k] / tboot[method.__name__])} |")
+            ratio_table(sub, method.__name__, args.bootstrap)
+        if split == "test" and args.nsfp_stride:
+            nsfp, nsfp_seqs = stored_nsfp(args.work / "eval" / "nsfp", list(seqs), frames_of, args.nsfp_stride)
+            if nsfp_seqs:
+                k = args.nsfp_stride
+                sub = {m: per_sequence(load_method(spec, args.threads), nsfp_seqs, m, frames_of, k)
+                       for spec, m in names.items()}
+                sub["nsfp"] = per_sequence(nsfp, nsfp_seqs, "nsfp", frames_of, k)
+                p = BucketedResult.pool(sub["nsfp"])
+                print(f"\nPairs 0, {k}, {2 * k}, ... of the {len(nsfp_seqs)} test sequences NSFP has fitted "
+                      f"({sum(len(range(0, len(frames_of(n)) - 1, k)) for n in nsfp_seqs)} pairs): NSFP {p.mean_dynamic_norm_epe:.3f} ("
+                      + ", ".join(f"{c} {p.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
+                ratio_table(sub, "nsfp", args.bootstrap)
+            else:
+                print(f"\nNo test sequence has NSFP fits on pairs 0, {args.nsfp_stride}, ... under {args.work / 'eval' / 'nsfp'}")
     if args.real_pair is not None:
         from flowkit.evaluation import evaluate, pairs_from_real
 
