@@ -142,7 +142,8 @@ def main(argv=None) -> int:
                     help="--label-teacher's pseudo-labelling backend (ray: one worker per core)")
     ap.add_argument("--nsfp-stride", type=int, default=0,
                     help="also compare with NSFP's stored fits on every K-th test pair (the pipeline's "
-                         "--nsfp-stride, 5 by default there); 0: off")
+                         "--nsfp-stride, 5 by default there; the fits are read as stored, whatever "
+                         "NSFP config made them); 0: off")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")

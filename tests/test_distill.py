@@ -440,3 +440,9 @@ def test_time_budget_follows_the_speed_after_a_slow_start(tmp_path, exact_sample
     clock.update(t=0.0, steps=0, cost=lambda k: 0.5)
     _, summary = L.train(exact_samples, [], TINY_STUDENT, cfg, tmp_path / "ck2.pt", progress=False)
     assert summary["steps"] == int(0.9 * 60 / 0.5)
+    # A resumed run gets the budget for its own steps, counted from where it starts.
+    clock.update(t=0.0, steps=0, cost=lambda k: 0.0)
+    L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=20, max_minutes=None), tmp_path / "ck3.pt", progress=False)
+    clock.update(cost=lambda k: 0.5)
+    _, summary = L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=500), tmp_path / "ck3.pt", progress=False)
+    assert summary["steps"] == 20 + int(0.9 * 60 / 0.5)

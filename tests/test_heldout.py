@@ -44,31 +44,38 @@ def test_heldout_rejects_bad_arguments(tmp_path):
 def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
     import json
 
-    import flowkit
-    from flowkit.evaluation import pairs_from_frames
+    from flowkit.evaluation import evaluate, pairs_from_frames
     from flowkit.io import read_sequence
     from flowkit.train.pseudolabel import DONE, write_label
 
     heldout = _heldout()
     model = str(cpu_model())
-    args = ["--work", str(tmp_path), "--models", model, "--val", "1", "--test", "1", "--frames", "3",
-            "--bootstrap", "20", "--threads", "1", "--nsfp-stride", "1"]
+    args = ["--work", str(tmp_path), "--models", model, "--val", "1", "--test", "1", "--frames", "4",
+            "--bootstrap", "20", "--threads", "1", "--nsfp-stride", "2"]
     assert heldout.main(args) == 0
     assert "No test sequence has NSFP fits" in capsys.readouterr().out
-    # Store the model's own predictions as the "NSFP" fits, one entry per pair as the pipeline's
-    # evaluation stores them: the model's ratio to NSFP must then be exactly 1 on every draw.
+    # Store all-zero "NSFP" fits on pairs 0 and 2 of the 3, one entry per pair as the pipeline's
+    # evaluation stores them; the NSFP row must be what all-zero flow scores on exactly those pairs.
     seq = "sim-test-2000000"
-    est = flowkit.Estimator(model, num_threads=1)
-    for pair in pairs_from_frames(read_sequence(tmp_path / "sequences" / seq), name=seq):
-        t = int(pair.name.rsplit("/", 1)[1])
-        entry = tmp_path / "eval" / "nsfp" / f"{seq}-{t:06d}"
+    pairs = [p for p in pairs_from_frames(read_sequence(tmp_path / "sequences" / seq), name=seq)
+             if int(p.name.rsplit("/", 1)[1]) in (0, 2)]
+    for pair in pairs:
+        entry = tmp_path / "eval" / "nsfp" / f"{seq}-{int(pair.name.rsplit('/', 1)[1]):06d}"
         entry.mkdir(parents=True)
-        flow = est.predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion)
-        write_label(entry, 0, {"flow": flow, "valid": np.isfinite(flow).all(axis=1),
-                               "ground": np.zeros(len(flow), bool)}, "k", "{}")
+        n = len(pair.pc_t)
+        write_label(entry, 0, {"flow": np.zeros((n, 3), np.float32), "valid": np.ones(n, bool),
+                               "ground": np.zeros(n, bool)}, "k", "{}")
         (entry / DONE).write_text(json.dumps({"key": "k", "frames": 1}))
+
+    def zeros(pc_t, pc_t1, *, ego_motion=None):
+        return np.zeros((len(pc_t), 3), np.float32)
+
+    expected = evaluate(zeros, pairs, name="zeros").bucketed.mean_dynamic_norm_epe
     assert heldout.main(args) == 0
     out = capsys.readouterr().out
-    assert "Pairs 0, 1, 2, ... of the 1 test sequences NSFP has fitted (2 pairs)" in out
+    assert f"Pairs 0, 2, 4, ... of the 1 test sequences NSFP has fitted (2 pairs): NSFP {expected:.3f}" in out
     ratio_row = out[out.index("/ nsfp |"):].splitlines()[2]
-    assert ratio_row.startswith("| cpu |") and ratio_row.endswith("| 1.00x | [1.00, 1.00] |")
+    import flowkit
+
+    mine = evaluate(flowkit.Estimator(model, num_threads=1).predict, pairs, name="cpu").bucketed.mean_dynamic_norm_epe
+    assert ratio_row.startswith(f"| cpu | {mine:.3f} | {mine / expected:.2f}x |")
