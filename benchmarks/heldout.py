@@ -40,7 +40,6 @@ import numpy as np
 from flowkit.metrics import DYNAMIC_META_CLASSES as CLASSES
 
 
-
 def load_method(spec: str, threads: int):
     """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``."""
     import flowkit
@@ -58,9 +57,10 @@ def load_method(spec: str, threads: int):
 def per_sequence(method, sequences, name: str, frames_of, stride: int = 1) -> list:
     """One BucketedResult per sequence (in ``sequences`` order), on every ``stride``-th pair."""
     from flowkit.evaluation import evaluate, pairs_from_frames
+    from flowkit.train.distill import on_stride
 
     def pairs(seq):
-        return [p for p in pairs_from_frames(frames_of(seq), name=seq) if int(p.name.rsplit("/", 1)[1]) % stride == 0]
+        return [p for p in pairs_from_frames(frames_of(seq), name=seq) if on_stride(p, stride)]
 
     return [evaluate(method, pairs(seq), name=name).bucketed for seq in sequences]
 
@@ -95,18 +95,13 @@ def stored_teacher(store: Path, teacher: str, names: list, frames_of):
 
 def stored_nsfp(store: Path, names: list, frames_of, stride: int):
     """NSFP's stored fits on every ``stride``-th pair as an evaluation method, and the sequences it covers."""
-    from flowkit.train.distill import StoredFlow
-    from flowkit.train.pseudolabel import DONE, read_labels
+    from flowkit.train.distill import stored_pair_method, strided_pairs
+    from flowkit.train.pseudolabel import DONE
 
-    nsfp, done = StoredFlow("nsfp"), []
-    for n in names:
-        frames = frames_of(n)
-        keys = [f"{n}-{t:06d}" for t in range(0, len(frames) - 1, stride)]
-        if all((store / k / DONE).exists() for k in keys):  # the pipeline stores one pair per entry
-            done.append(n)
-            for k, t in zip(keys, range(0, len(frames) - 1, stride)):
-                nsfp.add(frames[t].points, read_labels(store / k)[0]["flow"])
-    return nsfp, done
+    # The pipeline stores one pair per entry; a sequence counts only when all its strided pairs are there.
+    per_seq = {n: strided_pairs({n: frames_of(n)}, stride) for n in names}
+    done = [n for n, sub in per_seq.items() if all((store / k / DONE).exists() for k in sub)]
+    return stored_pair_method("nsfp", store, {k: f for n in done for k, f in per_seq[n].items()}), done
 
 
 def ratio_table(results: dict, ref_name: str, draws: int) -> None:
@@ -224,7 +219,7 @@ def main(argv=None) -> int:
                 sub["nsfp"] = per_sequence(nsfp, nsfp_seqs, "nsfp", frames_of, k)
                 p = BucketedResult.pool(sub["nsfp"])
                 print(f"\nPairs 0, {k}, {2 * k}, ... of the {len(nsfp_seqs)} test sequences NSFP has fitted "
-                      f"({sum(len(range(0, len(frames_of(n)) - 1, k)) for n in nsfp_seqs)} pairs): NSFP {p.mean_dynamic_norm_epe:.3f} ("
+                      f"({len(nsfp.flows)} pairs): NSFP {p.mean_dynamic_norm_epe:.3f} ("
                       + ", ".join(f"{c} {p.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
                 ratio_table(sub, "nsfp", args.bootstrap)
             else:

@@ -225,12 +225,25 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
 
     test_seq = gather(cfg)[2]
     label(cfg, test_seq, "eulerflow", dict(TINY_TEACHER), tmp_path / "work" / "eval" / "eulerflow")
+    # NSFP runs on every 2nd test pair (a tiny budget), stored one pair per entry, and every method is
+    # scored again on exactly those pairs.
+    from flowkit.train.distill import QUICK_TEACHER_CONFIGS
+
     cfg4 = replace(cfg, out=tmp_path / "tiny_self.onnx", teacher="model", teacher_config={"path": str(out)},
-                   eval_teachers=True, nsfp_stride=0, real_pair=None)
+                   eval_teachers=True, nsfp_stride=2, nsfp_config=dict(QUICK_TEACHER_CONFIGS["nsfp"], max_iters=10),
+                   real_pair=None)
     run(cfg4)
     card4 = json.loads(cfg4.out.with_suffix(".json").read_text())
     rows = {r["method"] for r in card4["sim_test"]["reports"]}
     assert {"tiny_self (ONNX student)", "model (teacher)", "eulerflow (stored)"} <= rows
+    from flowkit.io import read_sequence
+
+    test_name = next(iter(test_seq))
+    n_pairs = len(range(0, len(read_sequence(test_seq[test_name])) - 1, 2))
+    assert sorted(p.name for p in (tmp_path / "work" / "eval" / "nsfp").iterdir()) == \
+        [f"{test_name}-{t:06d}" for t in range(0, 2 * n_pairs, 2)]
+    subset = {r["method"]: r for r in card4["sim_test_nsfp_subset"]["reports"]}
+    assert {"tiny_self (ONNX student)", "nsfp"} <= set(subset)
     assert card4["summary"]["teacher"]["config"]["path"] == str(out)
     assert "distilled from `tiny.onnx` (a flowkit model as teacher: self-training) pseudo-labels" in \
         cfg4.out.with_suffix(".md").read_text()

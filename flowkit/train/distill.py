@@ -336,6 +336,27 @@ def stored_method(name: str, store: Path, seq_frames: dict) -> tuple:
     return name, stored, _hash([_stored_key(store / n) for n in seq_frames])
 
 
+def strided_pairs(seq_frames: dict, stride: int) -> dict:
+    """``{"<seq>-<t:06d>": frames[t:t + 2]}`` for every ``stride``-th pair: how pair fits (NSFP) are stored."""
+    return {f"{name}-{t:06d}": frames[t:t + 2] for name, frames in seq_frames.items()
+            for t in range(0, len(frames) - 1, stride)}
+
+
+def on_stride(pair, stride: int) -> bool:
+    """Whether an evaluation pair (named ``<seq>/<t>``) is one of :func:`strided_pairs`."""
+    return int(pair.name.rsplit("/", 1)[1]) % stride == 0
+
+
+def stored_pair_method(name: str, store: Path, sub: dict):
+    """A StoredFlow replaying the one-pair fits in ``store`` for the entries of :func:`strided_pairs`."""
+    from flowkit.train.pseudolabel import read_labels
+
+    stored = StoredFlow(name)
+    for key, frames in sub.items():
+        stored.add(frames[0].points, read_labels(store / key)[0]["flow"])
+    return stored
+
+
 def _cached_report(cfg: DistillConfig, tag: str, key: str, compute):
     """An EvalReport from ``work/eval/reports`` when its key matches, else computed and stored."""
     path = Path(cfg.work) / "eval" / "reports" / f"{tag}.pkl"
@@ -366,7 +387,7 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     from flowkit import baselines
     from flowkit.evaluation import pairs_from_frames, pairs_from_real
     from flowkit.io import read_sequence
-    from flowkit.train.pseudolabel import DONE, read_labels
+    from flowkit.train.pseudolabel import DONE
 
     est = flowkit.Estimator(cfg.out, num_threads=2)
     student_key = _file_hash(cfg.out)
@@ -399,14 +420,11 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
         if cfg.eval_teachers and cfg.teacher != "nsfp" and cfg.nsfp_stride > 0:
             # NSFP fits every pair from scratch (minutes per pair on a shared 2-core CPU), so it runs on
             # every ``nsfp_stride``-th pair only, and all methods are scored again on that subset.
-            sub = {f"{name}-{t:06d}": frames[t:t + 2] for name, frames in seq_frames.items()
-                   for t in range(0, len(frames) - 1, cfg.nsfp_stride)}
+            sub = strided_pairs(seq_frames, cfg.nsfp_stride)
             store = Path(cfg.work) / "eval" / "nsfp"
             label(cfg, sub, "nsfp", cfg.nsfp_config, store)
-            nsfp = StoredFlow("nsfp")
-            for name, frames in sub.items():
-                nsfp.add(frames[0].points, read_labels(store / name)[0]["flow"])
-            sub_pairs = [p for p in pairs if int(p.name.rsplit("/", 1)[1]) % cfg.nsfp_stride == 0]
+            nsfp = stored_pair_method("nsfp", store, sub)
+            sub_pairs = [p for p in pairs if on_stride(p, cfg.nsfp_stride)]
             sub_methods = methods + [("nsfp", nsfp, _hash([_stored_key(store / n) for n in sub]))]
             results["sim_test_subset"] = _eval_set(cfg, f"simsub{cfg.nsfp_stride}", sub_pairs, sub_methods,
                                                    _hash([data_key, cfg.nsfp_stride]))
