@@ -127,7 +127,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("directory", nargs="?", help="folder of sweeps in time order (default: a synthetic drive)")
     p.add_argument("--model", help="flowkit ONNX model (default: nearest-neighbour baseline)")
-    p.add_argument("--out", help="output folder (default: <directory>/flowkit_out)")
+    p.add_argument("--out", help="output folder (default: <directory>/flowkit_out; for the synthetic "
+                                  "drive a temporary folder, deleted at the end)")
     p.add_argument("--format", choices=("bin", "pcd"), default="bin", help="file format of the synthetic drive")
     p.add_argument("--frames", type=int, default=5, help="sweeps in the synthetic drive")
     p.add_argument("--threads", type=int, default=2)
@@ -145,6 +146,8 @@ def main(argv=None) -> int:
         poses = write_synthetic_drive(directory, args.frames, args.format)
         out = Path(args.out) if args.out else Path(tmp) / "out"
         run(directory, out, args.model, true_poses=poses, threads=args.threads)
+    if not args.out:
+        print(f"{tmp} was a temporary folder and is now deleted; pass --out DIR to keep the flow files")
     return 0
 
 

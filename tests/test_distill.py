@@ -341,6 +341,19 @@ def test_distill_cli_keeps_valid_teacher_overrides(tmp_path):
     assert cfg.train.max_minutes == 2
 
 
+@pytest.mark.parametrize("argv, out", [
+    ([], "models/zeroflow.onnx"), (["--quick"], "runs/distill/quick.onnx"),
+    (["--quick", "--work", "/tmp/w"], "/tmp/w/quick.onnx"), (["--quick", "--out", "m.onnx"], "m.onnx"),
+    (["--out", "models/other.onnx"], "models/other.onnx")])
+def test_distill_cli_quick_does_not_default_to_the_shipped_model(argv, out):
+    from pathlib import Path
+
+    from flowkit.train import distill
+
+    cfg = distill.config_from_args(distill.build_parser().parse_args(argv))
+    assert cfg.out == Path(out)
+
+
 @pytest.mark.parametrize("argv, yaw, flip", [
     ([], 0.0, 0.0), (["--no-augment"], 0.0, 0.0), (["--augment"], 180.0, 0.5),
     (["--max-yaw", "30"], 30.0, 0.5), (["--augment", "--max-yaw", "15"], 15.0, 0.5)])

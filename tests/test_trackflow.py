@@ -464,7 +464,7 @@ def test_geometric_detector_on_ray_cast_frame(sim_pair):
     assert (d < 1.0).mean() >= 0.75, f"recall within 1 m: {(d < 1.0).mean():.2f}"
 
 
-# ----------------------------------------------------------------- review fixes
+# ------------------------------ box checks, AV2 label mapping, GIoU, quality benchmark
 def test_oversized_or_broken_boxes_are_rejected():
     pts = np.random.default_rng(0).uniform(-10, 10, (1000, 3))
     huge = np.array([[0, 0, 0, 1e6, 1e6, 2, 0, 1, 2]])

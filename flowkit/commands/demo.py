@@ -19,8 +19,13 @@ What it does: builds the scene, runs the model (flowkit.Estimator), TrackFlow
 and the zero / nearest-neighbour baselines, prints the Bucket Normalized EPE
 table (lower is better; zero motion scores 1.0 Dynamic Normalized EPE), and
 writes bird's-eye-view pictures of the predicted and the true flow.
-No network access is needed. Exit codes: 0 done, 1 a step failed or the model
-file is missing (the other methods still run), 2 bad arguments.
+With --real the model and TrackFlow keep their ground removal on while nearest
+neighbour runs without it (the pair is already ground-removed); `flowkit eval
+--data real` runs every method without it, so its figures differ from these.
+No network access is needed. Exit codes: 0 done; 1 a step failed, or the
+default model ($FLOWKIT_MODEL or the shipped file) is missing, in which case
+the other methods still run; 2 bad arguments, including an explicit --model
+that does not exist (nothing runs).
 """
 
 
@@ -32,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, metavar="PATH",
                    help=f"flowkit ONNX model (default: ${MODEL_ENV}, else the shipped {MODEL_NAME} here or in the source checkout)")
     p.add_argument("--real", nargs="?", const="", default=None, metavar="NPZ",
-                   help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim")
+                   help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim; "
+                        "nearest neighbour then runs without ground removal, the model and TrackFlow with it")
     p.add_argument("--frames", type=int, default=3, help="synthetic frames, giving frames-1 pairs (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="which synthetic test-split scene (default: %(default)s)")
     p.add_argument("--no-trackflow", action="store_true", help="skip TrackFlow (it needs scipy and filterpy)")

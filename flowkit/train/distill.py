@@ -622,7 +622,9 @@ def build_parser():
     p.add_argument("--ensemble-with", type=Path, nargs="+", metavar="CHECKPOINT", default=None,
                    help="finished training checkpoints (same --student) whose students join this run's: the "
                         "exported graph outputs their mean flow (one U-Net per member)")
-    p.add_argument("--out", type=Path, default=Path("models/zeroflow.onnx"))
+    p.add_argument("--out", type=Path, default=None,
+                   help="the ONNX model to write, its card beside it (default models/zeroflow.onnx; "
+                        "with --quick, WORK/quick.onnx so that a smoke run leaves the shipped model alone)")
     p.add_argument("--work", type=Path, default=Path("runs/distill"), help="labels, samples, checkpoints (not the repo)")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--minutes", type=float, default=None,
@@ -658,7 +660,10 @@ def build_parser():
 
 def config_from_args(args, argv=None) -> DistillConfig:
     train = TrainConfig(num_threads=args.threads)
-    cfg = DistillConfig(out=args.out, work=args.work, data=args.data, teacher=args.teacher,
+    out = args.out
+    if out is None:
+        out = Path(args.work) / "quick.onnx" if args.quick else Path("models/zeroflow.onnx")
+    cfg = DistillConfig(out=out, work=args.work, data=args.data, teacher=args.teacher,
                         teacher_config=dict(TEACHER_CONFIGS[args.teacher]), student=args.student,
                         backend=args.backend, ray_address=args.ray_address, real_pair=args.real_pair,
                         eval_teachers=not args.no_eval_teachers, eval_icp=not args.no_icp, nsfp_stride=args.nsfp_stride, card=not args.no_card,
@@ -750,6 +755,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(args, ["python", "export/distill_and_export.py", *argv])
+        if args.quick and args.out is None:
+            _log(f"--quick without --out: writing the model and its card to {cfg.out}")
         run(cfg)
     except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"distill_and_export.py: error: {exc}", file=sys.stderr)
