@@ -21,11 +21,13 @@ the sequences support.
 
 A model written ``A.onnx+B.onnx`` is the ensemble of those students: the mean of
 their ``predict`` outputs (a measurement of what averaging would give; each member
-runs its own preprocessing, so its latency is the sum of the members').
+runs its own preprocessing, so its latency is the sum of the members'). A model
+written ``A.onnx@refine`` is ``A`` with the runtime's rigid refinement
+(``Estimator(..., refine=True)``, :mod:`flowkit.refine`).
 ``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
 sequences whose NSFP fits the distillation's evaluation has stored
 (``WORK/eval/nsfp``, the pipeline's ``--nsfp-stride``), with an interval over
-those sequences. ``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
+those sequences; ``--label-nsfp`` fits the missing ones first. ``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
 the first N TRAIN sequences too, with the pseudo-labels themselves as the teacher row:
 a student that matches its labels there but not on TEST generalises, rather than fits,
 badly.
@@ -40,11 +42,21 @@ import numpy as np
 from flowkit.metrics import DYNAMIC_META_CLASSES as CLASSES
 
 
+REFINE = "@refine"
+
+
+def model_files(spec: str) -> list:
+    """The ONNX files of a model spec (``A.onnx``, ``A.onnx+B.onnx``, ``A.onnx@refine``)."""
+    return spec.removesuffix(REFINE).split("+")
+
+
 def load_method(spec: str, threads: int):
-    """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``."""
+    """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``;
+    a trailing ``@refine`` runs the member(s) with ``Estimator(..., refine=True)``."""
     import flowkit
 
-    members = [flowkit.Estimator(p, num_threads=threads) for p in spec.split("+")]
+    refine = spec.endswith(REFINE)
+    members = [flowkit.Estimator(p, num_threads=threads, refine=refine) for p in model_files(spec)]
     if len(members) == 1:
         return members[0].predict
 
@@ -122,7 +134,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True, type=Path, help="a distillation work directory (--work)")
     ap.add_argument("--models", nargs="+", required=True,
-                    help="ONNX students (A.onnx+B.onnx: their ensemble); the first is the reference")
+                    help="ONNX students (A.onnx+B.onnx: their ensemble; A.onnx@refine: with rigid refinement); the first is the reference")
     ap.add_argument("--val", type=int, default=10, help="sim VAL sequences (default %(default)s)")
     ap.add_argument("--test", type=int, default=12, help="sim TEST sequences (default %(default)s)")
     ap.add_argument("--train", type=int, default=0,
@@ -139,6 +151,9 @@ def main(argv=None) -> int:
                     help="also compare with NSFP's stored fits on every K-th test pair (the pipeline's "
                          "--nsfp-stride, 5 by default there; the fits are read as stored, whatever "
                          "NSFP config made them); 0: off")
+    ap.add_argument("--label-nsfp", action="store_true",
+                    help="fit NSFP on the --nsfp-stride test pairs it has not fitted yet (minutes each), with "
+                         "the pipeline's default NSFP config, as the pipeline's evaluation stores them")
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap draws (default %(default)s)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--real-pair", type=Path, default=None, help="also score every model on this real pair (.npz)")
@@ -149,11 +164,13 @@ def main(argv=None) -> int:
     for flag in ("val", "test", "bootstrap"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
-    missing = [p for m in args.models for p in m.split("+") if not Path(p).is_file()]
+    missing = [p for m in args.models for p in model_files(m) if not Path(p).is_file()]
     if missing:
         ap.error(f"no such model file(s): {missing}")
     if args.real_pair is not None and not args.real_pair.is_file():
         ap.error(f"no such real pair: {args.real_pair}")
+    if args.label_nsfp and not args.nsfp_stride:
+        ap.error("--label-nsfp needs --nsfp-stride K (which test pairs to fit)")
     if args.frames is not None and args.frames < 2:
         ap.error(f"--frames must be >= 2, got {args.frames}")
 
@@ -178,8 +195,15 @@ def main(argv=None) -> int:
 
         cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True, backend=args.backend)
         label(cfg, splits["test"], args.teacher, dict(TEACHER_CONFIGS[args.teacher]), args.work / "eval" / args.teacher)
+    if args.label_nsfp:
+        from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label, strided_pairs
 
-    names = {m: "+".join(Path(p).stem for p in m.split("+")) for m in args.models}
+        cfg = DistillConfig(work=args.work, teacher="nsfp", progress=True, backend=args.backend)
+        sub = strided_pairs({name: frames_of(name) for name in splits["test"]}, args.nsfp_stride)
+        label(cfg, sub, "nsfp", dict(TEACHER_CONFIGS["nsfp"]), args.work / "eval" / "nsfp")
+
+    names = {m: "+".join(Path(p).stem for p in model_files(m)) + (REFINE if m.endswith(REFINE) else "")
+             for m in args.models}
     if len(set(names.values())) < len(names):
         names = {m: m for m in args.models}
     for split, seqs in splits.items():

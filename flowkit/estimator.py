@@ -19,7 +19,9 @@ What ``predict`` does, in order (every stage is a plain function in
    model was trained without ground;
 4. crop to the model's grid and voxelize (vectorized numpy);
 5. run the network on the kept points;
-6. assemble one row per input row: kept points get ``ego + network``; ground and
+6. optionally (``refine=True``) fit each cluster of moving points rigidly onto
+   ``pc_t1`` by ICP (:mod:`flowkit.refine`; needs scipy);
+7. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows
    (so are float64 values beyond float32's range, which become inf).
@@ -41,6 +43,10 @@ import numpy as np
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
+
+
+# More intra-op threads than this is a mistake (onnxruntime would try to start them all).
+MAX_THREADS = 1024
 
 
 def session_options(num_threads: int | None = None, allow_spinning: bool = False):
@@ -76,8 +82,9 @@ def open_session(path, *, num_threads: int | None = None, allow_spinning: bool =
         raise FileNotFoundError(f"model file not found: {path}")
     if not path.is_file():
         raise ValueError(f"model path is not a file: {path}")
-    if num_threads is not None and (not isinstance(num_threads, (int, np.integer)) or num_threads < 1):
-        raise ValueError(f"num_threads must be a positive integer or None, got {num_threads!r}")
+    if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer))
+                                    or not 1 <= num_threads <= MAX_THREADS):
+        raise ValueError(f"num_threads must be None or an integer from 1 to {MAX_THREADS}, got {num_threads!r}")
     try:
         sess = ort.InferenceSession(str(path), session_options(num_threads, allow_spinning), providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
@@ -102,7 +109,8 @@ class Prediction:
     - ``predicted`` (N,) bool: rows the network saw (valid, in range, not ground)
     - ``ego_motion`` (4, 4) float64 or None: the transform used (estimated or given)
     - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network,
-      assemble, total; plus ego_estimate with ``ego_motion="estimate"``)
+      assemble, total; plus ego_estimate with ``ego_motion="estimate"`` and refine with ``refine``)
+    - ``refined_clusters``: clusters whose rigid fit replaced the network's motion (0 without ``refine``)
     """
 
     flow: np.ndarray
@@ -114,6 +122,7 @@ class Prediction:
     predicted: np.ndarray
     ego_motion: np.ndarray | None
     timings_ms: dict = field(default_factory=dict)
+    refined_clusters: int = 0
 
 
 class Estimator:
@@ -123,10 +132,18 @@ class Estimator:
     ``remove_ground``: None follows the model metadata; True/False overrides it.
     ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
     default; see :func:`session_options`).
+    ``refine``: False (default), True or a :class:`flowkit.refine.RefineConfig`: fit each
+    cluster of moving points rigidly onto ``pc_t1`` after the network (needs scipy). Better
+    on rigid movers, at some tens of milliseconds per pair (docs/runtime.md).
     """
 
     def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
-                 allow_spinning: bool = False):
+                 allow_spinning: bool = False, refine=False):
+        if not isinstance(path, (str, Path)) and not hasattr(path, "__fspath__"):
+            raise TypeError(f"path must be a path to a flowkit ONNX file, got {type(path).__name__}")
+        if remove_ground is not None and not isinstance(remove_ground, (bool, np.bool_)):
+            raise TypeError(f"remove_ground must be None, True or False, got {remove_ground!r}")
+        self.refine = _refine_config(refine)
         self.path = Path(path)
         self.session, self.meta = open_session(self.path, num_threads=num_threads, allow_spinning=allow_spinning)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
@@ -209,6 +226,18 @@ class Estimator:
             object_flow.view("V12").reshape(-1)[pair.t.point_index] = out.view("V12").reshape(-1)
         timings["network"] = 1e3 * (time.perf_counter() - t0)
 
+        predicted = np.zeros(n, bool)
+        predicted[pair.t.point_index] = True
+        refined = 0
+        if self.refine is not None and pair.t.num_points:
+            from flowkit.refine import refine
+
+            t0 = time.perf_counter()
+            # The refinement registers onto what the network saw of pc_t1: finite, not ground.
+            target = xyz_t1[finite_rows(xyz_t1) & ~pair.ground_t1]
+            object_flow, refined = refine(pair.xyz_t, target, object_flow, predicted, self.refine)
+            timings["refine"] = 1e3 * (time.perf_counter() - t0)
+
         t0 = time.perf_counter()
         if T is not None:
             ego_flow = pair.ego_flow_t
@@ -221,11 +250,10 @@ class Estimator:
             flow[bad] = np.nan
             ego_flow[bad] = np.nan
             object_flow[bad] = np.nan
-        predicted = np.zeros(n, bool)
-        predicted[pair.t.point_index] = True
         timings["assemble"] = 1e3 * (time.perf_counter() - t0)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
-        return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, pair.in_range_t, predicted, T, timings)
+        return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, pair.in_range_t, predicted, T, timings,
+                          refined)
 
     @staticmethod
     def _ego_motion(ego_motion, xyz_t, xyz_t1):
@@ -246,3 +274,19 @@ class Estimator:
             return as_rigid(egomotion.estimate(xyz_t, xyz_t1), "estimated ego_motion")
         return as_rigid(ego_motion, "ego_motion")
 
+
+def _refine_config(refine):
+    """None (no refinement) or the RefineConfig to use, from the ``refine`` argument."""
+    if refine is False or refine is None:
+        return None
+    try:
+        from flowkit.refine import RefineConfig
+        import scipy.spatial  # noqa: F401  (the refinement's nearest-neighbour search)
+    except ModuleNotFoundError as exc:
+        raise RuntimeError(f"refine needs scipy, which is missing ({exc.name}); "
+                           'pip install "flowkit[trackflow]", or use refine=False') from None
+    if refine is True:
+        return RefineConfig()
+    if isinstance(refine, RefineConfig):
+        return refine
+    raise TypeError(f"refine must be False, True or a flowkit.refine.RefineConfig, got {refine!r}")

@@ -17,7 +17,7 @@ def _heldout():
 def test_heldout_scores_models_and_ensembles_on_val_and_test(tmp_path, capsys):
     model = str(cpu_model())
     # A model averaged with itself is the model: its "vs first" interval must be exactly 1.
-    rc = _heldout().main(["--work", str(tmp_path), "--models", model, f"{model}+{model}",
+    rc = _heldout().main(["--work", str(tmp_path), "--models", model, f"{model}+{model}", f"{model}@refine",
                           "--val", "1", "--test", "1", "--frames", "3", "--bootstrap", "20", "--threads", "1"])
     assert rc == 0
     out = capsys.readouterr().out
@@ -26,6 +26,7 @@ def test_heldout_scores_models_and_ensembles_on_val_and_test(tmp_path, capsys):
     assert len(rows) == 2  # one per split
     for row in rows:
         assert "[1.00, 1.00]" in row
+    assert len([line for line in out.splitlines() if line.startswith("| cpu@refine |")]) == 2
     # Both splits score the same models: the first model's rows hold a finite mean.
     means = re.findall(r"^\| cpu \|.*\*\*([0-9.]+)\*\*", out, flags=re.M)
     assert len(means) == 2 and all(float(m) >= 0 for m in means)
@@ -39,6 +40,11 @@ def test_heldout_rejects_bad_arguments(tmp_path):
         heldout.main(["--work", str(tmp_path), "--models", str(tmp_path / "missing.onnx")])
     with pytest.raises(SystemExit):
         heldout.main(["--work", str(tmp_path), "--models", str(cpu_model()), "--val", "0"])
+    with pytest.raises(SystemExit):
+        heldout.main(["--work", str(tmp_path), "--models", str(tmp_path / "missing.onnx") + "@refine"])
+    with pytest.raises(SystemExit):  # which pairs to fit is --nsfp-stride's
+        heldout.main(["--work", str(tmp_path), "--models", str(cpu_model()), "--label-nsfp"])
+    assert heldout.model_files("a.onnx+b.onnx@refine") == ["a.onnx", "b.onnx"]
 
 
 def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):

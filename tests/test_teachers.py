@@ -286,3 +286,24 @@ def test_model_teacher_config_is_checked(tmp_path):
     with pytest.raises(ValueError, match="not the configured"):
         ModelTeacher(path=str(f), sha256="0" * 64)
     assert ModelTeacher(path=str(f)).config_dict()["sha256"] == __import__("hashlib").sha256(b"x").hexdigest()
+
+
+def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
+    """``refine: true`` labels with Estimator(..., refine=True); it is part of the label config."""
+    pytest.importorskip("scipy")
+    pytest.importorskip("onnx")
+    from random_models import cpu_model
+
+    import flowkit
+    from flowkit.train.teachers import ModelTeacher
+
+    model = cpu_model()
+    frames, _ = ego_frames()
+    src, dst = frames[0].points[:, :3], frames[1].points[:, :3]
+    teacher = ModelTeacher(path=str(model), refine=True)
+    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=True).predict(src, dst)
+    np.testing.assert_allclose(teacher.fit(src, dst), want, atol=1e-6)
+    assert teacher.config_dict()["refine"] is True
+    assert ModelTeacher(path=str(model)).config_dict()["refine"] is False
+    with pytest.raises(ValueError, match="refine"):
+        ModelTeacher(path=str(model), refine="yes")

@@ -27,6 +27,7 @@ class ModelTeacherConfig:
     sha256: str | None = None     # its hash; None: read from the file (and stored with the labels)
     num_threads: int | None = 1   # onnxruntime intra-op threads
     progress: bool = False
+    refine: bool = False          # the runtime's rigid refinement (flowkit.refine) on the model's output
 
     def __post_init__(self):
         if not self.path:
@@ -41,6 +42,8 @@ class ModelTeacherConfig:
         # Stored with the config, so the label hash changes when the file does.
         self.sha256 = digest
         self.path = str(self.path)
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"model teacher: 'refine' must be true or false, got {self.refine!r}")
 
 
 class ModelTeacher:
@@ -61,7 +64,8 @@ class ModelTeacher:
 
         if self._est is None:
             # The clouds arrive with the ground already removed, as the model's own input would be.
-            self._est = flowkit.Estimator(self.config.path, num_threads=self.config.num_threads, remove_ground=False)
+            self._est = flowkit.Estimator(self.config.path, num_threads=self.config.num_threads, remove_ground=False,
+                                          refine=self.config.refine)
         src = as_points(pc_t, "pc_t")[:, :3].astype(np.float32)
         dst_all = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
         dst = dst_all[finite_rows(dst_all)]

@@ -1,0 +1,216 @@
+"""Rigid refinement of predicted object motion: cluster the movers, fit each cluster by ICP.
+
+A network's flow is smooth but not exact: on long vehicles it under-predicts the
+speed (the sim buses come out at about 0.7-0.8 of their true speed, with the
+direction right). Most movers on a road are rigid, so a cluster of points that
+the network says move together can be registered onto the next cloud, starting
+from the network's own motion, and every point of it given the fitted rigid
+motion. The network supplies which points move and a starting point inside
+ICP's basin; the geometry supplies the exact speed.
+
+Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
+
+1. candidates: points the network saw whose object motion exceeds
+   ``min_motion_m`` per frame;
+2. clusters: connected components of the candidates at ``cluster_radius_m``
+   (on a voxel grid of half that size, so dense clusters stay cheap);
+3. per cluster of at least ``min_points``: trimmed point-to-point ICP
+   (``scipy.spatial.cKDTree`` for the matches, a Kabsch fit per iteration) from
+   the cluster's median predicted motion onto the non-ground points of
+   ``pc_t1``;
+4. the fit replaces the network's motion on the cluster only when it lowers the
+   trimmed match distance and stays within ``max_change_m`` and
+   ``max_rotation_deg`` of the start. Other points keep the network's flow.
+
+Needs scipy (``pip install "flowkit[trackflow]"``).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    min_motion_m: float = 0.15       # per frame: slower points keep the network's flow
+    cluster_radius_m: float = 1.0    # candidates closer than this join one cluster,
+    max_flow_diff_m: float = 0.1     # unless their predicted motions differ by more than this (per frame)
+    min_points: int = 30             # smaller clusters keep the network's flow
+    max_fit_points: int = 200        # ICP runs on at most this many points of a cluster
+    iterations: int = 10
+    match_radius_m: float = 1.0      # matches farther than this are not used
+    trim: float = 0.8                # fit on this fraction of the closest matches
+    max_change_m: float = 1.0        # refuse fits that move the cluster this far from the network's motion
+    max_rotation_deg: float = 15.0   # refuse fits that turn the cluster more than this per frame
+
+    def __post_init__(self):
+        for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("min_points", "max_fit_points", "iterations"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise ValueError(f"RefineConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (0 < self.trim <= 1):
+            raise ValueError(f"RefineConfig.trim must be in (0, 1], got {self.trim!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R and translation t minimizing sum |R src + t - dst|^2 (no reflection)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cd - r @ cs
+
+
+def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
+    """Cluster label per point: connected components of occupied voxels (size radius / 2) within ``radius``.
+
+    With ``flow``, two voxels link only when their mean flows differ by at most
+    ``max_flow_diff``, so a cyclist beside a faster car is a cluster of its own.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    ijk = np.floor(points / (0.5 * radius)).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    # One integer key per cell: np.unique on it is much faster than on rows.
+    keys, point_cell = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_inverse=True)
+    cells = np.stack([keys // (span[1] * span[2]), (keys // span[2]) % span[1], keys % span[2]], axis=1)
+    centres = (cells + 0.5) * (0.5 * radius)
+    edges = cKDTree(centres).query_pairs(radius, output_type="ndarray")
+    if flow is not None and len(edges):
+        per_cell = np.stack([np.bincount(point_cell.reshape(-1), weights=flow[:, k], minlength=len(cells))
+                             for k in range(3)], axis=1) / np.bincount(point_cell.reshape(-1), minlength=len(cells))[:, None]
+        edges = edges[np.linalg.norm(per_cell[edges[:, 0]] - per_cell[edges[:, 1]], axis=1) <= max_flow_diff]
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(cells), len(cells)))
+    _, cell_label = connected_components(graph, directed=False)
+    return cell_label[point_cell.reshape(-1)]
+
+
+def _batched_kabsch(src, dst, group, weight, k):
+    """Per-group rigid fits ``(R (k, 3, 3), t (k, 3), n (k,))`` of weighted point pairs, in one pass."""
+    n = np.bincount(group, weights=weight, minlength=k)
+    safe = np.maximum(n, 1e-12)[:, None]
+    cs = np.stack([np.bincount(group, weights=weight * src[:, i], minlength=k) for i in range(3)], 1) / safe
+    cd = np.stack([np.bincount(group, weights=weight * dst[:, i], minlength=k) for i in range(3)], 1) / safe
+    a, b = src - cs[group], dst - cd[group]
+    h = np.stack([np.bincount(group, weights=weight * a[:, i] * b[:, j], minlength=k)
+                  for i in range(3) for j in range(3)], 1).reshape(k, 3, 3)
+    u, _, vt = np.linalg.svd(h)
+    d = np.ones((k, 3))
+    d[:, 2] = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
+    r = np.swapaxes(vt, 1, 2) @ (d[:, :, None] * np.swapaxes(u, 1, 2))
+    return r, cd - np.einsum("kij,kj->ki", r, cs), n
+
+
+def _trimmed_cost(tree, pts, group, k, cfg):
+    """Per-group trimmed mean match distance (misses count as the match radius) and the matches kept."""
+    d, j = tree.query(pts, distance_upper_bound=cfg.match_radius_m)
+    d = np.minimum(d, cfg.match_radius_m)
+    # Rank each point's distance within its group: sort by (group, distance).
+    order = np.lexsort((d, group))
+    size = np.bincount(group, minlength=k)
+    first = np.concatenate([[0], np.cumsum(size)[:-1]])
+    rank = np.empty(len(d), dtype=np.int64)
+    rank[order] = np.arange(len(d)) - first[group[order]]
+    limit = np.maximum(1, (cfg.trim * size).astype(np.int64))
+    trimmed = rank < limit[group]
+    cost = np.bincount(group, weights=np.where(trimmed, d, 0.0), minlength=k) / np.maximum(limit, 1)
+    keep = trimmed & (d < cfg.match_radius_m)
+    return cost, keep, np.minimum(j, tree.n - 1)
+
+
+def fit_clusters(src, group, start, tree, cfg: RefineConfig):
+    """Trimmed point-to-point ICP of every group of ``src`` onto ``tree``'s points at once.
+
+    ``start`` (k, 3): each group's initial translation. Returns ``(R, t, cost_start, cost_end)``
+    per group. The groups still moving share one nearest-neighbour query per iteration; a
+    group stops once its translation changes by less than a millimetre.
+    """
+    k = len(start)
+    r = np.repeat(np.eye(3)[None], k, axis=0)
+    t = np.asarray(start, dtype=np.float64).copy()
+    cost0, keep, j = _trimmed_cost(tree, src + t[group], group, k, cfg)
+    cost = cost0.copy()
+    active = np.ones(k, dtype=bool)
+    for _ in range(cfg.iterations):
+        rows = active[group]
+        r_new, t_new, n = _batched_kabsch(src[rows], tree.data[j[rows]], group[rows], keep[rows].astype(np.float64), k)
+        moved = active & (n >= 3)  # groups with too few matches keep their transform and stop
+        step = np.abs(t_new - t).max(axis=1)
+        r[moved], t[moved] = r_new[moved], t_new[moved]
+        active = moved & (step >= 1e-3)
+        rows = moved[group]
+        if not rows.any():
+            break
+        c, kp, jj = _trimmed_cost(tree, np.einsum("pij,pj->pi", r[group[rows]], src[rows]) + t[group[rows]],
+                                  group[rows], k, cfg)
+        cost[moved], keep[rows], j[rows] = c[moved], kp, jj
+        if not active.any():
+            break
+    return r, t, cost0, cost
+
+
+def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+    """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
+
+    ``xyz_t`` (N, 3): ``pc_t`` in the common frame; ``xyz_t1`` (M, 3): the points
+    of ``pc_t1`` to register onto (ground removed); ``object_flow`` (N, 3): the
+    network's motion; ``candidates`` (N,) bool: rows that may be refined (the
+    network saw them). Rows outside the taken clusters are returned unchanged.
+    """
+    from scipy.spatial import cKDTree
+
+    out = np.array(object_flow, dtype=np.float32, copy=True)
+    moving = np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m)
+    idx = np.flatnonzero(moving)
+    if len(idx) < cfg.min_points or len(xyz_t1) < 3:
+        return out, 0
+    p = np.asarray(xyz_t, dtype=np.float64)[idx]
+    flow = out[idx].astype(np.float64)
+    label = clusters(p, cfg.cluster_radius_m, flow, cfg.max_flow_diff_m)
+    counts = np.bincount(label)
+    big = np.flatnonzero(counts >= cfg.min_points)
+    if len(big) == 0:
+        return out, 0
+    # One tree over the part of pc_t1 that any cluster can reach.
+    q = np.asarray(xyz_t1, dtype=np.float64)
+    reach = cfg.max_change_m + cfg.match_radius_m
+    lo = np.minimum(p, p + flow).min(axis=0) - reach
+    hi = np.maximum(p, p + flow).max(axis=0) + reach
+    q = q[np.all((q >= lo) & (q <= hi), axis=1)]
+    if len(q) < 3:
+        return out, 0
+    tree = cKDTree(q)
+    group_of = np.full(len(counts), -1)
+    group_of[big] = np.arange(len(big))
+    g = group_of[label]
+    in_big = g >= 0
+    # An even stride per cluster, so the fit is the same on every run and covers the whole cluster.
+    order = np.flatnonzero(in_big)[np.argsort(g[in_big], kind="stable")]
+    gs = g[order]
+    first = np.concatenate([[0], np.cumsum(counts[big])[:-1]])
+    stride = np.maximum(1, counts[big] // cfg.max_fit_points)
+    pos = np.arange(len(order)) - first[gs]
+    fit = order[pos % stride[gs] == 0]
+    start = np.stack([np.median(flow[label == c], axis=0) for c in big])
+    r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
+    moved = np.einsum("pij,pj->pi", r[g[in_big]], p[in_big]) + t[g[in_big]] - p[in_big]
+    median_moved = np.stack([np.median(moved[g[in_big] == i], axis=0) for i in range(len(big))])
+    cos_max = np.cos(np.radians(cfg.max_rotation_deg))
+    take = ((cost < cost0) & ((np.trace(r, axis1=1, axis2=2) - 1) / 2 >= cos_max)
+            & (np.linalg.norm(median_moved - start, axis=1) <= cfg.max_change_m))
+    rows = take[g[in_big]]
+    out[idx[np.flatnonzero(in_big)[rows]]] = moved[rows]
+    return out, int(take.sum())

@@ -1,0 +1,188 @@
+"""Rigid refinement (flowkit.refine): recovers rigid motion the network under-predicts, leaves the rest."""
+import numpy as np
+import pytest
+
+pytest.importorskip("scipy")
+
+from flowkit.refine import RefineConfig, clusters, kabsch, refine  # noqa: E402
+
+
+def vehicle(rng, n=1500, length=10.0, width=2.5, height=3.0):
+    """Points on the rear and left faces of a box (what a sensor behind and to the left sees)."""
+    k = rng.integers(0, 2, n)
+    u, v = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+    x = np.where(k == 0, 0.0, u * length)
+    y = np.where(k == 0, u * width, 0.0)
+    return np.stack([x, y, v * height], axis=1)
+
+
+def wall(rng, n=1500):
+    return np.stack([rng.uniform(-20, 20, n), np.full(n, 8.0), rng.uniform(0, 3, n)], axis=1)
+
+
+def scene(rng, motion):
+    """Frame t, frame t+1 (independent samples of the same surfaces) and the true flow of frame t."""
+    car_t, car_t1 = vehicle(rng), vehicle(rng) + motion
+    xyz_t = np.vstack([car_t, wall(rng)])
+    xyz_t1 = np.vstack([car_t1, wall(rng)])
+    true = np.zeros_like(xyz_t)
+    true[: len(car_t)] = motion
+    return xyz_t, xyz_t1, true
+
+
+def test_recovers_the_speed_of_an_under_predicted_vehicle_and_leaves_static_points():
+    rng = np.random.default_rng(0)
+    motion = np.array([1.0, 0.05, 0.0])
+    xyz_t, xyz_t1, true = scene(rng, motion)
+    net = (0.7 * true).astype(np.float32)  # the network's direction is right, its speed 30 % low
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    car = np.linalg.norm(true, axis=1) > 0
+    assert taken == 1
+    err = np.linalg.norm(out[car] - motion, axis=1)
+    assert np.median(err) < 0.03 and err.max() < 0.1  # fitted on 200 of 1500 independently sampled points
+    assert np.linalg.norm(net[car] - motion, axis=1).min() > 0.29  # it really was wrong before
+    np.testing.assert_array_equal(out[~car], net[~car])
+    assert out.dtype == np.float32
+
+
+def test_rows_that_are_not_candidates_or_too_slow_keep_the_network_flow():
+    rng = np.random.default_rng(1)
+    xyz_t, xyz_t1, true = scene(rng, np.array([1.0, 0.0, 0.0]))
+    net = (0.7 * true).astype(np.float32)
+    out, taken = refine(xyz_t, xyz_t1, net, np.zeros(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, net)
+    slow = (0.1 * true).astype(np.float32)  # 0.1 m/frame: below min_motion_m
+    out, taken = refine(xyz_t, xyz_t1, slow, np.ones(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, slow)
+
+
+def test_a_fit_with_nothing_to_register_onto_is_refused():
+    rng = np.random.default_rng(2)
+    xyz_t, _, true = scene(rng, np.array([1.0, 0.0, 0.0]))
+    far = wall(rng) + np.array([0.0, 30.0, 0.0])  # pc_t1 holds nothing near the vehicle
+    out, taken = refine(xyz_t, far, 0.7 * true, np.ones(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, (0.7 * true).astype(np.float32))
+
+
+def test_neighbours_moving_at_different_speeds_are_fitted_apart():
+    rng = np.random.default_rng(3)
+    a_t = vehicle(rng, length=4.5, width=1.8, height=1.5)
+    b_t = vehicle(rng, length=4.5, width=1.8, height=1.5) + np.array([0.0, 2.3, 0.0])  # 0.5 m beside a
+    va, vb = np.array([1.2, 0.0, 0.0]), np.array([0.5, 0.0, 0.0])
+    a_t1 = vehicle(rng, length=4.5, width=1.8, height=1.5) + va
+    b_t1 = vehicle(rng, length=4.5, width=1.8, height=1.5) + np.array([0.0, 2.3, 0.0]) + vb
+    xyz_t, xyz_t1 = np.vstack([a_t, b_t]), np.vstack([a_t1, b_t1])
+    net = np.vstack([np.tile(0.8 * va, (len(a_t), 1)), np.tile(0.8 * vb, (len(b_t), 1))])
+    label = clusters(xyz_t, 1.0, net, RefineConfig().max_flow_diff_m)
+    assert len(set(label[: len(a_t)])) == 1 and len(set(label[len(a_t):])) == 1
+    assert label[0] != label[-1]
+    assert len(set(clusters(xyz_t, 1.0))) == 1  # by position alone they are one cluster
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 2
+    assert np.abs(out[: len(a_t)] - va).max() < 0.06
+    assert np.abs(out[len(a_t):] - vb).max() < 0.06
+
+
+def test_kabsch_recovers_a_rotation_and_never_reflects():
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(50, 3))
+    c, s = np.cos(0.3), np.sin(0.3)
+    r = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    got_r, got_t = kabsch(src, src @ r.T + [1, 2, 3])
+    np.testing.assert_allclose(got_r, r, atol=1e-9)
+    np.testing.assert_allclose(got_t, [1, 2, 3], atol=1e-9)
+    flat = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]  # planar points: a reflection would fit too
+    mirrored = flat * [1, -1, 1]
+    assert np.linalg.det(kabsch(flat, mirrored)[0]) > 0
+
+
+def test_same_input_gives_the_same_output():
+    rng = np.random.default_rng(5)
+    xyz_t, xyz_t1, true = scene(rng, np.array([0.8, -0.2, 0.0]))
+    a = refine(xyz_t, xyz_t1, 0.7 * true, np.ones(len(xyz_t), bool))
+    b = refine(xyz_t, xyz_t1, 0.7 * true, np.ones(len(xyz_t), bool))
+    np.testing.assert_array_equal(a[0], b[0])
+
+
+@pytest.mark.parametrize("kw", [dict(min_motion_m=0), dict(cluster_radius_m=float("nan")), dict(trim=0),
+                                dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1)])
+def test_bad_config_values_are_refused_by_name(kw):
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        RefineConfig(**kw)
+
+
+# -- through the runtime -------------------------------------------------------------------------------------
+SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
+
+
+@pytest.fixture(scope="module")
+def sim_pair():
+    from flowkit.evaluation import pairs_from_sim
+
+    return next(iter(pairs_from_sim("test", 1, frames=2)))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    if not SHIPPED.exists():
+        pytest.skip(f"shipped model not found at {SHIPPED}")
+    import flowkit
+
+    return flowkit.Estimator(SHIPPED, num_threads=1), flowkit.Estimator(SHIPPED, num_threads=1, refine=True)
+
+
+def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim_pair):
+    from flowkit.evaluation import compensate
+
+    plain, refined = shipped
+    args = (sim_pair.pc_t, sim_pair.pc_t1)
+    a = plain.predict_details(*args, ego_motion=sim_pair.ego_motion)
+    b = refined.predict_details(*args, ego_motion=sim_pair.ego_motion)
+    true = sim_pair.compensated_gt()
+    names = np.array(sim_pair.class_names + ("BACKGROUND",))[sim_pair.classes]
+    vehicles = np.isin(names, ["REGULAR_VEHICLE", "BUS", "TRUCK", "BOX_TRUCK"]) & (np.linalg.norm(true, axis=1) > 0.2)
+    assert vehicles.sum() > 500
+    err = [np.linalg.norm(compensate(p.flow, sim_pair.pc_t, sim_pair.ego_motion)[vehicles] - true[vehicles], axis=1).mean()
+           for p in (a, b)]
+    assert err[1] < 0.8 * err[0], err
+    assert b.refined_clusters >= 1 and a.refined_clusters == 0
+    assert "refine" in b.timings_ms and "refine" not in a.timings_ms
+    # Only moving rows the network saw change; the ego part is untouched.
+    changed = np.any(a.flow != b.flow, axis=1)
+    assert not changed[~b.predicted].any()
+    assert (np.linalg.norm(a.object_flow[changed], axis=1) > RefineConfig().min_motion_m).all()
+    np.testing.assert_array_equal(a.ego_flow, b.ego_flow)
+
+
+def test_estimator_refine_keeps_nan_rows_nan_and_leaves_the_inputs_alone(shipped, sim_pair):
+    _, refined = shipped
+    pc_t, pc_t1 = sim_pair.pc_t.copy(), sim_pair.pc_t1.copy()
+    pc_t[5] = np.nan
+    pc_t1[7] = np.inf  # a bad row in pc_t1 must not reach the nearest-neighbour search
+    before = pc_t.copy(), pc_t1.copy()
+    flow = refined.predict(pc_t, pc_t1, ego_motion=sim_pair.ego_motion)
+    assert np.isnan(flow[5]).all() and np.isfinite(np.delete(flow, 5, axis=0)).all()
+    np.testing.assert_array_equal(pc_t, before[0])
+    np.testing.assert_array_equal(pc_t1, before[1])
+
+
+def test_estimator_refine_argument_is_checked():
+    import flowkit
+
+    if not SHIPPED.exists():
+        pytest.skip(f"shipped model not found at {SHIPPED}")
+    with pytest.raises(TypeError, match="refine"):
+        flowkit.Estimator(SHIPPED, refine="yes")
+    est = flowkit.Estimator(SHIPPED, refine=RefineConfig(min_points=50))
+    assert est.refine.min_points == 50
+    with pytest.raises(TypeError, match="remove_ground"):
+        flowkit.Estimator(SHIPPED, remove_ground="false")
+    with pytest.raises(ValueError, match="num_threads"):
+        flowkit.Estimator(SHIPPED, num_threads=True)
+    with pytest.raises(ValueError, match="num_threads"):
+        flowkit.Estimator(SHIPPED, num_threads=10**6)
+    with pytest.raises(TypeError, match="path"):
+        flowkit.Estimator(None)
