@@ -18,6 +18,10 @@ How, and why:
 - Point-to-plane residuals with normals from the target's local covariance,
   Huber-weighted, so points on moving objects (which do not fit the rigid
   motion) lose influence instead of biasing it.
+- Far outliers cannot steer it: the working frame is centred on the source's
+  median (one point at 1e10 m moves a mean by that much / N), and points
+  farther than ``max_range`` from it are left out, so voxel keys stay small
+  integers and no single row can merge or stretch the voxel grid.
 
 scipy's KD-tree does the neighbour search; scipy is imported inside the
 function, so ``import flowkit`` does not need it (it ships with the
@@ -29,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.geometry import as_points, as_rigid
+from flowkit.geometry import as_points, as_rigid, finite_rows, xyz32
 from flowkit.ground import ground_mask
 
 
@@ -50,8 +54,12 @@ def _voxel_mean(xyz: np.ndarray, voxel: float, weight: np.ndarray | None = None)
     key = np.floor(xyz / voxel).astype(np.int64)
     key -= key.min(axis=0)
     dims = key.max(axis=0) + 1
-    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
-    _, inv = np.unique(flat, return_inverse=True)
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0 ** 62:
+        flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+        _, inv = np.unique(flat, return_inverse=True)
+    else:  # a flat index would overflow int64 and merge distant voxels (tiny voxels over a wide cloud)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
     m = int(inv.max()) + 1
     w = np.ones(len(xyz)) if weight is None else weight
     total = np.bincount(inv, weights=w, minlength=m)
@@ -104,22 +112,36 @@ def _skew_rotation(w: np.ndarray) -> np.ndarray:
 
 
 def _clean(points, name: str) -> np.ndarray:
+    """x, y, z of the valid rows as float64: the rows the runtime's float32 copy keeps finite.
+
+    Like :meth:`flowkit.Estimator.predict`, a row is invalid when a coordinate
+    is NaN/inf or beyond float32's range (|v| > 3.4e38, inf in float32); such
+    rows are ignored, not an error.
+    """
     arr = as_points(points, name)
+    valid = finite_rows(xyz32(arr))
     xyz = np.array(arr[:, :3], dtype=np.float64)
-    finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
-    return xyz if finite.all() else xyz[finite]
+    return xyz if valid.all() else xyz[valid]
+
+
+def _near(xyz: np.ndarray, centre: np.ndarray, reach: float) -> np.ndarray:
+    """Rows within ``reach`` of ``centre`` in every axis (the L-infinity box)."""
+    d = np.abs(xyz - centre)
+    return xyz[(d[:, 0] <= reach) & (d[:, 1] <= reach) & (d[:, 2] <= reach)]
 
 
 def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
              iterations=(12, 10), max_points: int = 2500, ground_weight: float = 1.0,
              remove_ground: bool = True, huber: float = 0.1, seed: int = 0,
-             workers: int = 1, return_info: bool = False):
+             workers: int = 1, max_range: float = 1000.0, return_info: bool = False):
     """Rigid ego motion (4x4, frame t+1 <- frame t) that aligns ``pc_t`` to ``pc_t1``.
 
     Parameters
     ----------
     pc_t, pc_t1 : (N, >=3) array-likes of numbers, raw sensor/ego frames, z up.
-        Extra columns are ignored; rows with NaN or inf are dropped.
+        Extra columns are ignored; rows with a NaN/inf coordinate or one beyond
+        float32's range (|v| > 3.4e38) are ignored, as in
+        :meth:`flowkit.Estimator.predict`.
     init : optional 4x4 rigid transform, the starting guess (e.g. the previous
         frame's motion for a constant-velocity prior). Identity by default,
         which recovers motions up to about 4.5 m and 17 degrees per frame.
@@ -134,13 +156,17 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
     workers : threads for the KD-tree queries (scipy's ``workers``; -1 = all
         cores). 1 by default: the queries are small, so thread start-up costs
         more than it saves, and callers often run several estimates at once.
+    max_range : points farther than this (m, in x, y or z) from the median of
+        ``pc_t`` (for ``pc_t1``: from where ``init`` moves that median) are
+        ignored. 1 km is several times any automotive lidar's range, so only
+        corrupt far rows go, which could not be matched anyway.
     return_info : also return an :class:`EgoMotionInfo`.
 
     Raises
     ------
     TypeError, ValueError
-        Non-numeric or wrongly shaped inputs, a bad ``init``, or clouds with
-        fewer than 20 finite points.
+        Non-numeric or wrongly shaped inputs, a bad ``init`` or ``max_range``,
+        or clouds with fewer than 20 valid points within ``max_range``.
     """
     try:
         from scipy.spatial import cKDTree  # lazy: scipy is not a core dependency
@@ -154,19 +180,28 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
     if len(voxels) != len(gates) or len(voxels) != len(iterations):
         raise ValueError(f"voxels, gates and iterations need one entry per level, got "
                          f"{len(voxels)}, {len(gates)} and {len(iterations)}")
+    # Numbers only: float("35") would accept a string, and True would mean 1 m.
+    number = isinstance(max_range, (int, float, np.integer, np.floating)) and not isinstance(max_range, bool)
+    if not (number and np.isfinite(max_range) and max_range > 0):
+        raise ValueError(f"max_range must be a finite number > 0 (m), got {max_range!r}")
+    # The median, not the mean: one far finite row (1e10 m) would drag a mean
+    # (and so the working frame and the range box) off the cloud.
+    centre = np.median(src_all, axis=0) if len(src_all) else np.zeros(3)
+    src_all = _near(src_all, centre, max_range)
+    dst_all = _near(dst_all, T[:3, :3] @ centre + T[:3, 3], max_range)
     for name, arr in (("pc_t", src_all), ("pc_t1", dst_all)):
         if len(arr) < 20:
-            raise ValueError(f"{name} needs at least 20 finite points for ego-motion estimation, got {len(arr)}")
+            raise ValueError(f"{name} needs at least 20 valid points (finite, within max_range={max_range:g} m "
+                             f"of the source's median) for ego-motion estimation, got {len(arr)}")
 
     if remove_ground:
         g_src, g_dst = ground_mask(src_all), ground_mask(dst_all)
     else:
         g_src = np.zeros(len(src_all), bool)
         g_dst = np.zeros(len(dst_all), bool)
-    # Work about the source centroid: the rotation is linearised about the
+    # Work about the source's median: the rotation is linearised about the
     # origin, which is badly conditioned for clouds given in map coordinates
     # (x ~ 1e5 m). T_centred = C T C^-1 with C a translation by -centre.
-    centre = src_all.mean(axis=0)
     src_all = src_all - centre
     dst_all = dst_all - centre
     T[:3, 3] += T[:3, :3] @ centre - centre

@@ -113,15 +113,19 @@ def rigid_flow(T: np.ndarray, xyz: np.ndarray, dtype=None) -> np.ndarray:
     # real sweep (and spins BLAS threads), while three scaled column sums are plain vector ops.
     cols = [xyz[:, j].astype(np.float64) for j in range(3)]
     flow = np.empty((len(xyz), 3), np.float64)
-    for j in range(3):
-        f = flow[:, j]
-        np.multiply(cols[0], M[j, 0], out=f)
-        f += cols[1] * M[j, 1]
-        f += cols[2] * M[j, 2]
-        f += T[j, 3]
+    # A NaN/inf coordinate gives a non-finite flow row (inf * 0 is NaN), as it
+    # should: callers mark those rows invalid, so numpy's warning is noise here.
+    with np.errstate(invalid="ignore", over="ignore"):
+        for j in range(3):
+            f = flow[:, j]
+            np.multiply(cols[0], M[j, 0], out=f)
+            f += cols[1] * M[j, 1]
+            f += cols[2] * M[j, 2]
+            f += T[j, 3]
     if dtype is None:
         dtype = np.float32 if xyz.dtype == np.float32 else np.float64
-    return flow.astype(dtype, copy=False)
+    with np.errstate(over="ignore"):  # beyond float32's range -> inf, like xyz32
+        return flow.astype(dtype, copy=False)
 
 
 def invert_rigid(T: np.ndarray) -> np.ndarray:

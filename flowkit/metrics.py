@@ -97,16 +97,17 @@ def average_epe(pred, gt) -> float:
     return float(e.mean()) if len(e) else math.nan
 
 
-def _positive(value, name: str) -> float:
-    """``value`` as a finite float > 0; numpy scalars are fine, bools and strings are not."""
+def _positive(value, name: str, *, allow_inf: bool = False) -> float:
+    """``value`` as a float > 0 (finite unless ``allow_inf``); numpy scalars are fine, bools and strings are not."""
+    kind = "positive number (inf allowed)" if allow_inf else "positive finite number"
     if isinstance(value, (bool, np.bool_, str, bytes)):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        raise ValueError(f"{name} must be a {kind}, got {value!r}")
     try:
         r = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}") from None
-    if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        raise ValueError(f"{name} must be a {kind}, got {value!r}") from None
+    if not ((math.isfinite(r) or (allow_inf and r == math.inf)) and r > 0):
+        raise ValueError(f"{name} must be a {kind}, got {value!r}")
     return r
 
 
@@ -151,12 +152,11 @@ class _CellAccumulator:
             raise ValueError("class_names must be unique")
         if not isinstance(meta_classes, Mapping) or not meta_classes:
             raise ValueError("meta_classes must be a non-empty mapping {meta-class: [class names]}")
-        if not (max_distance_m > 0):
-            raise ValueError(f"max_distance_m must be > 0, got {max_distance_m!r}")
         self.class_names = tuple(names)
         self.meta_names = tuple(meta_classes)
         self.edges = np.asarray(edges, dtype=np.float64)
-        self.max_distance_m = float(max_distance_m)
+        # inf is the one non-finite value that means something here: no distance box.
+        self.max_distance_m = _positive(max_distance_m, "max_distance_m", allow_inf=True)
         member = {}
         for row, (meta, children) in enumerate(meta_classes.items()):
             if isinstance(children, str):
@@ -193,15 +193,19 @@ class _CellAccumulator:
             if m.shape != (n,) or m.dtype != bool:
                 raise ValueError(f"mask must be a bool array of shape ({n},), got {describe(m)}")
             sel &= m
-        for name, a in (("points", pts[:, :3]), ("gt_flow", gt), ("pred_flow", pred)):
-            bad = ~np.isfinite(a[sel]).all(axis=1)
-            if bad.any():
-                raise ValueError(f"{name} has {int(bad.sum())} non-finite rows among the evaluated points; "
-                                 "replace or mask them (flowkit.evaluation counts and fills NaN predictions)")
-        xy = pts[:, :2].astype(np.float64)
-        sel &= np.abs(xy).max(axis=1) < self.max_distance_m
         rows = self._row_of_id[cls.astype(np.int64) + 1]
         sel &= rows >= 0
+        # Finiteness is checked on the scored rows only (mask, class, distance box):
+        # a NaN row outside the box or of an ignored class is never read. A point
+        # whose x or y is not finite cannot be placed in the box, so it counts as scored.
+        xy = pts[:, :2].astype(np.float64)
+        xy_ok = np.isfinite(xy[:, 0]) & np.isfinite(xy[:, 1])
+        with np.errstate(invalid="ignore"):
+            inside = np.abs(xy).max(axis=1) < self.max_distance_m
+        _check_finite("points", pts[:, :3], sel & (inside | ~xy_ok))
+        sel &= inside
+        _check_finite("gt_flow", gt, sel)
+        _check_finite("pred_flow", pred, sel)
         g = gt[sel].astype(np.float64)
         speed = np.linalg.norm(g, axis=1)
         err = np.linalg.norm(g - pred[sel].astype(np.float64), axis=1)
@@ -226,6 +230,13 @@ class _CellAccumulator:
             mean_epe = np.where(self.count > 0, self.sum_epe / np.maximum(self.count, 1), np.nan)
             mean_speed = np.where(self.count > 0, self.sum_speed / np.maximum(self.count, 1), np.nan)
         return mean_epe, mean_speed
+
+
+def _check_finite(name: str, a: np.ndarray, scored: np.ndarray) -> None:
+    bad = ~np.isfinite(a[scored]).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{name} has {int(bad.sum())} non-finite rows among the evaluated points; "
+                         "replace or mask them (flowkit.evaluation counts and fills NaN predictions)")
 
 
 def _nanmean(values) -> float:
@@ -359,7 +370,8 @@ class BucketedEPE:
         meta_classes: ``{meta-class: [class names]}``; classes in no meta-class
             are not evaluated. ``None`` means :data:`AV2_META_CLASSES`.
         frame_rate_hz: converts the m/s bucket edges into m/frame.
-        max_distance_m: only points with ``max(|x|, |y|) < max_distance_m`` count.
+        max_distance_m: only points with ``max(|x|, |y|) < max_distance_m`` count
+            (a number > 0; ``inf`` turns the box off).
     """
 
     def __init__(self, class_names: Sequence[str], meta_classes: Mapping | None = None,
@@ -383,8 +395,10 @@ class BucketedEPE:
         ``points`` (N, >=3) are the first cloud, ego-compensated into the second
         cloud's frame (only used for the distance box); ``gt_flow`` and ``pred_flow`` (N, 3) are motion-compensated,
         m/frame; ``class_ids`` (N,) int index ``class_names`` (-1 = BACKGROUND);
-        ``mask`` (N,) bool optionally restricts the points. Non-finite rows among
-        the evaluated points raise ``ValueError``.
+        ``mask`` (N,) bool optionally restricts the points. A non-finite row among
+        the scored points (in ``mask``, of an evaluated class, inside the box;
+        a point with a non-finite x or y counts as inside) raises ``ValueError``;
+        other rows are not read and may hold NaN.
         """
         return self._cells.update(points, gt_flow, pred_flow, class_ids, mask)
 

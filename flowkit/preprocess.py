@@ -162,9 +162,12 @@ def _compensate(points, ego_motion):
     p = np.asarray(points)[:, :3]
     ego = rigid_flow(ego_motion, p, dtype=np.float64)
     comp = np.empty((len(p), 3), np.float32)
-    for j in range(3):  # p + ego summed in float64, stored as float32
-        np.add(p[:, j], ego[:, j], out=comp[:, j], casting="same_kind")
-    return comp, ego.astype(np.float32)
+    # Rows that are non-finite or beyond float32's range come out inf/NaN here,
+    # exactly as xyz32 makes them; the callers treat them as invalid (NaN rows out).
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(3):  # p + ego summed in float64, stored as float32
+            np.add(p[:, j], ego[:, j], out=comp[:, j], casting="same_kind")
+        return comp, ego.astype(np.float32)
 
 
 def in_range(xyz: np.ndarray, grid: Grid) -> np.ndarray:

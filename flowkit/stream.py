@@ -9,7 +9,8 @@ instead of two of each.
 
 It needs the model's two streaming graphs next to it (``X.encoder.onnx`` and
 ``X.decoder.onnx`` for ``X.onnx``), written from the same weights by
-``python -m flowkit.train.export_stream``. The result is the one-graph
+``python -m flowkit.train.export_stream`` (a pair whose flowkit metadata is not
+``X.onnx``'s is refused). The result is the one-graph
 :meth:`flowkit.Estimator.predict` on ``(previous frame, new frame)`` with
 ``ego_motion=None``, to float rounding (``tests/test_stream.py`` checks
 max abs difference <= 1e-5 m).
@@ -73,6 +74,19 @@ class StreamResult:
     timings_ms: dict
 
 
+def _check_threads(num_threads):
+    """None (onnxruntime's default) or a whole number >= 1; nothing is coerced (int("2"), int(2.7), True).
+
+    ValueError for every bad value, as :class:`flowkit.Estimator` raises for the same argument.
+    """
+    if num_threads is None:
+        return None
+    if isinstance(num_threads, (bool, np.bool_)) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
+        raise ValueError(f"num_threads must be None or an int >= 1, got {num_threads!r} "
+                         f"({type(num_threads).__name__})")
+    return int(num_threads)
+
+
 def _session(path: Path, num_threads, allow_spinning: bool):
     import onnxruntime as ort
 
@@ -80,7 +94,7 @@ def _session(path: Path, num_threads, allow_spinning: bool):
         raise FileNotFoundError(f"stream model file not found: {path}")
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.intra_op_num_threads = int(num_threads or 0)
+    so.intra_op_num_threads = num_threads or 0
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
     # Two sessions take turns here, and numpy preprocessing runs between them: spinning
@@ -98,12 +112,51 @@ def _session(path: Path, num_threads, allow_spinning: bool):
     return sess, meta, json.loads(custom[STREAM_KEY])
 
 
+def _model_metadata(path: Path) -> dict:
+    """The flowkit metadata of the one-graph model ``path`` (a bare session: it is only read, never run)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # ~4x faster to open
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
+    return model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
+
+
+def _check_source(model: Path, enc_path: Path, dec_path: Path, *stream_metas: dict) -> None:
+    """Refuse a streaming pair that was not written for the one-graph model ``model``.
+
+    The pair's ``weights`` fingerprint cannot be checked against ``model``: a
+    checkpoint export records a hash of the torch state dict, which the ONNX
+    file does not hold. What both exporters do record is ``model``'s own flowkit
+    metadata, copied whole (model name, config, grid, preprocessing, training
+    summary, export check), so that is compared. A pair exported before its
+    one-graph file existed carries metadata built without the export check and
+    is refused too: write it again from the file.
+    """
+    want = _model_metadata(model)
+    for stream_meta in stream_metas:
+        if stream_meta == want:
+            continue
+        keys = sorted(k for k in set(want) | set(stream_meta) if want.get(k) != stream_meta.get(k))
+        raise ValueError(f"{enc_path} / {dec_path} were not exported from {model}: their flowkit metadata "
+                         f"differs in {keys} (model {stream_meta['model'].get('name')!r} vs "
+                         f"{want['model'].get('name')!r}); write the pair again with "
+                         f"python -m flowkit.train.export_stream {model}")
+
+
 class FlowStream:
     """Flow for a stream of point clouds in one common frame; see the module docstring.
 
     ``model``: the one-graph model path ``X.onnx`` (its ``X.encoder.onnx`` and
     ``X.decoder.onnx`` are loaded), or pass ``encoder=`` and ``decoder=``
-    paths. ``num_threads``: onnxruntime intra-op threads per session.
+    paths; with ``model``, both must have been exported from that file (its
+    flowkit metadata), else ValueError. ``num_threads``: onnxruntime intra-op
+    threads per session, None (its default) or an int >= 1.
     ``remove_ground``: None follows the model metadata. ``allow_spinning``:
     let onnxruntime's worker threads spin after a run (its default); off here,
     because the encoder and decoder sessions and the numpy preprocessing take
@@ -122,6 +175,7 @@ class FlowStream:
             enc_default, dec_default = stream_paths(model)
             encoder = enc_default if encoder is None else encoder
             decoder = dec_default if decoder is None else decoder
+        num_threads = _check_threads(num_threads)
         self.encoder_path, self.decoder_path = Path(encoder), Path(decoder)
         for p in (self.encoder_path, self.decoder_path):
             if not p.exists():
@@ -136,6 +190,9 @@ class FlowStream:
         if enc_info.get("weights") != dec_info.get("weights") or self.meta["model"] != dec_meta["model"]:
             raise ValueError(f"{self.encoder_path} and {self.decoder_path} come from different weights "
                              f"({enc_info.get('weights')} vs {dec_info.get('weights')}); export them together")
+        # Without the one-graph file there is nothing to compare against; the pair stands alone.
+        if model is not None and Path(model).is_file():
+            _check_source(Path(model), self.encoder_path, self.decoder_path, self.meta, dec_meta)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
         pre = self.meta["preprocessing"]
         self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
@@ -162,6 +219,11 @@ class FlowStream:
             t0 = time.perf_counter()
             pts = as_points(pc, "pc")
             xyz = xyz32(pts)
+            # The frame is kept until the next push (its rows give the next result's
+            # masks): a float32 (N, 3) buffer comes back uncopied, and a driver that
+            # refills it meanwhile would change what was pushed.
+            if np.may_share_memory(xyz, pts):
+                xyz = xyz.copy()
             if self._prev is not None and len(self._prev.xyz) and len(xyz) == 0:
                 raise ValueError(f"pc is empty ({describe(pts)}): the previous frame's flow needs points; "
                                  "the stream keeps the previous frame")

@@ -119,3 +119,57 @@ def test_map_coordinates_and_init_round_trip():
     # Starting at the answer stays at the answer.
     t_err, r_err = _errors(estimate(s0["points"], s1["points"], init=truth), truth)
     assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+
+
+def _with_row(points, row):
+    return np.vstack([np.asarray(points, np.float64)[:, :3], [row]])
+
+
+@pytest.mark.parametrize("row", [[1e10, 0.0, 0.0], [float(np.finfo("f4").max), 0.0, 0.0], [0.0, -3e8, 5e9]])
+def test_one_far_finite_row_does_not_move_the_estimate(row):
+    # One far but finite point used to drag the (mean) centring point and the
+    # voxel grid with it: >100 m of error from a single row.
+    s0, s1, truth = scan_pair(5)
+    want = estimate(s0["points"], s1["points"])
+    for a, b in ((_with_row(s0["points"], row), s1["points"]), (s0["points"], _with_row(s1["points"], row))):
+        T = estimate(a, b)
+        assert np.abs(T - want).max() <= 0.01
+        t_err, r_err = _errors(T, truth)
+        assert t_err <= 5.0 and r_err <= 0.3, (row, t_err, r_err)
+
+
+def test_rows_beyond_float32_range_are_ignored_like_nan_rows():
+    # float64 rows the runtime's float32 copy turns into inf are invalid rows
+    # there; here they crashed the normal estimation with an IndexError.
+    s0, s1, _ = scan_pair(5)
+    want = estimate(s0["points"], s1["points"])
+    for row in ([1e300, 0.0, 0.0], [0.0, 0.0, -1e39], [np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]):
+        got = estimate(_with_row(s0["points"], row), _with_row(s1["points"], row))
+        assert np.abs(got - want).max() <= 1e-9, row
+
+
+def test_real_pair_with_a_far_outlier_recovers_a_known_motion(real_pair_a):
+    p0 = real_pair_a["pc0"][::4, :3].astype(np.float64)
+    K = yaw_transform(0.02, 0.8, 0.1, 0.0)
+    p1 = transform(K, p0)
+    for bad in ([1e10, 0.0, 0.0], [float(np.finfo("f4").max), 0.0, 0.0]):
+        t_err, r_err = _errors(estimate(_with_row(p0, bad), p1), K)
+        assert t_err <= 3.0 and r_err <= 0.05, (bad, t_err, r_err)
+
+
+def test_max_range_is_validated_and_applies_around_the_median():
+    s0, s1, truth = scan_pair(5)
+    for bad in (0, -5.0, np.nan, np.inf, "1000", True, None):
+        with pytest.raises(ValueError, match="max_range"):
+            estimate(s0["points"], s1["points"], max_range=bad)
+    # Nothing but the points within 1 cm of the median: too few to work with, a clear error.
+    with pytest.raises(ValueError, match="at least 20 valid points.*max_range"):
+        estimate(s0["points"], s1["points"], max_range=0.01)
+    # In map coordinates the box follows the cloud (its median), not the origin.
+    offset = np.array([4.0e5, 5.0e6, 30.0])
+    S = np.eye(4)
+    S[:3, 3] = offset
+    T_map = estimate(s0["points"].astype(np.float64) + offset, s1["points"].astype(np.float64) + offset,
+                     max_range=200.0)
+    t_err, r_err = _errors(invert_rigid(S) @ T_map @ S, truth)
+    assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)

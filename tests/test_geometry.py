@@ -89,3 +89,18 @@ def test_finite_rows_and_xyz32_overflow():
         warnings.simplefilter("error")
         x = xyz32(a)
     assert finite_rows(x).tolist() == [True, False, False, True]
+
+
+def test_rigid_flow_of_invalid_rows_is_non_finite_without_warnings():
+    import warnings
+
+    T = yaw_transform(3.1, 1.0, 2.0, 0.5)
+    xyz = np.array([[1.0, 2.0, 3.0], [np.nan, 0, 0], [np.inf, 0, 0], [0, -np.inf, 1], [1e39, 0, 0],
+                    [1.7e308, 1.7e308, 1.7e308]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        f64 = rigid_flow(T, xyz)
+        f32 = rigid_flow(T, xyz, dtype=np.float32)
+    assert np.allclose(f64[0], transform(T, xyz[:1])[0] - xyz[0])
+    assert not np.isfinite(f64[1:4]).all(axis=1).any() and not np.isfinite(f64[5]).all()
+    assert not np.isfinite(f32[1:]).all(axis=1).any()  # 1e39 * (R - I) is beyond float32 too

@@ -232,7 +232,7 @@ def test_bad_input_is_named():
     bad = np.zeros((3, 3))
     bad[1, 0] = np.nan
     with pytest.raises(ValueError, match="pred_flow has 1 non-finite rows"):
-        m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int))
+        m.update(pts, np.zeros((3, 3)), bad, np.full(3, -1))  # BACKGROUND: scored (id 0, ANIMAL, is not)
     # A masked-out NaN row is fine: it is not evaluated.
     assert m.update(pts, np.zeros((3, 3)), bad, np.zeros(3, int) - 1, mask=np.array([True, False, True])) == 2
 
@@ -263,3 +263,50 @@ def test_dynamic_meta_classes_follow_the_meta_class_table():
     assert M.DYNAMIC_META_CLASSES == ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
     assert evaluation.DYNAMIC_COLUMNS is M.DYNAMIC_META_CLASSES and viz.DYNAMIC_CLASSES is M.DYNAMIC_META_CLASSES
     assert viz.MOVING_THRESHOLD_M == pytest.approx(M.DYNAMIC_THRESHOLD_MPS / 10)
+
+
+@pytest.mark.parametrize("metric", [M.BucketedEPE, M.ThreewayEPE])
+def test_only_scored_rows_must_be_finite(metric):
+    """A NaN row outside the box, of an ignored class or masked out is not scored, so it is no error."""
+    m = metric(NAMES)
+    # Rows: scored (BACKGROUND), outside the 35 m box, an ignored class (STOP_SIGN), masked out.
+    pts = np.array([[1.0, 2.0, 0.0], [40.0, 0.0, 0.0], [3.0, 3.0, 0.0], [4.0, 4.0, 0.0]])
+    cls = np.array([-1, -1, SIGN, -1])
+    mask = np.array([True, True, True, False])
+    zeros = np.zeros((4, 3))
+    for row in (1, 2, 3):
+        for name in ("gt_flow", "pred_flow"):
+            a = {"gt_flow": zeros.copy(), "pred_flow": zeros.copy()}
+            a[name][row] = [np.nan, np.inf, 0.0]
+            assert m.update(pts, a["gt_flow"], a["pred_flow"], cls, mask=mask) == 1, (name, row)
+        if row != 1:  # row 1 is out of the box by its x alone; a NaN x cannot be placed (next test)
+            p = pts.copy()
+            p[row] = np.nan
+            assert m.update(p, zeros, zeros, cls, mask=mask) == 1, row
+    p = pts.copy()
+    p[1, 2] = np.nan  # x, y finite and outside the box: z is never read
+    assert m.update(p, zeros, zeros, cls, mask=mask) == 1
+    # The scored row still raises, naming the array.
+    for name in ("points", "gt_flow", "pred_flow"):
+        a = {"points": pts.copy(), "gt_flow": zeros.copy(), "pred_flow": zeros.copy()}
+        a[name][0, 2] = np.nan
+        with pytest.raises(ValueError, match=f"{name} has 1 non-finite rows"):
+            m.update(a["points"], a["gt_flow"], a["pred_flow"], cls, mask=mask)
+
+
+def test_a_point_that_cannot_be_placed_in_the_box_is_refused():
+    m = M.BucketedEPE(NAMES)
+    pts = np.array([[1.0, 2.0, 0.0], [np.nan, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="points has 1 non-finite rows"):
+        m.update(pts, np.zeros((2, 3)), np.zeros((2, 3)), np.array([-1, -1]))
+
+
+def test_max_distance_must_be_a_positive_number():
+    for good in (35, 35.0, np.float32(35)):
+        assert M.BucketedEPE(NAMES, max_distance_m=good)._cells.max_distance_m == 35.0
+    assert M.BucketedEPE(NAMES, max_distance_m=np.inf)._cells.max_distance_m == np.inf  # no box
+    for bad in ("35", None, True, 0, -1.0, float("nan"), -np.inf, [35]):
+        for make in (lambda: M.BucketedEPE(NAMES, max_distance_m=bad), lambda: M.ThreewayEPE(NAMES, max_distance_m=bad),
+                     lambda: M.BucketedEPE.size_based(max_distance_m=bad)):
+            with pytest.raises(ValueError, match="max_distance_m"):
+                make()

@@ -1,6 +1,9 @@
 """Shared numpy preprocessing: range crop, voxelization, features, batching."""
 from __future__ import annotations
 
+import warnings
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -130,3 +133,43 @@ def test_compensate_is_float64_exact():
     want = transform(T, xyz.astype(np.float64))
     # One float32 rounding of the result (~0.5 mm at 10 km), not the ~1 mm+ of a float32 product.
     assert np.abs(comp - want).max() <= np.spacing(np.float32(1.1e4))
+
+
+INVALID_ROWS = ([np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [0.0, -np.inf, 1.0], [1e39, 0.0, 0.0], [1e300, 0.0, 0.0])
+
+
+def test_compensate_invalid_rows_give_non_finite_rows_without_warnings():
+    T = yaw_transform(0.3, 1.0, -2.0, 0.1)
+    xyz = np.vstack([_cloud(50).astype(np.float64), INVALID_ROWS])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        comp, ego = pp._compensate(xyz, T)
+    bad = slice(50, None)
+    assert not np.isfinite(comp[bad]).all(axis=1).any()
+    assert np.array_equal(comp[:50], pp.compensate(xyz[:50], T))
+    assert np.isfinite(ego[:50]).all()
+
+
+def test_predict_with_ego_motion_and_invalid_rows_raises_no_numpy_warning():
+    """NaN/inf rows and finite float64 rows beyond float32's range: NaN rows out, silently (docs/runtime.md)."""
+    import flowkit
+
+    model = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
+    if not model.exists():
+        pytest.skip(f"shipped model not found at {model}")
+    est = flowkit.Estimator(model, num_threads=1)
+    pc_t = _cloud(3000, spread=40.0).astype(np.float64)
+    pc_t[:, 2] = np.random.default_rng(4).uniform(-1.5, 2.0, len(pc_t))
+    pc_t1 = pc_t + 0.05
+    T = yaw_transform(0.02, 0.8, 0.1)
+    clean = est.predict_details(pc_t, pc_t1, ego_motion=T)
+    for row in INVALID_ROWS:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            det = est.predict_details(np.vstack([pc_t, [row]]), pc_t1, ego_motion=T)
+            flow = est.predict(np.vstack([pc_t, [row]]), np.vstack([pc_t1, [row]]), ego_motion=T)
+        for f in (det.flow, det.ego_flow, det.object_flow):
+            assert np.isnan(f[-1]).all(), row
+        assert np.isnan(flow[-1]).all() and not det.valid[-1]
+        # The other rows are what the cloud without the invalid row gives.
+        assert np.array_equal(det.flow[:-1], clean.flow) and np.array_equal(flow[:-1], clean.flow), row

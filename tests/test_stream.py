@@ -1,7 +1,9 @@
 """FlowStream: the split encoder/decoder graphs give the one-graph Estimator's flow."""
 from __future__ import annotations
 
+import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,3 +126,79 @@ def test_sessions_do_not_spin_unless_asked():
 
     assert session_options(2).get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert session_options(2, allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning") == "1"
+
+
+def test_a_reused_input_buffer_does_not_change_the_kept_frame(model):
+    # A driver that refills one buffer per sweep: the previous frame must be what was pushed.
+    from flowkit import preprocess as pp
+
+    rng = np.random.default_rng(7)
+    f0 = np.c_[rng.uniform(-40, 40, (5000, 2)), rng.uniform(-1.5, 2.0, 5000)].astype(np.float32)
+    f1 = f0 + np.float32([30.0, 0.0, 0.0])  # many rows leave the grid: a different in_range
+    buf = np.empty_like(f0)
+    reused, fresh = FlowStream(model, num_threads=1), FlowStream(model, num_threads=1)
+    buf[:] = f0
+    reused.push(buf)
+    fresh.push(f0.copy())
+    buf[:] = f1
+    got = reused.push_details(buf)
+    want = fresh.push_details(f1.copy())
+    assert np.array_equal(got.in_range, pp.in_range(f0, reused.grid))
+    assert not np.array_equal(got.in_range, pp.in_range(f1, reused.grid))
+    assert np.array_equal(got.in_range, want.in_range) and np.array_equal(got.flow, want.flow, equal_nan=True)
+
+
+@pytest.mark.parametrize("bad", [-1, 0, "2", 2.7, True, np.float64(2.0)])
+def test_num_threads_is_validated(model, bad):
+    # ValueError for every bad value, as the Estimator raises for its num_threads.
+    with pytest.raises(ValueError, match=r"num_threads.*" + re.escape(repr(bad))):
+        FlowStream(model, num_threads=bad)
+
+
+def test_num_threads_accepts_none_and_integers(model):
+    for n in (None, 1, np.int64(2)):
+        assert FlowStream(model, num_threads=n).frames == 0
+
+
+def test_pair_from_another_model_is_refused(model, tmp_path):
+    root = Path(__file__).resolve().parents[1] / "models"
+    other = root / "zeroflow.onnx"
+    if not other.exists():
+        pytest.skip(f"shipped model not found at {other}")
+    # The cpu test model's pair next to a copy of the shipped model (and the other way round).
+    for one_graph, pair_of in ((other, model), (model, other)):
+        target = tmp_path / f"x_{one_graph.stem}.onnx"
+        shutil.copy(one_graph, target)
+        for src, dst in zip(stream_paths(pair_of), stream_paths(target)):
+            shutil.copy(src, dst)
+        enc, dec = stream_paths(target)
+        with pytest.raises(ValueError, match="not exported from") as err:
+            FlowStream(target, num_threads=1)
+        assert str(enc) in str(err.value) and str(dec) in str(err.value) and str(target) in str(err.value)
+        with pytest.raises(ValueError, match="not exported from"):
+            flowkit.Estimator(target, num_threads=1).stream()
+        # Naming the files explicitly next to a model path is checked the same way.
+        with pytest.raises(ValueError, match="not exported from"):
+            FlowStream(target, encoder=enc, decoder=dec, num_threads=1)
+
+
+@pytest.mark.parametrize("name", ["zeroflow", "zeroflow_ensemble"])
+def test_shipped_pairs_load_with_their_own_models(name):
+    path = Path(__file__).resolve().parents[1] / "models" / f"{name}.onnx"
+    if not all(p.exists() for p in (path, *stream_paths(path))):
+        pytest.skip(f"shipped model or its streaming pair not found next to {path}")
+    stream = flowkit.Estimator(path, num_threads=1).stream()
+    assert isinstance(stream, FlowStream) and stream.meta["model"]["name"] == name
+
+
+def test_shipped_ensemble_pair_is_refused_for_the_single_model(tmp_path):
+    root = Path(__file__).resolve().parents[1] / "models"
+    single, ensemble = root / "zeroflow.onnx", root / "zeroflow_ensemble.onnx"
+    if not all(p.exists() for p in (single, *stream_paths(ensemble))):
+        pytest.skip("shipped models not found")
+    target = tmp_path / "zeroflow.onnx"
+    shutil.copy(single, target)
+    for src, dst in zip(stream_paths(ensemble), stream_paths(target)):
+        shutil.copy(src, dst)
+    with pytest.raises(ValueError, match=r"not exported from.*zeroflow_ensemble"):
+        FlowStream(target, num_threads=1)
