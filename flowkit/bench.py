@@ -50,7 +50,7 @@ import numpy as np
 
 REAL_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 DEFAULT_SIZES = (10_000, 50_000, 100_000, 300_000, 1_000_000)
-STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble")
+STAGES = ("validate", "compensate", "ground", "voxelize", "network", "refine", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")
 NSFP_ITERATIONS = 20
 
@@ -333,6 +333,7 @@ class BenchConfig:
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
     spin_variants: bool = False       # also time each model with onnxruntime's thread spinning on (the runtime default is off)
+    refine_variants: bool = False     # also time each model with Estimator(refine=True) (flowkit.refine)
     progress: bool = True
 
 
@@ -359,6 +360,10 @@ def run(cfg: BenchConfig) -> dict:
         for label, path in list(cfg.models.items()):
             estimators[f"{label} spin"] = Estimator(path, num_threads=cfg.threads, allow_spinning=True)
             single[f"{label} spin"] = Estimator(path, num_threads=1, allow_spinning=True)
+    if cfg.refine_variants:
+        for label, path in list(cfg.models.items()):
+            estimators[f"{label} refine"] = Estimator(path, num_threads=cfg.threads, refine=True)
+            single[f"{label} refine"] = Estimator(path, num_threads=1, refine=True)
     baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
                  for name in cfg.baselines}
     baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)

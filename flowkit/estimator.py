@@ -43,6 +43,7 @@ import numpy as np
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
+from flowkit.refine import refine_config
 
 
 # More intra-op threads than this is a mistake (onnxruntime would try to start them all).
@@ -143,7 +144,7 @@ class Estimator:
             raise TypeError(f"path must be a path to a flowkit ONNX file, got {type(path).__name__}")
         if remove_ground is not None and not isinstance(remove_ground, (bool, np.bool_)):
             raise TypeError(f"remove_ground must be None, True or False, got {remove_ground!r}")
-        self.refine = _refine_config(refine)
+        self.refine = refine_config(refine)
         self.path = Path(path)
         self.session, self.meta = open_session(self.path, num_threads=num_threads, allow_spinning=allow_spinning)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
@@ -169,7 +170,8 @@ class Estimator:
         file (``python -m flowkit.train.export_stream MODEL.onnx`` writes it)."""
         from flowkit.stream import FlowStream
 
-        return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground)
+        return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground,
+                          refine=self.refine or False)
 
     def __repr__(self) -> str:
         g = self.grid
@@ -273,20 +275,3 @@ class Estimator:
                 ) from None
             return as_rigid(egomotion.estimate(xyz_t, xyz_t1), "estimated ego_motion")
         return as_rigid(ego_motion, "ego_motion")
-
-
-def _refine_config(refine):
-    """None (no refinement) or the RefineConfig to use, from the ``refine`` argument."""
-    if refine is False or refine is None:
-        return None
-    try:
-        from flowkit.refine import RefineConfig
-        import scipy.spatial  # noqa: F401  (the refinement's nearest-neighbour search)
-    except ModuleNotFoundError as exc:
-        raise RuntimeError(f"refine needs scipy, which is missing ({exc.name}); "
-                           'pip install "flowkit[trackflow]", or use refine=False') from None
-    if refine is True:
-        return RefineConfig()
-    if isinstance(refine, RefineConfig):
-        return refine
-    raise TypeError(f"refine must be False, True or a flowkit.refine.RefineConfig, got {refine!r}")

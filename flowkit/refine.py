@@ -60,6 +60,21 @@ class RefineConfig:
         return asdict(self)
 
 
+def refine_config(refine) -> RefineConfig | None:
+    """None (no refinement) or the config to use, from a runtime ``refine`` argument:
+    False/None, True (the defaults) or a :class:`RefineConfig`."""
+    if refine is False or refine is None:
+        return None
+    if not (refine is True or isinstance(refine, RefineConfig)):
+        raise TypeError(f"refine must be False, True or a flowkit.refine.RefineConfig, got {refine!r}")
+    try:
+        import scipy.spatial  # noqa: F401  (the nearest-neighbour search)
+    except ModuleNotFoundError as exc:
+        raise RuntimeError(f"refine needs scipy, which is missing ({exc.name}); "
+                           'pip install "flowkit[trackflow]", or use refine=False') from None
+    return RefineConfig() if refine is True else refine
+
+
 def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation R and translation t minimizing sum |R src + t - dst|^2 (no reflection)."""
     cs, cd = src.mean(axis=0), dst.mean(axis=0)

@@ -39,6 +39,7 @@ import numpy as np
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.geometry import as_points, describe, finite_rows, xyz32
+from flowkit.refine import refine, refine_config
 
 STREAM_KEY = "flowkit.stream"
 
@@ -72,6 +73,7 @@ class StreamResult:
     in_range: np.ndarray
     predicted: np.ndarray
     timings_ms: dict
+    refined_clusters: int = 0
 
 
 def _check_threads(num_threads):
@@ -161,14 +163,15 @@ class FlowStream:
     let onnxruntime's worker threads spin after a run (its default); off here,
     because the encoder and decoder sessions and the numpy preprocessing take
     turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
-    machine, see docs/speed.md).
+    machine, see docs/speed.md). ``refine``: as for :class:`flowkit.Estimator`
+    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame).
 
     ``push`` is serialized by a lock (a stream has one order of frames); use
     one ``FlowStream`` per sensor.
     """
 
     def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
-                 remove_ground: bool | None = None, allow_spinning: bool = False):
+                 remove_ground: bool | None = None, allow_spinning: bool = False, refine=False):
         if model is None and (encoder is None or decoder is None):
             raise ValueError("FlowStream needs a model path, or both encoder= and decoder= paths")
         if model is not None:
@@ -176,6 +179,7 @@ class FlowStream:
             encoder = enc_default if encoder is None else encoder
             decoder = dec_default if decoder is None else decoder
         num_threads = _check_threads(num_threads)
+        self.refine = refine_config(refine)
         self.encoder_path, self.decoder_path = Path(encoder), Path(decoder)
         for p in (self.encoder_path, self.decoder_path):
             if not p.exists():
@@ -259,13 +263,18 @@ class FlowStream:
                                                vox.point_pillars)))
             flow[vox.point_index] = self._dec.run(None, feed)[0]
         t = _lap(timings, "decoder", t)
-        flow[~prev.valid] = np.nan
         predicted = np.zeros(n, bool)
         predicted[vox.point_index] = True
+        refined = 0
+        if self.refine is not None and vox.num_points:
+            # As in Estimator.predict_details: register onto what the network saw of the new frame.
+            flow, refined = refine(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted, self.refine)
+            t = _lap(timings, "refine", t)
+        flow[~prev.valid] = np.nan
         in_range = pp.in_range(prev.xyz, self.grid)
         _lap(timings, "assemble", t)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
-        return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings)
+        return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings, refined)
 
 
 def _frame_ground(xyz: np.ndarray, grid: pp.Grid) -> np.ndarray:

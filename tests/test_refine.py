@@ -186,3 +186,22 @@ def test_estimator_refine_argument_is_checked():
         flowkit.Estimator(SHIPPED, num_threads=10**6)
     with pytest.raises(TypeError, match="path"):
         flowkit.Estimator(None)
+
+
+def test_stream_with_refine_matches_predict_with_refine(sim_pair):
+    """Estimator.stream() carries refine over; on a common-frame pair it equals predict."""
+    import flowkit
+    from flowkit.geometry import transform
+
+    if not all(p.exists() for p in (SHIPPED, SHIPPED.with_name("zeroflow.encoder.onnx"))):
+        pytest.skip("shipped model or its streaming pair not found")
+    est = flowkit.Estimator(SHIPPED, num_threads=1, refine=True)
+    pc_t = transform(sim_pair.ego_motion, sim_pair.pc_t[:, :3].astype(np.float64)).astype(np.float32)
+    want = est.predict_details(pc_t, sim_pair.pc_t1)
+    stream = est.stream()
+    assert stream.refine == est.refine
+    stream.push(pc_t)
+    got = stream.push_details(sim_pair.pc_t1)
+    assert got.refined_clusters == want.refined_clusters >= 1
+    assert "refine" in got.timings_ms
+    np.testing.assert_allclose(got.flow, want.flow, atol=1e-4)
