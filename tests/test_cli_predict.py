@@ -6,6 +6,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from pathlib import Path
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
@@ -45,6 +46,26 @@ def test_predict_npy_matches_the_api(model, clouds, tmp_path):
     flow = np.load(out)
     assert flow.shape == (len(a), 3) and flow.dtype == np.float32
     assert np.array_equal(flow, flowkit.Estimator(model).predict(a, b))
+
+
+def test_predict_refine_matches_the_api(tmp_path):
+    """--refine is Estimator(refine=True): on a sim street with movers it changes the flow."""
+    pytest.importorskip("scipy")
+    from flowkit.evaluation import pairs_from_sim
+
+    shipped = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
+    if not shipped.exists():
+        pytest.skip(f"shipped model not found at {shipped}")
+    pair = next(iter(pairs_from_sim("test", 1, frames=2)))
+    np.save(tmp_path / "a.npy", pair.pc_t)
+    np.save(tmp_path / "b.npy", pair.pc_t1)
+    np.save(tmp_path / "T.npy", pair.ego_motion)
+    out = tmp_path / "flow.npy"
+    assert main(["predict", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "-o", str(out), "--model", str(shipped),
+                 "--ego-motion", str(tmp_path / "T.npy"), "--refine"]) == 0
+    want = flowkit.Estimator(shipped, refine=True).predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion)
+    assert np.array_equal(np.load(out), want)
+    assert not np.array_equal(want, flowkit.Estimator(shipped).predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion))
 
 
 def test_predict_details_file(model, clouds, tmp_path):

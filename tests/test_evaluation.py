@@ -248,6 +248,11 @@ def test_cli_model(tmp_path, capsys):
     assert [r["method"] for r in doc["reports"]] == ["still", "still-2"]
     car = doc["reports"][0]["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"]
     assert car == pytest.approx(1.0, abs=1e-4)
+    # --refine adds a refined row per model; a still network gives the refinement nothing to fit.
+    assert _cli(["--model", str(model), "--refine", "--data", str(seq), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["method"] for r in doc["reports"]] == ["still", "still refine"]
+    assert doc["reports"][1]["bucketed_epe"] == doc["reports"][0]["bucketed_epe"]
     assert _cli(["--model", str(tmp_path / "missing.onnx"), "--data", str(seq)]) == 2
 
 

@@ -29,6 +29,8 @@ def add_arguments(p):
     p.description = __doc__.split("\n", 1)[1]
     p.formatter_class = __import__("argparse").RawDescriptionHelpFormatter
     p.add_argument("--model", action="append", default=[], metavar="M.onnx", help="flowkit ONNX model (repeatable)")
+    p.add_argument("--refine", action="store_true",
+                   help="also score each --model with rigid refinement (Estimator(refine=True)), as a row 'NAME refine'")
     p.add_argument("--method", default=None, help=f"comma-separated: {', '.join(METHODS)}")
     p.add_argument("--pred-dir", action="append", default=[], metavar="DIR", help="directory of saved flows (repeatable)")
     p.add_argument("--data", required=True, help="sim:SPLIT[:N] | real[:PATH] | DIR")
@@ -125,6 +127,9 @@ def build_methods(args, ground_removed: bool = False) -> dict:
         while name in methods:  # two models with one file name stay two rows
             name, k = f"{Path(path).stem}-{k}", k + 1
         methods[name] = est.predict
+        if args.refine:
+            methods[f"{name} refine"] = Estimator(path, num_threads=args.threads, refine=True,
+                                                  remove_ground=False if ground_removed else None).predict
     for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:
         if name not in METHODS:
             raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
