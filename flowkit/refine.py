@@ -1,8 +1,9 @@
 """Rigid refinement of predicted object motion: cluster the movers, fit each cluster by ICP.
 
-A network's flow is smooth but not exact: on long vehicles it under-predicts the
-speed (the sim buses come out at about 0.7-0.8 of their true speed, with the
-direction right). Most movers on a road are rigid, so a cluster of points that
+A network's flow is smooth but not exact: it gets a vehicle's heading right and
+under-predicts its speed (the shipped student moves sim buses at about 0.75 and
+the real pair's cars at about 0.55 of their true speed, median cosine 1.00;
+``benchmarks/object_speed.py``). Most movers on a road are rigid, so a cluster of points that
 the network says move together can be registered onto the next cloud, starting
 from the network's own motion, and every point of it given the fitted rigid
 motion. The network supplies which points move and a starting point inside
@@ -13,14 +14,18 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
 1. candidates: points the network saw whose object motion exceeds
    ``min_motion_m`` per frame;
 2. clusters: connected components of the candidates at ``cluster_radius_m``
-   (on a voxel grid of half that size, so dense clusters stay cheap);
+   (on a voxel grid of half that size, so dense clusters stay cheap), where
+   neighbours whose predicted motions differ by more than ``max_flow_diff_m``
+   do not link (a cyclist beside a car is not fitted as part of it);
 3. per cluster of at least ``min_points``: trimmed point-to-point ICP
-   (``scipy.spatial.cKDTree`` for the matches, a Kabsch fit per iteration) from
-   the cluster's median predicted motion onto the non-ground points of
-   ``pc_t1``;
-4. the fit replaces the network's motion on the cluster only when it lowers the
-   trimmed match distance and stays within ``max_change_m`` and
-   ``max_rotation_deg`` of the start. Other points keep the network's flow.
+   (``scipy.spatial.cKDTree`` for the matches, a Kabsch fit per iteration) onto
+   the non-ground points of ``pc_t1``, from the best-matching of a few
+   multiples (``start_scales``) of the cluster's median predicted motion; all
+   clusters share one query per iteration;
+4. the fit replaces the network's motion on the cluster only when it matches
+   better than the network's own motion (a lower trimmed match distance), moves
+   the cluster's median by at most ``max_change_m`` from it and turns it by at
+   most ``max_rotation_deg``. Other points keep the network's flow.
 
 Needs scipy (``pip install "flowkit[trackflow]"``).
 """
@@ -39,6 +44,9 @@ class RefineConfig:
     min_points: int = 30             # smaller clusters keep the network's flow
     max_fit_points: int = 200        # ICP runs on at most this many points of a cluster
     iterations: int = 10
+    # ICP starts at the best of these multiples of the network's motion: 0 for static structure the
+    # network moves a little, above 1 for movers it under-predicts (sim buses, real cars: 0.55-0.8).
+    start_scales: tuple = (0.0, 1.0, 1.3, 1.6, 2.0)
     match_radius_m: float = 1.0      # matches farther than this are not used
     trim: float = 0.8                # fit on this fraction of the closest matches
     max_change_m: float = 1.0        # refuse fits that move the cluster this far from the network's motion
@@ -53,6 +61,11 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise ValueError(f"RefineConfig.{name} must be an integer >= 1, got {v!r}")
+        scales = self.start_scales
+        if (not isinstance(scales, (tuple, list)) or not scales
+                or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
+            raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
+        object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
         if not (0 < self.trim <= 1):
             raise ValueError(f"RefineConfig.trim must be in (0, 1], got {self.trim!r}")
 
@@ -155,9 +168,19 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     """
     k = len(start)
     r = np.repeat(np.eye(3)[None], k, axis=0)
-    t = np.asarray(start, dtype=np.float64).copy()
-    cost0, keep, j = _trimmed_cost(tree, src + t[group], group, k, cfg)
-    cost = cost0.copy()
+    start = np.asarray(start, dtype=np.float64)
+    cost0, keep, j = _trimmed_cost(tree, src + start[group], group, k, cfg)
+    t, cost = start.copy(), cost0.copy()
+    # Networks get the heading of a mover right more reliably than its speed, so ICP starts from
+    # the best of a few speeds along the predicted direction (one query each, all groups at once).
+    for scale in cfg.start_scales:
+        if scale == 1.0:
+            continue
+        c, kp, jj = _trimmed_cost(tree, src + scale * start[group], group, k, cfg)
+        better = c < cost
+        t[better], cost[better] = scale * start[better], c[better]
+        rows = better[group]
+        keep[rows], j[rows] = kp[rows], jj[rows]
     active = np.ones(k, dtype=bool)
     for _ in range(cfg.iterations):
         rows = active[group]

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
-from pathlib import Path
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")

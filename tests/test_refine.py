@@ -108,7 +108,8 @@ def test_same_input_gives_the_same_output():
 
 
 @pytest.mark.parametrize("kw", [dict(min_motion_m=0), dict(cluster_radius_m=float("nan")), dict(trim=0),
-                                dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1)])
+                                dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1),
+                                dict(start_scales=()), dict(start_scales=(1.0, -1.0)), dict(start_scales=1.0)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
@@ -205,3 +206,14 @@ def test_stream_with_refine_matches_predict_with_refine(sim_pair):
     assert got.refined_clusters == want.refined_clusters >= 1
     assert "refine" in got.timings_ms
     np.testing.assert_allclose(got.flow, want.flow, atol=1e-4)
+
+
+def test_a_vehicle_predicted_at_half_its_speed_is_recovered():
+    rng = np.random.default_rng(6)
+    motion = np.array([1.2, 0.0, 0.0])
+    xyz_t, xyz_t1, true = scene(rng, motion)
+    net = (0.5 * true).astype(np.float32)
+    car = np.linalg.norm(true, axis=1) > 0
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    assert np.median(np.linalg.norm(out[car] - motion, axis=1)) < 0.03
