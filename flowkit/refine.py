@@ -200,6 +200,30 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     return r, t, cost0, cost
 
 
+def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
+    """The rows of ``q`` in a cell (of edge ``size``) that holds an anchor or touches one that does.
+
+    Every row within ``size`` of an anchor is kept; building the search tree over
+    these rows instead of the whole cloud is most of the refinement's saving on a
+    large sweep with few movers.
+    """
+    a = np.floor(anchors / size).astype(np.int64)
+    lo, hi = a.min(axis=0) - 1, a.max(axis=0) + 1
+    span = hi - lo + 1
+    cq = np.floor(q / size)
+    inside = np.all((cq >= lo) & (cq <= hi), axis=1)
+    cq = cq[inside].astype(np.int64) - lo
+
+    def key(c):
+        return (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
+
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    occupied = np.unique(key(a - lo))
+    cells = np.stack([occupied // (span[1] * span[2]), (occupied // span[2]) % span[1], occupied % span[2]], axis=1)
+    dilated = np.unique(key(np.clip((cells[:, None, :] + offsets[None]).reshape(-1, 3), 0, span - 1)))
+    return q[inside][np.isin(key(cq), dilated)]
+
+
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
     """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
 
@@ -222,12 +246,10 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
     big = np.flatnonzero(counts >= cfg.min_points)
     if len(big) == 0:
         return out, 0
-    # One tree over the part of pc_t1 that any cluster can reach.
-    q = np.asarray(xyz_t1, dtype=np.float64)
-    reach = cfg.max_change_m + cfg.match_radius_m
-    lo = np.minimum(p, p + flow).min(axis=0) - reach
-    hi = np.maximum(p, p + flow).max(axis=0) + reach
-    q = q[np.all((q >= lo) & (q <= hi), axis=1)]
+    # One tree over the part of pc_t1 that a cluster can reach from any of its starts.
+    in_any = np.isin(label, big)
+    anchors = np.concatenate([p[in_any] + s * flow[in_any] for s in sorted({1.0, *cfg.start_scales})])
+    q = _near_any(np.asarray(xyz_t1, dtype=np.float64), anchors, cfg.max_change_m + cfg.match_radius_m)
     if len(q) < 3:
         return out, 0
     tree = cKDTree(q)
