@@ -47,6 +47,7 @@ class RefineConfig:
     # ICP starts at the best of these multiples of the network's motion: 0 for static structure the
     # network moves a little, above 1 for movers it under-predicts (sim buses, real cars: 0.55-0.8).
     start_scales: tuple = (0.0, 1.0, 1.3, 1.6, 2.0)
+    start_margin: float = 0.1        # another start must match this fraction better than the network's motion
     match_radius_m: float = 1.0      # matches farther than this are not used
     trim: float = 0.8                # fit on this fraction of the closest matches
     max_change_m: float = 1.0        # refuse fits that move the cluster this far from the network's motion
@@ -66,6 +67,8 @@ class RefineConfig:
                 or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
             raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
         object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
+        if not (isinstance(self.start_margin, (int, float)) and 0 <= self.start_margin < 1):
+            raise ValueError(f"RefineConfig.start_margin must be in [0, 1), got {self.start_margin!r}")
         if not (0 < self.trim <= 1):
             raise ValueError(f"RefineConfig.trim must be in (0, 1], got {self.trim!r}")
 
@@ -177,7 +180,9 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
         if scale == 1.0:
             continue
         c, kp, jj = _trimmed_cost(tree, src + scale * start[group], group, k, cfg)
-        better = c < cost
+        # Only a clearly better match leaves the network's speed: a long flat side matches itself
+        # almost as well at any speed along it (the aperture problem), and there the network knows more.
+        better = c < np.minimum(cost, (1.0 - cfg.start_margin) * cost0)
         t[better], cost[better] = scale * start[better], c[better]
         rows = better[group]
         keep[rows], j[rows] = kp[rows], jj[rows]

@@ -109,7 +109,8 @@ def test_same_input_gives_the_same_output():
 
 @pytest.mark.parametrize("kw", [dict(min_motion_m=0), dict(cluster_radius_m=float("nan")), dict(trim=0),
                                 dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1),
-                                dict(start_scales=()), dict(start_scales=(1.0, -1.0)), dict(start_scales=1.0)])
+                                dict(start_scales=()), dict(start_scales=(1.0, -1.0)), dict(start_scales=1.0),
+                                dict(start_margin=1.0), dict(start_margin=-0.1)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
