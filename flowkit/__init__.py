@@ -5,6 +5,8 @@ imports torch):
 
 - :class:`flowkit.Estimator` - ONNX FastFlow3D runtime, ``predict(pc_t, pc_t1)``
 - :class:`flowkit.TrackFlow` - detector + Kalman tracking -> rigid per-point flow
+- :class:`flowkit.RefineConfig` - settings of ``Estimator(refine=...)``, the rigid refinement
+  of moving clusters (:mod:`flowkit.refine`)
 - :mod:`flowkit.metrics`, :mod:`flowkit.baselines`, :mod:`flowkit.io`,
   :mod:`flowkit.sim`, :mod:`flowkit.egomotion`, :mod:`flowkit.ground`
 """
@@ -17,8 +19,9 @@ __version__ = "0.1.0"
 _LAZY = {
     "Estimator": ("flowkit.estimator", "Estimator"),
     "TrackFlow": ("flowkit.trackflow", "TrackFlow"),
+    "RefineConfig": ("flowkit.refine", "RefineConfig"),
 }
-_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow"}
+_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow", "refine"}
 
 __all__ = ["__version__", *_LAZY, *sorted(_SUBMODULES)]
 
