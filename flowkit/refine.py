@@ -48,9 +48,11 @@ class RefineConfig:
     # network moves a little, above 1 for movers it under-predicts (sim buses, real cars: 0.55-0.8).
     start_scales: tuple = (0.0, 1.0, 1.3, 1.6, 2.0)
     start_margin: float = 0.1        # another start must match this fraction better than the network's motion
+    accept_margin: float = 0.05      # the fit must match this fraction better than the network's motion
     match_radius_m: float = 1.0      # matches farther than this are not used
     trim: float = 0.8                # fit on this fraction of the closest matches
-    max_change_m: float = 1.0        # refuse fits that move the cluster this far from the network's motion
+    max_change_m: float = 1.0        # refuse fits that move the cluster farther than this, or than its own
+                                     # predicted motion when that is longer, from the network's motion
     max_rotation_deg: float = 15.0   # refuse fits that turn the cluster more than this per frame
 
     def __post_init__(self):
@@ -67,8 +69,10 @@ class RefineConfig:
                 or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
             raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
         object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
-        if not (isinstance(self.start_margin, (int, float)) and 0 <= self.start_margin < 1):
-            raise ValueError(f"RefineConfig.start_margin must be in [0, 1), got {self.start_margin!r}")
+        for name in ("start_margin", "accept_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v < 1):
+                raise ValueError(f"RefineConfig.{name} must be in [0, 1), got {v!r}")
         if not (0 < self.trim <= 1):
             raise ValueError(f"RefineConfig.trim must be in (0, 1], got {self.trim!r}")
 
@@ -240,42 +244,55 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
     from scipy.spatial import cKDTree
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
-    moving = np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m)
+    xyz_t = np.asarray(xyz_t, dtype=np.float64)
+    # Non-finite rows never join a cluster (one inf flow would poison its voxel's mean motion).
+    moving = (np.asarray(candidates, bool) & np.isfinite(xyz_t).all(axis=1) & np.isfinite(out).all(axis=1)
+              & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
     idx = np.flatnonzero(moving)
-    if len(idx) < cfg.min_points or len(xyz_t1) < 3:
+    q = np.asarray(xyz_t1, dtype=np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    if len(idx) < cfg.min_points or len(q) < 3:
         return out, 0
-    p = np.asarray(xyz_t, dtype=np.float64)[idx]
+    p = xyz_t[idx]
     flow = out[idx].astype(np.float64)
     label = clusters(p, cfg.cluster_radius_m, flow, cfg.max_flow_diff_m)
     counts = np.bincount(label)
     big = np.flatnonzero(counts >= cfg.min_points)
     if len(big) == 0:
         return out, 0
-    # One tree over the part of pc_t1 that a cluster can reach from any of its starts.
-    in_any = np.isin(label, big)
-    anchors = np.concatenate([p[in_any] + s * flow[in_any] for s in sorted({1.0, *cfg.start_scales})])
-    q = _near_any(np.asarray(xyz_t1, dtype=np.float64), anchors, cfg.max_change_m + cfg.match_radius_m)
-    if len(q) < 3:
-        return out, 0
-    tree = cKDTree(q)
     group_of = np.full(len(counts), -1)
     group_of[big] = np.arange(len(big))
     g = group_of[label]
-    in_big = g >= 0
-    # An even stride per cluster, so the fit is the same on every run and covers the whole cluster.
-    order = np.flatnonzero(in_big)[np.argsort(g[in_big], kind="stable")]
+    # The clusters' rows sorted by cluster: each cluster is one contiguous slice of ``order``.
+    order = np.flatnonzero(g >= 0)
+    order = order[np.argsort(g[order], kind="stable")]
+    size = counts[big]
+    bounds = np.concatenate([[0], np.cumsum(size)])
+    slices = [slice(bounds[i], bounds[i + 1]) for i in range(len(big))]
+    start = np.stack([np.median(flow[order[sl]], axis=0) for sl in slices])
+    # One tree over the part of pc_t1 that a cluster can reach from any of its starts.
+    scales = sorted({0.0, 1.0, 2.0, *cfg.start_scales})
+    anchors = np.concatenate([p[order] + s * flow[order] for s in scales])
+    q = _near_any(q, anchors, cfg.max_change_m + cfg.match_radius_m)
+    if len(q) < 3:
+        return out, 0
+    tree = cKDTree(q)
+    # An even stride per cluster (at most max_fit_points rows), so the fit is the same on every run
+    # and covers the whole cluster.
+    stride = -(-size // cfg.max_fit_points)
     gs = g[order]
-    first = np.concatenate([[0], np.cumsum(counts[big])[:-1]])
-    stride = np.maximum(1, counts[big] // cfg.max_fit_points)
-    pos = np.arange(len(order)) - first[gs]
+    pos = np.arange(len(order)) - bounds[gs]
     fit = order[pos % stride[gs] == 0]
-    start = np.stack([np.median(flow[label == c], axis=0) for c in big])
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
-    moved = np.einsum("pij,pj->pi", r[g[in_big]], p[in_big]) + t[g[in_big]] - p[in_big]
-    median_moved = np.stack([np.median(moved[g[in_big] == i], axis=0) for i in range(len(big))])
+    moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
+    median_moved = np.stack([np.median(moved[sl], axis=0) for sl in slices])
+    # The network's speed error is proportional to the speed (about 0.55x on real cars), so the fit
+    # may move a cluster by up to its own predicted motion, and by max_change_m at least.
+    allowed = np.maximum(cfg.max_change_m, np.linalg.norm(start, axis=1))
     cos_max = np.cos(np.radians(cfg.max_rotation_deg))
-    take = ((cost < cost0) & ((np.trace(r, axis1=1, axis2=2) - 1) / 2 >= cos_max)
-            & (np.linalg.norm(median_moved - start, axis=1) <= cfg.max_change_m))
-    rows = take[g[in_big]]
-    out[idx[np.flatnonzero(in_big)[rows]]] = moved[rows]
+    take = ((cost < (1.0 - cfg.accept_margin) * cost0)
+            & ((np.trace(r, axis1=1, axis2=2) - 1) / 2 >= cos_max)
+            & (np.linalg.norm(median_moved - start, axis=1) <= allowed))
+    rows = take[gs]
+    out[idx[order[rows]]] = moved[rows]
     return out, int(take.sum())

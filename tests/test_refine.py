@@ -218,3 +218,101 @@ def test_a_vehicle_predicted_at_half_its_speed_is_recovered():
     out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
     assert taken == 1
     assert np.median(np.linalg.norm(out[car] - motion, axis=1)) < 0.03
+
+
+def test_a_turning_vehicle_is_fitted_with_its_rotation_and_refused_past_the_limit():
+    rng = np.random.default_rng(7)
+    yaw = np.radians(6.0)
+    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    car_t = vehicle(rng, length=4.5, width=1.8, height=1.5)
+    car_t1 = vehicle(rng, length=4.5, width=1.8, height=1.5) @ rot.T + [1.0, 0.3, 0.0]
+    true = car_t @ rot.T + [1.0, 0.3, 0.0] - car_t
+    net = (0.7 * true).astype(np.float32)
+    everything = np.ones(len(car_t), bool)
+    out, taken = refine(car_t, car_t1, net, everything)
+    assert taken == 1
+    assert np.median(np.linalg.norm(out - true, axis=1)) < 0.05
+    out, taken = refine(car_t, car_t1, net, everything, RefineConfig(max_rotation_deg=1.0))
+    assert taken == 0
+    np.testing.assert_array_equal(out, net)
+
+
+def test_a_fit_farther_than_allowed_from_the_network_is_refused():
+    rng = np.random.default_rng(8)
+    motion = np.array([1.2, 0.0, 0.0])
+    xyz_t, xyz_t1, true = scene(rng, motion)
+    net = (0.3 * true).astype(np.float32)  # 0.36 m predicted, 0.84 m short
+    everything = np.ones(len(xyz_t), bool)
+    out, taken = refine(xyz_t, xyz_t1, net, everything, RefineConfig(max_change_m=0.1))
+    assert taken == 0  # the allowance is max(0.1 m, 0.36 m): less than the 0.84 m needed
+    np.testing.assert_array_equal(out, net)
+    assert refine(xyz_t, xyz_t1, net, everything)[1] == 1  # the default allowance (1 m) takes it
+
+
+def test_a_fast_vehicle_under_predicted_by_half_is_fixed():
+    """The allowance grows with the predicted motion: 3 m/frame (108 km/h) predicted at 1.65 m."""
+    rng = np.random.default_rng(9)
+    motion = np.array([3.0, 0.0, 0.0])
+    xyz_t, xyz_t1, true = scene(rng, motion)
+    car = np.linalg.norm(true, axis=1) > 0
+    out, taken = refine(xyz_t, xyz_t1, (0.55 * true).astype(np.float32), np.ones(len(xyz_t), bool))
+    assert taken == 1
+    assert np.median(np.linalg.norm(out[car] - motion, axis=1)) < 0.05
+
+
+def test_a_flat_wall_the_network_slides_along_itself_is_left_alone():
+    """Along a flat surface every shift matches about as well; the fit must not take over there."""
+    rng = np.random.default_rng(10)
+    xyz_t, xyz_t1 = wall(rng, 3000), wall(rng, 3000)
+    net = np.tile(np.float32([0.25, 0.0, 0.0]), (len(xyz_t), 1))
+    out, _ = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert np.abs(out[:, 0] - 0.25).max() < 0.05 and np.abs(out[:, 1:]).max() < 0.05
+
+
+def test_batched_kabsch_matches_kabsch_per_group_and_never_reflects():
+    from flowkit.refine import _batched_kabsch
+
+    rng = np.random.default_rng(11)
+    src = rng.normal(size=(60, 3))
+    flat = np.c_[rng.normal(size=(30, 2)), np.zeros(30)]
+    src[30:] = flat
+    dst = src.copy()
+    dst[:30] = src[:30] @ kabsch(src[:3], src[:3])[0].T + [0.5, 0, 0]  # group 0: a translation
+    dst[30:] = flat * [1, -1, 1]                                         # group 1: a mirror image
+    group = np.repeat([0, 1], 30)
+    r, t, n = _batched_kabsch(src, dst, group, np.ones(60), 2)
+    for k in range(2):
+        want_r, want_t = kabsch(src[group == k], dst[group == k])
+        np.testing.assert_allclose(r[k], want_r, atol=1e-9)
+        np.testing.assert_allclose(t[k], want_t, atol=1e-9)
+    assert (np.linalg.det(r) > 0).all() and list(n) == [30, 30]
+
+
+def test_near_any_keeps_every_point_within_reach_of_an_anchor():
+    from scipy.spatial import cKDTree
+
+    from flowkit.refine import _near_any
+
+    rng = np.random.default_rng(12)
+    q = rng.uniform(-30, 30, (5000, 3))
+    anchors = rng.uniform(-10, 10, (40, 3))
+    kept = _near_any(q, anchors, 2.0)
+    near = q[cKDTree(anchors).query(q, distance_upper_bound=2.0)[0] <= 2.0]
+    kept_set = {tuple(r) for r in kept}
+    assert all(tuple(r) in kept_set for r in near) and len(near) > 20
+    assert len(kept) < len(q) / 4  # and it does leave the rest out
+
+
+def test_non_finite_rows_never_join_a_cluster():
+    rng = np.random.default_rng(13)
+    xyz_t, xyz_t1, true = scene(rng, np.array([1.0, 0.0, 0.0]))
+    net = (0.7 * true).astype(np.float32)
+    net[0] = np.inf
+    xyz_t[1] = np.nan
+    xyz_t1[2] = np.nan
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    assert np.isinf(out[0]).all() and np.array_equal(out[1], net[1])
+    car = np.linalg.norm(true, axis=1) > 0
+    car[:2] = False
+    assert np.median(np.linalg.norm(out[car] - [1.0, 0, 0], axis=1)) < 0.03
