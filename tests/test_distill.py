@@ -123,6 +123,21 @@ def test_samples_cache_round_trip_and_key(tmp_path, exact_samples):
     assert D.load_samples(path, "k1") is None
 
 
+def test_bf16_is_chosen_by_what_the_cpu_runs_faster(tmp_path, exact_samples, monkeypatch):
+    """bf16=None (the default) measures; where bfloat16 is emulated (AVX2) it stays off without timing."""
+    assert L.TrainConfig().bf16 is None
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    monkeypatch.setattr(L.time, "perf_counter", lambda: (_ for _ in ()).throw(AssertionError("timed")))
+    assert L.bf16_is_faster() is False
+    monkeypatch.undo()
+    monkeypatch.setattr(L, "bf16_is_faster", lambda: False)
+    cfg = L.TrainConfig(steps=1, batch_size=2, warmup=1, val_every=100, checkpoint_every=1, num_threads=1)
+    _, summary = L.train(exact_samples, [], TINY_STUDENT, cfg, tmp_path / "a.pt", progress=False)
+    assert summary["bf16_used"] is False and summary["config"]["bf16"] is None
+    # A run resumes on a machine that decides otherwise: bf16 is not part of the resume key.
+    assert L.config_hash(TINY_STUDENT, cfg, "d") == L.config_hash(TINY_STUDENT, replace(cfg, bf16=True), "d")
+
+
 def test_training_resumes_from_checkpoint_exactly(tmp_path, exact_samples):
     cfg = L.TrainConfig(steps=3, batch_size=2, warmup=1, val_every=100, checkpoint_every=1, num_threads=1,
                         bf16=False)

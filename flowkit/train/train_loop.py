@@ -66,7 +66,9 @@ class TrainConfig:
     # starts from the first step's weights with no warm-up: choose 1 / (1 - decay) well below the
     # step count (0.999 for runs of several thousand steps, 0.99 for a few hundred).
     ema_decay: float = 0.0
-    bf16: bool = True              # bfloat16 autocast for the convolutions (AMX/AVX-512 CPUs: ~1.5x faster steps)
+    # bfloat16 autocast for the convolutions. None: on only where it measures faster (AMX/AVX-512
+    # CPUs: ~1.5x faster steps); an AVX2 CPU emulates it, ~90x slower than float32 on a conv.
+    bf16: bool | None = None
     max_minutes: float | None = None  # time budget of one invocation: ``steps`` cut to what fits, re-estimated every 10 steps
     val_every: int = 250
     checkpoint_every: int = 100
@@ -76,7 +78,9 @@ class TrainConfig:
 
 def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
     """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
-    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
+    # bf16 is a speed choice of the machine, like num_threads: a run may resume on another CPU.
+    fixed = {k: v for k, v in asdict(cfg).items()
+             if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads", "bf16")}
     # Fields added later hash only when set, so checkpoints made before they existed still resume.
     for later in ("static_threshold_mps", "ema_decay"):
         if not fixed[later]:
@@ -167,6 +171,27 @@ def _save(path: Path, state: dict) -> None:
             os.unlink(tmp)
 
 
+def bf16_is_faster(repeats: int = 3) -> bool:
+    """Whether bfloat16 autocast runs a small conv forward and backward faster than float32 here.
+
+    Only CPUs that report an AVX-512 (or newer) capability are timed; elsewhere bfloat16 is
+    emulated and the answer is no without a measurement.
+    """
+    if not torch.backends.cpu.get_cpu_capability().startswith(("AVX512", "AMX")):
+        return False
+    x = torch.randn(4, 32, 64, 64)
+    conv = torch.nn.Conv2d(32, 32, 3, padding=1)
+    seconds = {}
+    for bf16 in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            conv(x).float().sum().backward()  # warm-up
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                conv(x).float().sum().backward()
+        seconds[bf16] = time.perf_counter() - t0
+    return seconds[True] < seconds[False] / 1.1
+
+
 def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfig, checkpoint,
           data_key: str = "", progress: bool = True, log=None, until: int | None = None,
           invocation: str | None = None):
@@ -188,6 +213,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     key = config_hash(student, cfg, data_key)
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.num_threads)
+    use_bf16 = bf16_is_faster() if cfg.bf16 is None else bool(cfg.bf16)
     torch.manual_seed(cfg.seed)
     model = FastFlow3D(student)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -243,7 +269,7 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
             inputs, target, weights = batch_tensors(batch, student.grid, cfg.speed_weighting, cfg.static_threshold_mps)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg, state["total"])
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
                 pred = model(**inputs, batch_size=len(batch))
             loss = epe_loss(pred.float(), target, weights)
             opt.zero_grad(set_to_none=True)
@@ -295,5 +321,6 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
         "loss_curve": [float(np.mean(c)) for c in np.array_split(np.asarray(hist), min(20, len(hist)))],
         "train_seconds": state["seconds"], "invocations": list(state["invocations"]),
         "weights": "moving average" if ema is not None else "last step", "validation": state["val"], "config": asdict(cfg),
+        "bf16_used": use_bf16,
     }
     return model, summary
