@@ -78,9 +78,10 @@ class TrainConfig:
 
 def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
     """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
-    # bf16 is a speed choice of the machine, like num_threads: a run may resume on another CPU.
-    fixed = {k: v for k, v in asdict(cfg).items()
-             if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads", "bf16")}
+    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
+    # bf16 is a speed choice of the machine, like num_threads, so a run may resume on another CPU.
+    # It is hashed as the True that every checkpoint hashed while it was a fixed setting.
+    fixed["bf16"] = True
     # Fields added later hash only when set, so checkpoints made before they existed still resume.
     for later in ("static_threshold_mps", "ema_decay"):
         if not fixed[later]:
