@@ -103,7 +103,9 @@ def test_config_hash_ignores_unset_later_fields():
 
     base = L.TrainConfig()
     skip = ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads", "static_threshold_mps", "ema_decay")
-    old = json.dumps({"student": TINY_STUDENT.to_dict(), "train": {k: v for k, v in asdict(base).items() if k not in skip},
+    # bf16 was a fixed setting then, True by default.
+    old = json.dumps({"student": TINY_STUDENT.to_dict(),
+                      "train": {**{k: v for k, v in asdict(base).items() if k not in skip}, "bf16": True},
                       "data": "k"}, sort_keys=True, default=str)
     assert L.config_hash(TINY_STUDENT, base, "k") == hashlib.sha256(old.encode()).hexdigest()
     for later in ({"static_threshold_mps": 0.5}, {"ema_decay": 0.99}):
