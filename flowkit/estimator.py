@@ -235,9 +235,8 @@ class Estimator:
             from flowkit.refine import refine
 
             t0 = time.perf_counter()
-            # The refinement registers onto what the network saw of pc_t1: finite, not ground.
-            target = xyz_t1[finite_rows(xyz_t1) & ~pair.ground_t1]
-            object_flow, refined = refine(pair.xyz_t, target, object_flow, predicted, self.refine)
+            # The refinement registers onto what the network saw of pc_t1 (it drops non-finite rows itself).
+            object_flow, refined = refine(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted, self.refine)
             timings["refine"] = 1e3 * (time.perf_counter() - t0)
 
         t0 = time.perf_counter()

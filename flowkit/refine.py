@@ -95,13 +95,14 @@ def refine_config(refine) -> RefineConfig | None:
     return RefineConfig() if refine is True else refine
 
 
-def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R and translation t minimizing sum |R src + t - dst|^2 (no reflection)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cd - r @ cs
+def _pack(ijk: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """One int64 key per row of non-negative cell indices ``ijk`` (each axis below ``span``)."""
+    return (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
+
+
+def _unpack(keys: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """The cell indices of :func:`_pack`'s keys."""
+    return np.stack([keys // (span[1] * span[2]), (keys // span[2]) % span[1], keys % span[2]], axis=1)
 
 
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
@@ -120,8 +121,8 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     ijk -= ijk.min(axis=0)
     span = ijk.max(axis=0) + 1
     # One integer key per cell: np.unique on it is much faster than on rows.
-    keys, point_cell = np.unique((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2], return_inverse=True)
-    cells = np.stack([keys // (span[1] * span[2]), (keys // span[2]) % span[1], keys % span[2]], axis=1)
+    keys, point_cell = np.unique(_pack(ijk, span), return_inverse=True)
+    cells = _unpack(keys, span)
     centres = (cells + 0.5) * (0.5 * radius)
     edges = cKDTree(centres).query_pairs(radius, output_type="ndarray")
     if flow is not None and len(edges):
@@ -222,15 +223,10 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
     cq = np.floor(q / size)
     inside = np.all((cq >= lo) & (cq <= hi), axis=1)
     cq = cq[inside].astype(np.int64) - lo
-
-    def key(c):
-        return (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
-
     offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    occupied = np.unique(key(a - lo))
-    cells = np.stack([occupied // (span[1] * span[2]), (occupied // span[2]) % span[1], occupied % span[2]], axis=1)
-    dilated = np.unique(key(np.clip((cells[:, None, :] + offsets[None]).reshape(-1, 3), 0, span - 1)))
-    return q[inside][np.isin(key(cq), dilated)]
+    cells = _unpack(np.unique(_pack(a - lo, span)), span)
+    dilated = np.unique(_pack(np.clip((cells[:, None, :] + offsets[None]).reshape(-1, 3), 0, span - 1), span))
+    return q[inside][np.isin(_pack(cq, span), dilated)]
 
 
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
@@ -244,16 +240,16 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
     from scipy.spatial import cKDTree
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
-    xyz_t = np.asarray(xyz_t, dtype=np.float64)
     # Non-finite rows never join a cluster (one inf flow would poison its voxel's mean motion).
-    moving = (np.asarray(candidates, bool) & np.isfinite(xyz_t).all(axis=1) & np.isfinite(out).all(axis=1)
-              & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
-    idx = np.flatnonzero(moving)
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
+    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
+    finite = np.isfinite(p).all(axis=1) & np.isfinite(out[idx]).all(axis=1)
+    idx, p = idx[finite], p[finite]
     q = np.asarray(xyz_t1, dtype=np.float64)
     q = q[np.isfinite(q).all(axis=1)]
     if len(idx) < cfg.min_points or len(q) < 3:
         return out, 0
-    p = xyz_t[idx]
     flow = out[idx].astype(np.float64)
     label = clusters(p, cfg.cluster_radius_m, flow, cfg.max_flow_diff_m)
     counts = np.bincount(label)

@@ -4,7 +4,15 @@ import pytest
 
 pytest.importorskip("scipy")
 
-from flowkit.refine import RefineConfig, clusters, kabsch, refine  # noqa: E402
+from flowkit.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
+
+
+def kabsch(src, dst):
+    """Reference single-group fit (SVD of the cross-covariance), independent of the batched one."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    r = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+    return r, cd - r @ cs
 
 
 def vehicle(rng, n=1500, length=10.0, width=2.5, height=3.0):
@@ -86,17 +94,17 @@ def test_neighbours_moving_at_different_speeds_are_fitted_apart():
     assert np.abs(out[len(a_t):] - vb).max() < 0.06
 
 
-def test_kabsch_recovers_a_rotation_and_never_reflects():
+def test_batched_kabsch_recovers_a_rotation_and_never_reflects():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(50, 3))
     c, s = np.cos(0.3), np.sin(0.3)
     r = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    got_r, got_t = kabsch(src, src @ r.T + [1, 2, 3])
-    np.testing.assert_allclose(got_r, r, atol=1e-9)
-    np.testing.assert_allclose(got_t, [1, 2, 3], atol=1e-9)
+    got_r, got_t, _ = _batched_kabsch(src, src @ r.T + [1, 2, 3], np.zeros(50, int), np.ones(50), 1)
+    np.testing.assert_allclose(got_r[0], r, atol=1e-9)
+    np.testing.assert_allclose(got_t[0], [1, 2, 3], atol=1e-9)
     flat = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]  # planar points: a reflection would fit too
     mirrored = flat * [1, -1, 1]
-    assert np.linalg.det(kabsch(flat, mirrored)[0]) > 0
+    assert np.linalg.det(_batched_kabsch(flat, mirrored, np.zeros(20, int), np.ones(20), 1)[0][0]) > 0
 
 
 def test_same_input_gives_the_same_output():
@@ -270,8 +278,6 @@ def test_a_flat_wall_the_network_slides_along_itself_is_left_alone():
 
 
 def test_batched_kabsch_matches_kabsch_per_group_and_never_reflects():
-    from flowkit.refine import _batched_kabsch
-
     rng = np.random.default_rng(11)
     src = rng.normal(size=(60, 3))
     flat = np.c_[rng.normal(size=(30, 2)), np.zeros(30)]
