@@ -23,7 +23,8 @@ A model written ``A.onnx+B.onnx`` is the ensemble of those students: the mean of
 their ``predict`` outputs (a measurement of what averaging would give; each member
 runs its own preprocessing, so its latency is the sum of the members'). A model
 written ``A.onnx@refine`` is ``A`` with the runtime's rigid refinement
-(``Estimator(..., refine=True)``, :mod:`flowkit.refine`).
+(``Estimator(..., refine=True)``, :mod:`flowkit.refine`); ``A.onnx@refine{"max_fit_points": 400}``
+overrides fields of :class:`flowkit.RefineConfig` (a JSON object), to compare settings.
 ``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
 sequences whose NSFP fits the distillation's evaluation has stored
 (``WORK/eval/nsfp``, the pipeline's ``--nsfp-stride``), with an interval over
@@ -45,18 +46,48 @@ from flowkit.metrics import DYNAMIC_META_CLASSES as CLASSES
 REFINE = "@refine"
 
 
+def split_spec(spec: str) -> tuple:
+    """``(model files, refine)`` of a model spec: ``A.onnx``, ``A.onnx+B.onnx``, ``A.onnx@refine`` or
+    ``A.onnx@refine{JSON}``; ``refine`` is False or a :class:`flowkit.RefineConfig`.
+
+    Raises ValueError on a refine suffix that is not a JSON object of RefineConfig fields."""
+    import json
+
+    from flowkit.refine import RefineConfig
+
+    files, sep, options = spec.partition(REFINE)
+    if not sep:
+        return files.split("+"), False
+    try:
+        overrides = json.loads(options) if options else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{spec!r}: what follows {REFINE} must be a JSON object ({e})") from None
+    if not isinstance(overrides, dict):
+        raise ValueError(f"{spec!r}: what follows {REFINE} must be a JSON object, got {options!r}")
+    try:
+        return files.split("+"), RefineConfig(**overrides)
+    except TypeError as e:  # an unknown field
+        raise ValueError(f"{spec!r}: {e}") from None
+
+
 def model_files(spec: str) -> list:
-    """The ONNX files of a model spec (``A.onnx``, ``A.onnx+B.onnx``, ``A.onnx@refine``)."""
-    return spec.removesuffix(REFINE).split("+")
+    """The ONNX files of a model spec."""
+    return split_spec(spec)[0]
+
+
+def spec_name(spec: str) -> str:
+    """The row name of a model spec: file stems, joined by ``+``, then the refine suffix as given."""
+    files, sep, options = spec.partition(REFINE)
+    return "+".join(Path(p).stem for p in files.split("+")) + sep + options.replace(" ", "")
 
 
 def load_method(spec: str, threads: int):
     """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``;
-    a trailing ``@refine`` runs the member(s) with ``Estimator(..., refine=True)``."""
+    a trailing ``@refine`` runs the member(s) with ``Estimator(..., refine=...)``."""
     import flowkit
 
-    refine = spec.endswith(REFINE)
-    members = [flowkit.Estimator(p, num_threads=threads, refine=refine) for p in model_files(spec)]
+    files, refine = split_spec(spec)
+    members = [flowkit.Estimator(p, num_threads=threads, refine=refine) for p in files]
     if len(members) == 1:
         return members[0].predict
 
@@ -134,7 +165,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True, type=Path, help="a distillation work directory (--work)")
     ap.add_argument("--models", nargs="+", required=True,
-                    help="ONNX students (A.onnx+B.onnx: their ensemble; A.onnx@refine: with rigid refinement); the first is the reference")
+                    help="ONNX students (A.onnx+B.onnx: their ensemble; A.onnx@refine: with rigid refinement, "
+                         "A.onnx@refine{JSON}: with these RefineConfig fields); the first is the reference")
     ap.add_argument("--val", type=int, default=10, help="sim VAL sequences (default %(default)s)")
     ap.add_argument("--test", type=int, default=12, help="sim TEST sequences (default %(default)s)")
     ap.add_argument("--train", type=int, default=0,
@@ -164,6 +196,11 @@ def main(argv=None) -> int:
     for flag in ("val", "test", "bootstrap"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
+    for m in args.models:
+        try:
+            split_spec(m)
+        except ValueError as e:
+            ap.error(str(e))
     missing = [p for m in args.models for p in model_files(m) if not Path(p).is_file()]
     if missing:
         ap.error(f"no such model file(s): {missing}")
@@ -202,8 +239,7 @@ def main(argv=None) -> int:
         sub = strided_pairs({name: frames_of(name) for name in splits["test"]}, args.nsfp_stride)
         label(cfg, sub, "nsfp", dict(TEACHER_CONFIGS["nsfp"]), args.work / "eval" / "nsfp")
 
-    names = {m: "+".join(Path(p).stem for p in model_files(m)) + (REFINE if m.endswith(REFINE) else "")
-             for m in args.models}
+    names = {m: spec_name(m) for m in args.models}
     if len(set(names.values())) < len(names):
         names = {m: m for m in args.models}
     for split, seqs in splits.items():

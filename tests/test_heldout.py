@@ -42,6 +42,9 @@ def test_heldout_rejects_bad_arguments(tmp_path):
         heldout.main(["--work", str(tmp_path), "--models", str(cpu_model()), "--val", "0"])
     with pytest.raises(SystemExit):
         heldout.main(["--work", str(tmp_path), "--models", str(tmp_path / "missing.onnx") + "@refine"])
+    for options in ('{"max_fit_pts": 400}', '{"max_fit_points": 0}', '[400]', '{max_fit_points: 400}'):
+        with pytest.raises(SystemExit):  # unknown field, bad value, not an object, not JSON
+            heldout.main(["--work", str(tmp_path), "--models", str(cpu_model()) + "@refine" + options])
     with pytest.raises(SystemExit):  # which pairs to fit is --nsfp-stride's
         heldout.main(["--work", str(tmp_path), "--models", str(cpu_model()), "--label-nsfp"])
     assert heldout.model_files("a.onnx+b.onnx@refine") == ["a.onnx", "b.onnx"]
@@ -85,3 +88,20 @@ def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
 
     mine = evaluate(flowkit.Estimator(model, num_threads=1).predict, pairs, name="cpu").bucketed.mean_dynamic_norm_epe
     assert ratio_row.startswith(f"| cpu | {mine:.3f} | {mine / expected:.2f}x |")
+
+
+def test_heldout_refine_options_reach_the_estimator(monkeypatch):
+    heldout = _heldout()
+    files, refine = heldout.split_spec('a.onnx+b.onnx@refine{"max_fit_points": 400, "start_scales": [1, 2]}')
+    assert files == ["a.onnx", "b.onnx"]
+    assert refine.max_fit_points == 400 and refine.start_scales == (1.0, 2.0) and refine.trim == 0.8
+    assert heldout.split_spec("a.onnx@refine")[1].max_fit_points == 200
+    assert heldout.split_spec("a.onnx")[1] is False
+    assert heldout.spec_name('dir/a.onnx@refine{"max_fit_points": 400}') == 'a@refine{"max_fit_points":400}'
+    import flowkit
+
+    seen = []
+    monkeypatch.setattr(flowkit, "Estimator", lambda path, **kw: seen.append(kw["refine"]) or type("E", (), {"predict": None})())
+    heldout.load_method('m.onnx@refine{"iterations": 3}', threads=1)
+    assert seen[0].iterations == 3
+
