@@ -11,7 +11,7 @@ they stay meaningful on a busy machine. A second pass with one onnxruntime
 thread reports process CPU time per call ("cpu ms, 1 thread"): on a shared
 machine that is close to what an idle core would take, while wall time with
 2 threads depends on what else runs. The functions are reusable:
-``time_predict`` (one model), ``measure`` (several), ``cpu_time`` and ``format_table``.
+``measure`` (the models in turn), ``cpu_time`` and ``format_table``.
 """
 from __future__ import annotations
 
@@ -54,77 +54,42 @@ def parse_models(specs) -> dict:
 
 
 def export_configs(names, directory, seed: int = 0) -> dict:
-    """Export random-weight students of the named configs; returns {name: path}."""
-    import torch
+    """Export random-weight students of the named configs (:func:`flowkit.bench.export_random`); returns {name: path}."""
+    from flowkit.bench import export_random
 
-    from flowkit.train.export_onnx import export
-    from flowkit.train.student import CONFIGS, FastFlow3D
-
-    paths = {}
-    for name in names:
-        torch.manual_seed(seed)
-        path = Path(directory) / f"{name}.onnx"
-        export(FastFlow3D(CONFIGS[name]), path, name=name,
-               training_summary={"trained": False, "note": "random weights, for latency only"})
-        paths[name] = path
-    return paths
-
-
-def time_predict(estimator, pc_t, pc_t1, *, runs: int = 5, warmup: int = 1, ego_motion=None) -> dict:
-    """Median milliseconds per stage over ``runs`` calls of ``predict_details`` (after ``warmup``).
-
-    Returns {"stages": {stage: median ms}, "wall_ms": median, "runs_ms": [...], "points": n,
-    "network_points": m}.
-    """
-    for _ in range(warmup):
-        estimator.predict_details(pc_t, pc_t1, ego_motion=ego_motion)
-    per_stage = {s: [] for s in STAGES}
-    wall = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        det = estimator.predict_details(pc_t, pc_t1, ego_motion=ego_motion)
-        wall.append(1e3 * (time.perf_counter() - t0))
-        for s in STAGES:
-            per_stage[s].append(det.timings_ms.get(s, 0.0))
-    return {
-        "stages": {s: float(np.median(v)) for s, v in per_stage.items()},
-        "wall_ms": float(np.median(wall)),
-        "runs_ms": wall,
-        "points": int(len(pc_t)),
-        "network_points": int(det.predicted.sum()),
-    }
+    return {name: export_random(name, Path(directory) / f"{name}.onnx", seed=seed) for name in names}
 
 
 def measure(models: dict, pc_t, pc_t1, *, threads: int = 2, runs: int = 5, warmup: int = 1) -> dict:
-    """``time_predict`` for each {name: onnx path}; models are timed round-robin to share machine noise.
+    """Median wall ms of ``predict_details`` and median ms per stage, for each {name: onnx path}.
 
-    Each timed call follows an untimed call of the same model, so it never
-    competes with another session's onnxruntime threads still spinning down.
+    Models are timed round-robin to share machine noise, and each timed call
+    follows an untimed call of the same model, so it never competes with
+    another model's onnxruntime threads still spinning down.
     """
     import flowkit
+    from flowkit.bench import time_calls
 
     ests = {name: flowkit.Estimator(path, num_threads=threads) for name, path in models.items()}
     for est in ests.values():
         for _ in range(warmup):
             est.predict(pc_t, pc_t1)
-    results = {name: {"stages": {s: [] for s in STAGES}, "wall": []} for name in ests}
+    walls = {name: [] for name in ests}
+    points = {}
+    stages = {name: {s: [] for s in STAGES} for name in ests}
     for _ in range(runs):
         for name, est in ests.items():
-            r = time_predict(est, pc_t, pc_t1, runs=1, warmup=1)
+            timing, det = time_calls(lambda: est.predict_details(pc_t, pc_t1), repeats=1, warmup=1)
+            walls[name].extend(timing.runs_ms)
+            points[name] = int(det.predicted.sum())
             for s in STAGES:
-                results[name]["stages"][s].append(r["stages"][s])
-            results[name]["wall"].append(r["wall_ms"])
-            results[name]["network_points"] = r["network_points"]
-    out = {}
-    for name, r in results.items():
-        out[name] = {
-            "stages": {s: float(np.median(v)) for s, v in r["stages"].items()},
-            "wall_ms": float(np.median(r["wall"])),
-            "runs_ms": [round(x, 2) for x in r["wall"]],
-            "network_points": r["network_points"],
-            "grid": f"{ests[name].grid.nx}x{ests[name].grid.ny}",
-        }
-    return out
+                stages[name][s].append(det.timings_ms.get(s, 0.0))
+    return {name: {"stages": {s: float(np.median(v)) for s, v in stages[name].items()},
+                   "wall_ms": float(np.median(walls[name])),
+                   "runs_ms": [round(x, 2) for x in walls[name]],
+                   "network_points": points[name],
+                   "grid": f"{ests[name].grid.nx}x{ests[name].grid.ny}"}
+            for name in ests}
 
 
 def cpu_time(models: dict, pc_t, pc_t1, *, runs: int = 5) -> dict:
