@@ -316,6 +316,26 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     assert len(read_manifest(path)["frames"]) == 3
 
 
+def test_gather_sim_workers_render_the_same_files(tmp_path):
+    """Rendering in worker processes writes byte-identical sequences to rendering in this one,
+    and renders only what is missing."""
+    one = D.gather_sim("val", 2, tmp_path / "one", frames=2, progress=False)
+    two = D.gather_sim("val", 2, tmp_path / "two", frames=2, progress=False, workers=2)
+    assert list(one) == list(two)
+    for name in one:
+        files = sorted(p.name for p in one[name].iterdir())
+        assert files == sorted(p.name for p in two[name].iterdir()) and len(files) == 3
+        for f in files:
+            assert (one[name] / f).read_bytes() == (two[name] / f).read_bytes(), (name, f)
+    # a third sequence is added next to the two cached ones, which are left as they are
+    stamps = {n: (p / "manifest.json").stat().st_mtime_ns for n, p in two.items()}
+    three = D.gather_sim("val", 3, tmp_path / "two", frames=2, progress=False, workers=2)
+    assert len(three) == 3 and all((p / "manifest.json").exists() for p in three.values())
+    assert all((two[n] / "manifest.json").stat().st_mtime_ns == s for n, s in stamps.items())
+    with pytest.raises(ValueError, match="workers"):
+        D.gather_sim("val", 1, tmp_path / "bad", frames=2, workers=0)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--teacher-config", "[1]"], "must be a JSON object"),
     (["--teacher-config", '{"bogus": 1}'], "bogus"),
@@ -324,7 +344,8 @@ def test_gather_sim_rerenders_stale_cache(tmp_path):
     (["--steps", "-5"], "--steps"), (["--steps", "0"], "--steps"), (["--batch-size", "0"], "--batch-size"),
     (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes"),
     (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw"),
-    (["--max-yaw", "30", "--no-augment"], "--max-yaw"), (["--ema", "1"], "--ema"), (["--ema", "0"], "--ema")])
+    (["--max-yaw", "30", "--no-augment"], "--max-yaw"), (["--ema", "1"], "--ema"), (["--ema", "0"], "--ema"),
+    (["--render-workers", "0"], "--render-workers")])
 def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
     from flowkit.train import distill
 

@@ -38,35 +38,58 @@ def sim_name(split: str, seed: int) -> str:
 
 
 def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start: int = 0,
-               progress: bool = True, indices=None) -> dict:
+               progress: bool = True, indices=None, workers: int = 1) -> dict:
     """Render ``count`` sequences of a sim split into ``out_dir/<name>``; returns ``{name: path}``.
 
     ``indices`` (optional) picks sequences of the split by position instead
-    (``count`` and ``start`` are then ignored).
+    (``count`` and ``start`` are then ignored). ``workers`` > 1 renders that
+    many sequences at once in separate processes (a 10-frame sequence takes
+    about 5 s of one core, so 400 of them are half an hour on one).
 
     A sequence whose manifest exists is not rendered again (the sim is
     deterministic in the seed, so the files would be identical) unless its
     manifest was written by another sim version or holds another frame count.
     """
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm.auto import tqdm
 
-    from flowkit.io import write_sequence
-    from flowkit.sim import SIM_VERSION, make_sequence, split_seeds
+    from flowkit.sim import SIM_VERSION, split_seeds
 
-    out = {}
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     if indices is not None:
         every = split_seeds(split, max(indices) + 1)
         seeds = [every[i] for i in indices]
     else:
         seeds = split_seeds(split, count, start)
-    for seed in tqdm(seeds, desc=f"sim {split} sequences", disable=not progress):
+    out, todo = {}, []
+    for seed in seeds:
         name = sim_name(split, seed)
         path = Path(out_dir) / name
         meta = {"sim_version": SIM_VERSION, "seed": int(seed), "frames": int(frames)}
-        if not _cached_sim(path, meta):
-            write_sequence(path, make_sequence(seed, frames=frames), name=name, meta=meta)
         out[name] = path
+        if not _cached_sim(path, meta):
+            todo.append((path, name, meta))
+    desc = f"sim {split} sequences"
+    with tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, disable=not progress) as bar:
+        if workers == 1 or len(todo) <= 1:
+            for job in todo:
+                _render_sim(*job)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+                for _ in pool.map(_render_sim, *zip(*todo)):
+                    bar.update()
     return out
+
+
+def _render_sim(path: Path, name: str, meta: dict) -> None:
+    """Render one sim sequence (module level so that worker processes can run it)."""
+    from flowkit.io import write_sequence
+    from flowkit.sim import make_sequence
+
+    write_sequence(path, make_sequence(meta["seed"], frames=meta["frames"]), name=name, meta=meta)
 
 
 def _cached_sim(path: Path, meta: dict) -> bool:

@@ -81,6 +81,7 @@ class DistillConfig:
     sim_val: int = 2
     sim_test: int = 3
     frames: int = D.SIM_FRAMES        # frames per sim sequence
+    render_workers: int | None = None  # processes rendering sim sequences (None: one per CPU core)
     train_fraction: float = 1.0       # use the first fraction of the train sequences (data scaling)
     teacher: str = "eulerflow"
     teacher_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["eulerflow"]))
@@ -128,6 +129,7 @@ def _hash(obj) -> str:
 def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
     """Stage 1: ``(train, val, test)`` as ``{name: sequence directory}``."""
     seq_dir = Path(cfg.work) / "sequences"
+    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": cfg.render_workers or os.cpu_count() or 1}
     if cfg.data is not None:
         found = D.gather_dir(cfg.data)
         names = sorted(found)
@@ -135,13 +137,12 @@ def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
         train = {n: found[n] for n in names[:len(names) - n_val]}
         val = {n: found[n] for n in names[len(names) - n_val:]}
     else:
-        train = D.gather_sim("train", cfg.sim_train, seq_dir, cfg.frames, progress=cfg.progress,
-                             indices=cfg.sim_train_indices)
-        val = D.gather_sim("val", cfg.sim_val, seq_dir, cfg.frames, progress=cfg.progress)
+        train = D.gather_sim("train", cfg.sim_train, seq_dir, indices=cfg.sim_train_indices, **render)
+        val = D.gather_sim("val", cfg.sim_val, seq_dir, **render)
     if cfg.train_fraction < 1.0:
         keep = max(1, int(round(len(train) * cfg.train_fraction)))
         train = dict(list(train.items())[:keep])
-    test = D.gather_sim("test", cfg.sim_test, seq_dir, cfg.frames, progress=cfg.progress) if cfg.sim_test else {}
+    test = D.gather_sim("test", cfg.sim_test, seq_dir, **render) if cfg.sim_test else {}
     return train, val, test
 
 
@@ -647,6 +648,8 @@ def build_parser():
                    help="rotation range of the augmentation, +-DEG degrees (implies --augment)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
+    p.add_argument("--render-workers", type=int, default=None, metavar="N",
+                   help="processes rendering sim sequences (default: one per CPU core)")
     p.add_argument("--ray-address", default=None)
     p.add_argument("--real-pair", type=Path, default=DEFAULT_REAL_PAIR)
     p.add_argument("--no-eval-teachers", action="store_true", help="skip the teacher/NSFP rows of the evaluation")
@@ -683,7 +686,10 @@ def config_from_args(args, argv=None) -> DistillConfig:
             raise ValueError(f"--sim-seeds must be comma-separated integers, got {args.sim_seeds!r}") from None
         if min(cfg.sim_train_indices) < 0:
             raise ValueError(f"--sim-seeds must be >= 0, got {args.sim_seeds!r}")
-    for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames)):
+    if args.render_workers is not None and args.render_workers < 1:
+        raise ValueError(f"--render-workers must be >= 1, got {args.render_workers}")
+    for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames),
+                        ("render_workers", args.render_workers)):
         if value is not None:
             setattr(cfg, name, value)
     if args.teacher_config is not None:
