@@ -195,7 +195,10 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
 
     card = json.loads(out.with_suffix(".json").read_text())
     sim = {r["method"]: r for r in card["sim_test"]["reports"]}
-    assert set(sim) == {"tiny (ONNX student)", "zero flow", "nearest neighbour"}
+    assert set(sim) == {"tiny (ONNX student)", "tiny (ONNX student + refine)", "zero flow", "nearest neighbour"}
+    assert np.isfinite(sim["tiny (ONNX student + refine)"]["bucketed_epe"]["mean_dynamic_norm_epe"])
+    real = [r["method"] for r in card["real_pair"]["reports"]]
+    assert real[:2] == ["tiny (ONNX student)", "tiny (ONNX student + refine)"]
     assert sim["zero flow"]["bucketed_epe"]["mean_dynamic_norm_epe"] == pytest.approx(1.0)
     assert card["summary"]["data"]["test_sequences"] == ["sim-test-2000000"]
     # Names alone could be disjoint while the seeds overlap: check each seed lies in its split's block.

@@ -390,9 +390,12 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     from flowkit.io import read_sequence
     from flowkit.train.pseudolabel import DONE
 
-    est = flowkit.Estimator(cfg.out, num_threads=2)
     student_key = _file_hash(cfg.out)
-    student_name = f"{cfg.run_name} (ONNX student)"
+    # The student as shipped, and with the runtime's rigid refinement (Estimator(refine=True)), so the
+    # card says what that option buys on the same pairs.
+    students = [(f"{cfg.run_name} (ONNX student)", flowkit.Estimator(cfg.out, num_threads=2).predict, student_key),
+                (f"{cfg.run_name} (ONNX student + refine)", flowkit.Estimator(cfg.out, num_threads=2, refine=True).predict,
+                 _hash([student_key, "refine", asdict(flowkit.RefineConfig())]))]
     results = {"sim_test": [], "sim_test_subset": [], "real": []}
 
     if test_seq:
@@ -401,7 +404,7 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
             seq_frames[name] = read_sequence(path)
             pairs += list(pairs_from_frames(seq_frames[name], name=name))
         data_key = _hash(sorted(_hash(json.loads((Path(p) / "manifest.json").read_text())) for p in test_seq.values()))
-        methods = [(student_name, est.predict, student_key)]
+        methods = list(students)
         if cfg.eval_teachers:
             # The teacher labels each whole test sequence (it is a sequence method) through the store.
             store = Path(cfg.work) / "eval" / cfg.teacher
@@ -433,7 +436,7 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     if cfg.real_pair is not None and Path(cfg.real_pair).exists():
         real = list(pairs_from_real(cfg.real_pair))
         data_key = _file_hash(cfg.real_pair)
-        methods = [(student_name, est.predict, student_key)]
+        methods = list(students)
         if cfg.eval_teachers:
             methods.append((f"{cfg.teacher} (teacher, 2 frames)", teacher_method(cfg.teacher, cfg.teacher_config),
                             _hash([cfg.teacher, cfg.teacher_config])))
