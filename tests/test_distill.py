@@ -339,6 +339,27 @@ def test_gather_sim_workers_render_the_same_files(tmp_path):
         D.gather_sim("val", 1, tmp_path / "bad", frames=2, workers=0)
 
 
+def test_preprocess_workers_give_the_same_samples(tmp_path):
+    """Preprocessing in worker processes gives the samples of the one-process path, in sequence order,
+    and a second call reads them from the cache."""
+    from flowkit.train.distill import DistillConfig, samples_for
+
+    seqs = D.gather_sim("val", 2, tmp_path / "seq", frames=2, progress=False)
+    got = {}
+    for workers in (1, 2):
+        cfg = DistillConfig(work=tmp_path / f"w{workers}", workers=workers, progress=False)
+        got[workers] = samples_for(cfg, seqs, None, TINY_STUDENT.grid)
+    assert [s.name for s in got[1]] == [s.name for s in got[2]] and len(got[1]) == 2
+    for a, b in zip(got[1], got[2]):
+        assert np.array_equal(a.pc_t, b.pc_t) and np.array_equal(a.pc_t1, b.pc_t1)
+        assert np.array_equal(a.target, b.target)
+    files = sorted((tmp_path / "w2" / "samples" / "exact").glob("*.npz"))
+    stamps = [f.stat().st_mtime_ns for f in files]
+    again = samples_for(DistillConfig(work=tmp_path / "w2", workers=2, progress=False), seqs, None, TINY_STUDENT.grid)
+    assert [f.stat().st_mtime_ns for f in files] == stamps and len(files) == 2
+    assert all(np.array_equal(a.target, b.target) for a, b in zip(again, got[2]))
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--teacher-config", "[1]"], "must be a JSON object"),
     (["--teacher-config", '{"bogus": 1}'], "bogus"),
@@ -348,7 +369,7 @@ def test_gather_sim_workers_render_the_same_files(tmp_path):
     (["--lr", "0"], "--lr"), (["--minutes", "-1"], "--minutes"),
     (["--static-threshold", "-0.5"], "--static-threshold"), (["--max-yaw", "200"], "--max-yaw"),
     (["--max-yaw", "30", "--no-augment"], "--max-yaw"), (["--ema", "1"], "--ema"), (["--ema", "0"], "--ema"),
-    (["--render-workers", "0"], "--render-workers")])
+    (["--workers", "0"], "--workers")])
 def test_distill_cli_rejects_bad_options_before_any_work(tmp_path, argv, message):
     from flowkit.train import distill
 

@@ -81,7 +81,7 @@ class DistillConfig:
     sim_val: int = 2
     sim_test: int = 3
     frames: int = D.SIM_FRAMES        # frames per sim sequence
-    render_workers: int | None = None  # processes rendering sim sequences (None: one per CPU core)
+    workers: int | None = None        # processes rendering sim sequences and preprocessing pairs (None: one per core)
     train_fraction: float = 1.0       # use the first fraction of the train sequences (data scaling)
     teacher: str = "eulerflow"
     teacher_config: dict = field(default_factory=lambda: dict(TEACHER_CONFIGS["eulerflow"]))
@@ -129,7 +129,7 @@ def _hash(obj) -> str:
 def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
     """Stage 1: ``(train, val, test)`` as ``{name: sequence directory}``."""
     seq_dir = Path(cfg.work) / "sequences"
-    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": cfg.render_workers or os.cpu_count() or 1}
+    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": _workers(cfg)}
     if cfg.data is not None:
         found = D.gather_dir(cfg.data)
         names = sorted(found)
@@ -187,33 +187,64 @@ def _stored_key(label_dir: Path) -> str:
     return json.loads((label_dir / "_done.json").read_text())["key"]
 
 
+def _workers(cfg: DistillConfig) -> int:
+    return cfg.workers or os.cpu_count() or 1
+
+
 def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, grid) -> list:
-    """Stage 2 for each sequence: cached samples from frames + labels (pseudo, or exact when ``label_root`` is None)."""
+    """Stage 2 for each sequence: cached samples from frames + labels (pseudo, or exact when ``label_root`` is None).
+
+    Sequences without a valid cache are preprocessed in ``cfg.workers`` processes, each writing its
+    sequence's cache file; the samples are then read back in sequence order."""
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm.auto import tqdm
 
-    from flowkit.io import read_sequence
-    from flowkit.train.pseudolabel import read_labels
-
-    out = []
     cache = Path(cfg.work) / "samples"
-    for name, path in tqdm(sequences.items(), desc="preprocess pairs", disable=not cfg.progress):
+    jobs = []
+    for name, path in sequences.items():
         if label_root is None:
             key = D.sample_key(f"exact:{_hash(json.loads((Path(path) / 'manifest.json').read_text()))}", grid)
             file = cache / "exact" / f"{name}.npz"
         else:
             key = D.sample_key(_stored_key(Path(label_root) / name), grid)
             file = cache / Path(label_root).name / f"{name}.npz"
-        samples = D.load_samples(file, key)
-        if samples is None:
-            frames = read_sequence(path)
-            if label_root is None:
-                labels = [{"flow": f.flow, "valid": np.isfinite(f.flow).all(axis=1)} for f in frames[:-1]]
-            else:
-                labels = read_labels(Path(label_root) / name)
-            samples = D.samples_from_frames(frames, labels, grid, name)
-            D.save_samples(file, samples, key)
-        out += samples
+        jobs.append((name, path, label_root, grid, file, key))
+    loaded = {job[0]: D.load_samples(job[4], job[5]) for job in jobs}
+    todo = [job for job in jobs if loaded[job[0]] is None]
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="preprocess pairs", disable=not cfg.progress) as bar:
+        if _workers(cfg) == 1 or len(todo) <= 1:
+            for job in todo:
+                loaded[job[0]] = _preprocess_sequence(*job)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=min(_workers(cfg), len(todo))) as pool:
+                # Workers write the cache files; only their names come back, not the arrays.
+                for name in pool.map(_preprocess_sequence, *zip(*todo), [False] * len(todo)):
+                    bar.update()
+            for job in todo:
+                loaded[job[0]] = D.load_samples(job[4], job[5])
+    out = []
+    for job in jobs:
+        if loaded[job[0]] is None:
+            raise RuntimeError(f"preprocessing {job[0]} wrote no readable samples to {job[4]}")
+        out += loaded[job[0]]
     return out
+
+
+def _preprocess_sequence(name, path, label_root, grid, file, key, return_samples: bool = True):
+    """Samples of one sequence, saved to its cache ``file`` (module level so worker processes can run it)."""
+    from flowkit.io import read_sequence
+    from flowkit.train.pseudolabel import read_labels
+
+    frames = read_sequence(path)
+    if label_root is None:
+        labels = [{"flow": f.flow, "valid": np.isfinite(f.flow).all(axis=1)} for f in frames[:-1]]
+    else:
+        labels = read_labels(Path(label_root) / name)
+    samples = D.samples_from_frames(frames, labels, grid, name)
+    D.save_samples(file, samples, key)
+    return samples if return_samples else name
 
 
 # -- stages 4-5 ---------------------------------------------------------------------------------------
@@ -651,8 +682,8 @@ def build_parser():
                    help="rotation range of the augmentation, +-DEG degrees (implies --augment)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="pseudo-labelling backend")
-    p.add_argument("--render-workers", type=int, default=None, metavar="N",
-                   help="processes rendering sim sequences (default: one per CPU core)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes rendering sim sequences and preprocessing pairs (default: one per CPU core)")
     p.add_argument("--ray-address", default=None)
     p.add_argument("--real-pair", type=Path, default=DEFAULT_REAL_PAIR)
     p.add_argument("--no-eval-teachers", action="store_true", help="skip the teacher/NSFP rows of the evaluation")
@@ -689,10 +720,10 @@ def config_from_args(args, argv=None) -> DistillConfig:
             raise ValueError(f"--sim-seeds must be comma-separated integers, got {args.sim_seeds!r}") from None
         if min(cfg.sim_train_indices) < 0:
             raise ValueError(f"--sim-seeds must be >= 0, got {args.sim_seeds!r}")
-    if args.render_workers is not None and args.render_workers < 1:
-        raise ValueError(f"--render-workers must be >= 1, got {args.render_workers}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames),
-                        ("render_workers", args.render_workers)):
+                        ("workers", args.workers)):
         if value is not None:
             setattr(cfg, name, value)
     if args.teacher_config is not None:
