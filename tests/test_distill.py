@@ -339,6 +339,17 @@ def test_gather_sim_workers_render_the_same_files(tmp_path):
         D.gather_sim("val", 1, tmp_path / "bad", frames=2, workers=0)
 
 
+def test_run_jobs_keeps_order_and_raises_what_a_worker_raised():
+    import operator
+
+    jobs = [(1, 2), (3, 4), (5, 6)]
+    assert D.run_jobs(operator.add, jobs, 2) == D.run_jobs(operator.add, jobs, 1) == [3, 7, 11]
+    with pytest.raises(ZeroDivisionError):
+        D.run_jobs(operator.truediv, [(1, 1), (1, 0), (2, 1)], 2)
+    with pytest.raises(ValueError, match="workers"):
+        D.run_jobs(operator.add, jobs, 0)
+
+
 def test_preprocess_workers_give_the_same_samples(tmp_path):
     """Preprocessing in worker processes gives the samples of the one-process path, in sequence order,
     and a second call reads them from the cache."""

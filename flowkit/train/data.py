@@ -50,14 +50,10 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     deterministic in the seed, so the files would be identical) unless its
     manifest was written by another sim version or holds another frame count.
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm.auto import tqdm
 
     from flowkit.sim import SIM_VERSION, split_seeds
 
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     if indices is not None:
         every = split_seeds(split, max(indices) + 1)
         seeds = [every[i] for i in indices]
@@ -71,16 +67,36 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
         out[name] = path
         if not _cached_sim(path, meta):
             todo.append((path, name, meta))
-    desc = f"sim {split} sequences"
-    with tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=desc, disable=not progress) as bar:
-        if workers == 1 or len(todo) <= 1:
-            for job in todo:
-                _render_sim(*job)
+    with tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=f"sim {split} sequences",
+              disable=not progress) as bar:
+        run_jobs(_render_sim, todo, workers, bar)
+    return out
+
+
+def run_jobs(fn, jobs: list, workers: int, bar=None) -> list:
+    """``[fn(*job) for job in jobs]``, in up to ``workers`` processes when there are several jobs.
+
+    ``fn`` must be a module-level function (worker processes import it by name); ``bar``, a tqdm
+    bar, ticks once per finished job. Results come back in job order."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    out = []
+    if workers == 1 or len(jobs) <= 1:
+        results = (fn(*job) for job in jobs)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)))
+        results = pool.map(fn, *zip(*jobs))
+    try:
+        for r in results:
+            out.append(r)
+            if bar is not None:
                 bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
-                for _ in pool.map(_render_sim, *zip(*todo)):
-                    bar.update()
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return out
 
 

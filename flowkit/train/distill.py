@@ -196,8 +196,6 @@ def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, gr
 
     Sequences without a valid cache are preprocessed in ``cfg.workers`` processes, each writing its
     sequence's cache file; the samples are then read back in sequence order."""
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm.auto import tqdm
 
     cache = Path(cfg.work) / "samples"
@@ -213,27 +211,19 @@ def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, gr
     loaded = {job[0]: D.load_samples(job[4], job[5]) for job in jobs}
     todo = [job for job in jobs if loaded[job[0]] is None]
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="preprocess pairs", disable=not cfg.progress) as bar:
-        if _workers(cfg) == 1 or len(todo) <= 1:
-            for job in todo:
-                loaded[job[0]] = _preprocess_sequence(*job)
-                bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=min(_workers(cfg), len(todo))) as pool:
-                # Workers write the cache files; only their names come back, not the arrays.
-                for name in pool.map(_preprocess_sequence, *zip(*todo), [False] * len(todo)):
-                    bar.update()
-            for job in todo:
-                loaded[job[0]] = D.load_samples(job[4], job[5])
+        # Each job writes its sequence's cache file; the arrays are read back here, not sent between processes.
+        D.run_jobs(_preprocess_sequence, todo, _workers(cfg), bar)
     out = []
-    for job in jobs:
-        if loaded[job[0]] is None:
-            raise RuntimeError(f"preprocessing {job[0]} wrote no readable samples to {job[4]}")
-        out += loaded[job[0]]
+    for name, *_, file, key in jobs:
+        samples = loaded[name] if loaded[name] is not None else D.load_samples(file, key)
+        if samples is None:
+            raise RuntimeError(f"preprocessing {name} wrote no readable samples to {file}")
+        out += samples
     return out
 
 
-def _preprocess_sequence(name, path, label_root, grid, file, key, return_samples: bool = True):
-    """Samples of one sequence, saved to its cache ``file`` (module level so worker processes can run it)."""
+def _preprocess_sequence(name, path, label_root, grid, file, key) -> None:
+    """Preprocess one sequence into its cache ``file`` (module level so that worker processes can run it)."""
     from flowkit.io import read_sequence
     from flowkit.train.pseudolabel import read_labels
 
@@ -242,9 +232,7 @@ def _preprocess_sequence(name, path, label_root, grid, file, key, return_samples
         labels = [{"flow": f.flow, "valid": np.isfinite(f.flow).all(axis=1)} for f in frames[:-1]]
     else:
         labels = read_labels(Path(label_root) / name)
-    samples = D.samples_from_frames(frames, labels, grid, name)
-    D.save_samples(file, samples, key)
-    return samples if return_samples else name
+    D.save_samples(file, D.samples_from_frames(frames, labels, grid, name), key)
 
 
 # -- stages 4-5 ---------------------------------------------------------------------------------------
