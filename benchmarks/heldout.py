@@ -36,7 +36,6 @@ badly.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
@@ -220,8 +219,7 @@ def main(argv=None) -> int:
     frames = D.SIM_FRAMES if args.frames is None else args.frames
     seq_dir = args.work / "sequences"
     counts = {"val": args.val, "test": args.test, "train": args.train}  # train: a fit check, never a test figure
-    splits = {split: D.gather_sim(split, n, seq_dir, frames, workers=os.cpu_count() or 1)
-              for split, n in counts.items() if n}
+    splits = {split: D.gather_sim(split, n, seq_dir, frames, workers=None) for split, n in counts.items() if n}
     cache = {}
 
     def frames_of(name):

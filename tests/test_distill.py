@@ -344,6 +344,7 @@ def test_run_jobs_keeps_order_and_raises_what_a_worker_raised():
 
     jobs = [(1, 2), (3, 4), (5, 6)]
     assert D.run_jobs(operator.add, jobs, 2) == D.run_jobs(operator.add, jobs, 1) == [3, 7, 11]
+    assert D.run_jobs(operator.add, jobs, None) == [3, 7, 11]  # None: one process per core
     with pytest.raises(ZeroDivisionError):
         D.run_jobs(operator.truediv, [(1, 1), (1, 0), (2, 1)], 2)
     with pytest.raises(ValueError, match="workers"):

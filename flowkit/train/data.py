@@ -38,13 +38,14 @@ def sim_name(split: str, seed: int) -> str:
 
 
 def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start: int = 0,
-               progress: bool = True, indices=None, workers: int = 1) -> dict:
+               progress: bool = True, indices=None, workers: int | None = 1) -> dict:
     """Render ``count`` sequences of a sim split into ``out_dir/<name>``; returns ``{name: path}``.
 
     ``indices`` (optional) picks sequences of the split by position instead
-    (``count`` and ``start`` are then ignored). ``workers`` > 1 renders that
-    many sequences at once in separate processes (a 10-frame sequence takes
-    about 5 s of one core, so 400 of them are half an hour on one).
+    (``count`` and ``start`` are then ignored). ``workers`` > 1 (None: one per
+    CPU core) renders that many sequences at once in separate processes (a
+    10-frame sequence takes about 5 s of one core, so 400 of them are half an
+    hour on one).
 
     A sequence whose manifest exists is not rendered again (the sim is
     deterministic in the seed, so the files would be identical) unless its
@@ -73,15 +74,18 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     return out
 
 
-def run_jobs(fn, jobs: list, workers: int, bar=None) -> list:
-    """``[fn(*job) for job in jobs]``, in up to ``workers`` processes when there are several jobs.
+def run_jobs(fn, jobs: list, workers: int | None, bar=None) -> list:
+    """``[fn(*job) for job in jobs]``, in up to ``workers`` processes (None: one per CPU core) when
+    there are several jobs.
 
     ``fn`` must be a module-level function (worker processes import it by name); ``bar``, a tqdm
     bar, ticks once per finished job. Results come back in job order."""
     from concurrent.futures import ProcessPoolExecutor
 
+    if workers is None:
+        workers = os.cpu_count() or 1
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+        raise ValueError(f"workers must be an int >= 1 or None, got {workers!r}")
     out = []
     if workers == 1 or len(jobs) <= 1:
         results = (fn(*job) for job in jobs)

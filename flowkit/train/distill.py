@@ -129,7 +129,7 @@ def _hash(obj) -> str:
 def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
     """Stage 1: ``(train, val, test)`` as ``{name: sequence directory}``."""
     seq_dir = Path(cfg.work) / "sequences"
-    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": _workers(cfg)}
+    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": cfg.workers}
     if cfg.data is not None:
         found = D.gather_dir(cfg.data)
         names = sorted(found)
@@ -187,10 +187,6 @@ def _stored_key(label_dir: Path) -> str:
     return json.loads((label_dir / "_done.json").read_text())["key"]
 
 
-def _workers(cfg: DistillConfig) -> int:
-    return cfg.workers or os.cpu_count() or 1
-
-
 def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, grid) -> list:
     """Stage 2 for each sequence: cached samples from frames + labels (pseudo, or exact when ``label_root`` is None).
 
@@ -212,7 +208,7 @@ def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, gr
     todo = [job for job in jobs if loaded[job[0]] is None]
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="preprocess pairs", disable=not cfg.progress) as bar:
         # Each job writes its sequence's cache file; the arrays are read back here, not sent between processes.
-        D.run_jobs(_preprocess_sequence, todo, _workers(cfg), bar)
+        D.run_jobs(_preprocess_sequence, todo, cfg.workers, bar)
     out = []
     for name, *_, file, key in jobs:
         samples = loaded[name] if loaded[name] is not None else D.load_samples(file, key)
