@@ -159,6 +159,30 @@ def test_training_resumes_from_checkpoint_exactly(tmp_path, exact_samples):
         L.train(exact_samples, [], TINY_STUDENT, replace(cfg, steps=5, lr=1.0), ck, progress=False)
 
 
+def test_fine_tuning_starts_from_the_given_weights_and_keys_its_checkpoint(tmp_path, exact_samples):
+    cfg = L.TrainConfig(steps=3, batch_size=2, warmup=1, val_every=100, checkpoint_every=1, num_threads=1, bf16=False)
+    L.train(exact_samples, [], TINY_STUDENT, cfg, tmp_path / "base.pt", progress=False)
+    base = torch.load(tmp_path / "base.pt", weights_only=False)["model"]
+    # One step at a vanishing learning rate: the parameters stay those it started from, not random ones.
+    tiny_lr = replace(cfg, steps=1, lr=1e-12)
+    model, summary = L.train(exact_samples, [], TINY_STUDENT, tiny_lr, tmp_path / "ft.pt", progress=False,
+                             init_weights=base, init_key="base")
+    fresh, _ = L.train(exact_samples, [], TINY_STUDENT, tiny_lr, tmp_path / "fresh.pt", progress=False)
+    for name, value in model.named_parameters():
+        assert torch.allclose(value, base[name], atol=1e-6), name
+    assert any(not torch.allclose(v, base[n], atol=1e-3) for n, v in fresh.named_parameters())
+    assert summary["steps"] == 1  # the step count starts fresh
+    # The starting weights are part of the checkpoint's key: another start (or none) does not resume it.
+    with pytest.raises(ValueError, match="another"):
+        L.train(exact_samples, [], TINY_STUDENT, tiny_lr, tmp_path / "ft.pt", progress=False)
+    with pytest.raises(ValueError, match="another"):
+        L.train(exact_samples, [], TINY_STUDENT, tiny_lr, tmp_path / "ft.pt", progress=False,
+                init_weights=base, init_key="other")
+    with pytest.raises(ValueError, match="init_key"):
+        L.train(exact_samples, [], TINY_STUDENT, tiny_lr, tmp_path / "x.pt", progress=False, init_weights=base)
+    assert L.config_hash(TINY_STUDENT, cfg, "d") == L.config_hash(TINY_STUDENT, cfg, "d", "")  # old keys unchanged
+
+
 def test_stored_flow_method_matches_by_cloud(frames):
     from flowkit.train.distill import StoredFlow
 
@@ -268,6 +292,17 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert "distilled from `tiny.onnx` (a flowkit model as teacher: self-training) pseudo-labels" in \
         cfg4.out.with_suffix(".md").read_text()
     assert (tmp_path / "work" / "labels" / "model" / "sim-train-0000000" / "_done.json").exists()
+
+    # Fine-tuning: a run that starts from the first run's checkpoint records it, and says so in its card.
+    cfg5 = replace(cfg, out=tmp_path / "tiny_ft.onnx", init=first_ck, train=replace(cfg.train, steps=4),
+                   eval_teachers=False, nsfp_stride=0, real_pair=None)
+    ft = run(cfg5)["summary"]
+    assert ft["init"]["checkpoint"] == str(first_ck) and ft["init"]["steps"] == 12 and ft["training"]["steps"] == 4
+    assert "## Starting weights" in cfg5.out.with_suffix(".md").read_text()
+    with pytest.raises(ValueError, match="--init .* this run's own checkpoint"):
+        run(replace(cfg5, out=tmp_path / "tiny.onnx"))
+    with pytest.raises(ValueError, match="--init: no such checkpoint"):
+        run(replace(cfg5, init=tmp_path / "missing.pt"))
 
     # A member of another student config is refused before any work is done.
     other = replace(cfg2, out=tmp_path / "tiny3.onnx", student=replace(TINY_STUDENT, name="tiny3", head_hidden=16))

@@ -90,6 +90,9 @@ class DistillConfig:
     # Finished training checkpoints of other runs (same student config) whose students join this
     # run's in one exported graph that outputs their mean flow; () exports this run's student alone.
     ensemble_with: tuple = ()
+    # A finished training checkpoint (same student config) whose weights the student starts from:
+    # fine-tuning on new data or labels. None: random weights.
+    init: Path | None = None
     train: TrainConfig = field(default_factory=TrainConfig)
     backend: str = "local"            # pseudo-labelling: "local" or "ray"
     ray_address: str | None = None
@@ -232,7 +235,8 @@ def _preprocess_sequence(name, path, label_root, grid, file, key) -> None:
 
 
 # -- stages 4-5 ---------------------------------------------------------------------------------------
-def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str):
+def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str, init=None):
+    """Stage 4. ``init``: ``(FastFlow3D, info)`` of :func:`load_finished` to start from, or None."""
     from flowkit.train.train_loop import train
 
     student = _student_config(cfg)
@@ -249,37 +253,47 @@ def train_student(cfg: DistillConfig, train_samples, val_samples, data_key: str)
 
     # The checkpoint keeps every invocation that trained it (a run may be resumed or extended).
     invocation = f"{time.strftime('%Y-%m-%d %H:%M:%S')} | {cfg.command}"
+    start = {} if init is None else {"init_weights": init[0].state_dict(), "init_key": init[1]["sha256"]}
     return train(train_samples, val_samples, student, cfg.train, ckpt, data_key=data_key,
-                 progress=cfg.progress, log=log, invocation=invocation)
+                 progress=cfg.progress, log=log, invocation=invocation, **start)
 
 
-def ensemble_members(checkpoints, student_cfg) -> tuple:
-    """The students of ``checkpoints`` and a summary of each: ``([FastFlow3D], [info])``.
+def load_finished(path, student_cfg, flag: str) -> tuple:
+    """The student of a finished training checkpoint and a summary of it: ``(FastFlow3D, info)``.
 
-    Loaded before any work, so a member of another config than ``student_cfg``
-    is refused up front. A checkpoint trained with a moving average contributes
-    the average, as its own export would.
+    A checkpoint of another student config than ``student_cfg`` is refused
+    (``flag`` names the option in the error). A checkpoint trained with a
+    moving average gives the average, as its own export would.
     """
     import torch
 
     from flowkit.train.export_stream import student_from_checkpoint
 
-    students, info = [], []
-    for path in map(Path, checkpoints):
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-        try:
-            student = student_from_checkpoint(ck, path)
-        except ValueError as exc:
-            raise ValueError(f"--ensemble-with: {exc}") from None
-        if student.cfg != student_cfg:
-            raise ValueError(f"--ensemble-with: {path} holds a {student.cfg.name!r} student "
-                             f"({student.cfg.to_dict()}), not this run's {student_cfg.name!r} ({student_cfg.to_dict()})")
-        state = ck.get("state") or {}  # exported-weights files carry no training state
-        students.append(student)
-        info.append({"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state.get("step"),
-                     "weights": "moving average" if ck.get("ema") else "last step",
-                     "train_config": ck.get("train"), "invocations": state.get("invocations", [])})
-    return students, info
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{flag}: no such checkpoint file: {path}")
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        student = student_from_checkpoint(ck, path)
+    except ValueError as exc:
+        raise ValueError(f"{flag}: {exc}") from None
+    if student.cfg != student_cfg:
+        raise ValueError(f"{flag}: {path} holds a {student.cfg.name!r} student "
+                         f"({student.cfg.to_dict()}), not this run's {student_cfg.name!r} ({student_cfg.to_dict()})")
+    state = ck.get("state") or {}  # exported-weights files carry no training state
+    info = {"checkpoint": str(path), "sha256": _file_hash(path)[:16], "steps": state.get("step"),
+            "weights": "moving average" if ck.get("ema") else "last step",
+            "train_config": ck.get("train"), "invocations": state.get("invocations", [])}
+    return student, info
+
+
+def ensemble_members(checkpoints, student_cfg) -> tuple:
+    """The students of ``checkpoints`` and a summary of each: ``([FastFlow3D], [info])``.
+
+    Loaded before any work, so a member of another config than ``student_cfg`` is refused up front.
+    """
+    loaded = [load_finished(p, student_cfg, "--ensemble-with") for p in checkpoints]
+    return [m for m, _ in loaded], [i for _, i in loaded]
 
 
 def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> dict:
@@ -523,6 +537,12 @@ def run(cfg: DistillConfig) -> dict:
         _log(f"{name} done in {times[name]:.1f} s")
 
     others, members = ensemble_members(cfg.ensemble_with, student_cfg)
+    init = None
+    if cfg.init is not None:  # refused before any work
+        if Path(cfg.init).resolve() == (Path(cfg.work) / "checkpoints" / f"{cfg.run_name}.pt").resolve():
+            raise ValueError(f"--init {cfg.init} is this run's own checkpoint (it is rewritten as the run trains); "
+                             "give this run another --out name")
+        init = load_finished(cfg.init, student_cfg, "--init")
     t0 = time.perf_counter()
     train_seq, val_seq, test_seq = gather(cfg)
     overlap = set(train_seq) & (set(val_seq) | set(test_seq))
@@ -544,7 +564,7 @@ def run(cfg: DistillConfig) -> dict:
     data_key = _hash([_stored_key(label_root / n) for n in train_seq])
 
     t0 = time.perf_counter()
-    model, train_summary = train_student(cfg, train_samples, val_samples, data_key)
+    model, train_summary = train_student(cfg, train_samples, val_samples, data_key, init)
     lap("train", t0)
     if others:
         from flowkit.train.student import StudentEnsemble
@@ -570,6 +590,8 @@ def run(cfg: DistillConfig) -> dict:
         "validation": train_summary["validation"][-1] if train_summary["validation"] else None,
         "command": cfg.command, "invocations": train_summary["invocations"], "code": _code_version(),
     }
+    if init is not None:
+        summary["init"] = init[1]
     if members:
         summary["ensemble"] = {"members": 1 + len(members), "others": members}
     t0 = time.perf_counter()
@@ -641,6 +663,10 @@ def build_parser():
     p.add_argument("--ensemble-with", type=Path, nargs="+", metavar="CHECKPOINT", default=None,
                    help="finished training checkpoints (same --student) whose students join this run's: the "
                         "exported graph outputs their mean flow (one U-Net per member)")
+    p.add_argument("--init", type=Path, default=None, metavar="CHECKPOINT",
+                   help="start the student from the weights of a finished training checkpoint (same --student; "
+                        "WORK/checkpoints/NAME.pt of an earlier run) instead of random ones: fine-tuning on new "
+                        "data or labels. The optimizer, the schedule and the step count start fresh")
     p.add_argument("--out", type=Path, default=None,
                    help="the ONNX model to write, its card beside it (default models/zeroflow.onnx; "
                         "with --quick, WORK/quick.onnx so that a smoke run leaves the shipped model alone)")
@@ -741,6 +767,7 @@ def config_from_args(args, argv=None) -> DistillConfig:
         if key in overrides and not overrides[key] > 0:
             raise ValueError(f"{flag} must be > 0, got {overrides[key]}")
     cfg.train = replace(train, **overrides)
+    cfg.init = args.init
     if args.ensemble_with:
         missing = [str(p) for p in args.ensemble_with if not Path(p).is_file()]
         if missing:

@@ -111,6 +111,15 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         L += ["| step | " + " | ".join(c for c, _ in cols) + " |", "| ---: " * (len(cols) + 1) + "|"]
         L += [f"| {v['step']} | " + " | ".join(_f(v[k], 4) for _, k in cols) + " |" for v in curve]
         L.append("")
+    init = summary.get("init")
+    if init:
+        # A fine-tuned student: the data and steps above are only its last stage.
+        L += ["## Starting weights", "",
+              f"The student started from the weights of `{init['checkpoint']}` (sha256 `{init['sha256']}...`, "
+              f"{init['steps']} steps, {init['weights']} weights), not from random ones; the Training figures "
+              f"above count this run's steps only. Training config of those weights: "
+              f"`{json.dumps(init['train_config'])}`. Invocations that trained them (time | command):", "",
+              "```\n" + ("\n".join(init["invocations"]) or "(not recorded)") + "\n```", ""]
     ens = summary.get("ensemble")
     if ens:
         L += ["## Ensemble", "",

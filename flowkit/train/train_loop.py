@@ -76,8 +76,10 @@ class TrainConfig:
     num_threads: int = 2
 
 
-def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> str:
-    """What a checkpoint must share with the run to be resumed (steps and intervals may change)."""
+def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str, init_key: str = "") -> str:
+    """What a checkpoint must share with the run to be resumed (steps and intervals may change).
+
+    ``init_key`` names the weights a fine-tuning run started from ("" for random ones)."""
     fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
     # bf16 is a speed choice of the machine, like num_threads, so a run may resume on another CPU.
     # It is hashed as the True that every checkpoint hashed while it was a fixed setting.
@@ -86,7 +88,10 @@ def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str) -> s
     for later in ("static_threshold_mps", "ema_decay"):
         if not fixed[later]:
             del fixed[later]
-    text = json.dumps({"student": student.to_dict(), "train": fixed, "data": data_key}, sort_keys=True, default=str)
+    keyed = {"student": student.to_dict(), "train": fixed, "data": data_key}
+    if init_key:  # only when set, so runs from random weights keep their keys
+        keyed["init"] = init_key
+    text = json.dumps(keyed, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -195,7 +200,7 @@ def bf16_is_faster(repeats: int = 3) -> bool:
 
 def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfig, checkpoint,
           data_key: str = "", progress: bool = True, log=None, until: int | None = None,
-          invocation: str | None = None):
+          invocation: str | None = None, init_weights: dict | None = None, init_key: str = ""):
     """Train (or resume) a student; returns ``(model, summary)``.
 
     ``checkpoint`` is the checkpoint path; a matching checkpoint is resumed,
@@ -205,18 +210,26 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     the run to be resumed later with the same config. ``invocation`` (e.g.
     the command line) is appended to the run's ``invocations``, kept in the
     checkpoint, so a resumed run lists exactly the invocations that trained it.
+    ``init_weights`` (a state dict of the same student config) starts a fresh
+    run from those weights instead of random ones (fine-tuning); the optimizer
+    and the schedule start fresh. ``init_key`` names those weights in the
+    checkpoint's key, so the run resumes only with the same starting point.
     """
     from tqdm.auto import tqdm
 
     if not train_samples:
         raise ValueError("no training samples")
     checkpoint = Path(checkpoint)
-    key = config_hash(student, cfg, data_key)
+    if init_weights is not None and not init_key:
+        raise ValueError("init_weights needs an init_key that names them (e.g. the checkpoint's hash)")
+    key = config_hash(student, cfg, data_key, init_key)
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.num_threads)
     use_bf16 = bf16_is_faster() if cfg.bf16 is None else bool(cfg.bf16)
     torch.manual_seed(cfg.seed)
     model = FastFlow3D(student)
+    if init_weights is not None:
+        model.load_state_dict(init_weights)  # before the average below, which copies the model
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = None
     if cfg.ema_decay:
