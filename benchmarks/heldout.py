@@ -28,7 +28,8 @@ overrides fields of :class:`flowkit.RefineConfig` (a JSON object), to compare se
 ``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
 sequences whose NSFP fits the distillation's evaluation has stored
 (``WORK/eval/nsfp``, the pipeline's ``--nsfp-stride``), with an interval over
-those sequences; ``--label-nsfp`` fits the missing ones first. ``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
+those sequences; ``--label-nsfp`` fits the missing ones first. Without stored fits the
+models are still scored on those pairs (the pairs of a model card's NSFP subset row). ``--real-pair`` also scores every model on a real labelled pair. ``--train N`` scores
 the first N TRAIN sequences too, with the pseudo-labels themselves as the teacher row:
 a student that matches its labels there but not on TEST generalises, rather than fits,
 badly.
@@ -159,6 +160,7 @@ def ratio_table(results: dict, ref_name: str, draws: int) -> None:
         if k != ref_name:
             p = BucketedResult.pool(r).mean_dynamic_norm_epe
             print(f"| {k} | {p:.3f} | {p / ref:.2f}x | {interval(boot[k] / boot[ref_name])} |")
+    print(f"| {ref_name} | {ref:.3f} | 1.00x | - |")
 
 
 def main(argv=None) -> int:
@@ -271,11 +273,13 @@ def main(argv=None) -> int:
                   + ", ".join(f"{c} {teacher.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
             ratio_table(sub, method.__name__, args.bootstrap)
         if split == "test" and args.nsfp_stride:
-            nsfp, nsfp_seqs = stored_nsfp(args.work / "eval" / "nsfp", list(seqs), frames_of, args.nsfp_stride)
+            k = args.nsfp_stride
+            nsfp, nsfp_seqs = stored_nsfp(args.work / "eval" / "nsfp", list(seqs), frames_of, k)
+            # Without fits the models are still scored on those pairs: a model card's NSFP subset row
+            # (the pipeline's --nsfp-stride) is NSFP's score on exactly these pairs, so they compare.
+            sub = {m: per_sequence(load_method(spec, args.threads), nsfp_seqs or list(seqs), m, frames_of, k)
+                   for spec, m in names.items()}
             if nsfp_seqs:
-                k = args.nsfp_stride
-                sub = {m: per_sequence(load_method(spec, args.threads), nsfp_seqs, m, frames_of, k)
-                       for spec, m in names.items()}
                 sub["nsfp"] = per_sequence(nsfp, nsfp_seqs, "nsfp", frames_of, k)
                 p = BucketedResult.pool(sub["nsfp"])
                 print(f"\nPairs 0, {k}, {2 * k}, ... of the {len(nsfp_seqs)} test sequences NSFP has fitted "
@@ -283,7 +287,11 @@ def main(argv=None) -> int:
                       + ", ".join(f"{c} {p.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
                 ratio_table(sub, "nsfp", args.bootstrap)
             else:
-                print(f"\nNo test sequence has NSFP fits on pairs 0, {args.nsfp_stride}, ... under {args.work / 'eval' / 'nsfp'}")
+                n_pairs = sum(len(range(0, len(frames_of(q)) - 1, k)) for q in seqs)
+                print(f"\nNo test sequence has NSFP fits on pairs 0, {k}, ... under {args.work / 'eval' / 'nsfp'}; "
+                      f"the models on those pairs of all {len(seqs)} test sequences ({n_pairs} pairs), "
+                      "to compare with an NSFP score of the same pairs made elsewhere:\n")
+                ratio_table(sub, next(iter(sub)), args.bootstrap)
     if args.real_pair is not None:
         from flowkit.evaluation import evaluate, pairs_from_real
 

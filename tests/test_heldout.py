@@ -62,7 +62,10 @@ def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
     args = ["--work", str(tmp_path), "--models", model, "--val", "1", "--test", "1", "--frames", "4",
             "--bootstrap", "20", "--threads", "1", "--nsfp-stride", "2"]
     assert heldout.main(args) == 0
-    assert "No test sequence has NSFP fits" in capsys.readouterr().out
+    no_fits = capsys.readouterr().out
+    assert "No test sequence has NSFP fits" in no_fits
+    # The models are scored on those pairs all the same (pairs 0 and 2 of the sequence's 3).
+    assert "of all 1 test sequences (2 pairs)" in no_fits
     # Store all-zero "NSFP" fits on pairs 0 and 2 of the 3, one entry per pair as the pipeline's
     # evaluation stores them; the NSFP row must be what all-zero flow scores on exactly those pairs.
     seq = "sim-test-2000000"
@@ -88,6 +91,8 @@ def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
 
     mine = evaluate(flowkit.Estimator(model, num_threads=1).predict, pairs, name="cpu").bucketed.mean_dynamic_norm_epe
     assert ratio_row.startswith(f"| cpu | {mine:.3f} | {mine / expected:.2f}x |")
+    assert f"| nsfp | {expected:.3f} | 1.00x | - |" in out
+    assert f"| cpu | {mine:.3f} | 1.00x | - |" in no_fits[no_fits.index("No test sequence has NSFP fits"):]
 
 
 def test_heldout_refine_options_reach_the_estimator(monkeypatch):
