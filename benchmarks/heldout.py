@@ -287,7 +287,9 @@ def main(argv=None) -> int:
                       + ", ".join(f"{c} {p.per_class[c][1]:.3f}" for c in CLASSES) + ")\n")
                 ratio_table(sub, "nsfp", args.bootstrap)
             else:
-                n_pairs = sum(len(range(0, len(frames_of(q)) - 1, k)) for q in seqs)
+                from flowkit.train.distill import strided_pairs
+
+                n_pairs = len(strided_pairs({q: frames_of(q) for q in seqs}, k))
                 print(f"\nNo test sequence has NSFP fits on pairs 0, {k}, ... under {args.work / 'eval' / 'nsfp'}; "
                       f"the models on those pairs of all {len(seqs)} test sequences ({n_pairs} pairs), "
                       "to compare with an NSFP score of the same pairs made elsewhere:\n")
