@@ -7,6 +7,8 @@ imports torch):
 - :class:`flowkit.TrackFlow` - detector + Kalman tracking -> rigid per-point flow
 - :class:`flowkit.RefineConfig` - settings of ``Estimator(refine=...)``, the rigid refinement
   of moving clusters (:mod:`flowkit.refine`)
+- :class:`flowkit.GateConfig` - settings of ``Estimator(static_gate=...)``, which zeroes motion
+  the next cloud does not support (:mod:`flowkit.gate`)
 - :mod:`flowkit.metrics`, :mod:`flowkit.baselines`, :mod:`flowkit.io`,
   :mod:`flowkit.sim`, :mod:`flowkit.egomotion`, :mod:`flowkit.ground`
 """
@@ -20,8 +22,9 @@ _LAZY = {
     "Estimator": ("flowkit.estimator", "Estimator"),
     "TrackFlow": ("flowkit.trackflow", "TrackFlow"),
     "RefineConfig": ("flowkit.refine", "RefineConfig"),
+    "GateConfig": ("flowkit.gate", "GateConfig"),
 }
-_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow", "refine"}
+_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow", "refine", "gate", "real_checks"}
 
 __all__ = ["__version__", *_LAZY, *sorted(_SUBMODULES)]
 

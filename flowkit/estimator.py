@@ -19,9 +19,11 @@ What ``predict`` does, in order (every stage is a plain function in
    model was trained without ground;
 4. crop to the model's grid and voxelize (vectorized numpy);
 5. run the network on the kept points;
-6. optionally (``refine=True``) fit each cluster of moving points rigidly onto
+6. zero the motion of every cluster of movers that the next cloud does not
+   support (``static_gate``, on by default: :mod:`flowkit.gate`; needs scipy);
+7. optionally (``refine=True``) fit each cluster of moving points rigidly onto
    ``pc_t1`` by ICP (:mod:`flowkit.refine`; needs scipy);
-7. assemble one row per input row: kept points get ``ego + network``; ground and
+8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows
    (so are float64 values beyond float32's range, which become inf).
@@ -42,6 +44,7 @@ import numpy as np
 
 from flowkit import model_meta
 from flowkit import preprocess as pp
+from flowkit.gate import gate_config
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 from flowkit.refine import refine_config
 
@@ -110,8 +113,10 @@ class Prediction:
     - ``predicted`` (N,) bool: rows the network saw (valid, in range, not ground)
     - ``ego_motion`` (4, 4) float64 or None: the transform used (estimated or given)
     - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network,
-      assemble, total; plus ego_estimate with ``ego_motion="estimate"`` and refine with ``refine``)
+      assemble, total; plus ego_estimate with ``ego_motion="estimate"``, gate with ``static_gate`` and
+      refine with ``refine``)
     - ``refined_clusters``: clusters whose rigid fit replaced the network's motion (0 without ``refine``)
+    - ``gated_clusters``: clusters whose motion the static gate set to zero (0 without ``static_gate``)
     """
 
     flow: np.ndarray
@@ -124,6 +129,7 @@ class Prediction:
     ego_motion: np.ndarray | None
     timings_ms: dict = field(default_factory=dict)
     refined_clusters: int = 0
+    gated_clusters: int = 0
 
 
 class Estimator:
@@ -136,15 +142,20 @@ class Estimator:
     ``refine``: False (default), True or a :class:`flowkit.refine.RefineConfig`: fit each
     cluster of moving points rigidly onto ``pc_t1`` after the network (needs scipy). Better
     on rigid movers, at some tens of milliseconds per pair (docs/runtime.md).
+    ``static_gate``: True (default), False or a :class:`flowkit.gate.GateConfig`: set to zero the
+    motion of every cluster of movers whose predicted motion does not bring it closer to ``pc_t1``
+    than no motion does (needs scipy). It removes the motion a network trained in simulation
+    predicts on real static structure (docs/runtime.md, "Static gate").
     """
 
     def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
-                 allow_spinning: bool = False, refine=False):
+                 allow_spinning: bool = False, refine=False, static_gate=True):
         if not isinstance(path, (str, Path)) and not hasattr(path, "__fspath__"):
             raise TypeError(f"path must be a path to a flowkit ONNX file, got {type(path).__name__}")
         if remove_ground is not None and not isinstance(remove_ground, (bool, np.bool_)):
             raise TypeError(f"remove_ground must be None, True or False, got {remove_ground!r}")
         self.refine = refine_config(refine)
+        self.gate = gate_config(static_gate)
         self.path = Path(path)
         self.session, self.meta = open_session(self.path, num_threads=num_threads, allow_spinning=allow_spinning)
         self.grid = pp.Grid.from_dict(self.meta["grid"])
@@ -171,7 +182,7 @@ class Estimator:
         from flowkit.stream import FlowStream
 
         return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground,
-                          refine=self.refine or False)
+                          refine=self.refine or False, static_gate=self.gate or False)
 
     def __repr__(self) -> str:
         g = self.grid
@@ -230,7 +241,13 @@ class Estimator:
 
         predicted = np.zeros(n, bool)
         predicted[pair.t.point_index] = True
-        refined = 0
+        refined = gated = 0
+        if self.gate is not None and pair.t.num_points:
+            from flowkit.gate import static_gate
+
+            t0 = time.perf_counter()
+            object_flow, gated = static_gate(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted, self.gate)
+            timings["gate"] = 1e3 * (time.perf_counter() - t0)
         if self.refine is not None and pair.t.num_points:
             from flowkit.refine import refine
 
@@ -254,7 +271,7 @@ class Estimator:
         timings["assemble"] = 1e3 * (time.perf_counter() - t0)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
         return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, pair.in_range_t, predicted, T, timings,
-                          refined)
+                          refined, gated)
 
     @staticmethod
     def _ego_motion(ego_motion, xyz_t, xyz_t1):

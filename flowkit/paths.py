@@ -32,3 +32,21 @@ def default_model() -> Path:
         return Path(env)
     here = Path.cwd() / MODEL_NAME
     return here if here.exists() or CHECKOUT_MODEL is None else CHECKOUT_MODEL
+
+
+REAL_ENV = "FLOWKIT_REAL_DATA"
+CLIPS_ENV = "FLOWKIT_REAL_CLIPS"
+
+
+def real_data_dir() -> Path:
+    """The folder of the real Argoverse 2 pairs: ``$FLOWKIT_REAL_DATA``, else ``../shared/data/real``
+    beside the checkout (present only on the project's own machines)."""
+    env = os.environ.get(REAL_ENV)
+    return Path(env) if env else _ROOT.parent / "shared" / "data" / "real"
+
+
+def real_clips_dir() -> Path:
+    """The folder of the short real lidar clips: ``$FLOWKIT_REAL_CLIPS``, else ``real_clips`` beside
+    :func:`real_data_dir`."""
+    env = os.environ.get(CLIPS_ENV)
+    return Path(env) if env else real_data_dir().parent / "real_clips"

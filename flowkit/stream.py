@@ -39,6 +39,7 @@ import numpy as np
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.geometry import as_points, describe, finite_rows, xyz32
+from flowkit.gate import gate_config, static_gate
 from flowkit.refine import refine, refine_config
 
 STREAM_KEY = "flowkit.stream"
@@ -74,6 +75,7 @@ class StreamResult:
     predicted: np.ndarray
     timings_ms: dict
     refined_clusters: int = 0
+    gated_clusters: int = 0
 
 
 def _check_threads(num_threads):
@@ -164,14 +166,16 @@ class FlowStream:
     because the encoder and decoder sessions and the numpy preprocessing take
     turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
     machine, see docs/speed.md). ``refine``: as for :class:`flowkit.Estimator`
-    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame).
+    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame). ``static_gate``: as
+    for :class:`flowkit.Estimator` (on by default, :mod:`flowkit.gate`).
 
     ``push`` is serialized by a lock (a stream has one order of frames); use
     one ``FlowStream`` per sensor.
     """
 
     def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
-                 remove_ground: bool | None = None, allow_spinning: bool = False, refine=False):
+                 remove_ground: bool | None = None, allow_spinning: bool = False, refine=False,
+                 static_gate=True):
         if model is None and (encoder is None or decoder is None):
             raise ValueError("FlowStream needs a model path, or both encoder= and decoder= paths")
         if model is not None:
@@ -180,6 +184,7 @@ class FlowStream:
             decoder = dec_default if decoder is None else decoder
         num_threads = _check_threads(num_threads)
         self.refine = refine_config(refine)
+        self.gate = gate_config(static_gate)
         self.encoder_path, self.decoder_path = Path(encoder), Path(decoder)
         for p in (self.encoder_path, self.decoder_path):
             if not p.exists():
@@ -265,16 +270,19 @@ class FlowStream:
         t = _lap(timings, "decoder", t)
         predicted = np.zeros(n, bool)
         predicted[vox.point_index] = True
-        refined = 0
+        refined = gated = 0
+        # As in Estimator.predict_details: test against and register onto what the network saw of the new frame.
+        if self.gate is not None and vox.num_points:
+            flow, gated = static_gate(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted, self.gate)
+            t = _lap(timings, "gate", t)
         if self.refine is not None and vox.num_points:
-            # As in Estimator.predict_details: register onto what the network saw of the new frame.
             flow, refined = refine(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted, self.refine)
             t = _lap(timings, "refine", t)
         flow[~prev.valid] = np.nan
         in_range = pp.in_range(prev.xyz, self.grid)
         _lap(timings, "assemble", t)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
-        return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings, refined)
+        return StreamResult(flow, prev.valid, prev.ground, in_range, predicted, timings, refined, gated)
 
 
 def _frame_ground(xyz: np.ndarray, grid: pp.Grid) -> np.ndarray:

@@ -30,7 +30,9 @@ def models(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def est(models):
-    return flowkit.Estimator(models / "random.onnx", num_threads=1)
+    # The network's output as it is: these tests check the plumbing around it (the static gate,
+    # which would zero a random network's motion on these clouds, is tested in test_gate.py).
+    return flowkit.Estimator(models / "random.onnx", num_threads=1, static_gate=False)
 
 
 def _scene(n_ground=3000, n_obj=1500, seed=0):
@@ -64,7 +66,7 @@ def test_object_motion_is_added_on_top_of_ego_motion(models):
     far = np.array([[80.0, 0.0, 0.0], [0.0, -70.0, 1.0]], np.float32)  # outside the grid
     pc_t = np.concatenate([pc_t, far])
     pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
-    est = flowkit.Estimator(models / "const.onnx")
+    est = flowkit.Estimator(models / "const.onnx", static_gate=False)  # the network's output as it is
     det = est.predict_details(pc_t, pc_t1, ego_motion=T)
     ego = transform(T, pc_t.astype(np.float64)) - pc_t
     assert np.abs(det.ego_flow - ego).max() < 1e-4
@@ -281,7 +283,7 @@ def test_ego_flow_is_exact_far_from_origin(models):
 
 def test_range_crop_happens_after_ego_compensation(models):
     """Points at x = 50.5 (in range raw) and x = 52 (out raw): a 2 m shift decides, not the raw position."""
-    est = flowkit.Estimator(models / "const.onnx", remove_ground=False)
+    est = flowkit.Estimator(models / "const.onnx", remove_ground=False, static_gate=False)
     pc_t = np.concatenate([_scene(seed=14), [[50.5, 0.0, 0.0], [52.0, 0.0, 0.0]]]).astype(np.float32)
     for tx, want in ((-2.0, True), (2.0, False)):
         ego = yaw_transform(0.0, tx, 0.0, 0.0)

@@ -261,7 +261,7 @@ def test_model_teacher_labels_match_the_model_on_each_pair(tmp_path):
     model = cpu_model()
     frames, _ = ego_frames()
     labels = label_frames(frames, ModelTeacher(path=str(model)))
-    est = flowkit.Estimator(model, num_threads=1)
+    est = flowkit.Estimator(model, num_threads=1, static_gate=False)  # the teacher's default
     moved = 0
     for t, lab in enumerate(labels):
         step = invert_rigid(frames[t + 1].pose) @ frames[t].pose
@@ -301,9 +301,16 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     frames, _ = ego_frames()
     src, dst = frames[0].points[:, :3], frames[1].points[:, :3]
     teacher = ModelTeacher(path=str(model), refine=True)
-    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=True).predict(src, dst)
+    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=True, static_gate=False).predict(src, dst)
     np.testing.assert_allclose(teacher.fit(src, dst), want, atol=1e-6)
     assert teacher.config_dict()["refine"] is True
     assert ModelTeacher(path=str(model)).config_dict()["refine"] is False
     with pytest.raises(ValueError, match="refine"):
         ModelTeacher(path=str(model), refine="yes")
+    # The static gate is a label setting too, off unless asked for.
+    gated = ModelTeacher(path=str(model), static_gate=True)
+    want = flowkit.Estimator(model, num_threads=1, remove_ground=False).predict(src, dst)
+    np.testing.assert_allclose(gated.fit(src, dst), want, atol=1e-6)
+    assert gated.config_dict()["static_gate"] is True and teacher.config_dict()["static_gate"] is False
+    with pytest.raises(ValueError, match="static_gate"):
+        ModelTeacher(path=str(model), static_gate=1)

@@ -28,6 +28,7 @@ class ModelTeacherConfig:
     num_threads: int | None = 1   # onnxruntime intra-op threads
     progress: bool = False
     refine: bool = False          # the runtime's rigid refinement (flowkit.refine) on the model's output
+    static_gate: bool = False     # the runtime's static gate (flowkit.gate); off keeps older label stores valid
 
     def __post_init__(self):
         if not self.path:
@@ -44,6 +45,8 @@ class ModelTeacherConfig:
         self.path = str(self.path)
         if not isinstance(self.refine, bool):
             raise ValueError(f"model teacher: 'refine' must be true or false, got {self.refine!r}")
+        if not isinstance(self.static_gate, bool):
+            raise ValueError(f"model teacher: 'static_gate' must be true or false, got {self.static_gate!r}")
 
 
 class ModelTeacher:
@@ -65,7 +68,7 @@ class ModelTeacher:
         if self._est is None:
             # The clouds arrive with the ground already removed, as the model's own input would be.
             self._est = flowkit.Estimator(self.config.path, num_threads=self.config.num_threads, remove_ground=False,
-                                          refine=self.config.refine)
+                                          refine=self.config.refine, static_gate=self.config.static_gate)
         src = as_points(pc_t, "pc_t")[:, :3].astype(np.float32)
         dst_all = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
         dst = dst_all[finite_rows(dst_all)]

@@ -1,0 +1,120 @@
+"""Real-lidar check: phantom motion on every real raw pair, and scores and vehicle speeds on pair a.
+
+    python benchmarks/real_check.py [--methods SPEC ...] [--json OUT.json]
+
+SPEC is ``zero``, ``trackflow`` or an ONNX model with optional suffixes: ``@refine`` (rigid
+refinement) and ``@nogate`` (the static gate off), e.g. ``models/zeroflow.onnx@nogate``.
+The default compares the shipped model as ``predict`` runs it, with refinement, without the
+gate, and TrackFlow.
+
+Raw pairs (no labels): AV2 pair b and frames 0-1 of each clip in the real clips folder
+(:mod:`flowkit.real_checks`); ego motion from the clip's poses where it has them, else
+estimated once by ICP and given to every method. Columns: the share of points in the 35 m box
+whose object motion exceeds 0.1 m/frame (truly moving: a few percent), and the mean
+nearest-neighbour distance after warping (with ego motion alone in the last column).
+
+Pair a (labelled, ground already removed, so no method runs a ground filter on it): mean
+Dynamic Normalized EPE, and per vehicle category the median predicted / true speed of the
+moving points. Needs the real data folders (``$FLOWKIT_REAL_DATA``, ``$FLOWKIT_REAL_CLIPS``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+VEHICLES = ("REGULAR_VEHICLE", "LARGE_VEHICLE")
+
+
+def build(spec: str, threads: int, ground_removed: bool):
+    """``predict`` of one method spec (see the module docstring)."""
+    import flowkit
+    from flowkit.baselines import zero_flow
+
+    if spec == "zero":
+        return zero_flow
+    if spec == "trackflow":
+        from flowkit.trackflow import GeometricDetector, TrackFlow
+
+        return TrackFlow(GeometricDetector(remove_ground=not ground_removed)).predict
+    path, *flags = spec.split("@")
+    unknown = set(flags) - {"refine", "nogate"}
+    if unknown:
+        raise ValueError(f"{spec!r}: unknown suffix {sorted(unknown)} (use @refine, @nogate)")
+    return flowkit.Estimator(path, num_threads=threads, refine="refine" in flags, static_gate="nogate" not in flags,
+                             remove_ground=False if ground_removed else None).predict
+
+
+def main(argv=None) -> int:
+    from flowkit import real_checks as rc
+    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real
+    from flowkit.paths import default_model
+
+    model = str(default_model())
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--methods", nargs="+", default=[model, f"{model}@refine", f"{model}@nogate", "trackflow"])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
+    args = ap.parse_args(argv)
+
+    raw = rc.raw_pairs()
+    labelled = [DEFAULT_REAL_PAIR] if Path(DEFAULT_REAL_PAIR).exists() else []
+    if not raw and not labelled:
+        print("no real data found (set FLOWKIT_REAL_DATA / FLOWKIT_REAL_CLIPS)", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    raw = [rc.with_ego_motion(p) for p in raw]
+    print(f"{len(raw)} raw pairs (ego motion: {', '.join(f'{p.name} {p.ego_source}' for p in raw)}; "
+          f"{time.perf_counter() - t0:.1f} s)\n", flush=True)
+
+    results = {}
+    for spec in args.methods:
+        row = {"raw": {}, "pair_a": None}
+        method = build(spec, args.threads, ground_removed=False)
+        for p in raw:
+            row["raw"][p.name] = rc.phantom_check(method(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p)
+        if labelled:
+            pairs = list(pairs_from_real(labelled[0]))
+            method = build(spec, args.threads, ground_removed=True)
+            rep = evaluate(method, pairs, name=spec)
+            speeds = {r["category"]: r for r in rc.speed_table(method, pairs)}
+            row["pair_a"] = {"mean_dynamic_norm_epe": rep.bucketed.mean_dynamic_norm_epe,
+                             "per_class": {k: v[1] for k, v in rep.bucketed.per_class.items()},
+                             "speeds": speeds}
+        results[spec] = row
+        print(f"done: {spec}", flush=True)
+
+    names = [p.name for p in raw]
+    print("\nPhantom motion: % of points in the 35 m box moving > 0.1 m/frame\n")
+    print("| method | " + " | ".join(names) + " |")
+    print("| --- |" + " ---: |" * len(names))
+    for spec, row in results.items():
+        print(f"| {spec} | " + " | ".join(f"{100 * row['raw'][n]['moving_share']:.1f}" for n in names) + " |")
+    print("\nMean distance to pc_t1 after warping, m (ego motion alone in brackets)\n")
+    print("| method | " + " | ".join(names) + " |")
+    print("| --- |" + " ---: |" * len(names))
+    for spec, row in results.items():
+        print(f"| {spec} | " + " | ".join(f"{row['raw'][n]['chamfer_m']:.3f} ({row['raw'][n]['chamfer_ego_m']:.3f})"
+                                         for n in names) + " |")
+    if labelled:
+        print(f"\n{Path(labelled[0]).name}: mean Dynamic Normalized EPE and median speed ratio (cosine) of moving vehicles\n")
+        print("| method | mean Dyn. Norm. EPE | " + " | ".join(VEHICLES) + " |")
+        print("| --- | ---: |" + " ---: |" * len(VEHICLES))
+        for spec, row in results.items():
+            a = row["pair_a"]
+            cells = [f"{a['speeds'][v]['speed_ratio']:.2f} ({a['speeds'][v]['cosine']:.2f})" if v in a["speeds"] else "-"
+                     for v in VEHICLES]
+            print(f"| {spec} | {a['mean_dynamic_norm_epe']:.3f} | " + " | ".join(cells) + " |")
+    if args.json:
+        from flowkit.fileutil import atomic_write
+
+        atomic_write(args.json, json.dumps(results, indent=1, default=float).encode())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,113 @@
+"""Static gate: motion the next cloud does not support is set to zero.
+
+A network trained on one world predicts small motions on the static structure
+of another (walls, vegetation, poles of a real street). The next cloud can
+tell: for a static surface, ``pc_t`` (ego-compensated) already lies on
+``pc_t1``, and moving it by the predicted motion makes the match no better.
+For a mover, its front and back faces only match after moving.
+
+Steps, in the common frame:
+
+1. candidates: rows the network saw whose object motion exceeds
+   ``min_motion_m`` per frame;
+2. clusters of candidates (:func:`flowkit.refine.clusters`, the same voxel
+   components the rigid refinement uses, split where predicted motions differ);
+3. per cluster, the mean distance from each point to its nearest neighbour in
+   ``pc_t1`` (clipped at ``match_radius_m``), once without motion (``c0``) and
+   once with the predicted motion (``c1``);
+4. a cluster keeps its motion only when the motion makes the match clearly
+   better: ``c1 < (1 - margin) * c0`` and ``c0 - c1 >= min_gain_m``. Other
+   clusters get zero object motion.
+
+Needs scipy (the nearest-neighbour search).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    min_motion_m: float = 0.05     # per frame: slower rows are left as they are
+    cluster_radius_m: float = 1.0  # candidates closer than this are tested together,
+    max_flow_diff_m: float = 0.2   # unless their predicted motions differ by more than this
+    match_radius_m: float = 0.5    # nearest-neighbour distances are clipped here
+    margin: float = 0.1            # the motion must lower the mean match distance by this fraction,
+    min_gain_m: float = 0.01       # and by at least this much
+    max_test_points: int = 100     # a cluster's means use at most this many of its points (an even stride)
+
+    def __post_init__(self):
+        for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"GateConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.margin, (int, float)) and 0 <= self.margin < 1):
+            raise ValueError(f"GateConfig.margin must be in [0, 1), got {self.margin!r}")
+        if not (isinstance(self.min_gain_m, (int, float)) and np.isfinite(self.min_gain_m) and self.min_gain_m >= 0):
+            raise ValueError(f"GateConfig.min_gain_m must be a finite number >= 0, got {self.min_gain_m!r}")
+        if not (isinstance(self.max_test_points, (int, np.integer)) and self.max_test_points >= 1):
+            raise ValueError(f"GateConfig.max_test_points must be an integer >= 1, got {self.max_test_points!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def gate_config(gate) -> GateConfig | None:
+    """None (no gate) or the config to use, from a runtime ``static_gate`` argument:
+    False/None, True (the defaults) or a :class:`GateConfig`."""
+    if gate is False or gate is None:
+        return None
+    if not (gate is True or isinstance(gate, GateConfig)):
+        raise TypeError(f"static_gate must be False, True or a flowkit.gate.GateConfig, got {gate!r}")
+    try:
+        import scipy.spatial  # noqa: F401
+    except ModuleNotFoundError as exc:
+        raise RuntimeError(f"static_gate needs scipy, which is missing ({exc.name}); "
+                           'pip install scipy, or use static_gate=False') from None
+    return GateConfig() if gate is True else gate
+
+
+def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateConfig()):
+    """Object motion ``(N, 3)`` float32 with unsupported clusters set to zero, and how many were.
+
+    ``xyz_t`` (N, 3): ``pc_t`` in the common frame; ``xyz_t1`` (M, 3): the points of
+    ``pc_t1`` to match against (ground removed); ``object_flow`` (N, 3): the network's
+    motion; ``candidates`` (N,) bool: rows that may be gated (the network saw them).
+    """
+    from scipy.spatial import cKDTree
+
+    from flowkit.refine import _near_any, clusters
+
+    out = np.array(object_flow, dtype=np.float32, copy=True)
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
+    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
+    finite = np.isfinite(p).all(axis=1) & np.isfinite(out[idx]).all(axis=1)
+    idx, p = idx[finite], p[finite]
+    q = np.asarray(xyz_t1, dtype=np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    if len(idx) == 0 or len(q) == 0:  # nothing to test, or nothing to test against (left as predicted)
+        return out, 0
+    flow = out[idx].astype(np.float64)
+    label = clusters(p, cfg.cluster_radius_m, flow, cfg.max_flow_diff_m)
+    # An even stride through each cluster (rows sorted by cluster), so the test is the same on every
+    # run and a large cluster costs no more than max_test_points queries.
+    count = np.bincount(label)
+    order = np.argsort(label, kind="stable")
+    rank = np.arange(len(order)) - np.concatenate([[0], np.cumsum(count)[:-1]])[label[order]]
+    stride = -(-count // cfg.max_test_points)
+    test = order[rank % stride[label[order]] == 0]
+    pt, ft, lt = p[test], flow[test], label[test]
+    r = cfg.match_radius_m
+    tree = cKDTree(_near_any(q, np.concatenate([pt, pt + ft]), 2 * r))
+    d0 = np.minimum(tree.query(pt, distance_upper_bound=r, workers=-1)[0], r)
+    d1 = np.minimum(tree.query(pt + ft, distance_upper_bound=r, workers=-1)[0], r)
+    n = np.bincount(lt, minlength=len(count))
+    c0 = np.bincount(lt, weights=d0, minlength=len(count)) / n
+    c1 = np.bincount(lt, weights=d1, minlength=len(count)) / n
+    supported = (c1 < (1.0 - cfg.margin) * c0) & (c0 - c1 >= cfg.min_gain_m)
+    drop = ~supported[label]
+    out[idx[drop]] = 0.0
+    return out, int((~supported).sum())

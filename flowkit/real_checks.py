@@ -1,0 +1,148 @@
+"""Label-free checks of a scene-flow method on real lidar, plus vehicle speeds on the labelled pair.
+
+Real sweeps with flow labels are scarce, so most real-domain checks here need no labels:
+
+- **phantom motion**: the share of points whose object motion (flow minus ego
+  motion) exceeds ``threshold_m`` per frame. In ordinary street scenes only a
+  few percent of the points truly move, so a method that calls many more
+  "moving" is wrong on most of them (walls, vegetation, the ground behind a car).
+  Points are counted inside the evaluation's 35 m box around the sensor, on all
+  finite rows of ``pc_t`` (ground included: a method that moves the ground is wrong).
+- **Chamfer after warping**: the mean distance from ``pc_t + flow`` to its nearest
+  neighbour in ``pc_t1`` (both in the 35 m box), beside the same with ego motion only;
+  a method that moves static structure without making the match better shows up as
+  phantom motion with no Chamfer gain.
+- **vehicle speeds** on the labelled pair (:func:`speed_table`): median predicted /
+  true speed and cosine of moving points per category.
+
+Clips without poses get their ego motion from :func:`flowkit.egomotion.estimate`; clips
+with poses use them. Every method sees the same ego motion.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from flowkit.paths import real_clips_dir, real_data_dir
+
+PHANTOM_THRESHOLD_M = 0.1     # object motion per frame (1 m/s at 10 Hz)
+BOX_M = 35.0                  # the evaluation's box around the sensor, metres
+MOVING_M_PER_FRAME = 0.05     # labelled points faster than this count as moving in speed_table
+# (file, sensor); each clip contributes one pair of consecutive frames (0 -> 1 by default).
+CLIPS = (
+    ("kitti_hdl64_6frames.npz", "KITTI HDL-64E"),
+    ("kitti_raw_0002_3frames.npz", "KITTI raw HDL-64E"),
+    ("ouster_os1_128_3frames.npz", "Ouster OS-1-128"),
+)
+
+
+@dataclass
+class RawPair:
+    """Two consecutive raw sweeps in their own sensor frames and the ego motion between them."""
+
+    name: str
+    sensor: str
+    pc_t: np.ndarray
+    pc_t1: np.ndarray
+    ego_motion: np.ndarray | None  # None: not known (estimate it)
+    ego_source: str = "poses"
+
+
+def raw_pairs(clips_dir: Path | None = None, real_dir: Path | None = None, *, frames=(0, 1)) -> list[RawPair]:
+    """The real raw pairs that are present: AV2 pair b, then frames ``frames`` of every clip.
+
+    Missing files are skipped; an empty list means no real data on this machine.
+    """
+    clips_dir = Path(clips_dir) if clips_dir is not None else real_clips_dir()
+    real_dir = Path(real_dir) if real_dir is not None else real_data_dir()
+    out = []
+    b = real_dir / "av2_pair_b_unlabeled.npz"
+    if b.exists():
+        with np.load(b, allow_pickle=False) as d:
+            out.append(RawPair("av2_pair_b", "AV2 (2x VLP-32C)", d["pc0"], d["pc1"], None, "estimated"))
+    i, j = frames
+    for file, sensor in CLIPS:
+        path = clips_dir / file
+        if not path.exists():
+            continue
+        with np.load(path, allow_pickle=False) as d:
+            T = None
+            if "poses" in d.files:
+                poses = d["poses"].astype(np.float64)
+                T = np.linalg.solve(poses[j], poses[i])  # frame j <- frame i
+            out.append(RawPair(f"{Path(file).stem}:{i}-{j}", sensor, d[f"points_{i}"], d[f"points_{j}"], T,
+                               "poses" if T is not None else "estimated"))
+    return out
+
+
+def with_ego_motion(pair: RawPair) -> RawPair:
+    """``pair`` with its ego motion filled in by ICP when the data has no poses."""
+    if pair.ego_motion is not None:
+        return pair
+    from flowkit.egomotion import estimate
+
+    T = estimate(pair.pc_t[:, :3], pair.pc_t1[:, :3])
+    return RawPair(pair.name, pair.sensor, pair.pc_t, pair.pc_t1, T, "estimated")
+
+
+def _in_box(xyz: np.ndarray) -> np.ndarray:
+    return (np.abs(xyz[:, 0]) < BOX_M) & (np.abs(xyz[:, 1]) < BOX_M) & np.isfinite(xyz).all(axis=1)
+
+
+def phantom_check(flow: np.ndarray, pair: RawPair, *, threshold_m: float = PHANTOM_THRESHOLD_M) -> dict:
+    """Label-free figures of one method's ``flow`` on ``pair`` (ego motion known or estimated).
+
+    Returns ``moving_share`` (the phantom-motion share, see the module docstring),
+    ``chamfer_m`` (mean nearest-neighbour distance of ``pc_t + flow`` to ``pc_t1``) and
+    ``chamfer_ego_m`` (the same with the ego motion alone).
+    """
+    from scipy.spatial import cKDTree
+
+    T = pair.ego_motion
+    if T is None:
+        raise ValueError(f"{pair.name}: no ego motion; call with_ego_motion(pair) first")
+    p = np.asarray(pair.pc_t[:, :3], dtype=np.float64)
+    q = np.asarray(pair.pc_t1[:, :3], dtype=np.float64)
+    flow = np.asarray(flow, dtype=np.float64)
+    if flow.shape != p.shape:
+        raise ValueError(f"flow has shape {flow.shape}, expected {p.shape} for {pair.name}")
+    ego = p @ T[:3, :3].T + T[:3, 3]
+    obj = flow - (ego - p)
+    box = _in_box(ego) & np.isfinite(flow).all(axis=1)
+    moving = np.linalg.norm(obj, axis=1) > threshold_m
+    tree = cKDTree(q[_in_box(q)])
+    d_flow, _ = tree.query((p + flow)[box], workers=-1)
+    d_ego, _ = tree.query(ego[box], workers=-1)
+    return {"points": int(box.sum()), "moving_share": float(moving[box].mean()),
+            "chamfer_m": float(d_flow.mean()), "chamfer_ego_m": float(d_ego.mean())}
+
+
+def speed_table(method: Callable, pairs: Iterable) -> list[dict]:
+    """One row per category of moving labelled points (true object motion > 0.05 m/frame):
+    points, median true speed (m/s at 10 Hz), median ratio |predicted| / |true| of the object
+    motion and median cosine between the two. A ratio well below 1 with a cosine near 1 is a
+    method that points the right way and under-predicts the speed."""
+    from flowkit.evaluation import compensate
+
+    pred_all, true_all, names_all = [], [], []
+    for pair in pairs:
+        true = pair.compensated_gt()
+        moving = pair.eval_mask() & (np.linalg.norm(true, axis=1) > MOVING_M_PER_FRAME)
+        pred = compensate(method(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion), pair.pc_t, pair.ego_motion)
+        names = np.array(["BACKGROUND" if c < 0 else pair.class_names[c] for c in pair.classes[moving]], dtype=object)
+        pred_all.append(pred[moving])
+        true_all.append(true[moving])
+        names_all.append(names)
+    pred, true, names = np.concatenate(pred_all), np.concatenate(true_all), np.concatenate(names_all)
+    rows = []
+    for name in sorted(set(names)):
+        m = names == name
+        p, t = pred[m], true[m]
+        sp, st = np.linalg.norm(p, axis=1), np.linalg.norm(t, axis=1)
+        cos = (p * t).sum(axis=1) / np.maximum(sp * st, 1e-9)
+        rows.append({"category": name, "points": int(m.sum()), "true_speed_mps": float(10 * np.median(st)),
+                     "speed_ratio": float(np.median(sp / st)), "cosine": float(np.median(cos))})
+    return rows

@@ -1,0 +1,127 @@
+"""Static gate (flowkit.gate): motion the next cloud does not support becomes zero; real movers keep theirs."""
+import numpy as np
+import pytest
+
+pytest.importorskip("scipy")
+
+from flowkit.gate import GateConfig, gate_config, static_gate  # noqa: E402
+
+
+def car(rng, n=1500, length=4.5, width=1.8, height=1.5):
+    """Rear and left faces of a box, as a sensor behind and to the left of it sees them."""
+    k = rng.integers(0, 2, n)
+    u, v = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+    return np.stack([np.where(k == 0, 0.0, u * length), np.where(k == 0, u * width, 0.0), v * height], axis=1) + [10, 3, 0]
+
+
+def wall(rng, n=3000):
+    return np.stack([rng.uniform(-20, 20, n), np.full(n, -8.0), rng.uniform(0, 3, n)], axis=1)
+
+
+def scene(rng, motion):
+    """Frame t, frame t+1 (fresh samples of the same surfaces; the car moved) and the car's rows."""
+    c_t, c_t1 = car(rng), car(rng) + motion
+    xyz_t = np.vstack([c_t, wall(rng)])
+    xyz_t1 = np.vstack([c_t1, wall(rng)])
+    is_car = np.zeros(len(xyz_t), bool)
+    is_car[: len(c_t)] = True
+    return xyz_t, xyz_t1, is_car
+
+
+def test_phantom_motion_on_a_wall_is_removed_and_the_moving_car_keeps_its_motion():
+    rng = np.random.default_rng(0)
+    motion = np.array([1.0, 0.0, 0.0])
+    xyz_t, xyz_t1, is_car = scene(rng, motion)
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    net[is_car] = 0.6 * motion               # a mover, under-predicted as networks do
+    wall_rows = np.flatnonzero(~is_car)
+    net[wall_rows] = [0.3, 0.0, 0.0]         # the wall "slides" along itself
+    net[wall_rows[:500]] = [0.0, 0.2, 0.0]   # and part of it moves along the wall's normal
+    out, gated = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert gated >= 1
+    np.testing.assert_array_equal(out[~is_car], 0.0)
+    np.testing.assert_array_equal(out[is_car], net[is_car])
+    assert out.dtype == np.float32
+
+
+def test_identical_clouds_have_no_motion_left():
+    rng = np.random.default_rng(1)
+    xyz = np.vstack([car(rng), wall(rng)])
+    net = rng.normal(0, 0.3, xyz.shape).astype(np.float32)
+    out, _ = static_gate(xyz, xyz, net, np.ones(len(xyz), bool))
+    slow = np.linalg.norm(net, axis=1) <= GateConfig().min_motion_m
+    np.testing.assert_array_equal(out[~slow], 0.0)
+    np.testing.assert_array_equal(out[slow], net[slow])  # below min_motion_m nothing is tested
+
+
+def test_rows_that_are_not_candidates_are_left_alone_and_nan_rows_are_ignored():
+    rng = np.random.default_rng(2)
+    xyz_t, xyz_t1, is_car = scene(rng, np.array([1.0, 0.0, 0.0]))
+    net = np.full(xyz_t.shape, 0.3, np.float32)
+    xyz_t[3] = np.nan
+    net[4] = np.inf
+    xyz_t1[5] = np.nan
+    out, _ = static_gate(xyz_t, xyz_t1, net, np.zeros(len(xyz_t), bool))
+    np.testing.assert_array_equal(out, net)
+    out, _ = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert np.isinf(out[4]).all()  # a non-finite row is never tested or joined to a cluster
+    np.testing.assert_array_equal(out[3], net[3])
+
+
+def test_nothing_to_match_against_leaves_the_flow_as_predicted():
+    rng = np.random.default_rng(3)
+    xyz_t, _, _ = scene(rng, np.zeros(3))
+    net = np.full(xyz_t.shape, 0.3, np.float32)
+    out, gated = static_gate(xyz_t, np.zeros((0, 3)), net, np.ones(len(xyz_t), bool))
+    np.testing.assert_array_equal(out, net)
+    assert gated == 0
+
+
+def test_the_result_does_not_depend_on_the_run_and_large_clusters_are_subsampled():
+    rng = np.random.default_rng(4)
+    xyz_t, xyz_t1, is_car = scene(rng, np.array([1.0, 0.0, 0.0]))
+    net = np.where(is_car[:, None], 0.6, 0.2).astype(np.float32) * [1, 0, 0]
+    a = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    b = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    np.testing.assert_array_equal(a[0], b[0])
+    c = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), GateConfig(max_test_points=5000))
+    np.testing.assert_array_equal(a[0], c[0])  # the same decision on every point of this scene
+
+
+@pytest.mark.parametrize("kw", [{"min_motion_m": 0}, {"match_radius_m": float("nan")}, {"margin": 1.0},
+                                {"margin": -0.1}, {"min_gain_m": -1}, {"max_test_points": 0},
+                                {"cluster_radius_m": "1"}])
+def test_bad_config_values_are_refused_by_name(kw):
+    with pytest.raises(ValueError, match=f"GateConfig.{next(iter(kw))}"):
+        GateConfig(**kw)
+
+
+def test_gate_argument_is_checked():
+    assert gate_config(False) is None and gate_config(None) is None
+    assert gate_config(True) == GateConfig()
+    assert gate_config(GateConfig(margin=0.2)).margin == 0.2
+    with pytest.raises(TypeError, match="static_gate"):
+        gate_config("yes")
+
+
+def test_estimator_gate_is_on_by_default_and_can_be_turned_off(tmp_path):
+    """With a network that moves everything, identical clouds come back static only with the gate."""
+    pytest.importorskip("torch")
+    import flowkit
+    from model_fixtures import export_tiny
+
+    path = tmp_path / "m.onnx"
+    export_tiny(path, constant_flow=(0.5, 0.0, 0.0))
+    rng = np.random.default_rng(5)
+    pc = np.vstack([car(rng), wall(rng)]).astype(np.float32)
+    on = flowkit.Estimator(path).predict_details(pc, pc)
+    off = flowkit.Estimator(path, static_gate=False).predict_details(pc, pc)
+    assert off.predicted.sum() > 1000
+    assert np.abs(off.object_flow[off.predicted]).max() > 0.4
+    np.testing.assert_array_equal(on.object_flow, 0.0)
+    assert on.gated_clusters >= 1 and off.gated_clusters == 0
+    assert "gate" in on.timings_ms and "gate" not in off.timings_ms
+    pc_nan = pc.copy()
+    pc_nan[7] = np.nan
+    flow = flowkit.Estimator(path).predict(pc_nan, pc)
+    assert np.isnan(flow[7]).all() and np.isfinite(np.delete(flow, 7, axis=0)).all()
