@@ -78,7 +78,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     """
     from scipy.spatial import cKDTree
 
-    from flowkit.refine import _near_any, clusters
+    from flowkit.refine import clusters
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
@@ -101,7 +101,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     test = order[rank % stride[label[order]] == 0]
     pt, ft, lt = p[test], flow[test], label[test]
     r = cfg.match_radius_m
-    tree = cKDTree(_near_any(q, np.concatenate([pt, pt + ft]), 2 * r))
+    tree = cKDTree(q, balanced_tree=False, compact_nodes=False)  # faster to build, as fast to query here
     d0 = np.minimum(tree.query(pt, distance_upper_bound=r, workers=-1)[0], r)
     d1 = np.minimum(tree.query(pt + ft, distance_upper_bound=r, workers=-1)[0], r)
     n = np.bincount(lt, minlength=len(count))
