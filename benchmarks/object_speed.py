@@ -19,36 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-MOVING_M_PER_FRAME = 0.05
-
-
-def speed_table(method, pairs) -> list[dict]:
-    """One row per category: moving points, median true speed (m/s), median speed ratio, median cosine."""
-    from flowkit.evaluation import compensate
-
-    pred_all, true_all, names_all = [], [], []
-    for pair in pairs:
-        true = pair.compensated_gt()
-        moving = pair.eval_mask() & (np.linalg.norm(true, axis=1) > MOVING_M_PER_FRAME)
-        pred = compensate(method(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion), pair.pc_t, pair.ego_motion)
-        names = np.array(["BACKGROUND" if c < 0 else pair.class_names[c] for c in pair.classes[moving]], dtype=object)
-        pred_all.append(pred[moving])
-        true_all.append(true[moving])
-        names_all.append(names)
-    pred, true, names = np.concatenate(pred_all), np.concatenate(true_all), np.concatenate(names_all)
-    rows = []
-    for name in sorted(set(names)):
-        m = names == name
-        p, t = pred[m], true[m]
-        sp, st = np.linalg.norm(p, axis=1), np.linalg.norm(t, axis=1)
-        cos = (p * t).sum(axis=1) / np.maximum(sp * st, 1e-9)
-        rows.append({"category": name, "points": int(m.sum()), "true_speed_mps": float(10 * np.median(st)),
-                     "speed_ratio": float(np.median(sp / st)), "cosine": float(np.median(cos))})
-    return rows
-
-
 def main(argv=None) -> int:
     from flowkit.evaluation import DEFAULT_REAL_PAIR, pairs_from_real, pairs_from_sim
+    from flowkit.real_checks import MOVING_M_PER_FRAME, speed_table
     from flowkit.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -1,13 +1,12 @@
-"""benchmarks/object_speed.py: per-category speed ratio and heading of moving points."""
+"""flowkit.real_checks.speed_table (behind benchmarks/object_speed.py and real_check.py): speed ratio and heading."""
 import numpy as np
-
-from scripts import load_script
 
 
 def test_speed_table_reports_ratio_and_cosine_of_moving_points_per_category():
     from flowkit.evaluation import Pair
 
-    mod = load_script("benchmarks/object_speed.py")
+    from flowkit.real_checks import speed_table
+
     rng = np.random.default_rng(0)
     pc = rng.uniform(-10, 10, (300, 3)).astype(np.float32)
     true = np.zeros((300, 3), np.float32)
@@ -23,7 +22,7 @@ def test_speed_table_reports_ratio_and_cosine_of_moving_points_per_category():
         out[100:150] = -true[100:150]   # the pedestrian the wrong way round, at full speed
         return out
 
-    rows = {r["category"]: r for r in mod.speed_table(method, [pair])}
+    rows = {r["category"]: r for r in speed_table(method, [pair])}
     assert set(rows) == {"REGULAR_VEHICLE", "PEDESTRIAN"}  # static points are not listed
     car, ped = rows["REGULAR_VEHICLE"], rows["PEDESTRIAN"]
     assert car["points"] == 100 and abs(car["true_speed_mps"] - 10) < 1e-4
