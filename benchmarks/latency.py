@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.paths import real_data_dir
+
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_PAIR = ROOT.parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+DEFAULT_PAIR = real_data_dir() / "av2_pair_a.npz"
 STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble", "total")
 
 
