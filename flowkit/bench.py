@@ -50,7 +50,7 @@ import numpy as np
 
 REAL_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 DEFAULT_SIZES = (10_000, 50_000, 100_000, 300_000, 1_000_000)
-STAGES = ("validate", "compensate", "ground", "voxelize", "network", "refine", "assemble")
+STAGES = ("validate", "compensate", "ground", "voxelize", "network", "gate", "refine", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")
 NSFP_ITERATIONS = 20
 
@@ -334,6 +334,7 @@ class BenchConfig:
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
     spin_variants: bool = False       # also time each model with onnxruntime's thread spinning on (the runtime default is off)
     refine_variants: bool = False     # also time each model with Estimator(refine=True) (flowkit.refine)
+    gate_variants: bool = False       # also time each model without its static gate (flowkit.gate)
     progress: bool = True
 
 
@@ -364,6 +365,10 @@ def run(cfg: BenchConfig) -> dict:
         for label, path in list(cfg.models.items()):
             estimators[f"{label} refine"] = Estimator(path, num_threads=cfg.threads, refine=True)
             single[f"{label} refine"] = Estimator(path, num_threads=1, refine=True)
+    if cfg.gate_variants:
+        for label, path in list(cfg.models.items()):
+            estimators[f"{label} no gate"] = Estimator(path, num_threads=cfg.threads, static_gate=False)
+            single[f"{label} no gate"] = Estimator(path, num_threads=1, static_gate=False)
     baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
                  for name in cfg.baselines}
     baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)

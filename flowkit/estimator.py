@@ -44,7 +44,7 @@ import numpy as np
 
 from flowkit import model_meta
 from flowkit import preprocess as pp
-from flowkit.gate import gate_config
+from flowkit.gate import gate_config, static_gate
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 from flowkit.refine import refine_config
 
@@ -243,8 +243,6 @@ class Estimator:
         predicted[pair.t.point_index] = True
         refined = gated = 0
         if self.gate is not None and pair.t.num_points:
-            from flowkit.gate import static_gate
-
             t0 = time.perf_counter()
             object_flow, gated = static_gate(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted, self.gate)
             timings["gate"] = 1e3 * (time.perf_counter() - t0)

@@ -23,7 +23,7 @@ Needs scipy (the nearest-neighbour search).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,23 +50,14 @@ class GateConfig:
         if not (isinstance(self.max_test_points, (int, np.integer)) and self.max_test_points >= 1):
             raise ValueError(f"GateConfig.max_test_points must be an integer >= 1, got {self.max_test_points!r}")
 
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def gate_config(gate) -> GateConfig | None:
-    """None (no gate) or the config to use, from a runtime ``static_gate`` argument:
-    False/None, True (the defaults) or a :class:`GateConfig`."""
-    if gate is False or gate is None:
-        return None
-    if not (gate is True or isinstance(gate, GateConfig)):
-        raise TypeError(f"static_gate must be False, True or a flowkit.gate.GateConfig, got {gate!r}")
-    try:
-        import scipy.spatial  # noqa: F401
-    except ModuleNotFoundError as exc:
-        raise RuntimeError(f"static_gate needs scipy, which is missing ({exc.name}); "
-                           'pip install scipy, or use static_gate=False') from None
-    return GateConfig() if gate is True else gate
+    """The config of a runtime ``static_gate`` argument: False/None (off), True (the defaults) or a
+    :class:`GateConfig` (see :func:`flowkit.refine.runtime_option`)."""
+    from flowkit.refine import runtime_option
+
+    return runtime_option(gate, GateConfig, "static_gate")
 
 
 def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateConfig()):

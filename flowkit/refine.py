@@ -27,7 +27,7 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    the cluster's median by at most ``max_change_m`` from it and turns it by at
    most ``max_rotation_deg``. Other points keep the network's flow.
 
-Needs scipy (``pip install "flowkit[trackflow]"``).
+Needs scipy (a dependency of the runtime).
 """
 from __future__ import annotations
 
@@ -80,19 +80,25 @@ class RefineConfig:
         return asdict(self)
 
 
-def refine_config(refine) -> RefineConfig | None:
-    """None (no refinement) or the config to use, from a runtime ``refine`` argument:
-    False/None, True (the defaults) or a :class:`RefineConfig`."""
-    if refine is False or refine is None:
+def runtime_option(value, cls, arg: str):
+    """None (off) or the config to use, from a runtime argument such as ``refine`` or
+    ``static_gate``: False/None, True (``cls()``, the defaults) or an instance of ``cls``.
+    Both steps match points against the next cloud, so a missing scipy is named here."""
+    if value is False or value is None:
         return None
-    if not (refine is True or isinstance(refine, RefineConfig)):
-        raise TypeError(f"refine must be False, True or a flowkit.refine.RefineConfig, got {refine!r}")
+    if not (value is True or isinstance(value, cls)):
+        raise TypeError(f"{arg} must be False, True or a flowkit.{cls.__name__}, got {value!r}")
     try:
         import scipy.spatial  # noqa: F401  (the nearest-neighbour search)
     except ModuleNotFoundError as exc:
-        raise RuntimeError(f"refine needs scipy, which is missing ({exc.name}); "
-                           'pip install "flowkit[trackflow]", or use refine=False') from None
-    return RefineConfig() if refine is True else refine
+        raise RuntimeError(f"{arg} needs scipy, which is missing ({exc.name}); "
+                           f"pip install scipy, or use {arg}=False") from None
+    return cls() if value is True else value
+
+
+def refine_config(refine) -> RefineConfig | None:
+    """The config of a runtime ``refine`` argument (see :func:`runtime_option`)."""
+    return runtime_option(refine, RefineConfig, "refine")
 
 
 def _pack(ijk: np.ndarray, span: np.ndarray) -> np.ndarray:

@@ -253,6 +253,11 @@ def test_cli_model(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert [r["method"] for r in doc["reports"]] == ["still", "still refine"]
     assert doc["reports"][1]["bucketed_epe"] == doc["reports"][0]["bucketed_epe"]
+    # --no-gate adds a row without the static gate for each of them; a still network has nothing to gate.
+    assert _cli(["--model", str(model), "--refine", "--no-gate", "--data", str(seq), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["method"] for r in doc["reports"]] == ["still", "still no gate", "still refine", "still refine no gate"]
+    assert doc["reports"][1]["bucketed_epe"] == doc["reports"][0]["bucketed_epe"]
     assert _cli(["--model", str(tmp_path / "missing.onnx"), "--data", str(seq)]) == 2
 
 

@@ -2,6 +2,7 @@
 
 Methods (any mix, each adds a row):
   --model M.onnx           a flowkit ONNX model (flowkit.Estimator), repeatable
+  --no-gate                also score each model without the static gate
   --method zero,nn,icp,trackflow
                            baselines (flowkit.baselines) and TrackFlow, comma-separated
   --pred-dir DIR           precomputed flows: DIR/000000.npy, 000001.npy, ... one (N, 3)
@@ -31,6 +32,9 @@ def add_arguments(p):
     p.add_argument("--model", action="append", default=[], metavar="M.onnx", help="flowkit ONNX model (repeatable)")
     p.add_argument("--refine", action="store_true",
                    help="also score each --model with rigid refinement (Estimator(refine=True)), as a row 'NAME refine'")
+    p.add_argument("--no-gate", action="store_true",
+                   help="also score each row of --model (and --refine) without the static gate "
+                        "(Estimator(static_gate=False)), as a row 'NAME[ refine] no gate'")
     p.add_argument("--method", default=None, help=f"comma-separated: {', '.join(METHODS)}")
     p.add_argument("--pred-dir", action="append", default=[], metavar="DIR", help="directory of saved flows (repeatable)")
     p.add_argument("--data", required=True, help="sim:SPLIT[:N] | real[:PATH] | DIR")
@@ -122,14 +126,14 @@ def build_methods(args, ground_removed: bool = False) -> dict:
             raise FileNotFoundError(f"--model {path}: file not found")
         from flowkit.estimator import Estimator
 
-        est = Estimator(path, num_threads=args.threads, remove_ground=False if ground_removed else None)
         name, k = Path(path).stem, 2
         while name in methods:  # two models with one file name stay two rows
             name, k = f"{Path(path).stem}-{k}", k + 1
-        methods[name] = est.predict
-        if args.refine:
-            methods[f"{name} refine"] = Estimator(path, num_threads=args.threads, refine=True,
-                                                  remove_ground=False if ground_removed else None).predict
+        for refine in (False, True) if args.refine else (False,):
+            for gate in (True, False) if args.no_gate else (True,):
+                row = name + (" refine" if refine else "") + ("" if gate else " no gate")
+                methods[row] = Estimator(path, num_threads=args.threads, refine=refine, static_gate=gate,
+                                         remove_ground=False if ground_removed else None).predict
     for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:
         if name not in METHODS:
             raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
