@@ -8,8 +8,9 @@ For a mover, its front and back faces only match after moving.
 
 Steps, in the common frame:
 
-1. candidates: rows the network saw whose object motion exceeds
-   ``min_motion_m`` per frame;
+1. rows the network saw whose object motion is at most ``min_motion_m`` per
+   frame get zero object motion: a motion that small is the network's noise on
+   static structure, not a mover it saw. The faster rows are the candidates;
 2. clusters of candidates (:func:`flowkit.refine.clusters`, the same voxel
    components the rigid refinement uses, split where predicted motions differ);
 3. per cluster, the mean distance from each point to its nearest neighbour in
@@ -30,7 +31,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GateConfig:
-    min_motion_m: float = 0.05     # per frame: slower rows are left as they are
+    min_motion_m: float = 0.05     # per frame: rows this slow or slower are set to zero, not tested
     cluster_radius_m: float = 1.0  # candidates closer than this are tested together,
     max_flow_diff_m: float = 0.2   # unless their predicted motions differ by more than this
     match_radius_m: float = 0.5    # nearest-neighbour distances are clipped here
@@ -69,11 +70,14 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     """
     from scipy.spatial import cKDTree
 
-    from flowkit.refine import clusters
+    from flowkit.refine import clusters, even_stride
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
+    candidates = np.asarray(candidates, bool)
     with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
+        speed = np.linalg.norm(out, axis=1)
+    out[candidates & (speed <= cfg.min_motion_m)] = 0.0  # NaN rows stay NaN (NaN <= x is False)
+    idx = np.flatnonzero(candidates & (speed > cfg.min_motion_m))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
     finite = np.isfinite(p).all(axis=1) & np.isfinite(out[idx]).all(axis=1)
     idx, p = idx[finite], p[finite]
@@ -83,13 +87,8 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
         return out, 0
     flow = out[idx].astype(np.float64)
     label = clusters(p, cfg.cluster_radius_m, flow, cfg.max_flow_diff_m)
-    # An even stride through each cluster (rows sorted by cluster), so the test is the same on every
-    # run and a large cluster costs no more than max_test_points queries.
     count = np.bincount(label)
-    order = np.argsort(label, kind="stable")
-    rank = np.arange(len(order)) - np.concatenate([[0], np.cumsum(count)[:-1]])[label[order]]
-    stride = -(-count // cfg.max_test_points)
-    test = order[rank % stride[label[order]] == 0]
+    test = even_stride(label, len(count), cfg.max_test_points)
     pt, ft, lt = p[test], flow[test], label[test]
     r = cfg.match_radius_m
     tree = cKDTree(q, balanced_tree=False, compact_nodes=False)  # faster to build, as fast to query here

@@ -54,13 +54,27 @@ class RefineConfig:
     max_change_m: float = 1.0        # refuse fits that move the cluster farther than this, or than its own
                                      # predicted motion when that is longer, from the network's motion
     max_rotation_deg: float = 15.0   # refuse fits that turn the cluster more than this per frame
+    # The search for movers the network left static (pedestrians, mostly: the teachers barely move
+    # them, so neither does the student). See search_static.
+    search: bool = True
+    search_radius_m: float = 0.5     # the rest of the points cluster at this radius (a person beside a wall stays apart)
+    search_min_points: int = 8
+    search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
+    search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted
+    search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions
+    search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
+    search_min_gain_m: float = 0.01  # and at least this much better
+    search_max_motion_m: float = 0.6  # per frame; faster fits are refused (a small mover is slow)
+    search_max_vertical_m: float = 0.1  # refuse fits that mostly move up or down (ring-to-ring slides)
 
     def __post_init__(self):
-        for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg"):
+        for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg",
+                     "search_radius_m", "search_max_extent_m", "search_min_cost_m", "search_step_m", "search_max_motion_m",
+                     "search_max_vertical_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("min_points", "max_fit_points", "iterations"):
+        for name in ("min_points", "max_fit_points", "iterations", "search_min_points"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise ValueError(f"RefineConfig.{name} must be an integer >= 1, got {v!r}")
@@ -69,6 +83,12 @@ class RefineConfig:
                 or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
             raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
         object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
+        if not isinstance(self.search, bool):
+            raise ValueError(f"RefineConfig.search must be True or False, got {self.search!r}")
+        if not (isinstance(self.search_min_gain_m, (int, float)) and 0 <= self.search_min_gain_m < np.inf):
+            raise ValueError(f"RefineConfig.search_min_gain_m must be a finite number >= 0, got {self.search_min_gain_m!r}")
+        if not (isinstance(self.search_ratio, (int, float)) and 0 < self.search_ratio <= 1):
+            raise ValueError(f"RefineConfig.search_ratio must be in (0, 1], got {self.search_ratio!r}")
         for name in ("start_margin", "accept_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v < 1):
@@ -109,6 +129,17 @@ def _pack(ijk: np.ndarray, span: np.ndarray) -> np.ndarray:
 def _unpack(keys: np.ndarray, span: np.ndarray) -> np.ndarray:
     """The cell indices of :func:`_pack`'s keys."""
     return np.stack([keys // (span[1] * span[2]), (keys // span[2]) % span[1], keys % span[2]], axis=1)
+
+
+def even_stride(group: np.ndarray, k: int, limit: int) -> np.ndarray:
+    """Bool mask of rows to use: an even stride through each of the ``k`` groups (in row order), at most
+    ``limit`` rows per group, so a large group costs no more than a small one and is still covered
+    end to end, the same on every run."""
+    count = np.bincount(group, minlength=k)
+    order = np.argsort(group, kind="stable")
+    rank = np.empty(len(group), dtype=np.int64)
+    rank[order] = np.arange(len(group)) - np.concatenate([[0], np.cumsum(count)[:-1]])[group[order]]
+    return rank % np.maximum(1, -(-count // limit))[group] == 0
 
 
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
@@ -173,7 +204,7 @@ def _trimmed_cost(tree, pts, group, k, cfg):
     return cost, keep, np.minimum(j, tree.n - 1)
 
 
-def fit_clusters(src, group, start, tree, cfg: RefineConfig):
+def _icp(src, group, start, tree, cfg: RefineConfig):
     """Trimmed point-to-point ICP of every group of ``src`` onto ``tree``'s points at once.
 
     ``start`` (k, 3): each group's initial translation. Returns ``(R, t, cost_start, cost_end)``
@@ -182,21 +213,9 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     """
     k = len(start)
     r = np.repeat(np.eye(3)[None], k, axis=0)
-    start = np.asarray(start, dtype=np.float64)
-    cost0, keep, j = _trimmed_cost(tree, src + start[group], group, k, cfg)
-    t, cost = start.copy(), cost0.copy()
-    # Networks get the heading of a mover right more reliably than its speed, so ICP starts from
-    # the best of a few speeds along the predicted direction (one query each, all groups at once).
-    for scale in cfg.start_scales:
-        if scale == 1.0:
-            continue
-        c, kp, jj = _trimmed_cost(tree, src + scale * start[group], group, k, cfg)
-        # Only a clearly better match leaves the network's speed: a long flat side matches itself
-        # almost as well at any speed along it (the aperture problem), and there the network knows more.
-        better = c < np.minimum(cost, (1.0 - cfg.start_margin) * cost0)
-        t[better], cost[better] = scale * start[better], c[better]
-        rows = better[group]
-        keep[rows], j[rows] = kp[rows], jj[rows]
+    t = np.asarray(start, dtype=np.float64).copy()
+    cost0, keep, j = _trimmed_cost(tree, src + t[group], group, k, cfg)
+    cost = cost0.copy()
     active = np.ones(k, dtype=bool)
     for _ in range(cfg.iterations):
         rows = active[group]
@@ -214,6 +233,37 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
         if not active.any():
             break
     return r, t, cost0, cost
+
+
+def fit_clusters(src, group, start, tree, cfg: RefineConfig):
+    """The best of several ICP runs per group of ``src``: ``(R, t, cost_network, cost_end)``.
+
+    ``start`` (k, 3) is each group's predicted motion. ICP runs from every multiple of it in
+    ``cfg.start_scales`` and from the motion itself, all groups and starts at once; ``cost_network``
+    is the trimmed match distance at the predicted motion.
+    """
+    k = len(start)
+    start = np.asarray(start, dtype=np.float64)
+    # Networks get the heading of a mover right more reliably than its speed, and ICP slides into the
+    # nearest minimum along a long side, so each speed along the predicted direction gets its own run.
+    scales = [1.0] + [s for s in cfg.start_scales if s != 1.0]
+    m = len(scales)
+    starts = np.concatenate([s * start for s in scales])
+    rows = np.tile(src, (m, 1))
+    groups = np.concatenate([group + i * k for i in range(m)])
+    r, t, c0, c = _icp(rows, groups, starts, tree, cfg)
+    r, t, c0, c = (v.reshape(m, k, *v.shape[1:]) for v in (r, t, c0, c))
+    pick = np.arange(k)
+    # The run to keep is the one from the best-matching start, and another only when its end is clearly
+    # better: a long flat side matches itself almost as well at any speed along it (the aperture
+    # problem), and there the network knows more. Starts and ends are compared the same way.
+    base = np.zeros(k, dtype=np.int64)
+    for i in range(1, m):
+        base[c0[i] < np.minimum(c0[base, pick], (1.0 - cfg.start_margin) * c0[0])] = i
+    best = base.copy()
+    for i in range(m):
+        best[c[i] < np.minimum(c[best, pick], (1.0 - cfg.start_margin) * c[base, pick])] = i
+    return r[best, pick], t[best, pick], c0[0], c[best, pick]
 
 
 def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
@@ -237,6 +287,19 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
 
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
     """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
+
+    The clusters the network moves are fitted first; then, with ``cfg.search``, small clusters
+    that it leaves static are searched for motion (:func:`search_static`).
+    """
+    out, taken = refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg)
+    if cfg.search:
+        out, found = search_static(xyz_t, xyz_t1, out, candidates, cfg)
+        taken += found
+    return out, taken
+
+
+def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+    """Object motion ``(N, 3)`` float32 with the network's movers fitted, and how many fits were taken.
 
     ``xyz_t`` (N, 3): ``pc_t`` in the common frame; ``xyz_t1`` (M, 3): the points
     of ``pc_t1`` to register onto (ground removed); ``object_flow`` (N, 3): the
@@ -279,12 +342,8 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
     if len(q) < 3:
         return out, 0
     tree = cKDTree(q)
-    # An even stride per cluster (at most max_fit_points rows), so the fit is the same on every run
-    # and covers the whole cluster.
-    stride = -(-size // cfg.max_fit_points)
     gs = g[order]
-    pos = np.arange(len(order)) - bounds[gs]
-    fit = order[pos % stride[gs] == 0]
+    fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
     moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
     median_moved = np.stack([np.median(moved[sl], axis=0) for sl in slices])
@@ -297,4 +356,81 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
             & (np.linalg.norm(median_moved - start, axis=1) <= allowed))
     rows = take[gs]
     out[idx[order[rows]]] = moved[rows]
+    return out, int(take.sum())
+
+
+SEARCH_RUNS = 3  # ICP runs per searched cluster
+SEARCH_FIT_POINTS = 150  # rows per searched cluster that the fit uses
+STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
+
+
+def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+    """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
+
+    The rows of ``candidates`` whose motion is below ``STATIC_M`` are clustered at
+    ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
+    ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
+    where it stands (trimmed mean distance) is registered by ICP from rest and from
+    ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
+    below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
+    median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``.
+    Arguments as for :func:`refine`.
+    """
+    from scipy.spatial import cKDTree
+
+    out = np.array(object_flow, dtype=np.float32, copy=True)
+    with np.errstate(invalid="ignore"):
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) <= STATIC_M))
+    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
+    idx, p = idx[np.isfinite(p).all(axis=1)], p[np.isfinite(p).all(axis=1)]
+    q = np.asarray(xyz_t1, dtype=np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    if len(idx) < cfg.search_min_points or len(q) < 3:
+        return out, 0
+    label = clusters(p, cfg.search_radius_m)
+    count = np.bincount(label)
+    lo = np.full((len(count), 2), np.inf)
+    hi = np.full((len(count), 2), -np.inf)
+    np.minimum.at(lo, label, p[:, :2])
+    np.maximum.at(hi, label, p[:, :2])
+    small = (count >= cfg.search_min_points) & ((hi - lo).max(axis=1) <= cfg.search_max_extent_m)
+    rows = np.flatnonzero(small[label])  # rows of p in small clusters, and their cluster 0..k-1
+    if len(rows) == 0:
+        return out, 0
+    g, k = (np.cumsum(small) - 1)[label[rows]], int(small.sum())
+    q = _near_any(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m)
+    if len(q) < 3:
+        return out, 0
+    tree = cKDTree(q)
+    # Each cluster is fitted on at most SEARCH_FIT_POINTS of its rows; the fit then moves all of them.
+    fit = even_stride(g, k, SEARCH_FIT_POINTS)
+    cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]
+    # Most small clusters are static and match where they stand; only the others are fitted.
+    bad = cost0 >= cfg.search_min_cost_m
+    if not bad.any():
+        return out, 0
+    keep = bad[g]
+    rows, fit, g = rows[keep], fit[keep], (np.cumsum(bad) - 1)[g[keep]]
+    k, cost0 = int(bad.sum()), cost0[bad]
+    src, gf = p[rows[fit]], g[fit]
+    angle = np.arange(8) * (np.pi / 4)
+    offsets = cfg.search_step_m * np.stack([np.cos(angle), np.sin(angle), np.zeros(8)], axis=1)
+    # ICP runs from rest and from the best-matching SEARCH_RUNS - 1 of the offsets, all clusters at once.
+    ranked = np.argsort(np.stack([_trimmed_cost(tree, src + o, gf, k, cfg)[0] for o in offsets]), axis=0)
+    m = SEARCH_RUNS
+    starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
+    r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg)
+    best, pick = cost.reshape(m, k).argmin(axis=0), np.arange(k)
+    r, t, cost = r.reshape(m, k, 3, 3)[best, pick], t.reshape(m, k, 3)[best, pick], cost.reshape(m, k)[best, pick]
+    moved = np.einsum("pij,pj->pi", r[g], p[rows]) + t[g] - p[rows]
+    order = np.argsort(g, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=k))])
+    median = np.stack([np.median(moved[order[bounds[i]:bounds[i + 1]]], axis=0) for i in range(k)])
+    take = ((cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
+            & (np.linalg.norm(median[:, :2], axis=1) >= STATIC_M)
+            & (np.linalg.norm(median, axis=1) <= cfg.search_max_motion_m)
+            & (np.abs(median[:, 2]) <= cfg.search_max_vertical_m)
+            & ((np.trace(r, axis1=1, axis2=2) - 1) / 2 >= np.cos(np.radians(cfg.max_rotation_deg))))
+    hit = take[g]
+    out[idx[rows[hit]]] = moved[hit]
     return out, int(take.sum())

@@ -50,8 +50,25 @@ def test_identical_clouds_have_no_motion_left():
     net = rng.normal(0, 0.3, xyz.shape).astype(np.float32)
     out, _ = static_gate(xyz, xyz, net, np.ones(len(xyz), bool))
     slow = np.linalg.norm(net, axis=1) <= GateConfig().min_motion_m
-    np.testing.assert_array_equal(out[~slow], 0.0)
-    np.testing.assert_array_equal(out[slow], net[slow])  # below min_motion_m nothing is tested
+    assert slow.sum() >= 5 and (~slow).sum() > 10
+    np.testing.assert_array_equal(out, 0.0)  # slow rows are noise (zeroed), fast ones are not supported
+
+
+def test_slow_rows_are_set_to_zero_and_fast_supported_rows_kept():
+    rng = np.random.default_rng(8)
+    motion = np.array([1.0, 0.0, 0.0])
+    xyz_t, xyz_t1, is_car = scene(rng, motion)
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    net[is_car] = motion
+    net[~is_car] = [0.03, 0.0, 0.02]  # the network's noise on the wall, below min_motion_m
+    out, gated = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert gated == 0
+    np.testing.assert_array_equal(out[~is_car], 0.0)
+    np.testing.assert_array_equal(out[is_car], net[is_car])
+    # With a smaller min_motion_m the same rows are tested as a cluster, and refused.
+    out, gated = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), GateConfig(min_motion_m=0.01))
+    assert gated >= 1
+    np.testing.assert_array_equal(out[~is_car], 0.0)
 
 
 def test_rows_that_are_not_candidates_are_left_alone_and_nan_rows_are_ignored():

@@ -115,10 +115,49 @@ def test_same_input_gives_the_same_output():
     np.testing.assert_array_equal(a[0], b[0])
 
 
+def person(rng, n=400, centre=(0.0, 0.0)):
+    """Points on a 0.5 m wide, 1.7 m tall upright cylinder."""
+    a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 1.7, n)
+    return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z], axis=1)
+
+
+def test_search_finds_a_small_mover_the_network_left_static():
+    rng = np.random.default_rng(6)
+    walk = np.array([0.12, 0.05, 0.0])
+    ped_t, ped_t1 = person(rng, centre=(3.0, 4.0)), person(rng, centre=(3.0, 4.0)) + walk
+    post_t, post_t1 = person(rng, centre=(-4.0, 2.0)), person(rng, centre=(-4.0, 2.0))  # static, same size
+    xyz_t = np.vstack([ped_t, post_t, wall(rng)])
+    xyz_t1 = np.vstack([ped_t1, post_t1, wall(rng)])
+    net = np.zeros_like(xyz_t, dtype=np.float32)  # the network sees nothing move
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    ped = np.arange(len(ped_t))
+    assert np.median(np.linalg.norm(out[ped] - walk, axis=1)) < 0.03
+    np.testing.assert_array_equal(out[len(ped_t):], 0.0)  # the post and the wall stay put
+    off, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search=False))
+    assert taken == 0
+    np.testing.assert_array_equal(off, net)
+    # Rows that are not candidates (the network did not see them) are never searched.
+    out, taken = refine(xyz_t, xyz_t1, net, np.zeros(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, net)
+
+
+def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
+    rng = np.random.default_rng(7)
+    xyz_t = np.vstack([person(rng), wall(rng)])
+    xyz_t1 = wall(rng)  # the person left the view: no fit may invent a motion for it
+    out, taken = refine(xyz_t, xyz_t1, np.zeros_like(xyz_t), np.ones(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, 0.0)
+
+
 @pytest.mark.parametrize("kw", [dict(min_motion_m=0), dict(cluster_radius_m=float("nan")), dict(trim=0),
                                 dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1),
                                 dict(start_scales=()), dict(start_scales=(1.0, -1.0)), dict(start_scales=1.0),
-                                dict(start_margin=1.0), dict(start_margin=-0.1)])
+                                dict(start_margin=1.0), dict(start_margin=-0.1), dict(search=1),
+                                dict(search_radius_m=0), dict(search_min_points=0), dict(search_ratio=0),
+                                dict(search_ratio=1.5), dict(search_min_gain_m=-0.01), dict(search_max_motion_m=np.inf)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
@@ -160,10 +199,14 @@ def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim
     assert err[1] < 0.8 * err[0], err
     assert b.refined_clusters >= 1 and a.refined_clusters == 0
     assert "refine" in b.timings_ms and "refine" not in a.timings_ms
-    # Only moving rows the network saw change; the ego part is untouched.
+    # Only rows the network saw change: its movers, and small clusters it left static (the search);
+    # the ego part is untouched.
+    from flowkit.refine import STATIC_M
+
     changed = np.any(a.flow != b.flow, axis=1)
     assert not changed[~b.predicted].any()
-    assert (np.linalg.norm(a.object_flow[changed], axis=1) > RefineConfig().min_motion_m).all()
+    speed = np.linalg.norm(a.object_flow[changed], axis=1)
+    assert ((speed > RefineConfig().min_motion_m) | (speed <= STATIC_M)).all()
     np.testing.assert_array_equal(a.ego_flow, b.ego_flow)
 
 

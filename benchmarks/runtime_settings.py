@@ -1,0 +1,72 @@
+"""Compare runtime settings (static gate, rigid refinement) on sim VAL, the real raw pairs and pair a.
+
+    python benchmarks/runtime_settings.py [--model M.onnx] [--val 6] [--frames 6] [--configs JSON ...]
+
+Each JSON object names :class:`flowkit.Estimator` options: ``static_gate`` and ``refine``, each
+``false``, ``true`` or an object of :class:`flowkit.GateConfig` / :class:`flowkit.RefineConfig`
+fields; a missing option keeps the default. ``{}`` is the default ``predict``. Sim VAL is the split
+to choose settings on (the TEST split is for reporting). Columns: mean Dynamic Normalized EPE and the
+per-class figures on VAL, its mean Static EPE, the phantom-motion share on each real raw pair
+(:mod:`flowkit.real_checks`) and the mean Dynamic Normalized EPE on pair a (``remove_ground=False``,
+its ground is already removed) with its per-class figures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+DEFAULT_CONFIGS = ['{"static_gate": false, "refine": false}', '{"refine": false}', "{}"]
+
+
+def options(text: str) -> dict:
+    """Estimator keyword arguments from one ``--configs`` JSON object."""
+    import flowkit
+
+    kinds = {"static_gate": flowkit.GateConfig, "refine": flowkit.RefineConfig}
+    raw = json.loads(text)
+    if not isinstance(raw, dict) or set(raw) - set(kinds):
+        raise ValueError(f"--configs {text!r}: a JSON object with keys among {sorted(kinds)}")
+    return {k: kinds[k](**v) if isinstance(v, dict) else v for k, v in raw.items()}
+
+
+def main(argv=None) -> int:
+    import flowkit
+    from flowkit import real_checks as rc
+    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real, pairs_from_sim
+    from flowkit.paths import default_model
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=str(default_model()))
+    ap.add_argument("--val", type=int, default=6, help="sim VAL sequences")
+    ap.add_argument("--frames", type=int, default=6, help="frames per sequence")
+    ap.add_argument("--configs", nargs="*", default=DEFAULT_CONFIGS, help="Estimator options as JSON objects")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+
+    settings = [(c, options(c)) for c in args.configs]
+    sim = list(pairs_from_sim("val", args.val, frames=args.frames))
+    raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
+    real = list(pairs_from_real()) if Path(DEFAULT_REAL_PAIR).exists() else []
+    print("| settings | VAL | per class | VAL static EPE | " + " | ".join(p.name for p in raw) + " | pair a | per class |")
+    print("| --- | ---: | --- | ---: |" + " ---: |" * len(raw) + " ---: | --- |")
+    for name, kw in settings:
+        est = flowkit.Estimator(args.model, num_threads=args.threads, **kw)
+        r = evaluate(est.predict, sim, name=name).bucketed
+        classes = ", ".join(f"{k} {v[1]:.3f}" for k, v in r.per_class.items() if k != "BACKGROUND")
+        phantom = [100 * rc.phantom_check(est.predict(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p)["moving_share"]
+                   for p in raw]
+        a, a_classes = "-", "-"
+        if real:
+            flat = flowkit.Estimator(args.model, num_threads=args.threads, remove_ground=False, **kw)
+            ra = evaluate(flat.predict, real, name=name).bucketed
+            a = f"{ra.mean_dynamic_norm_epe:.3f}"
+            a_classes = ", ".join(f"{k} {v[1]:.3f}" for k, v in ra.per_class.items()
+                                  if k != "BACKGROUND" and v[1] == v[1])
+        print(f"| {name} | {r.mean_dynamic_norm_epe:.3f} | {classes} | {r.mean_static_epe:.4f} | "
+              + " | ".join(f"{v:.1f}" for v in phantom) + f" | {a} | {a_classes} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
