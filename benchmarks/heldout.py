@@ -21,9 +21,10 @@ the sequences support.
 
 A model written ``A.onnx+B.onnx`` is the ensemble of those students: the mean of
 their ``predict`` outputs (a measurement of what averaging would give; each member
-runs its own preprocessing, so its latency is the sum of the members'). A model
-written ``A.onnx@refine`` is ``A`` with the runtime's rigid refinement
-(``Estimator(..., refine=True)``, :mod:`flowkit.refine`); ``A.onnx@refine{"max_fit_points": 400}``
+runs its own preprocessing, so its latency is the sum of the members'). Students are compared
+on what they learned: a plain ``A.onnx`` runs without the rigid refinement
+(``Estimator(..., refine=False)``; the static gate stays on). ``A.onnx@refine`` is ``A`` as
+``predict`` runs it, with the refinement (:mod:`flowkit.refine`); ``A.onnx@refine{"max_fit_points": 400}``
 overrides fields of :class:`flowkit.RefineConfig` (a JSON object), to compare settings.
 ``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
 sequences whose NSFP fits the distillation's evaluation has stored

@@ -1,6 +1,6 @@
 """How well a model gets the speed and heading of moving objects, per category (real pair a or sim test).
 
-    python benchmarks/object_speed.py [--model models/zeroflow.onnx] [--sim-test N] [--refine] [--samples RUN/samples/eulerflow]
+    python benchmarks/object_speed.py [--model models/zeroflow.onnx] [--sim-test N] [--no-refine] [--samples RUN/samples/eulerflow]
 
 Per category with moving points (true object motion > 0.05 m/frame, ground and invalid points
 left out): the number of points, the median true speed, the median ratio |predicted| / |true|
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=str(default_model()))
     ap.add_argument("--pair", default=str(DEFAULT_REAL_PAIR), help="labelled real pair (default: av2_pair_a.npz)")
     ap.add_argument("--sim-test", type=int, default=0, metavar="N", help="score N sim TEST sequences instead")
-    ap.add_argument("--refine", action="store_true", help="run the model with Estimator(refine=True)")
+    ap.add_argument("--no-refine", action="store_true", help="run the model with Estimator(refine=False)")
     ap.add_argument("--samples", default=None, help="folder of cached training samples (*.npz with 'target')")
     args = ap.parse_args(argv)
     if args.sim_test < 0:
@@ -38,12 +38,12 @@ def main(argv=None) -> int:
 
     if args.sim_test:
         pairs, where = pairs_from_sim("test", args.sim_test, frames=10), f"{args.sim_test} sim test sequences"
-        est = flowkit.Estimator(args.model, refine=args.refine)
+        est = flowkit.Estimator(args.model, refine=not args.no_refine)
     else:
         # The real pair holds no ground, so no ground filter runs on it (as in flowkit.evaluation).
         pairs, where = pairs_from_real(args.pair), Path(args.pair).name
-        est = flowkit.Estimator(args.model, remove_ground=False, refine=args.refine)
-    print(f"{args.model}{' with refine' if args.refine else ''} on {where}, 10 Hz\n")
+        est = flowkit.Estimator(args.model, remove_ground=False, refine=not args.no_refine)
+    print(f"{args.model}{' without refine' if args.no_refine else ''} on {where}, 10 Hz\n")
     print("| category | moving points | median true speed (m/s) | median pred/true speed | median cosine |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for r in speed_table(est.predict, pairs):

@@ -2,10 +2,10 @@
 
     python benchmarks/real_check.py [--methods SPEC ...] [--json OUT.json]
 
-SPEC is ``zero``, ``trackflow`` or an ONNX model with optional suffixes: ``@refine`` (rigid
-refinement) and ``@nogate`` (the static gate off), e.g. ``models/zeroflow.onnx@nogate``.
-The default compares the shipped model as ``predict`` runs it, with refinement, without the
-gate, and TrackFlow.
+SPEC is ``zero``, ``trackflow`` or an ONNX model run as ``predict`` runs it, with optional
+suffixes: ``@norefine`` (the rigid refinement off) and ``@nogate`` (the static gate off), e.g.
+``models/zeroflow.onnx@norefine@nogate`` is the network alone. The default compares the shipped
+model as ``predict`` runs it, without refinement, as the network alone, and TrackFlow.
 
 Raw pairs (no labels): AV2 pair b and frames 0-1 of each clip in the real clips folder
 (:mod:`flowkit.real_checks`); ego motion from the clip's poses where it has them, else
@@ -42,10 +42,10 @@ def build(spec: str, threads: int, ground_removed: bool):
 
         return TrackFlow(GeometricDetector(remove_ground=not ground_removed)).predict
     path, *flags = spec.split("@")
-    unknown = set(flags) - {"refine", "nogate"}
+    unknown = set(flags) - {"norefine", "nogate"}
     if unknown:
-        raise ValueError(f"{spec!r}: unknown suffix {sorted(unknown)} (use @refine, @nogate)")
-    return flowkit.Estimator(path, num_threads=threads, refine="refine" in flags, static_gate="nogate" not in flags,
+        raise ValueError(f"{spec!r}: unknown suffix {sorted(unknown)} (use @norefine, @nogate)")
+    return flowkit.Estimator(path, num_threads=threads, refine="norefine" not in flags, static_gate="nogate" not in flags,
                              remove_ground=False if ground_removed else None).predict
 
 
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
 
     model = str(default_model())
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--methods", nargs="+", default=[model, f"{model}@refine", f"{model}@nogate", "trackflow"])
+    ap.add_argument("--methods", nargs="+", default=[model, f"{model}@norefine", f"{model}@norefine@nogate", "trackflow"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
     args = ap.parse_args(argv)

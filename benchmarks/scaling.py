@@ -48,10 +48,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stream-repeats", type=int, default=None, help="repeats of the stream timing (default: --repeats)")
     ap.add_argument("--spin-variants", action="store_true",
                     help="also time each model with onnxruntime's worker-thread spinning on (the runtime default is off)")
-    ap.add_argument("--refine-variants", action="store_true",
-                    help="also time each model with Estimator(refine=True), the rigid refinement")
-    ap.add_argument("--gate-variants", action="store_true",
-                    help="also time each model with Estimator(static_gate=False), the network without the static gate")
+    ap.add_argument("--step-variants", action="store_true",
+                    help="also time each model without the refinement (refine=False) and as the network alone "
+                         "(refine=False, static_gate=False)")
     ap.add_argument("--quick", action="store_true", help="3 runs, 10k and 100k, no paper config, no NSFP")
     ap.add_argument("--out", default="bench_out")
     args = ap.parse_args(argv)
@@ -94,7 +93,7 @@ def main(argv=None) -> int:
                                 threads=args.threads, repeats=args.repeats,
                                 stream_frames=0 if args.no_stream else args.stream_frames,
                                 stream_repeats=args.stream_repeats, spin_variants=args.spin_variants,
-                                refine_variants=args.refine_variants, gate_variants=args.gate_variants)
+                                step_variants=args.step_variants)
         result = bench.run(cfg)
     result["env"]["command"] = "python benchmarks/scaling.py " + " ".join(argv if argv is not None else sys.argv[1:])
     print(bench.format_table(result))

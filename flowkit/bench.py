@@ -333,8 +333,9 @@ class BenchConfig:
     stream_frames: int = 0            # > 0: also time FlowStream on this many sim frames per model that has a stream pair
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
     spin_variants: bool = False       # also time each model with onnxruntime's thread spinning on (the runtime default is off)
-    refine_variants: bool = False     # also time each model with Estimator(refine=True) (flowkit.refine)
-    gate_variants: bool = False       # also time each model without its static gate (flowkit.gate)
+    # Also time each model without the runtime steps after its network: "LABEL no refine" (static gate
+    # only) and "LABEL network only" (refine=False, static_gate=False).
+    step_variants: bool = False
     progress: bool = True
 
 
@@ -361,14 +362,11 @@ def run(cfg: BenchConfig) -> dict:
         for label, path in list(cfg.models.items()):
             estimators[f"{label} spin"] = Estimator(path, num_threads=cfg.threads, allow_spinning=True)
             single[f"{label} spin"] = Estimator(path, num_threads=1, allow_spinning=True)
-    if cfg.refine_variants:
+    if cfg.step_variants:
         for label, path in list(cfg.models.items()):
-            estimators[f"{label} refine"] = Estimator(path, num_threads=cfg.threads, refine=True)
-            single[f"{label} refine"] = Estimator(path, num_threads=1, refine=True)
-    if cfg.gate_variants:
-        for label, path in list(cfg.models.items()):
-            estimators[f"{label} no gate"] = Estimator(path, num_threads=cfg.threads, static_gate=False)
-            single[f"{label} no gate"] = Estimator(path, num_threads=1, static_gate=False)
+            for suffix, kw in ((" no refine", dict(refine=False)), (" network only", dict(refine=False, static_gate=False))):
+                estimators[label + suffix] = Estimator(path, num_threads=cfg.threads, **kw)
+                single[label + suffix] = Estimator(path, num_threads=1, **kw)
     baselines = {name: baseline_method(name, threads=cfg.threads, nsfp_iterations=cfg.nsfp_iterations)
                  for name in cfg.baselines}
     baselines_1t = {name: baseline_method(name, threads=1, nsfp_iterations=cfg.nsfp_iterations)

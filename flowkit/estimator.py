@@ -21,8 +21,9 @@ What ``predict`` does, in order (every stage is a plain function in
 5. run the network on the kept points;
 6. zero the motion of every cluster of movers that the next cloud does not
    support (``static_gate``, on by default: :mod:`flowkit.gate`; needs scipy);
-7. optionally (``refine=True``) fit each cluster of moving points rigidly onto
-   ``pc_t1`` by ICP (:mod:`flowkit.refine`; needs scipy);
+7. fit each cluster of moving points rigidly onto ``pc_t1`` by ICP, and search
+   the small clusters the network left static for motion (``refine``, on by
+   default: :mod:`flowkit.refine`; needs scipy);
 8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows
@@ -139,9 +140,11 @@ class Estimator:
     ``remove_ground``: None follows the model metadata; True/False overrides it.
     ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
     default; see :func:`session_options`).
-    ``refine``: False (default), True or a :class:`flowkit.refine.RefineConfig`: fit each
-    cluster of moving points rigidly onto ``pc_t1`` after the network (needs scipy). Better
-    on rigid movers, at some tens of milliseconds per pair (docs/runtime.md).
+    ``refine``: True (default), False or a :class:`flowkit.refine.RefineConfig`: fit each
+    cluster of moving points rigidly onto ``pc_t1`` after the network, and search the small
+    clusters it left static (pedestrians) for motion (needs scipy). It gives real vehicles
+    their full speed; ``refine=False, static_gate=False`` is the network alone, the fastest
+    and least accurate setting (docs/runtime.md).
     ``static_gate``: True (default), False or a :class:`flowkit.gate.GateConfig`: set to zero the
     motion of every cluster of movers whose predicted motion does not bring it closer to ``pc_t1``
     than no motion does (needs scipy). It removes the motion a network trained in simulation
@@ -149,7 +152,7 @@ class Estimator:
     """
 
     def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
-                 allow_spinning: bool = False, refine=False, static_gate=True):
+                 allow_spinning: bool = False, refine=True, static_gate=True):
         if not isinstance(path, (str, Path)) and not hasattr(path, "__fspath__"):
             raise TypeError(f"path must be a path to a flowkit ONNX file, got {type(path).__name__}")
         if remove_ground is not None and not isinstance(remove_ground, (bool, np.bool_)):

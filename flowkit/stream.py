@@ -166,7 +166,7 @@ class FlowStream:
     because the encoder and decoder sessions and the numpy preprocessing take
     turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
     machine, see docs/speed.md). ``refine``: as for :class:`flowkit.Estimator`
-    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame). ``static_gate``: as
+    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame; on by default). ``static_gate``: as
     for :class:`flowkit.Estimator` (on by default, :mod:`flowkit.gate`).
 
     ``push`` is serialized by a lock (a stream has one order of frames); use
@@ -174,7 +174,7 @@ class FlowStream:
     """
 
     def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
-                 remove_ground: bool | None = None, allow_spinning: bool = False, refine=False,
+                 remove_ground: bool | None = None, allow_spinning: bool = False, refine=True,
                  static_gate=True):
         if model is None and (encoder is None or decoder is None):
             raise ValueError("FlowStream needs a model path, or both encoder= and decoder= paths")

@@ -49,7 +49,7 @@ def test_predict_npy_matches_the_api(model, clouds, tmp_path):
 
 
 def test_predict_refine_matches_the_api(tmp_path):
-    """--refine is Estimator(refine=True): on a sim street with movers it changes the flow."""
+    """--no-refine is Estimator(refine=False): on a sim street with movers it changes the flow."""
     pytest.importorskip("scipy")
     from flowkit.evaluation import pairs_from_sim
 
@@ -62,8 +62,8 @@ def test_predict_refine_matches_the_api(tmp_path):
     np.save(tmp_path / "T.npy", pair.ego_motion)
     out = tmp_path / "flow.npy"
     assert main(["predict", str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "-o", str(out), "--model", str(shipped),
-                 "--ego-motion", str(tmp_path / "T.npy"), "--refine"]) == 0
-    want = flowkit.Estimator(shipped, refine=True).predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion)
+                 "--ego-motion", str(tmp_path / "T.npy"), "--no-refine"]) == 0
+    want = flowkit.Estimator(shipped, refine=False).predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion)
     assert np.array_equal(np.load(out), want)
     assert not np.array_equal(want, flowkit.Estimator(shipped).predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion))
 

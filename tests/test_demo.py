@@ -14,7 +14,7 @@ def test_demo_short_run(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "[5/5]" in out and "demo finished" in out
-    for row in ("| model (cpu) |", "| model (cpu) + refine |", "| TrackFlow |", "| nearest neighbour |",
+    for row in ("| model (cpu) |", "| model (cpu) network only |", "| TrackFlow |", "| nearest neighbour |",
                 "| zero (ego only) |"):
         assert row in out
     assert "untrained" in out  # a random-weight file says so

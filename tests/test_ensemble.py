@@ -43,8 +43,9 @@ def files(tmp_path_factory):
 
 def test_ensemble_graph_is_the_mean_of_its_members(files):
     frames = common_frame_sequence(2, seed=5)
-    # The network alone: the gate would test the mean motion, not each member's.
-    one = {k: flowkit.Estimator(p, num_threads=1, static_gate=False).predict(*frames) for k, p in files.items()}
+    # The network alone: the gate and the refinement would work on the mean motion, not each member's.
+    one = {k: flowkit.Estimator(p, num_threads=1, static_gate=False, refine=False).predict(*frames)
+           for k, p in files.items()}
     want = (one["a"] + one["b"]) / 2
     assert np.nanmax(np.abs(one["ab"] - want)) <= 1e-5
     assert np.nanmax(np.abs(one["a"] - one["b"])) > 1e-3  # the members differ, so the mean is not trivial

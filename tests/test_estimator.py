@@ -66,7 +66,7 @@ def test_object_motion_is_added_on_top_of_ego_motion(models):
     far = np.array([[80.0, 0.0, 0.0], [0.0, -70.0, 1.0]], np.float32)  # outside the grid
     pc_t = np.concatenate([pc_t, far])
     pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)
-    est = flowkit.Estimator(models / "const.onnx", static_gate=False)  # the network's output as it is
+    est = flowkit.Estimator(models / "const.onnx", static_gate=False, refine=False)  # the network's output as it is
     det = est.predict_details(pc_t, pc_t1, ego_motion=T)
     ego = transform(T, pc_t.astype(np.float64)) - pc_t
     assert np.abs(det.ego_flow - ego).max() < 1e-4

@@ -248,16 +248,15 @@ def test_cli_model(tmp_path, capsys):
     assert [r["method"] for r in doc["reports"]] == ["still", "still-2"]
     car = doc["reports"][0]["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"]
     assert car == pytest.approx(1.0, abs=1e-4)
-    # --refine adds a refined row per model; a still network gives the refinement nothing to fit.
-    assert _cli(["--model", str(model), "--refine", "--data", str(seq), "--json", str(out)]) == 0
+    # --no-refine adds a row per model without the refinement; --no-gate one without the static gate for
+    # each of them. A still network has nothing to gate.
+    assert _cli(["--model", str(model), "--no-refine", "--no-gate", "--data", str(seq), "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert [r["method"] for r in doc["reports"]] == ["still", "still refine"]
+    assert [r["method"] for r in doc["reports"]] == ["still", "still no gate", "still no refine",
+                                                     "still no refine no gate"]
     assert doc["reports"][1]["bucketed_epe"] == doc["reports"][0]["bucketed_epe"]
-    # --no-gate adds a row without the static gate for each of them; a still network has nothing to gate.
-    assert _cli(["--model", str(model), "--refine", "--no-gate", "--data", str(seq), "--json", str(out)]) == 0
-    doc = json.loads(out.read_text())
-    assert [r["method"] for r in doc["reports"]] == ["still", "still no gate", "still refine", "still refine no gate"]
-    assert doc["reports"][1]["bucketed_epe"] == doc["reports"][0]["bucketed_epe"]
+    assert doc["reports"][3]["bucketed_epe"] == doc["reports"][2]["bucketed_epe"]
+    assert doc["reports"][2]["bucketed_epe"]["per_class"]["CAR"]["dynamic_norm_epe"] == pytest.approx(1.0, abs=1e-4)
     assert _cli(["--model", str(tmp_path / "missing.onnx"), "--data", str(seq)]) == 2
 
 

@@ -132,7 +132,7 @@ def test_estimator_gate_is_on_by_default_and_can_be_turned_off(tmp_path):
     rng = np.random.default_rng(5)
     pc = np.vstack([car(rng), wall(rng)]).astype(np.float32)
     on = flowkit.Estimator(path).predict_details(pc, pc)
-    off = flowkit.Estimator(path, static_gate=False).predict_details(pc, pc)
+    off = flowkit.Estimator(path, static_gate=False, refine=False).predict_details(pc, pc)
     assert off.predicted.sum() > 1000
     assert np.abs(off.object_flow[off.predicted]).max() > 0.4
     np.testing.assert_array_equal(on.object_flow, 0.0)

@@ -89,7 +89,9 @@ def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
     ratio_row = out[out.index("/ nsfp |"):].splitlines()[2]
     import flowkit
 
-    mine = evaluate(flowkit.Estimator(model, num_threads=1).predict, pairs, name="cpu").bucketed.mean_dynamic_norm_epe
+    # A plain model spec is the student without the refinement.
+    mine = evaluate(flowkit.Estimator(model, num_threads=1, refine=False).predict, pairs,
+                    name="cpu").bucketed.mean_dynamic_norm_epe
     assert ratio_row.startswith(f"| cpu | {mine:.3f} | {mine / expected:.2f}x |")
     assert f"| nsfp | {expected:.3f} | 1.00x | - |" in out
     assert f"| cpu | {mine:.3f} | 1.00x | - |" in no_fits[no_fits.index("No test sequence has NSFP fits"):]

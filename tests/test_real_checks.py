@@ -84,3 +84,23 @@ def test_shipped_default_has_little_phantom_motion_on_every_real_raw_pair():
         p = rc.with_ego_motion(p)
         share = rc.phantom_check(est.predict(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p)["moving_share"]
         assert share <= 0.03, (p.name, share)
+
+
+def test_shipped_default_gives_real_vehicles_their_speed_on_pair_a():
+    """Pair a's moving vehicles at 0.9-1.1x their true speed (the network alone gives about half)."""
+    import flowkit
+    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real
+    from flowkit.paths import CHECKOUT_MODEL
+
+    if not DEFAULT_REAL_PAIR.exists():
+        pytest.skip("real pair a not found (FLOWKIT_REAL_DATA)")
+    if CHECKOUT_MODEL is None or not CHECKOUT_MODEL.exists():
+        pytest.skip("shipped model not found")
+    pairs = list(pairs_from_real())
+    est = flowkit.Estimator(CHECKOUT_MODEL, num_threads=2, remove_ground=False)  # its ground is already removed
+    rows = {r["category"]: r for r in rc.speed_table(est.predict, pairs)}
+    for name in ("REGULAR_VEHICLE", "LARGE_VEHICLE"):
+        assert 0.9 <= rows[name]["speed_ratio"] <= 1.1 and rows[name]["cosine"] > 0.95, rows[name]
+    net = flowkit.Estimator(CHECKOUT_MODEL, num_threads=2, remove_ground=False, refine=False)
+    assert rc.speed_table(net.predict, pairs)[-1]["speed_ratio"] < 0.8  # what the refinement fixes
+    assert evaluate(est.predict, pairs, name="default").bucketed.mean_dynamic_norm_epe <= 0.40

@@ -180,7 +180,7 @@ def shipped():
         pytest.skip(f"shipped model not found at {SHIPPED}")
     import flowkit
 
-    return flowkit.Estimator(SHIPPED, num_threads=1), flowkit.Estimator(SHIPPED, num_threads=1, refine=True)
+    return flowkit.Estimator(SHIPPED, num_threads=1, refine=False), flowkit.Estimator(SHIPPED, num_threads=1)
 
 
 def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim_pair):
@@ -231,6 +231,8 @@ def test_estimator_refine_argument_is_checked():
         flowkit.Estimator(SHIPPED, refine="yes")
     est = flowkit.Estimator(SHIPPED, refine=RefineConfig(min_points=50))
     assert est.refine.min_points == 50
+    assert flowkit.Estimator(SHIPPED).refine == RefineConfig()  # on by default
+    assert flowkit.Estimator(SHIPPED, refine=False).refine is None
     with pytest.raises(TypeError, match="remove_ground"):
         flowkit.Estimator(SHIPPED, remove_ground="false")
     with pytest.raises(ValueError, match="num_threads"):

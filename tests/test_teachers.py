@@ -309,7 +309,7 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
         ModelTeacher(path=str(model), refine="yes")
     # The static gate is a label setting too, off unless asked for.
     gated = ModelTeacher(path=str(model), static_gate=True)
-    want = flowkit.Estimator(model, num_threads=1, remove_ground=False).predict(src, dst)
+    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=False).predict(src, dst)
     np.testing.assert_allclose(gated.fit(src, dst), want, atol=1e-6)
     assert gated.config_dict()["static_gate"] is True and teacher.config_dict()["static_gate"] is False
     with pytest.raises(ValueError, match="static_gate"):

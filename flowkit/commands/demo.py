@@ -15,8 +15,9 @@ examples:
   flowkit demo --real               # the labelled real Argoverse 2 pair (needs ../shared/data/real)
   flowkit demo --model my.onnx --frames 5 --out /tmp/demo
 
-What it does: builds the scene, runs the model (flowkit.Estimator), the same
-model with rigid refinement (Estimator(refine=True)), TrackFlow and the zero /
+What it does: builds the scene, runs the model as predict does (flowkit.Estimator:
+the network, the static gate and the rigid refinement), the network alone
+(Estimator(refine=False, static_gate=False)), TrackFlow and the zero /
 nearest-neighbour baselines, prints the Bucket Normalized EPE
 table (lower is better; zero motion scores 1.0 Dynamic Normalized EPE), and
 writes bird's-eye-view pictures of the predicted and the true flow.
@@ -99,11 +100,9 @@ def run(args) -> int:
         if not training.get("trained", True):
             print("      note: this model file has untrained (random) weights; its scores mean nothing", flush=True)
         methods[f"model ({model_path.stem})"] = est.predict
-        try:  # the same network, then the runtime's rigid refinement of its movers (needs scipy)
-            methods[f"model ({model_path.stem}) + refine"] = flowkit.Estimator(
-                model_path, num_threads=args.threads, refine=True).predict
-        except RuntimeError as exc:
-            print(f"      no refined row: {exc}", flush=True)
+        # The network without the runtime steps after it: what they add, side by side.
+        methods[f"model ({model_path.stem}) network only"] = flowkit.Estimator(
+            model_path, num_threads=args.threads, refine=False, static_gate=False).predict
     else:
         failed.append("model missing")
         print(f"      MODEL MISSING: {model_path} does not exist. The shipped model belongs in models/; "

@@ -1,7 +1,8 @@
 """``flowkit eval``: score scene flow methods on a dataset and print the table.
 
 Methods (any mix, each adds a row):
-  --model M.onnx           a flowkit ONNX model (flowkit.Estimator), repeatable
+  --model M.onnx           a flowkit ONNX model (flowkit.Estimator, as predict runs it), repeatable
+  --no-refine              also score each model without the rigid refinement
   --no-gate                also score each model without the static gate
   --method zero,nn,icp,trackflow
                            baselines (flowkit.baselines) and TrackFlow, comma-separated
@@ -30,11 +31,12 @@ def add_arguments(p):
     p.description = __doc__.split("\n", 1)[1]
     p.formatter_class = __import__("argparse").RawDescriptionHelpFormatter
     p.add_argument("--model", action="append", default=[], metavar="M.onnx", help="flowkit ONNX model (repeatable)")
-    p.add_argument("--refine", action="store_true",
-                   help="also score each --model with rigid refinement (Estimator(refine=True)), as a row 'NAME refine'")
+    p.add_argument("--no-refine", action="store_true",
+                   help="also score each --model without the rigid refinement (Estimator(refine=False)), "
+                        "as a row 'NAME no refine'")
     p.add_argument("--no-gate", action="store_true",
-                   help="also score each row of --model (and --refine) without the static gate "
-                        "(Estimator(static_gate=False)), as a row 'NAME[ refine] no gate'")
+                   help="also score each row of --model (and --no-refine) without the static gate "
+                        "(Estimator(static_gate=False)), as a row 'NAME[ no refine] no gate'")
     p.add_argument("--method", default=None, help=f"comma-separated: {', '.join(METHODS)}")
     p.add_argument("--pred-dir", action="append", default=[], metavar="DIR", help="directory of saved flows (repeatable)")
     p.add_argument("--data", required=True, help="sim:SPLIT[:N] | real[:PATH] | DIR")
@@ -129,9 +131,9 @@ def build_methods(args, ground_removed: bool = False) -> dict:
         name, k = Path(path).stem, 2
         while name in methods:  # two models with one file name stay two rows
             name, k = f"{Path(path).stem}-{k}", k + 1
-        for refine in (False, True) if args.refine else (False,):
+        for refine in (True, False) if args.no_refine else (True,):
             for gate in (True, False) if args.no_gate else (True,):
-                row = name + (" refine" if refine else "") + ("" if gate else " no gate")
+                row = name + ("" if refine else " no refine") + ("" if gate else " no gate")
                 methods[row] = Estimator(path, num_threads=args.threads, refine=refine, static_gate=gate,
                                          remove_ground=False if ground_removed else None).predict
     for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:

@@ -26,8 +26,9 @@ def add_arguments(p):
                    help="array name inside an .npz for pc_t1 (default: points, then pc0; pc1 when pc_t1 is the "
                         "same .npz as pc_t and holds pc1)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: one per core)")
-    p.add_argument("--refine", action="store_true",
-                   help="fit each cluster of moving points rigidly onto pc_t1 after the network (needs scipy)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="skip the rigid refinement after the network (Estimator(refine=False): faster, "
+                        "and real vehicles come out slower than they are)")
     p.add_argument("--details", default=None, metavar="PATH.npz",
                    help="also write ego_flow, object_flow, the valid/ground/in_range/predicted masks and "
                         "the ego motion used to this .npz")
@@ -106,7 +107,7 @@ def run(args) -> int:
     details = Path(args.details) if args.details else None
     if details is not None and details.suffix != ".npz":
         raise ValueError(f"--details must end in .npz, got {details}")
-    est = Estimator(model, num_threads=args.threads, refine=args.refine)
+    est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
     pred = est.predict_details(pc_t, pc_t1, ego_motion=ego)
     _save_atomic(out, pred.flow)
     if details is not None:

@@ -420,11 +420,14 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     from flowkit.train.pseudolabel import DONE
 
     student_key = _file_hash(cfg.out)
-    # The student as shipped, and with the runtime's rigid refinement (Estimator(refine=True)), so the
-    # card says what that option buys on the same pairs.
-    students = [(f"{cfg.run_name} (ONNX student)", flowkit.Estimator(cfg.out, num_threads=2).predict, student_key),
-                (f"{cfg.run_name} (ONNX student + refine)", flowkit.Estimator(cfg.out, num_threads=2, refine=True).predict,
-                 _hash([student_key, "refine", asdict(flowkit.RefineConfig())]))]
+    # The student with the static gate alone (what it learned), and as predict runs it, with the
+    # rigid refinement, so the card says what the refinement adds on the same pairs. The keys hold the
+    # runtime settings, so a change of them is measured again.
+    gate = asdict(flowkit.GateConfig())
+    students = [(f"{cfg.run_name} (ONNX student)", flowkit.Estimator(cfg.out, num_threads=2, refine=False).predict,
+                 _hash([student_key, "gate", gate])),
+                (f"{cfg.run_name} (ONNX student + refine)", flowkit.Estimator(cfg.out, num_threads=2).predict,
+                 _hash([student_key, "gate", gate, "refine", asdict(flowkit.RefineConfig())]))]
     results = {"sim_test": [], "sim_test_subset": [], "real": []}
 
     if test_seq:
