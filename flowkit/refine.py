@@ -1,39 +1,52 @@
-"""Rigid refinement of predicted object motion: cluster the movers, fit each cluster by ICP.
+"""Rigid refinement of object motion: fit the network's movers by ICP, and search what it left static.
 
-A network's flow is smooth but not exact: it gets a vehicle's heading right and
-under-predicts its speed (the shipped student moves sim buses at about 0.75 and
-the real pair's cars at about 0.55 of their true speed, median cosine 1.00;
-``benchmarks/object_speed.py``). Most movers on a road are rigid, so a cluster of points that
-the network says move together can be registered onto the next cloud, starting
-from the network's own motion, and every point of it given the fitted rigid
-motion. The network supplies which points move and a starting point inside
-ICP's basin; the geometry supplies the exact speed.
+A network's flow is smooth but not exact. The shipped student gets a vehicle's
+heading right and under-predicts its speed (real cars at about half their
+speed, ``benchmarks/object_speed.py``), and it barely moves pedestrians,
+because its teachers barely do. Most movers on a road are rigid over a tenth of
+a second, so the geometry of the next cloud can fix both.
 
 Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
 
-1. candidates: points the network saw whose object motion exceeds
-   ``min_motion_m`` per frame;
-2. clusters: connected components of the candidates at ``cluster_radius_m``
-   (on a voxel grid of half that size, so dense clusters stay cheap), where
-   neighbours whose predicted motions differ by more than ``max_flow_diff_m``
-   do not link (a cyclist beside a car is not fitted as part of it);
-3. per cluster of at least ``min_points``: trimmed point-to-point ICP
-   (``scipy.spatial.cKDTree`` for the matches, a Kabsch fit per iteration) onto
-   the non-ground points of ``pc_t1``, from the best-matching of a few
-   multiples (``start_scales``) of the cluster's median predicted motion; all
-   clusters share one query per iteration;
-4. the fit replaces the network's motion on the cluster only when it matches
-   better than the network's own motion (a lower trimmed match distance), moves
-   the cluster's median by at most ``max_change_m`` from it and turns it by at
-   most ``max_rotation_deg``. Other points keep the network's flow.
+1. movers (:func:`refine_movers`): the points the network saw moving faster
+   than ``min_motion_m`` per frame are clustered (connected components at
+   ``cluster_radius_m`` on a voxel grid of half that size; neighbours whose
+   predicted motions differ by more than ``max_flow_diff_m`` do not link, so a
+   cyclist beside a car stays apart);
+2. each cluster of at least ``min_points`` is registered onto the non-ground
+   points of ``pc_t1`` by trimmed point-to-point ICP (``scipy.spatial.cKDTree``
+   for the matches, a Kabsch fit per iteration, all clusters in one query per
+   iteration), once from its median predicted motion and once from each multiple
+   of it in ``start_scales``: from the network's own start, ICP slides into the
+   nearest minimum along a long side. The run that starts best is kept, unless
+   another run ends clearly better (``start_margin``);
+3. the fit replaces the network's motion on the cluster only when it matches
+   better than the network's motion, moves the cluster's median by at most
+   ``max_change_m`` (or its own predicted motion) from it and turns it by at most
+   ``max_rotation_deg``;
+4. search (:func:`search_static`, ``search=True``): the rest of the points the
+   network saw, now static, are clustered at ``search_radius_m``. A small cluster
+   (``search_max_extent_m``) that matches ``pc_t1`` badly where it stands is
+   registered from rest and from short horizontal offsets; a fit that matches
+   clearly better, moves horizontally and not too fast is taken. This is where
+   pedestrians get their motion.
 
-Needs scipy (a dependency of the runtime).
+Other points keep the network's flow. Needs scipy (a dependency of the runtime).
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+
+LEAFSIZE = 32  # KD-tree leaves: larger ones answer the many-point queries here faster, with the same answers
+STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
+# The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,
+# and farther matches are clutter), it runs ICP a few times per cluster, on at most so many of its rows.
+SEARCH_MATCH_M = 0.5
+SEARCH_RUNS = 3
+SEARCH_FIT_POINTS = 150
 
 
 @dataclass(frozen=True)
@@ -44,10 +57,10 @@ class RefineConfig:
     min_points: int = 30             # smaller clusters keep the network's flow
     max_fit_points: int = 200        # ICP runs on at most this many points of a cluster
     iterations: int = 10
-    # ICP starts at the best of these multiples of the network's motion: 0 for static structure the
-    # network moves a little, above 1 for movers it under-predicts (sim buses, real cars: 0.55-0.8).
+    # ICP runs from each of these multiples of the network's motion: 0 for static structure the
+    # network moves a little, above 1 for movers it under-predicts (real cars at about half speed).
     start_scales: tuple = (0.0, 1.0, 1.3, 1.6, 2.0)
-    start_margin: float = 0.1        # another start must match this fraction better than the network's motion
+    start_margin: float = 0.1        # a start (or an end) must match this fraction better to beat the network's
     accept_margin: float = 0.05      # the fit must match this fraction better than the network's motion
     match_radius_m: float = 1.0      # matches farther than this are not used
     trim: float = 0.8                # fit on this fraction of the closest matches
@@ -341,7 +354,7 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     q = _near_any(q, anchors, cfg.max_change_m + cfg.match_radius_m)
     if len(q) < 3:
         return out, 0
-    tree = cKDTree(q)
+    tree = cKDTree(q, leafsize=LEAFSIZE)
     gs = g[order]
     fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
@@ -359,10 +372,6 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     return out, int(take.sum())
 
 
-SEARCH_RUNS = 3  # ICP runs per searched cluster
-SEARCH_FIT_POINTS = 150  # rows per searched cluster that the fit uses
-STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
-
 
 def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
     """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
@@ -376,8 +385,11 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``.
     Arguments as for :func:`refine`.
     """
+    from dataclasses import replace
+
     from scipy.spatial import cKDTree
 
+    cfg = replace(cfg, match_radius_m=SEARCH_MATCH_M)
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) <= STATIC_M))
@@ -401,7 +413,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     q = _near_any(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m)
     if len(q) < 3:
         return out, 0
-    tree = cKDTree(q)
+    tree = cKDTree(q, leafsize=LEAFSIZE)
     # Each cluster is fitted on at most SEARCH_FIT_POINTS of its rows; the fit then moves all of them.
     fit = even_stride(g, k, SEARCH_FIT_POINTS)
     cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]
