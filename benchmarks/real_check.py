@@ -27,9 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-VEHICLES = ("REGULAR_VEHICLE", "LARGE_VEHICLE")
-
-
 def build(spec: str, threads: int, ground_removed: bool):
     """``predict`` of one method spec (see the module docstring)."""
     import flowkit
@@ -51,7 +48,7 @@ def build(spec: str, threads: int, ground_removed: bool):
 
 def main(argv=None) -> int:
     from flowkit import real_checks as rc
-    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real
+    from flowkit.evaluation import DEFAULT_REAL_PAIR, pairs_from_real
     from flowkit.paths import default_model
 
     model = str(default_model())
@@ -71,44 +68,13 @@ def main(argv=None) -> int:
     print(f"{len(raw)} raw pairs (ego motion: {', '.join(f'{p.name} {p.ego_source}' for p in raw)}; "
           f"{time.perf_counter() - t0:.1f} s)\n", flush=True)
 
+    pairs = list(pairs_from_real(labelled[0])) if labelled else None
     results = {}
     for spec in args.methods:
-        row = {"raw": {}, "pair_a": None}
-        method = build(spec, args.threads, ground_removed=False)
-        for p in raw:
-            row["raw"][p.name] = rc.phantom_check(method(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p)
-        if labelled:
-            pairs = list(pairs_from_real(labelled[0]))
-            method = build(spec, args.threads, ground_removed=True)
-            rep = evaluate(method, pairs, name=spec)
-            speeds = {r["category"]: r for r in rc.speed_table(method, pairs)}
-            row["pair_a"] = {"mean_dynamic_norm_epe": rep.bucketed.mean_dynamic_norm_epe,
-                             "per_class": {k: v[1] for k, v in rep.bucketed.per_class.items()},
-                             "speeds": speeds}
-        results[spec] = row
+        results[spec] = rc.check_method(lambda ground_removed: build(spec, args.threads, ground_removed), raw, pairs)
         print(f"done: {spec}", flush=True)
-
-    names = [p.name for p in raw]
-    print("\nPhantom motion: % of points in the 35 m box moving > 0.1 m/frame\n")
-    print("| method | " + " | ".join(names) + " |")
-    print("| --- |" + " ---: |" * len(names))
-    for spec, row in results.items():
-        print(f"| {spec} | " + " | ".join(f"{100 * row['raw'][n]['moving_share']:.1f}" for n in names) + " |")
-    print("\nMean distance to pc_t1 after warping, m (ego motion alone in brackets)\n")
-    print("| method | " + " | ".join(names) + " |")
-    print("| --- |" + " ---: |" * len(names))
-    for spec, row in results.items():
-        print(f"| {spec} | " + " | ".join(f"{row['raw'][n]['chamfer_m']:.3f} ({row['raw'][n]['chamfer_ego_m']:.3f})"
-                                         for n in names) + " |")
-    if labelled:
-        print(f"\n{Path(labelled[0]).name}: mean Dynamic Normalized EPE and median speed ratio (cosine) of moving vehicles\n")
-        print("| method | mean Dyn. Norm. EPE | " + " | ".join(VEHICLES) + " |")
-        print("| --- | ---: |" + " ---: |" * len(VEHICLES))
-        for spec, row in results.items():
-            a = row["pair_a"]
-            cells = [f"{a['speeds'][v]['speed_ratio']:.2f} ({a['speeds'][v]['cosine']:.2f})" if v in a["speeds"] else "-"
-                     for v in VEHICLES]
-            print(f"| {spec} | {a['mean_dynamic_norm_epe']:.3f} | " + " | ".join(cells) + " |")
+    print()
+    print(rc.markdown(results))
     if args.json:
         from flowkit.fileutil import atomic_write
 

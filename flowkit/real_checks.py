@@ -146,3 +146,54 @@ def speed_table(method: Callable, pairs: Iterable) -> list[dict]:
         rows.append({"category": name, "points": int(m.sum()), "true_speed_mps": float(10 * np.median(st)),
                      "speed_ratio": float(np.median(sp / st)), "cosine": float(np.median(cos))})
     return rows
+
+
+def check_method(build: Callable, raw: list[RawPair], labelled: list | None = None) -> dict:
+    """Every real-data figure of one method: ``{"raw": {pair name: phantom_check(...)}, "pair_a": ...}``.
+
+    ``build(ground_removed)`` returns the method's ``predict`` (``ground_removed=True`` for the
+    labelled pair, whose ground is already removed, so no ground filter eats into its objects).
+    ``raw``: pairs with their ego motion (:func:`with_ego_motion`). ``labelled``: the labelled
+    pair's :class:`flowkit.evaluation.Pair` list, or None; its entry holds the mean Dynamic
+    Normalized EPE, the per-class figures and :func:`speed_table` by category.
+    """
+    from flowkit.evaluation import evaluate
+
+    method = build(False)
+    out = {"raw": {p.name: phantom_check(method(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p) for p in raw},
+           "pair_a": None}
+    if labelled:
+        method = build(True)
+        rep = evaluate(method, labelled, name="real check")
+        out["pair_a"] = {"mean_dynamic_norm_epe": rep.bucketed.mean_dynamic_norm_epe,
+                         "per_class": {k: v[1] for k, v in rep.bucketed.per_class.items()},
+                         "speeds": {r["category"]: r for r in speed_table(method, labelled)}}
+    return out
+
+
+VEHICLES = ("REGULAR_VEHICLE", "LARGE_VEHICLE")
+
+
+def markdown(results: dict) -> str:
+    """The tables of ``{method: check_method(...)}``: phantom motion per raw pair, Chamfer after
+    warping, and the labelled pair's score and vehicle speed ratios (when it was checked)."""
+    rows = list(results.items())
+    if not rows:
+        return ""
+    names = list(rows[0][1]["raw"])
+    L = ["Phantom motion: % of points in the 35 m box moving > 0.1 m/frame", "",
+         "| method | " + " | ".join(names) + " |", "| --- |" + " ---: |" * len(names)]
+    L += [f"| {m} | " + " | ".join(f"{100 * r['raw'][n]['moving_share']:.1f}" for n in names) + " |" for m, r in rows]
+    L += ["", "Mean distance to pc_t1 after warping, m (ego motion alone in brackets)", "",
+          "| method | " + " | ".join(names) + " |", "| --- |" + " ---: |" * len(names)]
+    L += [f"| {m} | " + " | ".join(f"{r['raw'][n]['chamfer_m']:.3f} ({r['raw'][n]['chamfer_ego_m']:.3f})"
+                                   for n in names) + " |" for m, r in rows]
+    if all(r["pair_a"] is not None for _, r in rows):
+        L += ["", "Labelled pair: mean Dynamic Normalized EPE and median speed ratio (cosine) of moving vehicles", "",
+              "| method | mean Dyn. Norm. EPE | " + " | ".join(VEHICLES) + " |", "| --- | ---: |" + " ---: |" * len(VEHICLES)]
+        for m, r in rows:
+            a = r["pair_a"]
+            cells = [f"{a['speeds'][v]['speed_ratio']:.2f} ({a['speeds'][v]['cosine']:.2f})" if v in a["speeds"] else "-"
+                     for v in VEHICLES]
+            L.append(f"| {m} | {a['mean_dynamic_norm_epe']:.3f} | " + " | ".join(cells) + " |")
+    return "\n".join(L)

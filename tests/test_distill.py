@@ -235,6 +235,11 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
         assert all(SPLITS[split] <= s < SPLITS[split] + _BLOCK for s in seeds), (split, seeds)
     md = out.with_suffix(".md").read_text()
     assert card["sha256"][:16] in md and "Real Argoverse 2 pair" in md
+    # The label-free real check: three runtime settings of the student, each with the labelled pair.
+    checks = card["real_checks"]
+    assert list(checks) == ["default predict", "refine=False", "network alone"]
+    assert all(np.isfinite(c["pair_a"]["mean_dynamic_norm_epe"]) for c in checks.values())
+    assert "## Real lidar, label-free" in md and "| network alone |" in md
     assert s["training"]["weights"] == "moving average" and "raw val EPE" in md
 
     # A second run resumes: labels, samples and checkpoint are reused, training does no step.

@@ -478,7 +478,26 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
         if cfg.eval_icp:
             methods.append(("ICP", baselines.icp_flow, "icp"))
         results["real"] = _eval_set(cfg, "real", real, methods, data_key)
+    results["real_checks"] = _real_checks(cfg)
     return results
+
+
+def _real_checks(cfg: DistillConfig) -> dict:
+    """The label-free real-lidar check (:mod:`flowkit.real_checks`) of the student, with and without
+    the refinement, on the real raw pairs present, plus vehicle speeds on the labelled pair."""
+    import flowkit
+    from flowkit import real_checks as rc
+    from flowkit.evaluation import pairs_from_real
+
+    raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
+    labelled = list(pairs_from_real(cfg.real_pair)) if cfg.real_pair is not None and Path(cfg.real_pair).exists() else None
+    if not raw and not labelled:
+        return {}
+    out = {}
+    for name, kw in (("default predict", {}), ("refine=False", {"refine": False}), ("network alone", {"refine": False, "static_gate": False})):
+        out[name] = rc.check_method(lambda ground_removed, kw=kw: flowkit.Estimator(
+            cfg.out, num_threads=2, remove_ground=False if ground_removed else None, **kw).predict, raw, labelled)
+    return out
 
 
 def _eval_set(cfg: DistillConfig, tag: str, pairs, methods, data_key: str) -> list:

@@ -72,6 +72,7 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         "sim_test_nsfp_subset": {"nsfp_stride": cfg.nsfp_stride, "reports": [r.to_json() for r in sub],
                                  "student_over_other_mean_dynamic_norm_epe": _ratios(sub, student_prefix)},
         "real_pair": {"reports": [r.to_json() for r in real], "student_over_other_mean_dynamic_norm_epe": _ratios(real, student_prefix)},
+        "real_checks": results.get("real_checks", {}),
     }
     _write(json_path, json.dumps(card, indent=1, default=lambda x: x.item() if hasattr(x, "item") else str(x)) + "\n")
 
@@ -154,6 +155,14 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
         s = _find(real, student_prefix)
         if s is not None:
             L += ["Student per class (real pair):", "", s.bucketed.to_markdown(), ""]
+    checks = results.get("real_checks")
+    if checks:
+        from flowkit.real_checks import markdown
+
+        L += ["## Real lidar, label-free", "",
+              "The student as `predict` runs it, without the refinement, and the network alone, on the real raw "
+              "pairs present (AV2 pair b and frames 0-1 of each real clip; `flowkit.real_checks`; truly moving: "
+              "a few percent) and, with `remove_ground=False`, the labelled pair:", "", markdown(checks), ""]
     L += ["## Latency", "",
           f"`Estimator.predict` on {lat['data']} ({lat['points']} points), {lat['threads']} threads, median of "
           f"{lat['runs']} runs: **{lat['median_ms']:.0f} ms** (nearest-neighbour baseline in the same run: "
