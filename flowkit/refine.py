@@ -73,7 +73,8 @@ class RefineConfig:
     search_radius_m: float = 0.5     # the rest of the points cluster at this radius (a person beside a wall stays apart)
     search_min_points: int = 8
     search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
-    search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted
+    search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted,
+    search_min_cost_spacing: float = 0.5  # and worse than this multiple of their own mean point spacing
     search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions
     search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
     search_min_gain_m: float = 0.01  # and at least this much better
@@ -100,6 +101,9 @@ class RefineConfig:
             raise ValueError(f"RefineConfig.search must be True or False, got {self.search!r}")
         if not (isinstance(self.search_min_gain_m, (int, float)) and 0 <= self.search_min_gain_m < np.inf):
             raise ValueError(f"RefineConfig.search_min_gain_m must be a finite number >= 0, got {self.search_min_gain_m!r}")
+        if not (isinstance(self.search_min_cost_spacing, (int, float)) and 0 <= self.search_min_cost_spacing < np.inf):
+            raise ValueError("RefineConfig.search_min_cost_spacing must be a finite number >= 0, "
+                             f"got {self.search_min_cost_spacing!r}")
         if not (isinstance(self.search_ratio, (int, float)) and 0 < self.search_ratio <= 1):
             raise ValueError(f"RefineConfig.search_ratio must be in (0, 1], got {self.search_ratio!r}")
         for name in ("start_margin", "accept_margin"):
@@ -419,6 +423,11 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]
     # Most small clusters are static and match where they stand; only the others are fitted.
     bad = cost0 >= cfg.search_min_cost_m
+    if cfg.search_min_cost_spacing > 0:
+        # Sparse clutter matches no better than its own point spacing even when static.
+        own = cKDTree(p[rows[fit]]).query(p[rows[fit]], k=2)[0][:, 1]
+        spacing = np.bincount(g[fit], weights=own, minlength=k) / np.maximum(np.bincount(g[fit], minlength=k), 1)
+        bad &= cost0 >= cfg.search_min_cost_spacing * spacing
     if not bad.any():
         return out, 0
     keep = bad[g]
