@@ -51,7 +51,10 @@ def main(argv=None) -> int:
     from flowkit.evaluation import DEFAULT_REAL_PAIR, pairs_from_real
     from flowkit.paths import default_model
 
-    model = str(default_model())
+    model = default_model()
+    if model.is_absolute() and model.is_relative_to(Path.cwd()):
+        model = model.relative_to(Path.cwd())  # row names without this machine's folders
+    model = str(model)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", nargs="+", default=[model, f"{model}@norefine", f"{model}@norefine@nogate", "trackflow"])
     ap.add_argument("--threads", type=int, default=2)

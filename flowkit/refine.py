@@ -74,7 +74,7 @@ class RefineConfig:
     search_min_points: int = 8
     search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
     search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted,
-    search_min_cost_spacing: float = 0.5  # and worse than this multiple of their own mean point spacing
+    search_min_cost_spacing: float = 0.0  # and worse than this multiple of their own mean point spacing (0: off)
     search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions
     search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
     search_min_gain_m: float = 0.01  # and at least this much better
