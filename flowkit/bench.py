@@ -501,12 +501,27 @@ def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, s
             "speedup_cpu_1t": med1["pairwise"] / med1["stream"], "max_abs_diff_m": diff}
 
 
+def cpu_description() -> str:
+    """The CPU model and its vector extensions that matter here (from /proc/cpuinfo on Linux)."""
+    import platform
+
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")),
+                 platform.machine())
+    flags = set(next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), []))
+    ext = [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni") if f in flags]
+    return f"{model} ({', '.join(ext) or 'no AVX2'})"
+
+
 def environment(cfg: BenchConfig) -> dict:
     import platform
 
     import onnxruntime
 
-    return {"python": platform.python_version(), "onnxruntime": onnxruntime.__version__,
+    return {"python": platform.python_version(), "onnxruntime": onnxruntime.__version__, "cpu": cpu_description(),
             "cpu_count": os.cpu_count(), "threads": cfg.threads, "repeats": cfg.repeats, "warmup": cfg.warmup,
             "load_avg": list(os.getloadavg()), "nsfp_iterations": cfg.nsfp_iterations,
             "time_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
@@ -546,7 +561,7 @@ def format_table(result: dict) -> str:
                          f"{_fmt(s['stream_cpu_ms_1t'])} | {_fmt(s['speedup_cpu_1t'], 2)} | {s['max_abs_diff_m']:.2g} |")
     env = result.get("env", {})
     if env:
-        lines += ["", f"{env.get('threads')} threads, median of {env.get('repeats')} runs after {env.get('warmup')} "
+        lines += ["", f"CPU: {env.get('cpu', '?')}; {env.get('threads')} threads, median of {env.get('repeats')} runs after {env.get('warmup')} "
                   f"warm-up; load average at start {env.get('load_avg')}; NSFP budget {env.get('nsfp_iterations')} "
                   f"iterations; {env.get('time_utc')} - {env.get('time_utc_end', '?')} UTC"]
     return "\n".join(lines)
