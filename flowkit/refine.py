@@ -47,6 +47,10 @@ STATIC_M = 0.05  # object motion per frame below which a row counts as static (t
 SEARCH_MATCH_M = 0.5
 SEARCH_RUNS = 3
 SEARCH_FIT_POINTS = 150
+# A searched cluster is a line when its horizontal spread across is below this fraction (variance) of
+# its spread along; motions within acos(LINE_COS) of that direction are refused.
+LINE_RATIO = 0.1
+LINE_COS = 0.9
 
 
 @dataclass(frozen=True)
@@ -447,7 +451,18 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     order = np.argsort(g, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=k))])
     median = np.stack([np.median(moved[order[bounds[i]:bounds[i + 1]]], axis=0) for i in range(k)])
-    take = ((cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
+    # A cluster that is a line (a rail, a kerb edge, a ring on a far wall) matches itself anywhere
+    # along it: a motion along its own horizontal extent is not observable, so it is refused.
+    pts = p[rows]
+    cen = np.stack([pts[order[bounds[i]:bounds[i + 1]], :2].mean(axis=0) for i in range(k)])
+    d = pts[:, :2] - cen[g]
+    cov = np.stack([np.bincount(g, weights=d[:, a] * d[:, b], minlength=k) for a, b in ((0, 0), (0, 1), (1, 1))], 1)
+    cov /= np.maximum(np.bincount(g, minlength=k), 1)[:, None]
+    w, v = np.linalg.eigh(np.stack([cov[:, [0, 1]], cov[:, [1, 2]]], axis=1))
+    axis = v[:, :, 1]  # the horizontal principal direction
+    linear = w[:, 0] < LINE_RATIO * w[:, 1]
+    along = np.abs((median[:, :2] * axis).sum(axis=1)) > LINE_COS * np.linalg.norm(median[:, :2], axis=1)
+    take = (~(linear & along) & (cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
             & (np.linalg.norm(median[:, :2], axis=1) >= STATIC_M)
             & (np.linalg.norm(median, axis=1) <= cfg.search_max_motion_m)
             & (np.abs(median[:, 2]) <= cfg.search_max_vertical_m)

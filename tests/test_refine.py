@@ -143,6 +143,20 @@ def test_search_finds_a_small_mover_the_network_left_static():
     np.testing.assert_array_equal(out, net)
 
 
+def test_search_refuses_a_slide_along_a_line():
+    """A rail sampled afresh matches itself shifted along its length: that motion is not observable."""
+    rng = np.random.default_rng(8)
+
+    def rail(n=300):  # a 2 m rail at 0.8 m, a few centimetres thick, with gaps between samples
+        x = np.sort(rng.choice(np.arange(0.0, 2.0, 0.1), n)) + rng.normal(0, 0.004, n)
+        return np.stack([x + 3.0, 4.0 + rng.normal(0, 0.01, n), 0.8 + rng.normal(0, 0.01, n)], axis=1)
+
+    xyz_t, xyz_t1 = np.vstack([rail(), wall(rng)]), np.vstack([rail() + [0.05, 0, 0], wall(rng)])
+    out, taken = refine(xyz_t, xyz_t1, np.zeros_like(xyz_t), np.ones(len(xyz_t), bool))
+    assert taken == 0
+    np.testing.assert_array_equal(out, 0.0)
+
+
 def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
     rng = np.random.default_rng(7)
     xyz_t = np.vstack([person(rng), wall(rng)])
