@@ -28,8 +28,8 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    network saw, now static, are clustered at ``search_radius_m``. A small cluster
    (``search_max_extent_m``) that matches ``pc_t1`` badly where it stands is
    registered from rest and from short horizontal offsets; a fit that matches
-   clearly better, moves horizontally and not too fast is taken. This is where
-   pedestrians get their motion.
+   clearly better, moves horizontally, not too fast and not along the length of
+   a line-shaped cluster is taken. This is where pedestrians get their motion.
 
 Other points keep the network's flow. Needs scipy (a dependency of the runtime).
 """
@@ -381,6 +381,19 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
 
 
 
+def _along_a_line(xy: np.ndarray, group: np.ndarray, k: int, motion_xy: np.ndarray) -> np.ndarray:
+    """Per group: True when its points ``xy`` lie along a horizontal line (``LINE_RATIO``) and its
+    ``motion_xy`` runs along that line (``LINE_COS``). Such a cluster (a rail, a kerb edge, a ring on
+    a far wall) matches itself anywhere along its length, so that motion is not observable."""
+    n = np.maximum(np.bincount(group, minlength=k), 1)[:, None]
+    centre = np.stack([np.bincount(group, weights=xy[:, i], minlength=k) for i in range(2)], axis=1) / n
+    d = xy - centre[group]
+    cov = np.stack([np.bincount(group, weights=d[:, i] * d[:, j], minlength=k) for i, j in ((0, 0), (0, 1), (1, 1))], 1) / n
+    w, v = np.linalg.eigh(np.stack([cov[:, [0, 1]], cov[:, [1, 2]]], axis=1))
+    along = np.abs((motion_xy * v[:, :, 1]).sum(axis=1)) > LINE_COS * np.linalg.norm(motion_xy, axis=1)
+    return (w[:, 0] < LINE_RATIO * w[:, 1]) & along
+
+
 def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
     """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
 
@@ -390,8 +403,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     where it stands (trimmed mean distance) is registered by ICP from rest and from
     ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
-    median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``.
-    Arguments as for :func:`refine`.
+    median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
+    does not run along a line-shaped cluster (:func:`_along_a_line`). Arguments as for :func:`refine`.
     """
     from dataclasses import replace
 
@@ -451,18 +464,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     order = np.argsort(g, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=k))])
     median = np.stack([np.median(moved[order[bounds[i]:bounds[i + 1]]], axis=0) for i in range(k)])
-    # A cluster that is a line (a rail, a kerb edge, a ring on a far wall) matches itself anywhere
-    # along it: a motion along its own horizontal extent is not observable, so it is refused.
-    pts = p[rows]
-    cen = np.stack([pts[order[bounds[i]:bounds[i + 1]], :2].mean(axis=0) for i in range(k)])
-    d = pts[:, :2] - cen[g]
-    cov = np.stack([np.bincount(g, weights=d[:, a] * d[:, b], minlength=k) for a, b in ((0, 0), (0, 1), (1, 1))], 1)
-    cov /= np.maximum(np.bincount(g, minlength=k), 1)[:, None]
-    w, v = np.linalg.eigh(np.stack([cov[:, [0, 1]], cov[:, [1, 2]]], axis=1))
-    axis = v[:, :, 1]  # the horizontal principal direction
-    linear = w[:, 0] < LINE_RATIO * w[:, 1]
-    along = np.abs((median[:, :2] * axis).sum(axis=1)) > LINE_COS * np.linalg.norm(median[:, :2], axis=1)
-    take = (~(linear & along) & (cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
+    take = (~_along_a_line(p[rows, :2], g, k, median[:, :2])
+            & (cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
             & (np.linalg.norm(median[:, :2], axis=1) >= STATIC_M)
             & (np.linalg.norm(median, axis=1) <= cfg.search_max_motion_m)
             & (np.abs(median[:, 2]) <= cfg.search_max_vertical_m)
