@@ -305,6 +305,15 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     np.testing.assert_allclose(teacher.fit(src, dst), want, atol=1e-6)
     assert teacher.config_dict()["refine"] is True
     assert ModelTeacher(path=str(model)).config_dict()["refine"] is False
+    # The steps' settings are part of the label config when they run (not otherwise: older stores stay valid).
+    from dataclasses import asdict
+
+    assert teacher.config_dict()["refine_settings"] == asdict(flowkit.RefineConfig())
+    assert "refine_settings" not in ModelTeacher(path=str(model)).config_dict()
+    assert "gate_settings" not in teacher.config_dict()
+    assert ModelTeacher(path=str(model), static_gate=True).config_dict()["gate_settings"] == asdict(flowkit.GateConfig())
+    rebuilt = ModelTeacher(**teacher.config_dict())  # as a labelling worker rebuilds it
+    assert rebuilt.config_dict() == teacher.config_dict()
     with pytest.raises(ValueError, match="refine"):
         ModelTeacher(path=str(model), refine="yes")
     # The static gate is a label setting too, off unless asked for.

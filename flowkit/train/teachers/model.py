@@ -55,12 +55,26 @@ class ModelTeacher:
     name = "model"
     sensor_frame = True
 
+    # Derived entries of config_dict(): accepted back (labelling workers rebuild the teacher from it)
+    # and recomputed, never taken from the caller.
+    DERIVED = ("refine_settings", "gate_settings")
+
     def __init__(self, **config):
-        self.config = ModelTeacherConfig(**config)
+        self.config = ModelTeacherConfig(**{k: v for k, v in config.items() if k not in self.DERIVED})
         self._est = None
 
     def config_dict(self) -> dict:
-        return asdict(self.config)
+        """The label config. With the refinement or the gate on, their settings are part of it, so
+        labels made by an earlier version of those steps are not reused as if they were current."""
+        from flowkit.gate import GateConfig
+        from flowkit.refine import RefineConfig
+
+        out = asdict(self.config)
+        if self.config.refine:
+            out["refine_settings"] = asdict(RefineConfig())
+        if self.config.static_gate:
+            out["gate_settings"] = asdict(GateConfig())
+        return out
 
     def fit(self, pc_t, pc_t1) -> np.ndarray:
         import flowkit
