@@ -1,6 +1,6 @@
 """Real-lidar check: phantom motion on every real raw pair, and scores and vehicle speeds on pair a.
 
-    python benchmarks/real_check.py [--methods SPEC ...] [--json OUT.json]
+    python benchmarks/real_check.py [--methods SPEC ...] [--frames I J] [--json OUT.json]
 
 SPEC is ``zero``, ``trackflow`` or an ONNX model run as ``predict`` runs it, with optional
 suffixes: ``@norefine`` (the rigid refinement off) and ``@nogate`` (the static gate off), e.g.
@@ -59,9 +59,11 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", default=[model, f"{model}@norefine", f"{model}@norefine@nogate", "trackflow"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--frames", type=int, nargs=2, default=(0, 1), metavar=("I", "J"),
+                    help="the frames of each clip to pair (default 0 1); clips without them are left out")
     args = ap.parse_args(argv)
 
-    raw = rc.raw_pairs()
+    raw = rc.raw_pairs(frames=tuple(args.frames))
     labelled = [DEFAULT_REAL_PAIR] if Path(DEFAULT_REAL_PAIR).exists() else []
     if not raw and not labelled:
         print("no real data found (set FLOWKIT_REAL_DATA / FLOWKIT_REAL_CLIPS)", file=sys.stderr)

@@ -52,15 +52,16 @@ class RawPair:
 
 
 def raw_pairs(clips_dir: Path | None = None, real_dir: Path | None = None, *, frames=(0, 1)) -> list[RawPair]:
-    """The real raw pairs that are present: AV2 pair b, then frames ``frames`` of every clip.
+    """The real raw pairs that are present: AV2 pair b (a pair of its own, with ``frames=(0, 1)``
+    only), then frames ``frames`` of every clip that has them.
 
-    Missing files are skipped; an empty list means no real data on this machine.
+    Missing files and clips without those frames are skipped; an empty list means no real data.
     """
     clips_dir = Path(clips_dir) if clips_dir is not None else real_clips_dir()
     real_dir = Path(real_dir) if real_dir is not None else real_data_dir()
     out = []
     b = real_dir / "av2_pair_b_unlabeled.npz"
-    if b.exists():
+    if b.exists() and tuple(frames) == (0, 1):
         with np.load(b, allow_pickle=False) as d:
             out.append(RawPair("av2_pair_b", "AV2 (2x VLP-32C)", d["pc0"], d["pc1"], None, "estimated"))
     i, j = frames
@@ -69,6 +70,8 @@ def raw_pairs(clips_dir: Path | None = None, real_dir: Path | None = None, *, fr
         if not path.exists():
             continue
         with np.load(path, allow_pickle=False) as d:
+            if f"points_{i}" not in d.files or f"points_{j}" not in d.files:
+                continue
             T = None
             if "poses" in d.files:
                 poses = d["poses"].astype(np.float64)

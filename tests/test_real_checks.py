@@ -67,6 +67,9 @@ def test_raw_pairs_reads_clips_and_their_poses(tmp_path):
     np.testing.assert_allclose(o.ego_motion, np.linalg.inv(poses[1]) @ poses[0], atol=1e-12)
     assert pairs["kitti_hdl64_6frames"].ego_motion is None
     np.testing.assert_array_equal(o.pc_t, pts[0])
+    assert rc.raw_pairs(tmp_path, tmp_path, frames=(1, 2)) == []  # no clip here has a frame 2
+    assert [p.name for p in rc.raw_pairs(tmp_path, tmp_path, frames=(1, 0))] == ["kitti_hdl64_6frames:1-0",
+                                                                             "ouster_os1_128_3frames:1-0"]
 
 
 def test_shipped_default_has_little_phantom_motion_on_every_real_raw_pair():
