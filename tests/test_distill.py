@@ -183,6 +183,19 @@ def test_fine_tuning_starts_from_the_given_weights_and_keys_its_checkpoint(tmp_p
     assert L.config_hash(TINY_STUDENT, cfg, "d") == L.config_hash(TINY_STUDENT, cfg, "d", "")  # old keys unchanged
 
 
+def test_portable_takes_this_machines_folders_out():
+    from pathlib import Path
+
+    from flowkit.train.distill import portable
+
+    root = Path(__file__).resolve().parents[1]
+    work = root / "runs" / "x"
+    got = portable({"command": f"--work {work} --out {work}/m.onnx --init {root}/models/a.onnx "
+                               f"--real-pair {root.parent}/shared/data/real/p.npz", "n": 3}, work)
+    assert got == {"command": "--work WORK --out WORK/m.onnx --init models/a.onnx "
+                              "--real-pair ../shared/data/real/p.npz", "n": 3}
+
+
 def test_stored_flow_method_matches_by_cloud(frames):
     from flowkit.train.distill import StoredFlow
 
@@ -268,7 +281,9 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert got.meta["model"]["members"] == 2
     assert np.abs(got.predict(*pair) - want).max() <= 1e-5
     md2 = cfg2.out.with_suffix(".md").read_text()
-    assert "## Ensemble" in md2 and str(first_ck) in md2 and "the mean of 2 `tiny` students" in md2
+    # The card names the work directory WORK, not this machine's folder.
+    assert "## Ensemble" in md2 and "`WORK/checkpoints/tiny.pt`" in md2 and "the mean of 2 `tiny` students" in md2
+    assert str(tmp_path) not in md2 and str(tmp_path) not in json.dumps(got.meta)
     # Self-training: the first run's model labels the data; EulerFlow's stored test outputs stay in the table.
     from flowkit.train.distill import gather, label
 
@@ -302,7 +317,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     cfg5 = replace(cfg, out=tmp_path / "tiny_ft.onnx", init=first_ck, train=replace(cfg.train, steps=4),
                    eval_teachers=False, nsfp_stride=0, real_pair=None)
     ft = run(cfg5)["summary"]
-    assert ft["init"]["checkpoint"] == str(first_ck) and ft["init"]["steps"] == 12 and ft["training"]["steps"] == 4
+    assert ft["init"]["checkpoint"] == "WORK/checkpoints/tiny.pt" and ft["init"]["steps"] == 12 and ft["training"]["steps"] == 4
     assert "## Starting weights" in cfg5.out.with_suffix(".md").read_text()
     with pytest.raises(ValueError, match="--init .* this run's own checkpoint"):
         run(replace(cfg5, out=tmp_path / "tiny.onnx"))

@@ -617,7 +617,8 @@ def run(cfg: DistillConfig) -> dict:
     if members:
         summary["ensemble"] = {"members": 1 + len(members), "others": members}
     t0 = time.perf_counter()
-    meta = export_model(cfg, model, _jsonable(summary), test_seq)
+    summary = portable(summary, cfg.work)
+    meta = export_model(cfg, model, summary, test_seq)
     lap("export", t0)
 
     t0 = time.perf_counter()
@@ -659,6 +660,18 @@ def _code_version() -> dict:
 def _jsonable(obj):
     """Plain JSON types (numpy scalars become floats/ints)."""
     return json.loads(json.dumps(obj, default=lambda x: x.item() if hasattr(x, "item") else str(x)))
+
+
+def portable(obj, work) -> dict:
+    """``obj`` (JSON-able) with this machine's folders taken out of every string, for the model's
+    metadata and card: the work directory becomes ``WORK``, paths under the checkout become
+    relative to it and paths beside it start with ``../``."""
+    root = Path(__file__).resolve().parents[2]
+    prefixes = [(str(Path(work).resolve()), "WORK"), (str(root) + "/", ""), (str(root.parent) + "/", "../")]
+    text = json.dumps(_jsonable(obj))
+    for old, new in prefixes:  # longest first: the work directory may sit inside the checkout
+        text = text.replace(json.dumps(old)[1:-1], json.dumps(new)[1:-1])
+    return json.loads(text)
 
 
 # -- command line --------------------------------------------------------------------------------------

@@ -79,7 +79,7 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
     try:
         shown = out.resolve().relative_to(Path.cwd().resolve()).as_posix()
     except ValueError:
-        shown = f"models/{out.name}" if out.parent.name == "models" else out.as_posix()
+        shown = f"models/{out.name}" if out.parent.name == "models" else out.name  # no machine folders in the card
     teacher = _teacher_words(summary["teacher"])
     L = [f"# {out.name}: FastFlow3D student distilled from {teacher} pseudo-labels", ""]
     L += [f"- File: `{out.name}`, {size_mb:.2f} MB, sha256 `{sha[:16]}...`; self-describing flowkit ONNX "
