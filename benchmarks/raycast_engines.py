@@ -89,18 +89,8 @@ def engines():
     return out
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
-
-
 def main(argv=None) -> int:
-    from flowkit.bench import cpu_description
+    from flowkit.bench import cpu_description, time_calls
     from flowkit.sim.raycast import MISS, cast, rotate
     from flowkit.sim.sequence import build_world
     from flowkit.sim.splits import split_seeds
@@ -130,7 +120,7 @@ def main(argv=None) -> int:
 
         ref = numpy_cast()
         name0 = "numpy (flowkit.sim.raycast)"
-        rows[name0]["ms"].append(_median_time(numpy_cast, args.repeats))
+        rows[name0]["ms"].append(time_calls(numpy_cast, repeats=args.repeats)[0].median_ms)
         rows[name0]["build_ms"].append(0.0)
         rows[name0]["agree"].append(1.0)
         t0 = time.perf_counter()
@@ -149,7 +139,7 @@ def main(argv=None) -> int:
             close[both] = np.abs(r[both] - ref[both]) < 0.05
             same = close | (~np.isfinite(r) & ~np.isfinite(ref))
             rows[name]["agree"].append(float(same.mean()))
-            rows[name]["ms"].append(_median_time(lambda: engine(origin, dirs), args.repeats))
+            rows[name]["ms"].append(time_calls(lambda: engine(origin, dirs), repeats=args.repeats)[0].median_ms)
 
     print(f"CPU: {cpu_description()}, {os.cpu_count()} logical cores; "
           f"sensor {args.sensor}; {args.seeds} VAL streets; median of {args.repeats} casts per street")

@@ -51,20 +51,21 @@ def main(argv=None) -> int:
     print("| settings | VAL | per class | VAL static EPE | " + " | ".join(p.name for p in raw) + " | pair a | per class |")
     print("| --- | ---: | --- | ---: |" + " ---: |" * len(raw) + " ---: | --- |")
     for name, kw in settings:
-        est = flowkit.Estimator(args.model, num_threads=args.threads, **kw)
-        r = evaluate(est.predict, sim, name=name).bucketed
+        def build(ground_removed, kw=kw):
+            return flowkit.Estimator(args.model, num_threads=args.threads,
+                                     remove_ground=False if ground_removed else None, **kw).predict
+
+        r = evaluate(build(False), sim, name=name).bucketed
         classes = ", ".join(f"{k} {v[1]:.3f}" for k, v in r.per_class.items() if k != "BACKGROUND")
-        phantom = [100 * rc.phantom_check(est.predict(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p)["moving_share"]
-                   for p in raw]
+        check = rc.check_method(build, raw, real or None)
         a, a_classes = "-", "-"
-        if real:
-            flat = flowkit.Estimator(args.model, num_threads=args.threads, remove_ground=False, **kw)
-            ra = evaluate(flat.predict, real, name=name).bucketed
-            a = f"{ra.mean_dynamic_norm_epe:.3f}"
-            a_classes = ", ".join(f"{k} {v[1]:.3f}" for k, v in ra.per_class.items()
-                                  if k != "BACKGROUND" and v[1] == v[1])
+        if check["pair_a"] is not None:
+            a = f"{check['pair_a']['mean_dynamic_norm_epe']:.3f}"
+            a_classes = ", ".join(f"{k} {v:.3f}" for k, v in check["pair_a"]["per_class"].items()
+                                  if k != "BACKGROUND" and v == v)
         print(f"| {name} | {r.mean_dynamic_norm_epe:.3f} | {classes} | {r.mean_static_epe:.4f} | "
-              + " | ".join(f"{v:.1f}" for v in phantom) + f" | {a} | {a_classes} |", flush=True)
+              + " | ".join(f"{100 * check['raw'][p.name]['moving_share']:.1f}" for p in raw)
+              + f" | {a} | {a_classes} |", flush=True)
     return 0
 
 

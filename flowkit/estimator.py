@@ -45,9 +45,9 @@ import numpy as np
 
 from flowkit import model_meta
 from flowkit import preprocess as pp
-from flowkit.gate import gate_config, static_gate
+from flowkit.gate import gate_config
 from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
-from flowkit.refine import refine_config
+from flowkit.refine import after_network, refine_config
 
 
 # More intra-op threads than this is a mistake (onnxruntime would try to start them all).
@@ -148,7 +148,7 @@ class Estimator:
     ``static_gate``: True (default), False or a :class:`flowkit.gate.GateConfig`: set to zero the
     motion of every cluster of movers whose predicted motion does not bring it closer to ``pc_t1``
     than no motion does (needs scipy). It removes the motion a network trained in simulation
-    predicts on real static structure (docs/runtime.md, "Static gate").
+    predicts on real static structure (docs/runtime.md, "After the network").
     """
 
     def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
@@ -245,17 +245,11 @@ class Estimator:
         predicted = np.zeros(n, bool)
         predicted[pair.t.point_index] = True
         refined = gated = 0
-        if self.gate is not None and pair.t.num_points:
-            t0 = time.perf_counter()
-            object_flow, gated = static_gate(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted, self.gate)
-            timings["gate"] = 1e3 * (time.perf_counter() - t0)
-        if self.refine is not None and pair.t.num_points:
-            from flowkit.refine import refine
-
-            t0 = time.perf_counter()
-            # The refinement registers onto what the network saw of pc_t1 (it drops non-finite rows itself).
-            object_flow, refined = refine(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted, self.refine)
-            timings["refine"] = 1e3 * (time.perf_counter() - t0)
+        if pair.t.num_points:
+            # Both steps test against and register onto what the network saw of pc_t1 (they drop
+            # non-finite rows themselves).
+            object_flow, gated, refined = after_network(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted,
+                                                        self.gate, self.refine, timings)
 
         t0 = time.perf_counter()
         if T is not None:

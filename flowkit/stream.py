@@ -39,8 +39,8 @@ import numpy as np
 from flowkit import model_meta
 from flowkit import preprocess as pp
 from flowkit.geometry import as_points, describe, finite_rows, xyz32
-from flowkit.gate import gate_config, static_gate
-from flowkit.refine import refine, refine_config
+from flowkit.gate import gate_config
+from flowkit.refine import after_network, refine_config
 
 STREAM_KEY = "flowkit.stream"
 
@@ -271,13 +271,11 @@ class FlowStream:
         predicted = np.zeros(n, bool)
         predicted[vox.point_index] = True
         refined = gated = 0
-        # As in Estimator.predict_details: test against and register onto what the network saw of the new frame.
-        if self.gate is not None and vox.num_points:
-            flow, gated = static_gate(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted, self.gate)
-            t = _lap(timings, "gate", t)
-        if self.refine is not None and vox.num_points:
-            flow, refined = refine(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted, self.refine)
-            t = _lap(timings, "refine", t)
+        if vox.num_points:
+            # As in Estimator.predict_details: against what the network saw of the new frame.
+            flow, gated, refined = after_network(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted,
+                                                 self.gate, self.refine, timings)
+            t = time.perf_counter()
         flow[~prev.valid] = np.nan
         in_range = pp.in_range(prev.xyz, self.grid)
         _lap(timings, "assemble", t)

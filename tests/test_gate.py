@@ -4,27 +4,24 @@ import pytest
 
 pytest.importorskip("scipy")
 
+from scenes import box_faces, flat_wall, moved  # noqa: E402
+
 from flowkit.gate import GateConfig, gate_config, static_gate  # noqa: E402
 
 
-def car(rng, n=1500, length=4.5, width=1.8, height=1.5):
-    """Rear and left faces of a box, as a sensor behind and to the left of it sees them."""
-    k = rng.integers(0, 2, n)
-    u, v = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
-    return np.stack([np.where(k == 0, 0.0, u * length), np.where(k == 0, u * width, 0.0), v * height], axis=1) + [10, 3, 0]
+def car(rng, n=1500):
+    return box_faces(rng, n, 4.5, 1.8, 1.5, offset=[10, 3, 0])
 
 
 def wall(rng, n=3000):
-    return np.stack([rng.uniform(-20, 20, n), np.full(n, -8.0), rng.uniform(0, 3, n)], axis=1)
+    return flat_wall(rng, n, -8.0)
 
 
 def scene(rng, motion):
-    """Frame t, frame t+1 (fresh samples of the same surfaces; the car moved) and the car's rows."""
-    c_t, c_t1 = car(rng), car(rng) + motion
-    xyz_t = np.vstack([c_t, wall(rng)])
-    xyz_t1 = np.vstack([c_t1, wall(rng)])
+    """Frame t, frame t+1 (the car moved) and the car's rows."""
+    xyz_t, xyz_t1, n_car = moved(rng, car, motion, wall)
     is_car = np.zeros(len(xyz_t), bool)
-    is_car[: len(c_t)] = True
+    is_car[:n_car] = True
     return xyz_t, xyz_t1, is_car
 
 

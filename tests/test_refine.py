@@ -4,6 +4,8 @@ import pytest
 
 pytest.importorskip("scipy")
 
+from scenes import box_faces, flat_wall, moved  # noqa: E402
+
 from flowkit.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
 
 
@@ -16,25 +18,18 @@ def kabsch(src, dst):
 
 
 def vehicle(rng, n=1500, length=10.0, width=2.5, height=3.0):
-    """Points on the rear and left faces of a box (what a sensor behind and to the left sees)."""
-    k = rng.integers(0, 2, n)
-    u, v = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
-    x = np.where(k == 0, 0.0, u * length)
-    y = np.where(k == 0, u * width, 0.0)
-    return np.stack([x, y, v * height], axis=1)
+    return box_faces(rng, n, length, width, height)
 
 
 def wall(rng, n=1500):
-    return np.stack([rng.uniform(-20, 20, n), np.full(n, 8.0), rng.uniform(0, 3, n)], axis=1)
+    return flat_wall(rng, n, 8.0)
 
 
 def scene(rng, motion):
     """Frame t, frame t+1 (independent samples of the same surfaces) and the true flow of frame t."""
-    car_t, car_t1 = vehicle(rng), vehicle(rng) + motion
-    xyz_t = np.vstack([car_t, wall(rng)])
-    xyz_t1 = np.vstack([car_t1, wall(rng)])
+    xyz_t, xyz_t1, n_car = moved(rng, vehicle, motion, wall)
     true = np.zeros_like(xyz_t)
-    true[: len(car_t)] = motion
+    true[:n_car] = motion
     return xyz_t, xyz_t1, true
 
 
