@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the ray-cast scene used by the tests
 from flowkit.baselines import icp_transform  # noqa: E402
 from flowkit.egomotion import estimate  # noqa: E402
 from flowkit.geometry import invert_rigid, transform, yaw_transform  # noqa: E402
-from flowkit.ground import ground_mask  # noqa: E402
+from flowkit.ground import GroundConfig, ground_mask  # noqa: E402
 from flowkit.sim import make_sequence  # noqa: E402
 from raycast_scene import scan_pair  # noqa: E402
 
@@ -140,6 +140,8 @@ def ground_section(methods, sensors, seeds, runs):
         print(f"| {name} | {100 * m.mean():.1f} % | {100 * m[objects].mean():.1f} % | "
               f"{100 * m[moving].mean():.1f} % | {100 * mb.mean():.1f} % |")
 
+    clips_section(methods)
+
     print(f"\n## Ground removal latency (median of {runs}; wall ms / CPU ms)")
     big = make_sequence(10, frames=1, sensor="vls128")[0].xyz
     clouds = {"pair a (81k)": a["pc0"], "pair b (88k)": b["pc0"][:, :3],
@@ -152,6 +154,45 @@ def ground_section(methods, sensors, seeds, runs):
             continue
         row = ["%.1f / %.1f" % median_ms(lambda: fn(xyz), runs) for fn in methods.values()]
         print(f"| {cname} | " + " | ".join(row) + " |")
+
+
+def clips_section(methods):
+    """Raw real sweeps (frames 0 and 1 of each clip, inside 35 m) against the label-free road
+    reference of flowkit.real_checks.surface_shape, plus the labelled boxes of the AV2 sweep."""
+    from flowkit.paths import real_clips_dir
+    from flowkit.real_checks import CLIPS, ground_check
+
+    clips = real_clips_dir()
+    if not clips.exists():
+        print(f"\n(real clips not found at {clips}: raw-sweep section skipped)")
+        return
+    print("\n## Ground removal on raw real sweeps (frames 0 and 1; label-free reference)")
+    print("| clip | frame | method | flagged | road reference found | vertical structure flagged |")
+    print("|---|---|---|---|---|---|")
+    for file, sensor in CLIPS:
+        with np.load(clips / file) as d:
+            sweeps = [d["points_0"], d["points_1"]]
+        for k, pts in enumerate(sweeps):
+            for name, fn in methods.items():
+                r = ground_check(fn, pts)
+                print(f"| {sensor} | {k} | {name} | {100 * r['flagged']:.1f} % | {100 * r['road_recall']:.1f} % "
+                      f"of {r['road']} | {100 * r['vertical_flagged']:.1f} % |")
+    path = clips / "av2_detection_frame.npz"
+    if path.exists():
+        with np.load(path) as d:
+            pts, boxes = d["points"][:, :3].astype(np.float64), d["boxes"]
+        inside = np.zeros(len(pts), bool)
+        for x, y, z, length, width, h, yaw in boxes:
+            c, s = np.cos(yaw), np.sin(yaw)
+            dx, dy = pts[:, 0] - x, pts[:, 1] - y
+            inside |= ((np.abs(c * dx + s * dy) < length / 2) & (np.abs(-s * dx + c * dy) < width / 2)
+                       & (pts[:, 2] > z - h / 2 + 0.3) & (pts[:, 2] < z + h / 2))
+        print(f"\nAV2 sweep with {len(boxes)} labelled boxes: share of the {inside.sum()} points inside a box "
+              "and 0.3 m or more above its bottom that are called ground (ideal 0)")
+        for name, fn in methods.items():
+            r = ground_check(fn, pts)
+            print(f"- {name}: {100 * fn(pts)[inside].mean():.1f} %; road reference found "
+                  f"{100 * r['road_recall']:.1f} %, vertical flagged {100 * r['vertical_flagged']:.1f} %")
 
 
 def ego_cases(quick):
@@ -273,7 +314,9 @@ def main():
     args = ap.parse_args()
     if args.plots:
         plot_real_pairs(args.plots)
-    methods = {"flowkit.ground_mask": ground_mask, "lowest point per 1 m cell": lowest_point_rule}
+    methods = {"flowkit.ground_mask": ground_mask,
+               "the same without the pit filter": lambda x: ground_mask(x, GroundConfig(pit_depth=0.0)),
+               "lowest point per 1 m cell": lowest_point_rule}
     methods.update(optional_methods())
     sensors = ("vlp32", "hdl64") if args.quick else ("vlp16", "vlp32", "hdl64")
     seeds = (10, 11) if args.quick else (10, 11, 12, 13)

@@ -13,7 +13,9 @@ Method, on a bird's-eye-view raster of ``cell``-sized columns:
    ``rise + slope * reach_distance`` above the lowest surface seen within
    ``reach`` cells of a 2x coarser raster. This rejects flat tops of objects
    (car hoods and roofs, shelter roofs) wherever anything lower was seen
-   around them.
+   around them. Coarse cells more than ``pit_depth`` below the median of
+   their neighbours (multipath returns under the road) do not count as the
+   lowest surface seen.
 3. Accepted columns must belong to a connected surface (neighbours differ
    by at most ``step``) of at least ``min_area`` coarse cells. The bottom
    ring of an isolated object, which is the lowest thing left in a cloud
@@ -58,6 +60,7 @@ class GroundConfig:
     rise: float = 0.25         # a ground column may be this much above the local low surface, m ...
     slope: float = 0.1         # ... plus this rise per metre of reach (terrain grade)
     step: float = 0.5          # max height step between neighbouring coarse cells of one ground surface, m
+    pit_depth: float = 0.5     # a coarse cell this far below its neighbours' median is a multipath pit, m (0: off)
     link: int = 2              # coarse cells this far apart still join one surface (bridges ring gaps)
     min_area: int = 12         # a ground surface must span this many coarse (2 * cell)^2 cells
     fill: int = 1              # columns up to this many cells from accepted ground borrow its height
@@ -74,7 +77,7 @@ class GroundConfig:
         """
         if not factor > 0:
             raise ValueError(f"factor must be > 0, got {factor!r}")
-        lengths = ("cell", "layer", "flat_std", "stack_height", "rise", "step", "max_height",
+        lengths = ("cell", "layer", "flat_std", "stack_height", "rise", "step", "pit_depth", "max_height",
                    "max_height_borrowed", "max_range")
         return replace(self, **{name: getattr(self, name) * factor for name in lengths})
 
@@ -97,6 +100,34 @@ def _shift_min(a: np.ndarray, r: int, axis: int) -> np.ndarray:
 
 def _erode(a: np.ndarray, r: int) -> np.ndarray:
     return _shift_min(_shift_min(a, r, 0), r, 1)
+
+
+def _fill_pits(low: np.ndarray, depth: float) -> np.ndarray:
+    """``low`` with each cell that lies more than ``depth`` below the median of its seen 8
+    neighbours raised to that median.
+
+    Why: multipath returns (a beam reflected off a car or a window) land as short arcs well below
+    the road. Left in, one such arc is the "lowest surface seen" for every column within the
+    lowness window, which then rejects a whole block of true road. A real low surface (the road
+    beside a car's hood, the foot of a slope) has neighbours at its own height, so it stays.
+    """
+    Hc, Wc = low.shape
+    pad = np.pad(low, 1, constant_values=np.inf).reshape(-1)
+    rows, cols = np.nonzero(np.isfinite(low))  # only seen cells: the raster is mostly empty
+    centre = (rows + 1) * (Wc + 2) + cols + 1
+    steps = np.array([di * (Wc + 2) + dj for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj])
+    nb = pad[centre[:, None] + steps]
+    seen = np.isfinite(nb)
+    here = low[rows, cols]
+    # The median only where some neighbour is that much higher: few cells, and cheap to find.
+    top = np.where(seen, nb, -np.inf).max(axis=1)
+    maybe = np.flatnonzero((here < top - depth) & (seen.sum(axis=1) >= 3))
+    out = low.copy()
+    if len(maybe):
+        med = np.nanmedian(np.where(seen[maybe], nb[maybe], np.nan), axis=1)
+        pit = here[maybe] < med - depth
+        out[rows[maybe[pit]], cols[maybe[pit]]] = med[pit]
+    return out
 
 
 def _components(ok: np.ndarray, h: np.ndarray, step: float, radius: int = 1) -> np.ndarray:
@@ -213,7 +244,10 @@ def ground_height(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()):
     seen = lc >= 2
     np.minimum.at(coarse, ccell[seen], zmin[seen])
     r = max(int(cfg.reach), 1)
-    low = _erode(coarse.reshape(Hc, Wc), r).reshape(-1)
+    coarse = coarse.reshape(Hc, Wc)
+    if cfg.pit_depth > 0:
+        coarse = _fill_pits(coarse, cfg.pit_depth)
+    low = _erode(coarse, r).reshape(-1)
     allowed = cfg.rise + cfg.slope * (r + 0.5) * 2 * cfg.cell
     cand &= ~(lheight - low[ccell] > allowed)  # inf low (nothing seen): keep
 

@@ -12,6 +12,9 @@ Real sweeps with flow labels are scarce, so most real-domain checks here need no
   neighbour in ``pc_t1`` (both in the 35 m box), beside the same with ego motion only;
   a method that moves static structure without making the match better shows up as
   phantom motion with no Chamfer gain.
+- **ground** (:func:`ground_check`): how much of the road a ground filter finds, against
+  points that lie on a horizontal surface at the bottom of their 4 m column, and how much
+  vertical structure (walls, trunks, car sides) it calls ground.
 - **vehicle speeds** on the labelled pair (:func:`speed_table`): median predicted /
   true speed and cosine of moving points per category.
 
@@ -121,6 +124,49 @@ def phantom_check(flow: np.ndarray, pair: RawPair, *, threshold_m: float = PHANT
     d_ego, _ = tree.query(ego[box], workers=-1)
     return {"points": int(box.sum()), "moving_share": float(moving[box].mean()),
             "chamfer_m": float(d_flow.mean()), "chamfer_ego_m": float(d_ego.mean())}
+
+
+def surface_shape(xyz: np.ndarray, *, radius: float = 0.5, k: int = 12, column_m: float = 4.0):
+    """Label-free ground reference of a raw street sweep (needs scipy).
+
+    Returns ``(road, vertical)`` bool masks: ``road`` = points whose ``k`` nearest neighbours all
+    lie within ``radius`` and form a horizontal surface (normal within 14 degrees of z) no more
+    than 0.3 m above the lowest point of their ``column_m`` column; ``vertical`` = points with the
+    same neighbourhood test whose surface normal is within 30 degrees of horizontal and which
+    stand 0.3 m or more above that lowest point. Sparse points (far rings) are in neither.
+    """
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz[:, :3], np.float64)
+    road = np.zeros(len(xyz), bool)
+    vertical = np.zeros(len(xyz), bool)
+    if len(xyz) <= k:
+        return road, vertical
+    d, i = cKDTree(xyz).query(xyz, k=k, distance_upper_bound=radius)
+    ok = np.flatnonzero(np.isfinite(d).all(axis=1))
+    nb = xyz[i[ok]] - xyz[i[ok]].mean(axis=1, keepdims=True)
+    normal_z = np.abs(np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, 2, 0])
+    _, col = np.unique(np.floor(xyz[:, :2] / column_m).astype(np.int64), axis=0, return_inverse=True)
+    col = col.ravel()
+    low = np.full(col.max() + 1, np.inf)
+    np.minimum.at(low, col, xyz[:, 2])
+    height = xyz[ok, 2] - low[col[ok]]
+    road[ok] = (normal_z > np.cos(np.radians(14))) & (height < 0.3)
+    vertical[ok] = (normal_z < np.sin(np.radians(30))) & (height >= 0.3)
+    return road, vertical
+
+
+def ground_check(mask_fn: Callable, xyz: np.ndarray) -> dict:
+    """``mask_fn(xyz) -> bool ground mask`` on one raw sweep, inside the 35 m box: the share of
+    points flagged, the share of the road reference flagged (recall) and the share of vertical
+    structure flagged (ideal 0); see :func:`surface_shape`."""
+    xyz = np.asarray(xyz[:, :3], np.float64)
+    xyz = xyz[np.isfinite(xyz).all(axis=1) & _in_box(xyz)]
+    m = np.asarray(mask_fn(xyz), bool)
+    road, vertical = surface_shape(xyz)
+    return {"points": len(xyz), "flagged": float(m.mean()), "road": int(road.sum()),
+            "road_recall": float(m[road].mean()) if road.any() else float("nan"),
+            "vertical_flagged": float(m[vertical].mean()) if vertical.any() else float("nan")}
 
 
 def speed_table(method: Callable, pairs: Iterable) -> list[dict]:

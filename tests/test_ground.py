@@ -163,3 +163,44 @@ def test_bad_input_names_the_argument():
     with pytest.raises(TypeError, match="xyz"):
         ground_mask(np.array([["a", "b", "c"]]))
     assert ground_mask([[0.0, 0.0, 0.0]]).shape == (1,)  # lists are fine
+
+
+def _multipath_arc(points, rng, centre=(3.0, -7.0), below=1.3, n=9):
+    """A short arc of returns ``below`` metres under the road, as a beam reflected off a car or a
+    window puts there."""
+    a = np.arctan2(centre[1], centre[0]) + np.linspace(0.0, 0.04, n)
+    r = np.hypot(*centre)
+    near = np.linalg.norm(points[:, :2] - np.asarray(centre), axis=1) < 3.0
+    z = np.median(points[near, 2]) - below
+    arc = np.column_stack([r * np.cos(a), r * np.sin(a), z + rng.normal(0, 0.005, n)])
+    return np.vstack([points[:, :3], arc.astype(points.dtype)])
+
+
+def test_multipath_below_the_road_does_not_reject_the_road_around_it(street_scans):
+    s = street_scans[0]
+    pts = _multipath_arc(s["points"], np.random.default_rng(0))
+    truth = np.r_[s["is_ground"], np.zeros(len(pts) - len(s["points"]), bool)]
+    around = np.linalg.norm(pts[:, :2] - [3.0, -7.0], axis=1) < 10.0
+    road = around & truth
+    assert road.sum() > 500
+    assert ground_mask(pts)[road].mean() >= 0.95
+    # Without the pit filter the one arc is the "lowest surface seen" for a block of road.
+    assert ground_mask(pts, GroundConfig(pit_depth=0.0))[road].mean() < 0.9
+
+
+def test_real_clips_road_is_found():
+    # Label-free (flowkit.real_checks.ground_check): frame 0 of KITTI raw 0002 has a multipath
+    # arc under the road that made the filter drop a 10 m block of it.
+    from flowkit.paths import real_clips_dir
+    from flowkit.real_checks import ground_check
+
+    path = real_clips_dir() / "kitti_raw_0002_3frames.npz"
+    if not path.exists():
+        pytest.skip(f"real clip not found at {path}")
+    with np.load(path) as d:
+        p = d["points_0"]
+    r = ground_check(ground_mask, p)
+    assert r["road"] > 20_000
+    assert r["road_recall"] >= 0.97, r
+    assert r["vertical_flagged"] <= 0.05, r
+    assert ground_check(lambda x: ground_mask(x, GroundConfig(pit_depth=0.0)), p)["road_recall"] < 0.9

@@ -162,6 +162,8 @@ def teacher_ground_config(cfg: DistillConfig):
     path = Path(cfg.work) / "ground_config.json"
     if path.exists():
         stored = json.loads(path.read_text())
+        # Added after the first work directories were labelled: those labels were made without it.
+        stored.setdefault("pit_depth", 0.0)
         known = {f.name for f in fields(GroundConfig)}
         if set(stored) != known:
             raise ValueError(f"{path} was written by another flowkit version (fields {sorted(stored)}); "
