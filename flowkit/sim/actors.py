@@ -20,6 +20,7 @@ class Actor:
     parts: Primitives           # in the actor's frame (origin on the ground, under the box centre)
     size: np.ndarray            # l, w, h of the labelled box
     motion: object              # PathMotion or FixedMotion
+    mesh: object = None         # flowkit.sim.meshes.ActorMesh in the mesh world (then parts are not cast)
 
     def pose(self, t: float, terrain) -> np.ndarray:
         p, yaw = self.motion.xy_yaw(t)

@@ -27,6 +27,11 @@ class SensorConfig:
     hfov: float = 70.0                # depth camera: horizontal field of view, degrees
     tilt: float = 0.0                 # downward tilt of the sensor about its y axis, degrees
     elevations: tuple | None = None   # lidar: explicit beam elevations, degrees (overrides beams/fov spacing)
+    # Effects of real lidar (all off by default; the mesh world draws them per sequence):
+    range_noise_per_m: float = 0.0    # extra range sigma per metre of range
+    grazing_dropout: float = 0.0      # loss probability of a return at grazing incidence (scales with (1 - cos)^2)
+    dark_dropout: float = 0.0         # loss probability of a return from a dark surface at 50 m or more
+    mixed_pixels: float = 0.0         # chance that a ray at a depth edge returns a range between both surfaces
 
     def __post_init__(self):
         if self.kind not in ("lidar", "depth_camera"):
@@ -35,6 +40,11 @@ class SensorConfig:
             raise ValueError("sensor beams must be >= 1, azimuth_step and rate_hz > 0")
         if not 0.0 <= self.dropout < 1.0 or self.range_noise < 0:
             raise ValueError("sensor dropout must be in [0, 1) and range_noise >= 0")
+        for name in ("grazing_dropout", "dark_dropout", "mixed_pixels"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"sensor {name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.range_noise_per_m < 0:
+            raise ValueError(f"sensor range_noise_per_m must be >= 0, got {self.range_noise_per_m!r}")
         if not self.fov[0] < self.fov[1]:
             raise ValueError(f"sensor fov must be (min_deg, max_deg) with min < max, got {self.fov}")
         if not 0 <= self.min_range < self.max_range:
@@ -101,6 +111,8 @@ PRESETS = {
                         azimuth_step=0.2, max_range=200.0),
     # HDL-64E-like (KITTI): 64 beams, about -24.8 to +2 deg.
     "hdl64": SensorConfig(beams=64, fov=(-24.8, 2.0), azimuth_step=0.17, max_range=120.0),
+    # Ouster OS-1-128: 128 beams over 45 deg, 1024 columns.
+    "os1_128": SensorConfig(beams=128, fov=(-22.5, 22.5), azimuth_step=360.0 / 1024, max_range=120.0),
     # VLS-128-like: 128 beams, -25 to +15 deg.
     "vls128": SensorConfig(beams=128, fov=(-25.0, 15.0), azimuth_step=0.2, max_range=200.0),
     # Small RGB-D style depth camera for tabletop scenes (noise grows with depth squared).
@@ -110,6 +122,13 @@ PRESETS = {
 }
 
 SENSOR_OPTIONS = {f.name for f in fields(SensorConfig)}
+
+
+def realistic_effects(rng: np.random.Generator) -> dict:
+    """Sensor effects drawn for one sequence of the mesh world (domain randomization)."""
+    return {"range_noise": float(rng.uniform(0.01, 0.03)), "range_noise_per_m": float(rng.uniform(0.0, 4e-4)),
+            "dropout": float(rng.uniform(0.01, 0.05)), "grazing_dropout": float(rng.uniform(0.1, 0.5)),
+            "dark_dropout": float(rng.uniform(0.2, 0.6)), "mixed_pixels": float(rng.uniform(0.2, 0.6))}
 
 
 def make_sensor(sensor="vlp32", **overrides) -> SensorConfig:

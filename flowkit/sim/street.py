@@ -49,6 +49,7 @@ class StreetConfig:
     group_share: float = 0.4         # pedestrians walking in groups of 2-3
     crossing_share: float = 0.2      # pedestrians who cross the road
     door_share: float = 0.15         # walkers who come out of or go into a building
+    style: str = "boxes"             # "boxes": actors of primitives; "mesh": procedural actor meshes
 
 
 STREET_OPTIONS = {f.name for f in fields(StreetConfig)}
@@ -121,6 +122,8 @@ class StreetWorld:
     def __init__(self, rng: np.random.Generator, duration: float, cfg: StreetConfig = StreetConfig(),
                  horizon: float = 120.0):
         self.cfg = cfg
+        if cfg.style not in ("boxes", "mesh"):
+            raise ValueError(f"style must be 'boxes' or 'mesh', got {cfg.style!r}")
         if cfg.ego_route not in ("straight", "turn"):
             raise ValueError(f"ego_route must be 'straight' or 'turn', got {cfg.ego_route!r}")
         ego_speed = rng.uniform(5.0, 11.0) if cfg.ego_speed is None else float(cfg.ego_speed)
@@ -153,6 +156,15 @@ class StreetWorld:
         self._spawn(rng, duration, cross_x)
         self._drop_pedestrian_overlaps(duration)
         self._clear_ego_path(duration)
+        if cfg.style == "mesh":
+            # Drawn after the layout, so a seed's streets are the same in both styles.
+            self._attach_meshes(np.random.default_rng(rng.integers(2 ** 63)))
+
+    def _attach_meshes(self, rng):
+        from flowkit.sim.meshes import actor_mesh
+
+        for a in self.actors:
+            a.mesh = actor_mesh(CLASS_NAMES[a.class_index], a.size, rng)
 
     # --- static structure -------------------------------------------------------------
     def _static_structure(self, rng, x0, x1, cross_x):
@@ -515,7 +527,7 @@ class StreetWorld:
     def scene(self, poses: np.ndarray, center_xy, radius: float) -> Primitives:
         """Static structure plus actors placed by ``poses``, within ``radius`` of a point."""
         near = [a.parts.moved(P) for a, P in zip(self.actors, poses)
-                if np.hypot(*(P[:2, 3] - center_xy)) < radius + 15]
+                if a.mesh is None and np.hypot(*(P[:2, 3] - center_xy)) < radius + 15]
         return Primitives.concat([self.static] + near)
 
     def actor_surface_distance(self, index: int, pose: np.ndarray, xyz_world: np.ndarray) -> np.ndarray:
