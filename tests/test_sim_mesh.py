@@ -25,7 +25,7 @@ def test_vehicle_fills_its_box_and_has_glass_and_wheels(kind):
     m = vehicle_mesh(np.random.default_rng(0), SIZES[kind], kind)
     lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
     assert np.all(lo >= [-l / 2 - 1e-6, -w / 2 - 1e-6, -1e-6]) and np.all(hi <= [l / 2 + 1e-6, w / 2 + 1e-6, h + 1e-6])
-    assert hi[0] - lo[0] > 0.95 * l and hi[2] > 0.9 * h  # fills it
+    assert hi[0] - lo[0] > 0.9 * l and hi[2] > 0.85 * h  # fills most of it (labels are a little loose)
     assert (m.face_material == GLASS).any()
     assert (m.vertices[:, 2] < 0.05).any()  # the tyres touch the ground
 

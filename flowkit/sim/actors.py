@@ -24,7 +24,7 @@ class Actor:
 
     def pose(self, t: float, terrain) -> np.ndarray:
         p, yaw = self.motion.xy_yaw(t)
-        return yaw_transform(yaw, p[0], p[1], float(terrain(p[0], p[1])))
+        return yaw_transform(yaw, p[0], p[1], float(terrain.height(p[0], p[1])))  # not on the texture
 
 
 def car_parts(rng, owner):

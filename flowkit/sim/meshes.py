@@ -13,7 +13,7 @@ A network trained on boxes learns boxes. This module builds, for each actor's la
 - cyclists: two wheels, a frame and a rider whose legs turn with the cranks.
 
 Every mesh lives in its actor's frame (x forward, origin on the ground under the box centre)
-and fits inside the labelled box. ``ActorMesh.posed(arc)`` gives the vertices after the
+and fits inside the labelled box, a little inside it for vehicles, as real labels are drawn. ``ActorMesh.posed(arc)`` gives the vertices after the
 articulation for a distance ``arc`` travelled; rigid actors have one part.
 Needs trimesh (the ``mesh`` extra); casting uses Embree through embreex.
 """
@@ -142,7 +142,10 @@ def vehicle_mesh(rng: np.random.Generator, size, kind: str) -> ActorMesh:
 
     if kind not in VEHICLE_KINDS:
         raise ValueError(f"vehicle kind must be one of {VEHICLE_KINDS}, got {kind!r}")
-    l, w, h = (float(v) for v in size)
+    # Human-drawn boxes are loose: real bodies sit a few centimetres to decimetres inside them.
+    l = float(size[0]) - 2 * rng.uniform(0.03, 0.15)
+    w = float(size[1]) - 2 * rng.uniform(0.02, 0.1)
+    h = float(size[2]) - rng.uniform(0.0, 0.08)
     paint = rng.uniform(0.2, 0.75)
     r_wheel = float(np.clip(0.17 * h + 0.08, 0.3, 0.55))
     clearance = rng.uniform(0.15, 0.25) + (0.1 if kind in ("truck", "box_truck", "bus") else 0.0)

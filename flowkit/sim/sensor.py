@@ -32,6 +32,8 @@ class SensorConfig:
     grazing_dropout: float = 0.0      # loss probability of a return at grazing incidence (scales with (1 - cos)^2)
     dark_dropout: float = 0.0         # loss probability of a return from a dark surface at 50 m or more
     mixed_pixels: float = 0.0         # chance that a ray at a depth edge returns a range between both surfaces
+    beam_bias: float = 0.0            # sigma of each beam's constant range offset (calibration), m
+    beam_tilt: float = 0.0            # sigma of each beam's elevation error (calibration), degrees
 
     def __post_init__(self):
         if self.kind not in ("lidar", "depth_camera"):
@@ -43,8 +45,9 @@ class SensorConfig:
         for name in ("grazing_dropout", "dark_dropout", "mixed_pixels"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"sensor {name} must be in [0, 1], got {getattr(self, name)!r}")
-        if self.range_noise_per_m < 0:
-            raise ValueError(f"sensor range_noise_per_m must be >= 0, got {self.range_noise_per_m!r}")
+        for name in ("range_noise_per_m", "beam_bias", "beam_tilt"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"sensor {name} must be >= 0, got {getattr(self, name)!r}")
         if not self.fov[0] < self.fov[1]:
             raise ValueError(f"sensor fov must be (min_deg, max_deg) with min < max, got {self.fov}")
         if not 0 <= self.min_range < self.max_range:
@@ -128,7 +131,8 @@ def realistic_effects(rng: np.random.Generator) -> dict:
     """Sensor effects drawn for one sequence of the mesh world (domain randomization)."""
     return {"range_noise": float(rng.uniform(0.01, 0.03)), "range_noise_per_m": float(rng.uniform(0.0, 4e-4)),
             "dropout": float(rng.uniform(0.01, 0.05)), "grazing_dropout": float(rng.uniform(0.1, 0.5)),
-            "dark_dropout": float(rng.uniform(0.2, 0.6)), "mixed_pixels": float(rng.uniform(0.2, 0.6))}
+            "dark_dropout": float(rng.uniform(0.2, 0.6)), "mixed_pixels": float(rng.uniform(0.2, 0.6)),
+            "beam_bias": float(rng.uniform(0.005, 0.02)), "beam_tilt": float(rng.uniform(0.02, 0.08))}
 
 
 def make_sensor(sensor="vlp32", **overrides) -> SensorConfig:

@@ -77,10 +77,22 @@ def render(world, cfg: SensorConfig, frames: int, seed: int) -> list[Frame]:
     dt = 1.0 / cfg.rate_hz
     ego = [world.ego_pose(k * dt) for k in range(frames + 1)]
     actor = [world.actor_poses(k * dt) for k in range(frames + 1)]
+    bias = None
+    if (cfg.beam_bias > 0 or cfg.beam_tilt > 0) and cfg.kind == "lidar":
+        # Fixed for the sequence: a beam's calibration error is the same in every sweep. Rays are
+        # stored beam by beam (see SensorConfig.directions).
+        calib = np.random.default_rng([int(seed), 4])
+        per_ray = len(dirs_sensor) // int(cfg.beams)
+        bias = np.repeat(calib.normal(0.0, cfg.beam_bias, int(cfg.beams)), per_ray)
+        tilt = np.deg2rad(np.repeat(calib.normal(0.0, cfg.beam_tilt, int(cfg.beams)), per_ray))
+        el = np.arcsin(np.clip(dirs_sensor[:, 2], -1, 1)) + tilt
+        az = np.arctan2(dirs_sensor[:, 1], dirs_sensor[:, 0])
+        dirs_sensor = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
     out = []
     for k in range(frames):
         rng = np.random.default_rng([int(seed), 2, k])
-        out.append(_render_frame(world, cfg, dirs_sensor, ego[k], ego[k + 1], actor[k], actor[k + 1], k * dt, rng))
+        out.append(_render_frame(world, cfg, dirs_sensor, ego[k], ego[k + 1], actor[k], actor[k + 1], k * dt, rng,
+                                 bias=bias))
     return out
 
 
@@ -139,7 +151,7 @@ def _mixed_pixels(cfg, rng_t, index, normal, face, rng, edge_m: float = 0.3):
     return rng_t, index, normal, face
 
 
-def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = True) -> Frame:
+def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = True, bias=None) -> Frame:
     R = E0[:3, :3]
     origin = E0[:3, 3] + R[:, 2] * cfg.mount_height
     dirs = rotate(dirs_sensor, R)
@@ -157,6 +169,8 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
         face = np.where(nearer, face, -1)
     if cfg.mixed_pixels > 0 and cfg.kind == "lidar":
         rng_t, index, normal, face = _mixed_pixels(cfg, rng_t, index, normal, face, rng)
+    if bias is not None:
+        rng_t = rng_t + bias
     keep = np.isfinite(rng_t) & (rng_t >= cfg.min_range) & (rng_t <= cfg.max_range) & (index != MISS)
     if cfg.dropout > 0:
         keep &= rng.random(len(keep)) >= cfg.dropout

@@ -73,6 +73,18 @@ class Terrain:
         # Let the ray caster bracket its search: height = plane + residual, residual in these bounds.
         self.plane = (self.sx, self.sy, 0.0)
         self.residual = (-self.a1 - self.a2 - 0.015 * ROAD_HALF - 1e-3, self.a1 + self.a2 + KERB + 1e-3)
+        self.rough = None  # (k (n, 2), phase (n,), amplitude (n,)): surface texture, mesh world only
+
+    def roughen(self, rng, amplitude: float):
+        """Add a surface texture of about ``amplitude`` metres RMS (wavelengths 0.3 to 2 m, random
+        directions) to what the sensor sees. Poses (ego, actors) stay on the smooth height, so the
+        texture does not shake them."""
+        n = 6
+        ang = rng.uniform(0, np.pi, n)
+        k = 2 * np.pi / rng.uniform(0.3, 2.0, n)
+        amp = np.full(n, amplitude * np.sqrt(2.0 / n))
+        self.rough = (np.stack([k * np.cos(ang), k * np.sin(ang)], 1), rng.uniform(0, 6.3, n), amp)
+        self.residual = (self.residual[0] - amp.sum(), self.residual[1] + amp.sum())
 
     def height(self, x, y):
         ay = np.abs(y)
@@ -83,7 +95,13 @@ class Terrain:
         return z + KERB * side
 
     def __call__(self, x, y):
-        return self.height(x, y)
+        """The surface the sensor sees: the height plus any texture."""
+        z = self.height(x, y)
+        if self.rough is not None:
+            k, phase, amp = self.rough
+            for j in range(len(amp)):
+                z = z + amp[j] * np.sin(k[j, 0] * x + k[j, 1] * y + phase[j])
+        return z
 
 
 def _footprints_overlap(xy_a, yaw_a, size_a, xy_b, yaw_b, size_b) -> bool:
@@ -158,7 +176,9 @@ class StreetWorld:
         self._clear_ego_path(duration)
         if cfg.style == "mesh":
             # Drawn after the layout, so a seed's streets are the same in both styles.
-            self._attach_meshes(np.random.default_rng(rng.integers(2 ** 63)))
+            mesh_rng = np.random.default_rng(rng.integers(2 ** 63))
+            self._attach_meshes(mesh_rng)
+            self.terrain.roughen(mesh_rng, amplitude=mesh_rng.uniform(0.004, 0.012))
 
     def _attach_meshes(self, rng):
         from flowkit.sim.meshes import actor_mesh
@@ -509,11 +529,12 @@ class StreetWorld:
     def ego_pose(self, t: float) -> np.ndarray:
         """world <- ego: on the terrain, pitched and rolled by its slope."""
         p, yaw = self.ego.xy_yaw(t)
-        z = float(self.terrain(p[0], p[1]))
+        h = self.terrain.height
+        z = float(h(p[0], p[1]))
         e = 0.5
         c, s = np.cos(yaw), np.sin(yaw)
-        fwd = (self.terrain(p[0] + e * c, p[1] + e * s) - self.terrain(p[0] - e * c, p[1] - e * s)) / (2 * e)
-        left = (self.terrain(p[0] - e * s, p[1] + e * c) - self.terrain(p[0] + e * s, p[1] - e * c)) / (2 * e)
+        fwd = (h(p[0] + e * c, p[1] + e * s) - h(p[0] - e * c, p[1] - e * s)) / (2 * e)
+        left = (h(p[0] - e * s, p[1] + e * c) - h(p[0] + e * s, p[1] - e * c)) / (2 * e)
         pitch, roll = -np.arctan(fwd), np.arctan(left)
         Ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
         Rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
