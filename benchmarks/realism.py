@@ -188,7 +188,8 @@ def part2(model, pairs, frames):
     from flowkit.evaluation import compensate, evaluate, pairs_from_sim
     from flowkit.real_checks import speed_table
 
-    print(f"\n## {model} on both worlds ({pairs} VAL streets x {frames} frames, av2 preset)\n")
+    shown = Path(model).name if Path(model).is_absolute() else model
+    print(f"\n## {shown} on both worlds ({pairs} VAL streets x {frames} frames, av2 preset)\n")
     print("| world | run | mean Dyn. Norm. EPE | per class | vehicle speed ratio (cos) | pedestrian speed ratio (cos) | "
           "phantom on static points |")
     print("|---|---|---:|---|---|---|---:|")

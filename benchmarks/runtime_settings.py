@@ -1,10 +1,12 @@
 """Compare runtime settings (static gate, rigid refinement) on sim VAL, the real raw pairs and pair a.
 
-    python benchmarks/runtime_settings.py [--model M.onnx] [--val 6] [--frames 6] [--configs JSON ...]
+    python benchmarks/runtime_settings.py [--model M.onnx] [--val 6] [--frames 6] [--style boxes|mesh]
+                                          [--configs JSON ...]
 
 Each JSON object names :class:`flowkit.Estimator` options: ``static_gate`` and ``refine``, each
 ``false``, ``true`` or an object of :class:`flowkit.GateConfig` / :class:`flowkit.RefineConfig`
-fields; a missing option keeps the default. ``{}`` is the default ``predict``. Sim VAL is the split
+fields; a missing option keeps the default. ``{}`` is the default ``predict``. ``--style mesh``
+takes the VAL sequences from the mesh world (:mod:`flowkit.sim.meshes`). Sim VAL is the split
 to choose settings on (the TEST split is for reporting). Columns: mean Dynamic Normalized EPE and the
 per-class figures on VAL, its mean Static EPE, the phantom-motion share on each real raw pair
 (:mod:`flowkit.real_checks`) and the mean Dynamic Normalized EPE on pair a (``remove_ground=False``,
@@ -42,10 +44,11 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=6, help="frames per sequence")
     ap.add_argument("--configs", nargs="*", default=DEFAULT_CONFIGS, help="Estimator options as JSON objects")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--style", choices=("boxes", "mesh"), default="boxes", help="sim world of the VAL sequences")
     args = ap.parse_args(argv)
 
     settings = [(c, options(c)) for c in args.configs]
-    sim = list(pairs_from_sim("val", args.val, frames=args.frames))
+    sim = list(pairs_from_sim("val", args.val, frames=args.frames, style=args.style))
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
     real = list(pairs_from_real()) if Path(DEFAULT_REAL_PAIR).exists() else []
     print("| settings | VAL | per class | VAL static EPE | " + " | ".join(p.name for p in raw) + " | pair a | per class |")

@@ -84,6 +84,9 @@ class RefineConfig:
     search_min_gain_m: float = 0.01  # and at least this much better
     search_max_motion_m: float = 0.6  # per frame; faster fits are refused (a small mover is slow)
     search_max_vertical_m: float = 0.1  # refuse fits that mostly move up or down (ring-to-ring slides)
+    # False: the search fits translations only. A walker's swinging legs pull a rigid fit into
+    # turning, past max_rotation_deg, and the fit is refused; over one frame a walker barely turns.
+    search_rotation: bool = False
 
     def __post_init__(self):
         for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg",
@@ -101,8 +104,9 @@ class RefineConfig:
                 or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
             raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
         object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
-        if not isinstance(self.search, bool):
-            raise ValueError(f"RefineConfig.search must be True or False, got {self.search!r}")
+        for name in ("search", "search_rotation"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"RefineConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.search_min_gain_m, (int, float)) and 0 <= self.search_min_gain_m < np.inf):
             raise ValueError(f"RefineConfig.search_min_gain_m must be a finite number >= 0, got {self.search_min_gain_m!r}")
         if not (isinstance(self.search_min_cost_spacing, (int, float)) and 0 <= self.search_min_cost_spacing < np.inf):
@@ -192,12 +196,15 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     return cell_label[point_cell.reshape(-1)]
 
 
-def _batched_kabsch(src, dst, group, weight, k):
-    """Per-group rigid fits ``(R (k, 3, 3), t (k, 3), n (k,))`` of weighted point pairs, in one pass."""
+def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True):
+    """Per-group rigid fits ``(R (k, 3, 3), t (k, 3), n (k,))`` of weighted point pairs, in one pass
+    (``rotate=False``: translations only, R = I)."""
     n = np.bincount(group, weights=weight, minlength=k)
     safe = np.maximum(n, 1e-12)[:, None]
     cs = np.stack([np.bincount(group, weights=weight * src[:, i], minlength=k) for i in range(3)], 1) / safe
     cd = np.stack([np.bincount(group, weights=weight * dst[:, i], minlength=k) for i in range(3)], 1) / safe
+    if not rotate:
+        return np.repeat(np.eye(3)[None], k, axis=0), cd - cs, n
     a, b = src - cs[group], dst - cd[group]
     h = np.stack([np.bincount(group, weights=weight * a[:, i] * b[:, j], minlength=k)
                   for i in range(3) for j in range(3)], 1).reshape(k, 3, 3)
@@ -225,7 +232,7 @@ def _trimmed_cost(tree, pts, group, k, cfg):
     return cost, keep, np.minimum(j, tree.n - 1)
 
 
-def _icp(src, group, start, tree, cfg: RefineConfig):
+def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True):
     """Trimmed point-to-point ICP of every group of ``src`` onto ``tree``'s points at once.
 
     ``start`` (k, 3): each group's initial translation. Returns ``(R, t, cost_start, cost_end)``
@@ -240,7 +247,8 @@ def _icp(src, group, start, tree, cfg: RefineConfig):
     active = np.ones(k, dtype=bool)
     for _ in range(cfg.iterations):
         rows = active[group]
-        r_new, t_new, n = _batched_kabsch(src[rows], tree.data[j[rows]], group[rows], keep[rows].astype(np.float64), k)
+        r_new, t_new, n = _batched_kabsch(src[rows], tree.data[j[rows]], group[rows], keep[rows].astype(np.float64), k,
+                                          rotate)
         moved = active & (n >= 3)  # groups with too few matches keep their transform and stop
         step = np.abs(t_new - t).max(axis=1)
         r[moved], t[moved] = r_new[moved], t_new[moved]
@@ -421,7 +429,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     The rows of ``candidates`` whose motion is below ``STATIC_M`` are clustered at
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
     ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
-    where it stands (trimmed mean distance) is registered by ICP from rest and from
+    where it stands (trimmed mean distance) is registered by ICP (translations only unless
+    ``search_rotation``) from rest and from
     ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
@@ -476,7 +485,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     ranked = np.argsort(np.stack([_trimmed_cost(tree, src + o, gf, k, cfg)[0] for o in offsets]), axis=0)
     m = SEARCH_RUNS
     starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
-    r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg)
+    r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg,
+                         rotate=cfg.search_rotation)
     best, pick = cost.reshape(m, k).argmin(axis=0), np.arange(k)
     r, t, cost = r.reshape(m, k, 3, 3)[best, pick], t.reshape(m, k, 3)[best, pick], cost.reshape(m, k)[best, pick]
     moved = np.einsum("pij,pj->pi", r[g], p[rows]) + t[g] - p[rows]

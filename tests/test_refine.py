@@ -138,6 +138,35 @@ def test_search_finds_a_small_mover_the_network_left_static():
     np.testing.assert_array_equal(out, net)
 
 
+def walker(rng, leg_angle, n=500, centre=(0.0, 0.0)):
+    """A torso (0.9-1.7 m) over two legs that swing about the hip by +-``leg_angle`` rad."""
+    body = person(rng, n, centre)
+    body = body[body[:, 2] > 0.9]
+    legs = []
+    for side, a in ((-1, leg_angle), (1, -leg_angle)):
+        s = rng.uniform(0, 0.9, n // 4)  # distance down the leg from the hip
+        leg = np.stack([s * np.sin(a), np.full_like(s, side * 0.1), 0.9 - s * np.cos(a)], axis=1)
+        legs.append(leg + rng.normal(0, 0.03, leg.shape) + [centre[0], centre[1], 0.0])
+    return np.vstack([body] + legs)
+
+
+def test_search_fits_a_walker_whose_legs_swing():
+    rng = np.random.default_rng(11)
+    walk = np.array([0.13, 0.0, 0.0])
+    ped_t, ped_t1 = walker(rng, -0.35, centre=(3.0, 4.0)), walker(rng, 0.35, centre=(3.0, 4.0)) + walk
+    xyz_t, xyz_t1 = np.vstack([ped_t, wall(rng)]), np.vstack([ped_t1, wall(rng)])
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    torso = np.flatnonzero(ped_t[:, 2] > 0.95)
+    assert np.median(np.linalg.norm(out[torso] - walk, axis=1)) < 0.04
+    np.testing.assert_array_equal(out[len(ped_t):], 0.0)
+    # A rigid fit turns the walker to follow its legs: refused past max_rotation_deg, or off course.
+    rigid, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search_rotation=True))
+    assert taken == 0 or np.median(np.linalg.norm(rigid[torso] - walk, axis=1)) > np.median(
+        np.linalg.norm(out[torso] - walk, axis=1))
+
+
 def test_search_refuses_a_slide_along_a_line():
     """A rail sampled afresh matches itself shifted along its length: that motion is not observable."""
     rng = np.random.default_rng(8)
@@ -167,7 +196,7 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
                                 dict(start_margin=1.0), dict(start_margin=-0.1), dict(search=1),
                                 dict(search_radius_m=0), dict(search_min_points=0), dict(search_ratio=0),
                                 dict(search_ratio=1.5), dict(search_min_gain_m=-0.01), dict(search_max_motion_m=np.inf),
-                                dict(search_min_cost_spacing=-1)])
+                                dict(search_min_cost_spacing=-1), dict(search_rotation=0)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)

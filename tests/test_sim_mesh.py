@@ -156,8 +156,9 @@ def test_sensor_effects_change_the_sweep_and_are_validated():
     for name in ("grazing_dropout", "dark_dropout", "mixed_pixels"):
         with pytest.raises(ValueError, match=name):
             SensorConfig(**{name: 1.5})
-    with pytest.raises(ValueError, match="range_noise_per_m"):
-        SensorConfig(range_noise_per_m=-1.0)
+    for name in ("range_noise_per_m", "beam_bias", "beam_tilt"):
+        with pytest.raises(ValueError, match=name):
+            SensorConfig(**{name: -1.0})
     with pytest.raises(ValueError, match="style"):
         make_sequence(0, frames=1, style="lego")
 
@@ -165,3 +166,13 @@ def test_sensor_effects_change_the_sweep_and_are_validated():
 def test_ouster_preset():
     cfg = make_sensor("os1_128")
     assert cfg.beams == 128 and cfg.n_rays == 128 * 1024
+
+
+def test_road_texture_is_seen_but_does_not_shake_the_poses():
+    boxes, _ = build_world(8, 2, sensor="vlp32")
+    mesh, _ = build_world(8, 2, sensor="vlp32", style="mesh")
+    np.testing.assert_array_equal(boxes.ego_pose(0.2), mesh.ego_pose(0.2))
+    x, y = np.linspace(0, 20, 2000), np.full(2000, -3.0)
+    texture = mesh.terrain(x, y) - boxes.terrain(x, y)
+    assert 0.002 < texture.std() < 0.02
+    np.testing.assert_array_equal(mesh.terrain.height(x, y), boxes.terrain(x, y))

@@ -33,12 +33,12 @@ SIM_FRAMES = 10
 
 
 # -- stage 1: sequences ---------------------------------------------------------------------------
-def sim_name(split: str, seed: int) -> str:
-    return f"sim-{split}-{seed:07d}"
+def sim_name(split: str, seed: int, style: str = "boxes") -> str:
+    return f"sim-{split}-{seed:07d}" + ("" if style == "boxes" else f"-{style}")
 
 
 def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start: int = 0,
-               progress: bool = True, indices=None, workers: int | None = 1) -> dict:
+               progress: bool = True, indices=None, workers: int | None = 1, style: str = "boxes") -> dict:
     """Render ``count`` sequences of a sim split into ``out_dir/<name>``; returns ``{name: path}``.
 
     ``indices`` (optional) picks sequences of the split by position instead
@@ -50,6 +50,7 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
     A sequence whose manifest exists is not rendered again (the sim is
     deterministic in the seed, so the files would be identical) unless its
     manifest was written by another sim version or holds another frame count.
+    ``style="mesh"`` renders the mesh world (its sequences are named ``...-mesh``).
     """
     from tqdm.auto import tqdm
 
@@ -62,9 +63,11 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
         seeds = split_seeds(split, count, start)
     out, todo = {}, []
     for seed in seeds:
-        name = sim_name(split, seed)
+        name = sim_name(split, seed, style)
         path = Path(out_dir) / name
         meta = {"sim_version": SIM_VERSION, "seed": int(seed), "frames": int(frames)}
+        if style != "boxes":  # box-world manifests keep their old form (and stay valid)
+            meta["style"] = style
         out[name] = path
         if not _cached_sim(path, meta):
             todo.append((path, name, meta))
@@ -109,7 +112,8 @@ def _render_sim(path: Path, name: str, meta: dict) -> None:
     from flowkit.io import write_sequence
     from flowkit.sim import make_sequence
 
-    write_sequence(path, make_sequence(meta["seed"], frames=meta["frames"]), name=name, meta=meta)
+    frames = make_sequence(meta["seed"], frames=meta["frames"], style=meta.get("style", "boxes"))
+    write_sequence(path, frames, name=name, meta=meta)
 
 
 def _cached_sim(path: Path, meta: dict) -> bool:

@@ -81,6 +81,7 @@ class DistillConfig:
     sim_val: int = 2
     sim_test: int = 3
     frames: int = D.SIM_FRAMES        # frames per sim sequence
+    sim_style: str = "boxes"          # sim world: "boxes" or "mesh" (flowkit.sim.meshes)
     workers: int | None = None        # processes rendering sim sequences and preprocessing pairs (None: one per core)
     train_fraction: float = 1.0       # use the first fraction of the train sequences (data scaling)
     teacher: str = "eulerflow"
@@ -132,7 +133,7 @@ def _hash(obj) -> str:
 def gather(cfg: DistillConfig) -> tuple[dict, dict, dict]:
     """Stage 1: ``(train, val, test)`` as ``{name: sequence directory}``."""
     seq_dir = Path(cfg.work) / "sequences"
-    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": cfg.workers}
+    render = {"frames": cfg.frames, "progress": cfg.progress, "workers": cfg.workers, "style": cfg.sim_style}
     if cfg.data is not None:
         found = D.gather_dir(cfg.data)
         names = sorted(found)
@@ -692,6 +693,8 @@ def build_parser():
     p.add_argument("--sim-val", type=int, default=None, help="sim val sequences for validation (default 2)")
     p.add_argument("--sim-test", type=int, default=None, help="sim test sequences for evaluation (default 3)")
     p.add_argument("--frames", type=int, default=None, help=f"frames per sim sequence (default {D.SIM_FRAMES})")
+    p.add_argument("--sim-style", choices=("boxes", "mesh"), default=None,
+                   help="sim world for train, val and test: primitives or procedural meshes (default boxes)")
     p.add_argument("--train-fraction", type=float, default=1.0, help="use the first fraction of the train sequences")
     p.add_argument("--teacher", choices=sorted(TEACHER_CONFIGS), default="eulerflow")
     p.add_argument("--teacher-config", type=json.loads, default=None, help="JSON overrides of the teacher config")
@@ -770,7 +773,7 @@ def config_from_args(args, argv=None) -> DistillConfig:
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     for name, value in (("sim_val", args.sim_val), ("sim_test", args.sim_test), ("frames", args.frames),
-                        ("workers", args.workers)):
+                        ("workers", args.workers), ("sim_style", args.sim_style)):
         if value is not None:
             setattr(cfg, name, value)
     if args.teacher_config is not None:
