@@ -10,8 +10,12 @@ and on the real Argoverse 2 pair:
 - (in ``quality``) EulerFlow quality and time vs its epoch budget, scored during the fit.
 - (in ``quality``) drift of Euler-integrated point tracks on movers over 10+ frames.
 - ``profile``: where the time of one fit goes (cProfile, grouped).
+- ``clips`` (not in the default run): NSFP on every real raw pair and on pair a, through
+  ``flowkit.real_checks``: phantom motion, Chamfer after warping, pair a's score and vehicle speeds.
 
-Usage: ``python benchmarks/teachers.py [profile real quality] [--threads 2] [--json OUT]``.
+Usage: ``python benchmarks/teachers.py [profile real quality] [--threads 2] [--json OUT]
+[--nsfp-config paper|JSON]``; ``--nsfp-config`` sets NSFP fields over the CPU default (``paper``:
+the published dense-cloud settings, ``flowkit.train.teachers.nsfp.PAPER_DENSE``).
 Times are wall-clock on whatever else the machine is running; each table
 also shows a baseline timed in the same run.
 """
@@ -98,7 +102,14 @@ def ef_config(args, **over):
 
 
 def nsfp_config(args, **over):
-    return {"num_threads": args.threads, **(QUICK_NSFP if args.quick else {}), **over}
+    return {"num_threads": args.threads, **(QUICK_NSFP if args.quick else {}), **args.nsfp_config, **over}
+
+
+def nsfp_overrides(text: str) -> dict:
+    """``--nsfp-config``: ``paper`` (the published dense-cloud settings) or a JSON object."""
+    from flowkit.train.teachers.nsfp import PAPER_DENSE
+
+    return dict(PAPER_DENSE) if text == "paper" else json.loads(text)
 
 
 def quality_and_length(args, out):
@@ -287,6 +298,45 @@ def real(args, out):
     out["real"] = rows
 
 
+def nsfp_predict(cfg: dict):
+    """NSFP as a ``predict(pc_t, pc_t1, ego_motion)`` on raw sweeps: ground removed from both clouds
+    (``flowkit.ground``; skipped for a ground-free pair), ``pc_t`` moved by the ego motion, NSFP
+    fitted on what is left; ground rows get the ego motion alone."""
+    from flowkit.ground import ground_mask
+    from flowkit.train.teachers import NSFP
+
+    def build(ground_removed):
+        def predict(pc_t, pc_t1, ego_motion=None):
+            a, b = np.asarray(pc_t[:, :3], np.float64), np.asarray(pc_t1[:, :3], np.float64)
+            T = np.eye(4) if ego_motion is None else ego_motion
+            moved = transform(T, a)
+            flow = moved - a
+            keep_a = np.ones(len(a), bool) if ground_removed else ~ground_mask(a)
+            keep_b = np.ones(len(b), bool) if ground_removed else ~ground_mask(b)
+            flow[keep_a] += NSFP(**cfg).fit(moved[keep_a], b[keep_b])
+            return flow.astype(np.float32)
+        return predict
+    return build
+
+
+def clips(args, out):
+    """NSFP on every real raw pair (phantom motion, Chamfer after warping) and on pair a (score,
+    vehicle speeds): flowkit.real_checks with the same ego motion for every method."""
+    from flowkit import real_checks as rc
+    from flowkit.evaluation import pairs_from_real
+
+    raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
+    labelled = list(pairs_from_real(REAL)) if REAL.exists() else None
+    cfg = nsfp_config(args)
+    t0 = time.perf_counter()
+    label = "(--quick)" if args.quick else json.dumps(args.nsfp_config) if args.nsfp_config else "(CPU default)"
+    results = {f"NSFP {label}":
+               rc.check_method(nsfp_predict(cfg), raw, labelled)}
+    print(f"\n## NSFP on the real pairs ({time.perf_counter() - t0:.0f} s for {len(raw) + bool(labelled)} fits)\n")
+    print(rc.markdown(results))
+    out["clips"] = results
+
+
 def profile(args, out):
     """cProfile of one short EulerFlow fit and one NSFP fit, grouped by where the time goes."""
     from flowkit.train.teachers import NSFP, EulerFlow, prepare_frames
@@ -344,7 +394,7 @@ def profile(args, out):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sections", nargs="*", default=["profile", "real", "quality"],
-                   help="quality (includes the epoch budget, sequence length and tracks), real, profile")
+                   help="quality (includes the epoch budget, sequence length and tracks), real, profile, clips")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 20])
@@ -354,13 +404,15 @@ def main(argv=None):
     p.add_argument("--real-runs", type=int, default=1)
     p.add_argument("--json", default=None, help="also write all results here")
     p.add_argument("--quick", action="store_true", help="tiny teacher configs: checks the script runs, numbers mean nothing")
+    p.add_argument("--nsfp-config", type=nsfp_overrides, default={},
+                   help="NSFP settings over the CPU default: 'paper' or a JSON object, e.g. '{\"lr\": 0.003}'")
     args = p.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
     out = {"args": vars(args)}
     for s in args.sections:
-        {"quality": quality_and_length, "real": real, "profile": profile}[s](args, out)
+        {"quality": quality_and_length, "real": real, "profile": profile, "clips": clips}[s](args, out)
         if args.json:  # after every section, so a long run keeps what it has
             Path(args.json).write_text(json.dumps(out, indent=1, default=float))
 

@@ -92,6 +92,19 @@ def test_nsfp_nan_rows_and_bad_input():
         NSFP(**SMALL).fit(pc0, np.full((4, 3), np.nan))
 
 
+def test_nsfp_paper_settings_use_every_point():
+    from flowkit.train.teachers.nsfp import PAPER_DENSE
+
+    clouds, gts = box_scene(2, n_bg=300, n_box=80)
+    cfg = {**PAPER_DENSE, **SMALL, "max_iters": 3}
+    m = NSFP(**cfg)
+    flow = m.fit(clouds[0], clouds[1])
+    assert np.isfinite(flow).all() and m.stats_["iterations"] == 3
+    assert m.config.sample is None and m.config.lr == 3e-3 and m.config.max_iters == 3
+    with pytest.raises(ValueError, match=r"\.sample must be"):
+        NSFP(**{**cfg, "sample": 0})
+
+
 def test_best_keeper_restores_best_weights_and_stops():
     net = mlp(3, 4, 1)
     keeper = BestKeeper(net, patience=2, min_delta=0.0)

@@ -38,15 +38,21 @@ class NSFPConfig:
     patience: int = 100           # iterations without EMA improvement before stopping
     min_delta: float = 5e-5
     ema: float = 0.9              # smoothing of the subsampled loss for early stopping
-    sample: int = 4096            # points per cloud per iteration for the losses
+    sample: int | None = 4096     # points per cloud per iteration for the losses (None: every point)
     truncate: float = TRUNCATE
     seed: int = 0
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
 
     def __post_init__(self):
-        check_config(self, counts=("width", "depth", "max_iters", "patience", "sample"),
-                     positive=("lr", "truncate"), non_negative=("min_delta",), fractions=("ema",))
+        counts = ("width", "depth", "max_iters", "patience") + (() if self.sample is None else ("sample",))
+        check_config(self, counts=counts, positive=("lr", "truncate"), non_negative=("min_delta",), fractions=("ema",))
+
+
+# The published settings for dense clouds (every point, Argoverse): Adam at 3e-3, up to 5000
+# iterations, early stopping after 100 without a 1e-4 gain of the (full, hence unsmoothed) loss.
+# Beside the CPU default: NSFP(**PAPER_DENSE), or --teacher-config with these values.
+PAPER_DENSE = dict(width=128, depth=8, lr=3e-3, max_iters=5000, patience=100, min_delta=1e-4, ema=0.0, sample=None)
 
 
 def check_config(cfg, counts=(), positive=(), non_negative=(), fractions=()) -> None:
@@ -136,11 +142,12 @@ class NSFP:
         ema = None
         bar = progress(cfg.max_iters, "NSFP", cfg.progress)
         t_setup = time.perf_counter() - t0
+        n = cfg.sample if cfg.sample is not None else max(len(src), len(dst))
         for _ in range(cfg.max_iters):
-            x = source.sample(cfg.sample, rng)
+            x = source.sample(n, rng)
             moved = x + fwd(x)
             back = moved + rev(moved)
-            loss = truncated_chamfer(moved, target, target.sample(cfg.sample, rng), cfg.truncate) \
+            loss = truncated_chamfer(moved, target, target.sample(n, rng), cfg.truncate) \
                 + truncated_chamfer(back, source, x, cfg.truncate)
             opt.zero_grad(set_to_none=True)
             loss.backward()
