@@ -1,0 +1,49 @@
+"""benchmarks/realism.py and benchmarks/teacher_refine.py: their statistics on small inputs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scripts import load_script
+
+pytest.importorskip("scipy")
+
+
+def _frame(style):
+    from flowkit.sim import make_sequence
+
+    return make_sequence(3, frames=1, sensor="vlp32", style=style)[0]
+
+
+def test_vehicle_points_sit_on_box_faces_in_the_box_world_and_inside_them_in_the_mesh_world():
+    pytest.importorskip("trimesh")
+    pytest.importorskip("embreex")
+    realism = load_script("benchmarks/realism.py")
+    from flowkit.sim import CLASS_NAMES
+
+    stats = {}
+    for style in ("boxes", "mesh"):
+        f = _frame(style)
+        vehicle = np.array([CLASS_NAMES[int(c)] in realism.VEHICLES for c in f.boxes[:, 7]])
+        stats[style] = realism.sweep_stats(f.points, f.boxes, vehicle)
+    for s in stats.values():
+        assert s["points"] > 1000 and 0.2 < s["ground"] < 0.7 and s["vehicles"] > 3
+        assert all(0 < v < 0.5 for v in s["spacing"])
+    assert stats["boxes"]["on_box"] > 0.2          # box-world cars are their labels
+    assert stats["mesh"]["on_box"] < 0.05          # mesh bodies sit inside them
+    assert stats["mesh"]["roughness"] > stats["boxes"]["roughness"]
+
+
+def test_box_gap_is_the_distance_to_the_nearest_face():
+    realism = load_script("benchmarks/realism.py")
+    box = np.array([0.0, 0.0, 1.0, 4.0, 2.0, 2.0, 0.0])
+    pts = np.array([[1.9, 0.0, 1.0], [0.0, 0.7, 1.0], [0.0, 0.0, 1.8]])
+    np.testing.assert_allclose(realism._box_gap(pts, box), [0.1, 0.3, 0.2], atol=1e-12)
+
+
+def test_teacher_refine_runs_and_prints_both_rows(capsys):
+    pytest.importorskip("torch")
+    load_script("benchmarks/teacher_refine.py").main(
+        ["nsfp", "--val", "1", "--frames", "2", "--config", '{"max_iters": 3, "sample": 256, "width": 16, "depth": 2}'])
+    out = capsys.readouterr().out
+    assert "| teacher |" in out and "| teacher + gate, refinement, search |" in out
