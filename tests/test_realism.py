@@ -1,4 +1,4 @@
-"""benchmarks/realism.py and benchmarks/teacher_refine.py: their statistics on small inputs."""
+"""benchmarks/realism.py and benchmarks/teacher_table.py: their statistics on small inputs."""
 from __future__ import annotations
 
 import numpy as np
@@ -41,9 +41,13 @@ def test_box_gap_is_the_distance_to_the_nearest_face():
     np.testing.assert_allclose(realism._box_gap(pts, box), [0.1, 0.3, 0.2], atol=1e-12)
 
 
-def test_teacher_refine_runs_and_prints_both_rows(capsys):
+def test_teacher_table_runs_and_prints_every_row(capsys):
     pytest.importorskip("torch")
-    load_script("benchmarks/teacher_refine.py").main(
-        ["nsfp", "--val", "1", "--frames", "2", "--config", '{"max_iters": 3, "sample": 256, "width": 16, "depth": 2}'])
+    load_script("benchmarks/teacher_table.py").main(
+        ["--split", "val", "--start", "0", "--sequences", "1", "--frames", "3", "--nsfp-every", "2",
+         "--config", "nsfp", '{"max_iters": 3, "sample": 256, "width": 16, "depth": 2}',
+         "--config", "eulerflow", '{"max_epochs": 1, "sample": 256, "width": 16, "depth": 2}'])
     out = capsys.readouterr().out
-    assert "| teacher |" in out and "| teacher + gate, refinement, search |" in out
+    for row in ("| NSFP | 1 |", "| NSFP + steps | 1 |", "| EulerFlow | 1 |", "| EulerFlow + steps | 1 |",
+                "| nearest neighbour | 1 |", "| EulerFlow | 2 |", "| zero flow | 2 |"):
+        assert row in out, row
