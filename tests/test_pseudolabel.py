@@ -61,6 +61,21 @@ def test_key_changes_with_config_and_input():
         pl.label_key(NSFP(num_threads=2, progress=True), frames, GroundConfig())
 
 
+def test_labels_with_the_runtime_steps_go_through_the_store(tmp_path):
+    from flowkit.train.teachers import NSFP
+
+    frames, _ = ego_frames(3)
+    small = dict(width=16, depth=2, max_iters=3, sample=256, num_threads=1)
+    plain, stepped = NSFP(**small), NSFP(**small, steps=True)
+    assert pl.label_key(plain, frames, GroundConfig()) != pl.label_key(stepped, frames, GroundConfig())
+    assert pl.label_sequence("s", frames, stepped, tmp_path) == "labelled"
+    assert pl.label_sequence("s", frames, NSFP(**stepped.config_dict()), tmp_path) == "skipped"
+    with np.load(tmp_path / "s" / "000000.npz") as d:
+        assert json.loads(str(d["teacher"]))["steps"] is True
+    with pytest.raises(pl.LabelMismatchError):
+        pl.label_sequence("s", frames, plain, tmp_path)
+
+
 def test_other_config_is_never_reused_silently(tmp_path):
     frames, _ = ego_frames(3)
     pl.label_sequence("s", frames, CountingTeacher((0.2, 0, 0)), tmp_path)

@@ -105,6 +105,38 @@ def test_nsfp_paper_settings_use_every_point():
         NSFP(**{**cfg, "sample": 0})
 
 
+@pytest.mark.parametrize("teacher", [NSFP, EulerFlow])
+def test_steps_off_keep_the_label_config_and_on_add_their_settings(teacher):
+    from dataclasses import asdict
+
+    off = teacher().config_dict()
+    assert "steps" not in off and "refine_settings" not in off  # earlier label stores keep their keys
+    assert off == {k: v for k, v in asdict(teacher().config).items() if k != "steps"}
+    on = teacher(steps=True).config_dict()
+    assert on["steps"] is True and "refine_settings" in on and "gate_settings" in on
+    assert teacher(**on).config_dict() == on  # a stored config builds the same teacher
+    with pytest.raises(ValueError, match=r"\.steps must be"):
+        teacher(steps="yes")
+
+
+def test_nsfp_with_steps_runs_the_runtime_steps_on_its_output(monkeypatch):
+    from flowkit.train.teachers import nsfp
+
+    calls = []
+
+    def spy(a, b, motion):
+        calls.append((len(a), len(b)))
+        return np.zeros_like(motion)
+
+    monkeypatch.setattr(nsfp, "runtime_steps", spy)
+    clouds, _ = box_scene(2, n_bg=200, n_box=50)
+    pc0 = clouds[0].copy()
+    pc0[3] = np.nan
+    flow = NSFP(**SMALL, max_iters=3, sample=256, steps=True).fit(pc0, clouds[1])
+    assert calls == [(len(pc0) - 1, len(clouds[1]))]  # finite rows of both clouds
+    assert np.isnan(flow[3]).all() and np.array_equal(np.delete(flow, 3, axis=0), np.zeros((len(pc0) - 1, 3)))
+
+
 def test_best_keeper_restores_best_weights_and_stops():
     net = mlp(3, 4, 1)
     keeper = BestKeeper(net, patience=2, min_delta=0.0)
@@ -259,8 +291,11 @@ def test_valid_configs_are_kept_as_given():
 
     from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
 
-    assert NSFP(lr=1, num_threads=None).config_dict() == {**asdict(NSFPConfig()), "lr": 1, "num_threads": None}
-    assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**asdict(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}
+    def stored(config):  # "steps" is left out while off (see the test above)
+        return {k: v for k, v in asdict(config).items() if k != "steps"}
+
+    assert NSFP(lr=1, num_threads=None).config_dict() == {**stored(NSFPConfig()), "lr": 1, "num_threads": None}
+    assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**stored(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}
 
 
 def test_model_teacher_labels_match_the_model_on_each_pair(tmp_path):

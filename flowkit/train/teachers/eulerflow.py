@@ -26,7 +26,7 @@ the CPU budget allows tens of epochs, not a thousand (docs/teachers.md).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -35,7 +35,8 @@ from flowkit.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
 from .nsfp import check_config
-from .prior import BestKeeper, batched, mlp, progress, seeded, torch_threads
+from .prior import (STEPS_DERIVED, BestKeeper, batched, mlp, progress, runtime_steps, seeded, steps_config_dict,
+                    torch_threads)
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,7 @@ class EulerFlowConfig:
     seed: int = 0
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
+    steps: bool = False           # then the runtime's gate, refinement and search on each pair (prior.runtime_steps)
 
     def __post_init__(self):
         check_config(self, counts=("width", "depth", "window", "max_epochs", "patience", "sample"),
@@ -73,11 +75,11 @@ class EulerFlow:
     name = "eulerflow"
 
     def __init__(self, **config):
-        self.config = EulerFlowConfig(**config)
+        self.config = EulerFlowConfig(**{k: v for k, v in config.items() if k not in STEPS_DERIVED})
         self.net_ = None
 
     def config_dict(self) -> dict:
-        return asdict(self.config)
+        return steps_config_dict(self.config)
 
     # -- time ---------------------------------------------------------------
     @staticmethod
@@ -116,6 +118,9 @@ class EulerFlow:
         self.times_ = self._normalized_times(len(arrays), timestamps)
         with torch_threads(cfg.num_threads):
             flows = self._fit([a[k] for a, k in zip(arrays, keeps)], callback)
+        if cfg.steps:
+            flows = [runtime_steps(a[k], b[kb], f) for a, k, b, kb, f in
+                     zip(arrays[:-1], keeps[:-1], arrays[1:], keeps[1:], flows)]
         out = []
         for a, k, f in zip(arrays[:-1], keeps[:-1], flows):
             full = np.full(a.shape, np.nan, dtype=np.float32)

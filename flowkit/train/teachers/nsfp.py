@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import numbers
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -26,7 +26,8 @@ import torch
 from flowkit.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
-from .prior import BestKeeper, batched, mlp, progress, seeded, torch_threads
+from .prior import (STEPS_DERIVED, BestKeeper, batched, mlp, progress, runtime_steps, seeded, steps_config_dict,
+                    torch_threads)
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class NSFPConfig:
     seed: int = 0
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
+    steps: bool = False           # then the runtime's gate, refinement and search (prior.runtime_steps)
 
     def __post_init__(self):
         counts = ("width", "depth", "max_iters", "patience") + (() if self.sample is None else ("sample",))
@@ -90,7 +92,7 @@ def check_config(cfg, counts=(), positive=(), non_negative=(), fractions=()) -> 
             bad(f.name, v, "an int >= 0")
         elif f.name == "num_threads" and not (v is None or (is_int(v) and v >= 1)):
             bad(f.name, v, "None or an int >= 1")
-        elif f.name == "progress" and not isinstance(v, bool):
+        elif f.name in ("progress", "steps") and not isinstance(v, bool):
             bad(f.name, v, "true or false")
 
 
@@ -106,10 +108,10 @@ class NSFP:
     name = "nsfp"
 
     def __init__(self, **config):
-        self.config = NSFPConfig(**config)
+        self.config = NSFPConfig(**{k: v for k, v in config.items() if k not in STEPS_DERIVED})
 
     def config_dict(self) -> dict:
-        return asdict(self.config)
+        return steps_config_dict(self.config)
 
     def fit(self, pc_t, pc_t1) -> np.ndarray:
         cfg = self.config
@@ -125,6 +127,8 @@ class NSFP:
         src = src_all[keep]
         with torch_threads(cfg.num_threads):
             flow[keep] = self._fit(src, dst)
+        if cfg.steps:
+            flow[keep] = runtime_steps(src, dst, flow[keep])
         return flow
 
     def _fit(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:

@@ -21,6 +21,37 @@ def mlp(in_dim: int, width: int = 128, depth: int = 8, out_dim: int = 3) -> nn.S
     return nn.Sequential(*layers)
 
 
+# Keys that config_dict() adds when the runtime's steps are on; constructors accept them back.
+STEPS_DERIVED = ("refine_settings", "gate_settings")
+
+
+def steps_config_dict(config) -> dict:
+    """A teacher's label config. Without ``steps`` it is exactly what it was before the option
+    existed (so earlier label stores keep their keys); with them, the steps' settings are part of
+    it, so labels made by another version of the steps are not reused."""
+    from dataclasses import asdict
+
+    out = asdict(config)
+    if not out.pop("steps"):
+        return out
+    from flowkit.gate import GateConfig
+    from flowkit.refine import RefineConfig
+
+    return {**out, "steps": True, "refine_settings": asdict(RefineConfig()), "gate_settings": asdict(GateConfig())}
+
+
+def runtime_steps(xyz_t: np.ndarray, xyz_t1: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """A teacher's motion of one pair after the runtime's steps after the network: the static gate,
+    the rigid refinement and the search for small movers (:func:`flowkit.refine.after_network`,
+    default settings). Both clouds finite, ground removed, in one frame with z up."""
+    from flowkit.gate import GateConfig
+    from flowkit.refine import RefineConfig, after_network
+
+    out, _, _ = after_network(xyz_t, xyz_t1, np.asarray(motion, np.float32), np.ones(len(xyz_t), bool),
+                              GateConfig(), RefineConfig(), {})
+    return out
+
+
 def available_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
