@@ -176,3 +176,11 @@ def test_road_texture_is_seen_but_does_not_shake_the_poses():
     texture = mesh.terrain(x, y) - boxes.terrain(x, y)
     assert 0.002 < texture.std() < 0.02
     np.testing.assert_array_equal(mesh.terrain.height(x, y), boxes.terrain(x, y))
+
+
+def test_without_the_mesh_extra_the_error_names_it(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "embreex", None)  # as if not installed
+    with pytest.raises(ImportError, match=r"flowkit\[mesh\]"):
+        make_sequence(0, frames=1, sensor="vlp16", style="mesh")

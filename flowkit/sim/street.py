@@ -181,6 +181,12 @@ class StreetWorld:
             self.terrain.roughen(mesh_rng, amplitude=mesh_rng.uniform(0.004, 0.012))
 
     def _attach_meshes(self, rng):
+        try:
+            import embreex  # noqa: F401
+            import trimesh  # noqa: F401
+        except ImportError as exc:
+            raise ImportError(f"style='mesh' needs the mesh extra (trimesh, embreex): pip install 'flowkit[mesh]' "
+                              f"({exc})") from exc
         from flowkit.sim.meshes import actor_mesh
 
         for a in self.actors:
