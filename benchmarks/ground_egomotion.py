@@ -181,12 +181,12 @@ def clips_section(methods):
     if path.exists():
         with np.load(path) as d:
             pts, boxes = d["points"][:, :3].astype(np.float64), d["boxes"]
-        inside = np.zeros(len(pts), bool)
-        for x, y, z, length, width, h, yaw in boxes:
-            c, s = np.cos(yaw), np.sin(yaw)
-            dx, dy = pts[:, 0] - x, pts[:, 1] - y
-            inside |= ((np.abs(c * dx + s * dy) < length / 2) & (np.abs(-s * dx + c * dy) < width / 2)
-                       & (pts[:, 2] > z - h / 2 + 0.3) & (pts[:, 2] < z + h / 2))
+        from flowkit.trackflow.boxes import Boxes
+
+        upper = np.array(boxes[:, :7], np.float64)
+        upper[:, 2] += 0.15  # each box without its lowest 0.3 m
+        upper[:, 5] -= 0.3
+        inside = Boxes.from_params(upper).contains(pts).any(axis=1)
         print(f"\nAV2 sweep with {len(boxes)} labelled boxes: share of the {inside.sum()} points inside a box "
               "and 0.3 m or more above its bottom that are called ground (ideal 0)")
         for name, fn in methods.items():

@@ -40,23 +40,13 @@ VEHICLES = ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "BOX_TRUCK", "TRUCK", "VE
 BINS = ((0, 10), (10, 20), (20, 35))
 
 
-def _inside(xyz, box):
-    x, y, z, length, width, h, yaw = box[:7]
-    c, s = np.cos(yaw), np.sin(yaw)
-    dx, dy = xyz[:, 0] - x, xyz[:, 1] - y
-    return ((np.abs(c * dx + s * dy) <= length / 2) & (np.abs(-s * dx + c * dy) <= width / 2)
-            & (np.abs(xyz[:, 2] - z) <= h / 2))
-
-
 def _shape(xyz, k=16):
     """Planarity and scattering per point from its k nearest neighbours."""
-    from scipy.spatial import cKDTree
+    from flowkit.real_checks import local_shape
 
     if len(xyz) <= k:
         return np.zeros(0), np.zeros(0)
-    _, i = cKDTree(xyz).query(xyz, k=k)
-    nb = xyz[i] - xyz[i].mean(axis=1, keepdims=True)
-    w = np.clip(np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb)), 0, None)  # ascending
+    w = np.clip(local_shape(xyz, k)[1], 0, None)  # ascending
     top = np.maximum(w[:, 2], 1e-12)
     return (w[:, 1] - w[:, 0]) / top, w[:, 0] / top
 
@@ -89,6 +79,7 @@ def sweep_stats(points, boxes=None, vehicle=None) -> dict:
     from scipy.spatial import cKDTree
 
     from flowkit.ground import ground_mask
+    from flowkit.trackflow.boxes import Boxes
 
     xyz = np.asarray(points[:, :3], np.float64)
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
@@ -106,11 +97,12 @@ def sweep_stats(points, boxes=None, vehicle=None) -> dict:
     if boxes is not None and len(boxes):
         counts = {b: [] for b in BINS}
         veh_pts = []
-        for box, is_vehicle in zip(boxes, vehicle):
+        members = Boxes.from_params(np.asarray(boxes)[:, :7]).contains(xyz)
+        for m, (box, is_vehicle) in enumerate(zip(boxes, vehicle)):
             if not is_vehicle:
                 continue
             d = np.hypot(box[0], box[1])
-            inside = _inside(xyz, box) & ~g
+            inside = members[:, m] & ~g
             for a, b in BINS:
                 if a <= d < b:
                     counts[(a, b)].append(int(inside.sum()))
@@ -140,11 +132,17 @@ def real_sweeps(rig):
                 yield file, d[key], None, None
 
 
-def sim_sweeps(preset, style, seeds):
+def sim_sweeps(preset, style, seeds, cpu_s=None):
+    """Frame 0 of ``seeds`` VAL streets; ``cpu_s`` (a list) collects each one's rendering CPU seconds."""
+    import time
+
     from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 
     for seed in split_seeds("val", seeds):
+        t0 = time.process_time()
         f = make_sequence(seed, frames=1, sensor=preset, style=style)[0]
+        if cpu_s is not None:
+            cpu_s.append(time.process_time() - t0)
         boxes = f.boxes  # x y z (box centre) l w h yaw class track, ego frame
         vehicle = np.array([CLASS_NAMES[int(c)] in VEHICLES for c in boxes[:, 7]])
         yield f"seed {seed}", f.points, boxes, vehicle
@@ -160,9 +158,12 @@ def part1(seeds):
           "ground roughness (cm) | vehicles | points per vehicle 0-10 / 10-20 / 20-35 m | vehicle point to box face, "
           "median (cm) | vehicle points within 3 cm of a box face |")
     print("|---|---|---:|---:|---|---:|---:|---:|---:|---|---:|---:|")
+    render_cpu = []
     for rig in RIGS:
         groups = [("real", list(real_sweeps(rig)))]
-        groups += [(f"sim {style}", list(sim_sweeps(rig[1], style, seeds))) for style in ("boxes", "mesh")]
+        cpu = {style: [] for style in ("boxes", "mesh")}
+        groups += [(f"sim {style}", list(sim_sweeps(rig[1], style, seeds, cpu[style]))) for style in cpu]
+        render_cpu.append((rig[0], {style: float(np.median(v)) for style, v in cpu.items()}))
         for label, sweeps in groups:
             if not sweeps:
                 print(f"| {rig[0]} | {label} | (not found) |" + " |" * 9)
@@ -181,6 +182,8 @@ def part1(seeds):
                   f"{spacing} | {_fmt(mean('planarity'))} | {100 * mean('scattered'):.0f} % | "
                   f"{_fmt(100 * mean('roughness'), 1)} | {n_veh} | {veh} | {_fmt(100 * mean('box_gap'), 1)} | "
                   f"{_fmt(100 * mean('on_box'), 0)} % |", flush=True)
+    print("\nRendering one frame, median CPU seconds (one sequence of one frame per VAL street): "
+          + "; ".join(f"{rig} boxes {c['boxes']:.2f}, mesh {c['mesh']:.2f}" for rig, c in render_cpu))
 
 
 def part2(model, pairs, frames):

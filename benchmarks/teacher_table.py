@@ -7,9 +7,10 @@ Each sequence of the split is labelled by each teacher as the distillation pipel
 (``flowkit.train.teachers.label_frames`` with ``flowkit.train.distill.TEACHER_CONFIGS``, overridden
 per teacher by ``--config nsfp '{"lr": 0.003}'``): EulerFlow on the whole sequence, NSFP on every
 ``--nsfp-every``-th pair (a fit per pair is its cost). The same labels then go through the static
-gate, the rigid refinement and the search for small movers (``flowkit.refine.after_network``,
-default settings) as ``predict`` runs them on a network's output: in frame t+1's coordinates,
-candidates the non-ground points of frame t. Every row is scored on the same pairs (those NSFP
+gate, the rigid refinement and the search for small movers: ``runtime_steps`` of
+``flowkit.train.teachers.prior``, what a teacher with ``steps=True`` runs, here in frame t+1's
+coordinates on frame t's non-ground points (the teacher option runs it in the sequence's common
+frame, one rigid motion away). Every row is scored on the same pairs (those NSFP
 was fitted on), non-ground points, mean Dynamic Normalized EPE and per class; EulerFlow is also
 scored on all pairs. CPU seconds per frame are the teachers' own, one torch thread.
 
@@ -30,12 +31,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def after_steps(frames, flows):
-    """``flows`` (AV2 convention, one per pair of ``frames``) after the gate, refinement and search."""
+    """``flows`` (AV2 convention, one per pair of ``frames``) after the gate, refinement and search:
+    the teachers' own ``runtime_steps``, on frame t's non-ground points in frame t+1's coordinates."""
     from flowkit.frame import ego_motion
-    from flowkit.gate import GateConfig
     from flowkit.geometry import transform
     from flowkit.ground import ground_mask
-    from flowkit.refine import RefineConfig, after_network
+    from flowkit.train.teachers.prior import runtime_steps
 
     out = []
     for t, flow in enumerate(flows):
@@ -43,8 +44,8 @@ def after_steps(frames, flows):
         p = f0.xyz.astype(np.float64)
         a = transform(ego_motion(f0, f1), p)
         motion = np.nan_to_num(flow - (a - p)).astype(np.float32)
-        b = f1.xyz[~ground_mask(f1.xyz)].astype(np.float64)
-        motion, _, _ = after_network(a, b, motion, ~ground_mask(p), GateConfig(), RefineConfig(), {})
+        keep = ~ground_mask(p)
+        motion[keep] = runtime_steps(a[keep], f1.xyz[~ground_mask(f1.xyz)].astype(np.float64), motion[keep])
         out.append((a - p + motion).astype(np.float32))
     return out
 

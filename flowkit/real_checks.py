@@ -126,6 +126,19 @@ def phantom_check(flow: np.ndarray, pair: RawPair, *, threshold_m: float = PHANT
             "chamfer_m": float(d_flow.mean()), "chamfer_ego_m": float(d_ego.mean())}
 
 
+def local_shape(xyz: np.ndarray, k: int, radius: float = np.inf):
+    """Principal axes of each point's ``k`` nearest neighbours (needs scipy): ``(rows, values,
+    vectors)`` for the rows whose neighbours all lie within ``radius``; ``values`` (R, 3) ascending,
+    ``vectors`` (R, 3, 3) with the matching axes in columns (column 0 is the surface normal)."""
+    from scipy.spatial import cKDTree
+
+    d, i = cKDTree(xyz).query(xyz, k=k, distance_upper_bound=radius)
+    rows = np.flatnonzero(np.isfinite(d).all(axis=1))
+    nb = xyz[i[rows]] - xyz[i[rows]].mean(axis=1, keepdims=True)
+    values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return rows, values, vectors
+
+
 def surface_shape(xyz: np.ndarray, *, radius: float = 0.5, k: int = 12, column_m: float = 4.0):
     """Label-free ground reference of a raw street sweep (needs scipy).
 
@@ -135,17 +148,13 @@ def surface_shape(xyz: np.ndarray, *, radius: float = 0.5, k: int = 12, column_m
     same neighbourhood test whose surface normal is within 30 degrees of horizontal and which
     stand 0.3 m or more above that lowest point. Sparse points (far rings) are in neither.
     """
-    from scipy.spatial import cKDTree
-
     xyz = np.asarray(xyz[:, :3], np.float64)
     road = np.zeros(len(xyz), bool)
     vertical = np.zeros(len(xyz), bool)
     if len(xyz) <= k:
         return road, vertical
-    d, i = cKDTree(xyz).query(xyz, k=k, distance_upper_bound=radius)
-    ok = np.flatnonzero(np.isfinite(d).all(axis=1))
-    nb = xyz[i[ok]] - xyz[i[ok]].mean(axis=1, keepdims=True)
-    normal_z = np.abs(np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, 2, 0])
+    ok, _, vectors = local_shape(xyz, k, radius)
+    normal_z = np.abs(vectors[:, 2, 0])
     _, col = np.unique(np.floor(xyz[:, :2] / column_m).astype(np.int64), axis=0, return_inverse=True)
     col = col.ravel()
     low = np.full(col.max() + 1, np.inf)

@@ -113,6 +113,15 @@ def test_mesh_flow_labels_land_on_the_actor_at_the_next_time():
     assert checked >= 2
 
 
+def test_parked_and_standing_actors_have_exactly_zero_motion():
+    f0 = _mesh_world_frames()[0]
+    world, _ = build_world(4, 2, sensor="vlp32", style="mesh", noise=False)
+    still = [a.track_id for a in world.actors if a.mesh is not None and not hasattr(a.motion, "arc")]
+    sel = np.isin(f0.instance, still)
+    assert sel.sum() > 50
+    assert np.all(f0.flow_compensated[sel] == 0.0)
+
+
 def test_walkers_limbs_move_apart_from_their_torso():
     world, cfg = build_world(4, 2, sensor="vlp32", style="mesh", noise=False)
     f0 = _mesh_world_frames()[0]

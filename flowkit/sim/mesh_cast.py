@@ -109,4 +109,8 @@ def part_motion(actor, P0: np.ndarray, P1: np.ndarray, t0: float, t1: float) -> 
     m = actor.mesh
     T0 = P0 @ m.part_transforms(arc_length(actor.motion, t0))
     T1 = P1 @ m.part_transforms(arc_length(actor.motion, t1))
-    return T1 @ np.linalg.inv(T0)
+    M = T1 @ np.linalg.inv(T0)
+    # A part that did not move (a parked car, a standing walker) gets exactly zero motion, as in
+    # the box world, not the rounding error of T1 @ inv(T0).
+    M[np.all(T0 == T1, axis=(1, 2))] = np.eye(4)
+    return M

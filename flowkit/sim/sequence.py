@@ -209,7 +209,7 @@ def _render_frame(world, cfg, dirs_sensor, E0, E1, A0, A1, t, rng, cull: bool = 
             part = meshes.part[hit_face[sel]] if hit_face is not None else np.zeros(sel.sum(), int)
             for p in np.unique(part):
                 rows = np.flatnonzero(sel)[part == p]
-                if not np.allclose(M[p], np.eye(4), atol=0, rtol=0):
+                if not np.array_equal(M[p], np.eye(4)):
                     qw[rows] = rotate(pw[rows], M[p][:3, :3]) + M[p][:3, 3]
             continue
         if np.array_equal(A0[a], A1[a]):
