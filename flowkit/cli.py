@@ -66,9 +66,12 @@ def main(argv=None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
+    except (ValueError, TypeError, OSError) as exc:  # bad input, a missing file, a path that is a directory, ...
         print(f"flowkit {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:  # a missing optional dependency: the message names the extra
+        print(f"flowkit {args.command}: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"flowkit {args.command}: interrupted", file=sys.stderr)
         return 130

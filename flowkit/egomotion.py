@@ -37,6 +37,11 @@ from flowkit.geometry import as_points, as_rigid, finite_rows, xyz32
 from flowkit.ground import ground_mask
 
 
+class DegenerateEgoMotionWarning(UserWarning):
+    """The clouds do not constrain every direction of the motion (a plane, a line, a corridor):
+    the estimate along that direction is a guess. :meth:`flowkit.Estimator.predict` warns with it."""
+
+
 @dataclass(frozen=True)
 class EgoMotionInfo:
     """Diagnostics of one estimate."""

@@ -27,7 +27,8 @@ What ``predict`` does, in order (every stage is a plain function in
 8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows
-   (so are float64 values beyond float32's range, which become inf).
+   (so are float64 values beyond float32's range, which become inf, and rows whose
+   flow would overflow float32).
 
 ``predict`` is safe to call from several threads at once: the onnxruntime
 session is shared (onnxruntime allows concurrent ``run`` calls) and nothing
@@ -69,7 +70,7 @@ def session_options(num_threads: int | None = None, allow_spinning: bool = False
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
     so.inter_op_num_threads = 1
-    so.log_severity_level = 3  # onnxruntime warnings would otherwise go to stderr of the host application
+    so.log_severity_level = 4  # onnxruntime would log to the host application's stderr; its errors reach the caller as exceptions
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     return so
 
@@ -101,6 +102,27 @@ def open_session(path, *, num_threads: int | None = None, allow_spinning: bool =
     return sess, meta
 
 
+def check_graph(run, grid: pp.Grid, path) -> None:
+    """Run a model once on the first and the last pillar of its metadata's grid.
+
+    ``run(xyz)`` gives the network's (N, 3) flow of an (N, 3) cloud paired with itself. A graph
+    built for a smaller grid than its metadata describes would otherwise load and then fail
+    inside onnxruntime on the first real cloud; this names the file at load instead.
+    """
+    sx, sy = grid.pillar_size
+    z = 0.5 * (grid.z_range[0] + grid.z_range[1])
+    corners = np.array([[grid.x_range[0] + sx / 2, grid.y_range[0] + sy / 2, z],
+                        [grid.x_range[1] - sx / 2, grid.y_range[1] - sy / 2, z]], np.float32)
+    try:
+        out = run(corners)
+    except Exception as exc:  # onnxruntime's own error types
+        raise ValueError(f"{path}: the network does not run on the {grid.nx}x{grid.ny}-pillar grid its flowkit "
+                         f"metadata describes (graph and metadata disagree): {exc}") from None
+    if getattr(out, "shape", None) != (2, 3):
+        raise ValueError(f"{path}: the network returned shape {getattr(out, 'shape', None)} for 2 points, "
+                         "expected (2, 3) (graph and metadata disagree)")
+
+
 @dataclass
 class Prediction:
     """Everything ``predict_details`` knows about one pair. Arrays have one row per row of ``pc_t``.
@@ -108,7 +130,7 @@ class Prediction:
     - ``flow`` (N, 3) float32: ``ego_flow + object_flow``, what ``predict`` returns
     - ``ego_flow`` (N, 3) float32: ``T p - p`` (zeros when ``ego_motion`` is None)
     - ``object_flow`` (N, 3) float32: network output; 0 for ground and out-of-range rows
-    - ``valid`` (N,) bool: x, y, z finite (invalid rows are NaN in all three flows)
+    - ``valid`` (N,) bool: x, y, z and the flow finite in float32 (invalid rows are NaN in all three flows)
     - ``ground`` (N,) bool: removed as ground (all False when the model keeps ground)
     - ``in_range`` (N,) bool: inside the model's grid after ego compensation
     - ``predicted`` (N,) bool: rows the network saw (valid, in range, not ground)
@@ -118,6 +140,8 @@ class Prediction:
       refine with ``refine``)
     - ``refined_clusters``: clusters whose rigid fit replaced the network's motion (0 without ``refine``)
     - ``gated_clusters``: clusters whose motion the static gate set to zero (0 without ``static_gate``)
+    - ``ego_info``: the :class:`flowkit.egomotion.EgoMotionInfo` of ``ego_motion="estimate"`` (else None);
+      when its ``degenerate`` is set, ``predict`` has also warned with ``DegenerateEgoMotionWarning``
     """
 
     flow: np.ndarray
@@ -131,6 +155,7 @@ class Prediction:
     timings_ms: dict = field(default_factory=dict)
     refined_clusters: int = 0
     gated_clusters: int = 0
+    ego_info: object = None
 
 
 class Estimator:
@@ -173,6 +198,8 @@ class Estimator:
             )
         self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
         self.num_threads = num_threads
+        check_graph(lambda xyz: self.session.run(None, pp.prepare_pair(xyz, xyz, self.grid, remove_ground=False)
+                                                 .arrays())[0], self.grid, self.path)
 
     @property
     def name(self) -> str:
@@ -216,10 +243,10 @@ class Estimator:
             timings["validate"] = 1e3 * (time.perf_counter() - t_start)
             t0 = time.perf_counter()
             # Nothing to compensate in an empty pc_t; estimating would only fail on it.
-            T = self._ego_motion(ego_motion, xyz_t, xyz_t1) if n else None
+            T, ego_info = self._ego_motion(ego_motion, xyz_t, xyz_t1) if n else (None, None)
             timings["ego_estimate"] = 1e3 * (time.perf_counter() - t0)
         else:
-            T = self._ego_motion(ego_motion, xyz_t, xyz_t1)
+            T, ego_info = self._ego_motion(ego_motion, xyz_t, xyz_t1)
             timings["validate"] = 1e3 * (time.perf_counter() - t_start)
 
         # The original pc_t (not its float32 copy): the ego flow is computed in float64 from it.
@@ -258,6 +285,8 @@ class Estimator:
         else:
             ego_flow = np.zeros_like(xyz_t)
             flow = object_flow.copy()
+        # A finite row far out (near float32's limit) can overflow in the ego part: it is invalid too.
+        valid &= finite_rows(flow)
         if not valid.all():
             bad = ~valid
             flow[bad] = np.nan
@@ -266,12 +295,12 @@ class Estimator:
         timings["assemble"] = 1e3 * (time.perf_counter() - t0)
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
         return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, pair.in_range_t, predicted, T, timings,
-                          refined, gated)
+                          refined, gated, ego_info)
 
     @staticmethod
     def _ego_motion(ego_motion, xyz_t, xyz_t1):
         if ego_motion is None:
-            return None
+            return None, None
         if isinstance(ego_motion, str):
             if ego_motion != "estimate":
                 raise ValueError(f"ego_motion must be None, a 4x4 rigid transform or 'estimate', got {ego_motion!r}")
@@ -284,5 +313,13 @@ class Estimator:
                     "ego_motion='estimate' needs flowkit.egomotion, which this installation lacks; "
                     "pass a 4x4 ego_motion or None"
                 ) from None
-            return as_rigid(egomotion.estimate(xyz_t, xyz_t1), "estimated ego_motion")
-        return as_rigid(ego_motion, "ego_motion")
+            T, info = egomotion.estimate(xyz_t, xyz_t1, return_info=True)
+            if info.degenerate:
+                # Identity along the unobserved direction is a guess, not a measurement: say so.
+                warnings.warn(
+                    f"ego_motion='estimate': the clouds do not constrain every direction of the motion "
+                    f"(weakest direction {100 * info.weakest_share:.2f} % of the constraint; a plane, a line or a "
+                    "corridor); the estimate along it is unreliable. Pass a measured ego_motion",
+                    egomotion.DegenerateEgoMotionWarning, stacklevel=3)
+            return as_rigid(T, "estimated ego_motion"), info
+        return as_rigid(ego_motion, "ego_motion"), None

@@ -68,3 +68,21 @@ def atomic_write_fileobj(path, write) -> Path:
             os.fsync(fh.fileno())
 
     return atomic_write(path, to_file)
+
+
+def check_output_path(option: str, value: str | None, *, directory: bool) -> None:
+    """Fail before any work when an output path cannot be written as asked (``option`` names it in the error)."""
+    if value is None:
+        return
+    path = Path(value)
+    if directory:
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"{option} {value}: exists and is not a directory")
+        return
+    if path.is_dir():
+        raise ValueError(f"{option} {value}: is a directory; give a file name (in it, or elsewhere)")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{option} {value}: {parent} is not a directory")

@@ -71,6 +71,9 @@ def as_rigid(T, name: str = "ego_motion", *, tol: float = 1e-4) -> np.ndarray:
     arr = arr.astype(np.float64)
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or inf")
+    if np.abs(arr).max() > np.finfo(np.float32).max:
+        # Flows are float32: such a transform would turn every row into inf.
+        raise ValueError(f"{name} has entries beyond float32's range (largest |value| {np.abs(arr).max():.3g})")
     if not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
     R = arr[:3, :3]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import struct
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +42,21 @@ def _load_npz(path: Path) -> dict:
         raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
 
 
+def _count(path, what: str, text) -> int:
+    """A non-negative whole number from a file header, or a ValueError naming the file and the entry."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: {what} must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise ValueError(f"{path}: {what} must not be negative, got {value}")
+    return value
+
+
 def _existing(path) -> Path:
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory, not a file")
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {path}")
     return path
@@ -81,7 +95,16 @@ def read_points(path, key: str | None = None) -> np.ndarray:
                ".txt": _read_text, ".xyz": _read_text, ".csv": _read_text}
     if ext not in readers:
         raise ValueError(f"{path}: unsupported extension {ext!r}; supported: {sorted(readers)}")
-    pts = readers[ext](path)
+    try:
+        pts = readers[ext](path)
+    except (ImportError, OSError):
+        raise
+    except ValueError as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: {exc}") from None
+    except Exception as exc:  # a malformed file found a gap in the checks: still name the file, never crash
+        raise ValueError(f"{path}: malformed {ext} file ({type(exc).__name__}: {exc})") from None
     return _check_points(path, pts)
 
 
@@ -126,10 +149,13 @@ def _read_kitti_bin(path):
 
 def _read_text(path):
     try:
-        arr = np.loadtxt(path, delimiter="," if path.suffix.lower() == ".csv" else None, ndmin=2, comments="#")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # numpy's "input contained no data"
+            arr = np.loadtxt(path, delimiter="," if path.suffix.lower() == ".csv" else None, ndmin=2, comments="#")
     except Exception as exc:
         raise ValueError(f"{path}: not a table of numbers ({exc})") from None
-    return arr
+    # A file with no rows is an empty cloud, as an empty .npy is.
+    return arr if arr.size else np.zeros((0, 3), np.float32)
 
 
 def _read_feather(path):
@@ -166,15 +192,19 @@ def _read_pcd(path):
         header[name.upper()] = value.split()
         if name.upper() == "DATA":
             break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(s) for s in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-        n = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
-        data = header["DATA"][0].lower()
-    except (KeyError, ValueError, IndexError) as exc:
-        raise ValueError(f"{path}: bad PCD header ({exc!r})") from None
+    for key in ("FIELDS", "SIZE", "TYPE", "DATA"):
+        if not header.get(key):
+            raise ValueError(f"{path}: PCD header has no {key} line (or it is empty)")
+    fields, types = header["FIELDS"], header["TYPE"]
+    sizes = [_count(path, "PCD SIZE", s) for s in header["SIZE"]]
+    counts = [_count(path, "PCD COUNT", c) for c in header.get("COUNT") or ["1"] * len(fields)]
+    if "POINTS" in header:
+        n = _count(path, "PCD POINTS", (header["POINTS"] or [""])[0])
+    elif header.get("WIDTH") and header.get("HEIGHT"):
+        n = _count(path, "PCD WIDTH", header["WIDTH"][0]) * _count(path, "PCD HEIGHT", header["HEIGHT"][0])
+    else:
+        raise ValueError(f"{path}: PCD header has neither POINTS nor WIDTH and HEIGHT")
+    data = header["DATA"][0].lower()
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
         raise ValueError(f"{path}: PCD FIELDS/SIZE/TYPE/COUNT lengths differ")
     try:
@@ -210,6 +240,13 @@ def _read_pcd(path):
         csize, usize = struct.unpack("<II", body[:8])
         if len(body) < 8 + csize:
             raise ValueError(f"{path}: PCD compressed block is {len(body) - 8} bytes, header says {csize}")
+        # Check the claimed sizes before allocating: a short file must not make us reserve gigabytes.
+        need = n * sum(np.dtype(dt).itemsize for dt in cols_dtype)
+        if usize != need:
+            raise ValueError(f"{path}: PCD uncompressed size {usize} does not match {n} points of the declared fields "
+                             f"({need} bytes)")
+        if usize > _LZF_MAX_RATIO * csize:
+            raise ValueError(f"{path}: PCD compressed block of {csize} bytes cannot hold {usize} bytes of LZF data")
         flat = _lzf_decompress(body[8:8 + csize], usize, path)
         # Compressed PCD stores the data column by column (structure of arrays).
         cols, pos = [], 0
@@ -217,11 +254,13 @@ def _read_pcd(path):
             d = np.dtype("<" + dt)
             cols.append(np.frombuffer(flat, dtype=d, count=n, offset=pos))
             pos += n * d.itemsize
-        if pos != usize:
-            raise ValueError(f"{path}: PCD uncompressed size {usize} does not match {n} points of the declared fields")
     else:
         raise ValueError(f"{path}: unsupported PCD DATA {data!r} (ascii, binary, binary_compressed)")
     return _columns(path, names, cols)
+
+
+# LZF's densest code is a 2-byte back reference that repeats 9 bytes, and a 3-byte one repeats up to 264.
+_LZF_MAX_RATIO = 88
 
 
 def _lzf_decompress(src: bytes, size: int, path) -> bytes:
@@ -299,15 +338,23 @@ def _read_ply(path):
         if not parts or parts[0] in ("comment", "obj_info"):
             continue
         if parts[0] == "format":
+            if len(parts) < 2:
+                raise ValueError(f"{path}: PLY format line names no format: {line!r}")
             fmt = parts[1]
         elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
+            if len(parts) != 3:
+                raise ValueError(f"{path}: PLY element line needs a name and a count: {line!r}")
+            elements.append((parts[1], _count(path, f"PLY element {parts[1]!r} count", parts[2]), []))
         elif parts[0] == "property":
             if not elements:
                 raise ValueError(f"{path}: PLY property before any element")
-            if parts[1] == "list":
+            if len(parts) >= 2 and parts[1] == "list":
+                if len(parts) != 5:
+                    raise ValueError(f"{path}: PLY list property needs two types and a name: {line!r}")
                 elements[-1][2].append((parts[-1], None))
             else:
+                if len(parts) != 3:
+                    raise ValueError(f"{path}: PLY property line needs a type and a name: {line!r}")
                 if parts[1] not in _PLY_TYPES:
                     raise ValueError(f"{path}: unknown PLY property type {parts[1]!r}")
                 elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
@@ -321,6 +368,8 @@ def _read_ply(path):
         if any(dt is None for _, dt in props):
             raise ValueError(f"{path}: PLY element {name!r} with list properties before/in the vertices is not supported")
     nverts, props = elements[vi][1], elements[vi][2]
+    if len({n for n, _ in props}) != len(props):
+        raise ValueError(f"{path}: PLY vertex element names a property twice: {[n for n, _ in props]}")
     if fmt == "ascii":
         lines = raw[body_start:].decode("ascii", "replace").splitlines()
         skip = sum(e[1] for e in elements[:vi])
@@ -467,10 +516,21 @@ def read_manifest(directory) -> dict:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         raise ValueError(f"{path}: not a {FORMAT_NAME} manifest (format={manifest.get('format') if isinstance(manifest, dict) else None!r})")
-    if manifest.get("version", 0) > FORMAT_VERSION:
-        raise ValueError(f"{path}: format version {manifest['version']} is newer than this reader ({FORMAT_VERSION})")
+    version = manifest.get("version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ValueError(f"{path}: format version must be a whole number, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{path}: format version {version} is newer than this reader ({FORMAT_VERSION})")
     if not isinstance(manifest.get("frames"), list) or not manifest["frames"]:
         raise ValueError(f"{path}: manifest lists no frames")
+    for k, entry in enumerate(manifest["frames"]):
+        name = entry.get("file") if isinstance(entry, dict) else None
+        # A plain file name in the directory: a manifest must not point a reader elsewhere on disk.
+        if not isinstance(name, str) or not name or Path(name).name != name or name in (".", ".."):
+            raise ValueError(f"{path}: frames[{k}] needs a 'file' naming a file in the directory, got {entry!r}")
+    names = manifest.get("class_names", [])
+    if not isinstance(names, list) or not all(isinstance(c, str) for c in names):
+        raise ValueError(f"{path}: class_names must be a list of strings, got {names!r}")
     return manifest
 
 
@@ -496,8 +556,6 @@ def read_sequence(directory) -> list[Frame]:
     manifest = read_manifest(directory)
     names = tuple(manifest.get("class_names", ()))
     frames = []
-    for k, entry in enumerate(manifest["frames"]):
-        if not isinstance(entry, dict) or "file" not in entry:
-            raise ValueError(f"{directory / MANIFEST}: frames[{k}] has no 'file'")
+    for entry in manifest["frames"]:
         frames.append(read_frame(directory / entry["file"], names))
     return frames

@@ -38,6 +38,7 @@ import numpy as np
 
 from flowkit import model_meta
 from flowkit import preprocess as pp
+from flowkit.estimator import check_graph
 from flowkit.geometry import as_points, describe, finite_rows, xyz32
 from flowkit.gate import gate_config
 from flowkit.refine import after_network, refine_config
@@ -100,7 +101,7 @@ def _session(path: Path, num_threads, allow_spinning: bool):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = num_threads or 0
     so.inter_op_num_threads = 1
-    so.log_severity_level = 3
+    so.log_severity_level = 4
     # Two sessions take turns here, and numpy preprocessing runs between them: spinning
     # worker threads of the idle session would take the cores the busy one needs.
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
@@ -123,7 +124,7 @@ def _model_metadata(path: Path) -> dict:
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # ~4x faster to open
     so.intra_op_num_threads = 1
-    so.log_severity_level = 3
+    so.log_severity_level = 4
     try:
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     except Exception as exc:
@@ -210,6 +211,15 @@ class FlowStream:
         self._lock = threading.Lock()
         self._prev: _Frame | None = None
         self.frames = 0
+        check_graph(self._network_only, self.grid, self.encoder_path)
+
+    def _network_only(self, xyz):
+        """The pair's flow of ``xyz`` onto itself from the two graphs alone (no ground removal,
+        gate or refinement): what the load-time check runs."""
+        vox = pp.voxelize(xyz, self.grid)
+        levels = self._enc.run(None, dict(zip(self._enc_inputs, (vox.features, vox.pillar_offsets, vox.pillar_cells))))
+        feed = dict(zip(self._dec_inputs, (*levels, *levels, vox.features, vox.pillar_cells, vox.point_pillars)))
+        return self._dec.run(None, feed)[0]
 
     def reset(self) -> None:
         """Forget the previous frame (e.g. after a gap in the stream or a jump of the common frame)."""

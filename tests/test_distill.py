@@ -102,7 +102,8 @@ def test_config_hash_ignores_unset_later_fields():
     from dataclasses import asdict
 
     base = L.TrainConfig()
-    skip = ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads", "static_threshold_mps", "ema_decay")
+    skip = ("steps", "max_minutes", "val_every", "checkpoint_every", "checkpoint_seconds", "num_threads",
+            "static_threshold_mps", "ema_decay")
     # bf16 was a fixed setting then, True by default.
     old = json.dumps({"student": TINY_STUDENT.to_dict(),
                       "train": {**{k: v for k, v in asdict(base).items() if k not in skip}, "bf16": True},

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import check_output_path
+
 NAME = "eval"
 HELP = "Score scene flow methods (ONNX model, baselines, TrackFlow or saved flows) on sim, real or sequence data."
 METHODS = ("zero", "nn", "icp", "trackflow")
@@ -159,24 +161,6 @@ def _write_json(path: Path, doc: dict) -> None:
     atomic_write(path, json.dumps(doc, indent=1, allow_nan=False).encode())
 
 
-def _check_output(option: str, value: str | None, *, directory: bool) -> None:
-    """Fail before any work when an output path cannot be written as asked."""
-    if value is None:
-        return
-    path = Path(value)
-    if directory:
-        if path.exists() and not path.is_dir():
-            raise ValueError(f"{option} {value}: exists and is not a directory")
-        return
-    if path.is_dir():
-        raise ValueError(f"{option} {value}: is a directory; give a file name such as {path / 'eval.json'}")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ValueError(f"{option} {value}: {parent} is not a directory")
-
-
 def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
     from flowkit import viz
 
@@ -217,8 +201,8 @@ def run(args) -> int:
 
     if args.resume and not args.json:
         raise ValueError("--resume needs --json (the file that keeps finished methods)")
-    _check_output("--json", args.json, directory=False)
-    _check_output("--plots", args.plots, directory=True)
+    check_output_path("--json", args.json, directory=False)
+    check_output_path("--plots", args.plots, directory=True)
     pairs = load_pairs(args.data, args.sim_frames)
     if args.list_pairs:
         for k, p in enumerate(pairs):

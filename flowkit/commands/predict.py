@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import check_output_path
 from flowkit.paths import MODEL_ENV, MODEL_NAME, default_model
 
 NAME = "predict"
@@ -107,6 +108,8 @@ def run(args) -> int:
     details = Path(args.details) if args.details else None
     if details is not None and details.suffix != ".npz":
         raise ValueError(f"--details must end in .npz, got {details}")
+    check_output_path("--output", args.output, directory=False)
+    check_output_path("--details", args.details, directory=False)
     est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
     pred = est.predict_details(pc_t, pc_t1, ego_motion=ego)
     _save_atomic(out, pred.flow)

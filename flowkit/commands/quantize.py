@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from flowkit.fileutil import check_output_path
+
 NAME = "quantize"
 HELP = "Write an int8 (static QDQ S8S8) copy of a flowkit model, calibrated on synthetic frames."
 
@@ -49,6 +51,7 @@ def run(args) -> int:
     src, dst = Path(args.model), Path(args.output)
     if src.resolve() == dst.resolve():
         raise ValueError("--output must differ from the input model")
+    check_output_path("--output", args.output, directory=False)
     try:
         import onnx  # noqa: F401
     except ImportError:

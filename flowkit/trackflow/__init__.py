@@ -6,7 +6,14 @@ Needs the ``trackflow`` extra (scipy, filterpy)::
     tf = flowkit.TrackFlow()                      # geometric detector, no training
     flow = tf.predict(pc_t, pc_t1, ego_motion=T)  # (N, 3) float32, same convention as Estimator
 """
-from .boxes import LABEL_NAMES, Boxes, label_of_class_name
+try:
+    import filterpy.kalman  # noqa: F401
+    import scipy.spatial  # noqa: F401
+except ModuleNotFoundError as _exc:  # name the extra, not only the module
+    raise ImportError(f"flowkit.trackflow needs {_exc.name}, which is not installed: "
+                      "pip install 'flowkit[trackflow]'") from _exc
+
+from .boxes import LABEL_NAMES, Boxes, label_of_class_name  # noqa: E402
 from .detection import (Detector, GeometricConfig, GeometricDetector, OnnxDetector, PrecomputedDetector,
                         fit_box_bev, size_label)
 from .pipeline import TrackFlow

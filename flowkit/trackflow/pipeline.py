@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from flowkit.geometry import as_points, as_rigid, invert_rigid
+from flowkit.geometry import as_points, as_rigid, finite_rows, invert_rigid, xyz32
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
@@ -126,7 +126,11 @@ class TrackFlow:
         if ego_motion is not None and pose is not None:
             raise ValueError("give ego_motion or pose, not both")
         xyz = pts[:, :3].astype(np.float64)
-        finite = np.isfinite(xyz).all(axis=1)
+        # The runtime's rule for valid rows: x, y, z finite in float32 (the flow's type). Rows beyond
+        # float32's range are NaN rows, here as in Estimator.predict.
+        finite = finite_rows(xyz32(pts))
+        if not finite.all():
+            xyz[~finite] = np.nan
         if pose is not None:
             P = as_rigid(pose, "pose")
         elif self._prev is None:

@@ -48,8 +48,11 @@ def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, ma
         moved[inside] = np.einsum("nij,nj->ni", M[:, :3, :3], p) + M[:, :3, 3]
     with np.errstate(invalid="ignore"):  # NaN rows stay NaN
         flow = moved @ E[:3, :3].T + E[:3, 3] - xyz
-    flow[~np.isfinite(xyz).all(axis=1)] = np.nan
-    return flow.astype(np.float32), which
+    with np.errstate(over="ignore"):
+        flow = flow.astype(np.float32)
+    # Rows that are not finite, or whose flow does not fit in float32, are NaN rows.
+    flow[~(np.isfinite(xyz).all(axis=1) & np.isfinite(flow).all(axis=1))] = np.nan
+    return flow, which
 
 
 def _segment_sum(values: np.ndarray, seg: np.ndarray, n: int) -> np.ndarray:

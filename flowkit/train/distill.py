@@ -32,20 +32,19 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import pickle
 import platform
 import shlex
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from flowkit.evaluation import DEFAULT_REAL_PAIR
+from flowkit.evaluation import DEFAULT_REAL_PAIR, EvalReport
+from flowkit.fileutil import atomic_write
 from flowkit.train import data as D
-from flowkit.train.train_loop import TrainConfig
+from flowkit.train.train_loop import TrainConfig, load_checkpoint
 
 # Teacher configs the pipeline uses by default. Spelled out in full (not left to
 # the teachers' defaults) so that the pseudo-label store's config hash, and
@@ -268,15 +267,13 @@ def load_finished(path, student_cfg, flag: str) -> tuple:
     (``flag`` names the option in the error). A checkpoint trained with a
     moving average gives the average, as its own export would.
     """
-    import torch
-
     from flowkit.train.export_stream import student_from_checkpoint
 
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{flag}: no such checkpoint file: {path}")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
     try:
+        ck = load_checkpoint(path)
         student = student_from_checkpoint(ck, path)
     except ValueError as exc:
         raise ValueError(f"{flag}: {exc}") from None
@@ -391,22 +388,19 @@ def stored_pair_method(name: str, store: Path, sub: dict):
 
 
 def _cached_report(cfg: DistillConfig, tag: str, key: str, compute):
-    """An EvalReport from ``work/eval/reports`` when its key matches, else computed and stored."""
-    path = Path(cfg.work) / "eval" / "reports" / f"{tag}.pkl"
+    """An EvalReport from ``work/eval/reports`` when its key matches, else computed and stored (JSON)."""
+    path = Path(cfg.work) / "eval" / "reports" / f"{tag}.json"
     if path.exists():
         try:
-            with open(path, "rb") as fh:
-                stored = pickle.load(fh)
+            stored = json.loads(path.read_text())
             if stored["key"] == key:
-                return stored["report"]
-        except Exception:
+                return EvalReport.from_json(stored["report"])
+        except (ValueError, KeyError, TypeError):  # unreadable or from another version: recompute
             pass
     report = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        pickle.dump({"key": key, "report": report}, fh)
-    os.replace(tmp, path)  # atomic; runs sharing a work directory may race here harmlessly
+    # atomic; runs sharing a work directory may race here harmlessly
+    atomic_write(path, json.dumps({"key": key, "report": report.to_json()}).encode())
     return report
 
 

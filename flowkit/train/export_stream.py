@@ -417,7 +417,9 @@ def load_student(checkpoint) -> FastFlow3D:
     if str(checkpoint) in CONFIGS:
         torch.manual_seed(0)
         return FastFlow3D(str(checkpoint)).eval()
-    return student_from_checkpoint(torch.load(checkpoint, map_location="cpu", weights_only=False), checkpoint)
+    from flowkit.train.train_loop import load_checkpoint
+
+    return student_from_checkpoint(load_checkpoint(checkpoint), checkpoint)
 
 
 def student_from_checkpoint(state, source) -> FastFlow3D:

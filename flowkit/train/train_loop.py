@@ -72,6 +72,9 @@ class TrainConfig:
     max_minutes: float | None = None  # time budget of one invocation: ``steps`` cut to what fits, re-estimated every 10 steps
     val_every: int = 250
     checkpoint_every: int = 100
+    # Also a checkpoint once this many seconds passed since the last one, so a killed run loses at
+    # most about that much work even before its first checkpoint_every steps (0: steps only).
+    checkpoint_seconds: float = 60.0
     seed: int = 0
     num_threads: int = 2
 
@@ -80,7 +83,8 @@ def config_hash(student: FastFlow3DConfig, cfg: TrainConfig, data_key: str, init
     """What a checkpoint must share with the run to be resumed (steps and intervals may change).
 
     ``init_key`` names the weights a fine-tuning run started from ("" for random ones)."""
-    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every", "num_threads")}
+    fixed = {k: v for k, v in asdict(cfg).items() if k not in ("steps", "max_minutes", "val_every", "checkpoint_every",
+                                                        "checkpoint_seconds", "num_threads")}
     # bf16 is a speed choice of the machine, like num_threads, so a run may resume on another CPU.
     # It is hashed as the True that every checkpoint hashed while it was a fixed setting.
     fixed["bf16"] = True
@@ -165,6 +169,27 @@ def averaged_weights(checkpoint: dict) -> dict | None:
     return {k[len("module."):]: v for k, v in avg.items() if k.startswith("module.")}
 
 
+def load_checkpoint(path) -> dict:
+    """A checkpoint written by :func:`train`, loaded without running code from the file.
+
+    ``weights_only=True``: tensors and plain data (dicts, lists, numbers, strings) only. A file
+    that needs more (any pickled object, a crafted file among them) is refused with a ValueError
+    naming it, so a checkpoint from elsewhere (``--init``) cannot execute anything.
+    """
+    import pickle
+
+    path = Path(path)
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a flowkit checkpoint that loads as tensors and plain data "
+                         f"(refused, nothing in it was run): {first}") from None
+    if not isinstance(ck, dict):
+        raise ValueError(f"{path}: a flowkit checkpoint holds a dict, got {type(ck).__name__}")
+    return ck
+
+
 def _save(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -244,8 +269,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     rng = np.random.default_rng(cfg.seed)
     state = {"step": 0, "history": [], "val": [], "order": [], "seconds": 0.0}
     if checkpoint.exists():
-        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if ck["key"] != key:
+        ck = load_checkpoint(checkpoint)
+        if ck.get("key") != key:
             raise ValueError(f"checkpoint {checkpoint} was made by another student/training config or data; "
                              f"remove it or use another work directory")
         model.load_state_dict(ck["model"])
@@ -259,7 +284,10 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
     if invocation is not None:
         state["invocations"].append(invocation)
 
+    last_save = [time.perf_counter()]
+
     def save():
+        last_save[0] = time.perf_counter()
         _save(checkpoint, {"key": key, "model": model.state_dict(), "optimizer": opt.state_dict(),
                            "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "state": state,
                            "ema": ema.state_dict() if ema is not None else None, "student": student.to_dict(), "train": asdict(cfg)})
@@ -316,7 +344,8 @@ def train(train_samples, val_samples, student: FastFlow3DConfig, cfg: TrainConfi
                 state["val"].append(v)
                 if log:
                     log(v)
-            if state["step"] % cfg.checkpoint_every == 0 or done or state["step"] == until:
+            if (state["step"] % cfg.checkpoint_every == 0 or done or state["step"] == until
+                    or (cfg.checkpoint_seconds and time.perf_counter() - last_save[0] >= cfg.checkpoint_seconds)):
                 save()
     finally:
         bar.close()
