@@ -2,15 +2,18 @@
 
     python benchmarks/teacher_table.py [--split test] [--start 1] [--sequences 4] [--frames 10]
                                        [--nsfp-every 5] [--teachers nsfp eulerflow] [--config T JSON]
+                                       [--pipeline]
 
-Each sequence of the split is labelled by each teacher as the distillation pipeline labels it
+Each sequence of the split is labelled by each teacher with the distillation pipeline's settings
 (``flowkit.train.teachers.label_frames`` with ``flowkit.train.distill.TEACHER_CONFIGS``, overridden
-per teacher by ``--config nsfp '{"lr": 0.003}'``): EulerFlow on the whole sequence, NSFP on every
-``--nsfp-every``-th pair (a fit per pair is its cost). The same labels then go through the static
-gate, the rigid refinement and the search for small movers: ``runtime_steps`` of
-``flowkit.train.teachers.prior``, what a teacher with ``steps=True`` runs, here in frame t+1's
-coordinates on frame t's non-ground points (the teacher option runs it in the sequence's common
-frame, one rigid motion away). Every row is scored on the same pairs (those NSFP
+per teacher by ``--config nsfp '{"lr": 0.003}'``) but without the steps: EulerFlow on the whole
+sequence, NSFP on every ``--nsfp-every``-th pair (a fit per pair is its cost). The same labels then
+go through the steps: ``runtime_steps`` of ``flowkit.train.teachers.prior`` (slow motion set to
+zero, then the static gate, the rigid refinement and the search for small movers), what a teacher
+with ``steps=True`` runs, here in frame t+1's coordinates on frame t's non-ground points (the
+teacher option runs it in the sequence's common frame, one rigid motion away). ``--pipeline``
+adds a row labelled exactly as the pipeline labels, steps inside the teacher (its fit is run
+again). Every row is scored on the same pairs (those NSFP
 was fitted on), non-ground points, mean Dynamic Normalized EPE and per class; EulerFlow is also
 scored on all pairs. CPU seconds per frame are the teachers' own, one torch thread.
 
@@ -70,9 +73,13 @@ def main(argv=None) -> int:
     ap.add_argument("--config", nargs=2, action="append", default=[], metavar=("TEACHER", "JSON"),
                     help="settings over the pipeline's for one teacher (repeatable)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--pipeline", action="store_true",
+                    help="also a row per teacher labelled exactly as the pipeline labels (its config, steps included)")
     args = ap.parse_args(argv)
     over = {name: json.loads(text) for name, text in args.config}
-    cfgs = {t: {**TEACHER_CONFIGS[t], **over.get(t, {}), "num_threads": args.threads} for t in args.teachers}
+    pipeline = {t: {**TEACHER_CONFIGS[t], **over.get(t, {}), "num_threads": args.threads} for t in args.teachers}
+    # The raw rows are the teachers without steps; the "+ steps" rows add them here, so both show.
+    cfgs = {t: {**c, "steps": False} for t, c in pipeline.items()}
 
     rows = {}  # name -> BucketedEPE over the NSFP pairs
     every_pair = {}  # name -> BucketedEPE over all pairs (EulerFlow, baselines)
@@ -125,10 +132,25 @@ def main(argv=None) -> int:
             for (fr, fl), (_, st) in zip(on_picked(flows), on_picked(stepped)):
                 add(rows, label, fr, fl)
                 add(rows, label + " + steps", fr, st)
+            if args.pipeline:
+                name = f"{label}, as the pipeline labels"
+                t0 = time.process_time()
+                if teacher == "eulerflow":
+                    piped = [lab["flow"] for lab in label_frames(frames, EulerFlow(**pipeline[teacher]))]
+                    add(every_pair, name, frames, piped)
+                else:
+                    piped = [None] * (len(frames) - 1)
+                    for t in picked:
+                        piped[t] = label_frames(frames[t:t + 2], NSFP(**pipeline[teacher]))[0]["flow"]
+                cpu.setdefault(name, [0.0, 0])
+                cpu[name][0] += time.process_time() - t0
+                cpu[name][1] += len(picked) if teacher == "nsfp" else len(piped)
+                for fr, fl in on_picked(piped):
+                    add(rows, name, fr, fl)
         print(f"{args.split} seed {seed} done", flush=True)
 
     print(f"\nCPU: {cpu_description()}; {args.split} seeds {seeds[0]}..{seeds[-1]}, {args.frames} frames each; "
-          f"configs {json.dumps(cfgs)}")
+          f"configs {json.dumps(cfgs)}" + (f"; pipeline configs {json.dumps(pipeline)}" if args.pipeline else ""))
     print("CPU s per labelled frame: " + ", ".join(f"{t} {c / max(n, 1):.1f}" for t, (c, n) in cpu.items())
           + f", steps after the teacher {steps_cpu[0] / max(steps_cpu[1], 1):.2f}")
     for title, table in ((f"on the NSFP pairs (every {args.nsfp_every}th)", rows), ("on every pair", every_pair)):

@@ -46,8 +46,10 @@ def test_teacher_table_runs_and_prints_every_row(capsys):
     load_script("benchmarks/teacher_table.py").main(
         ["--split", "val", "--start", "0", "--sequences", "1", "--frames", "3", "--nsfp-every", "2",
          "--config", "nsfp", '{"max_iters": 3, "sample": 256, "width": 16, "depth": 2}',
-         "--config", "eulerflow", '{"max_epochs": 1, "sample": 256, "width": 16, "depth": 2}'])
+         "--config", "eulerflow", '{"max_epochs": 1, "sample": 256, "width": 16, "depth": 2}', "--pipeline"])
     out = capsys.readouterr().out
     for row in ("| NSFP | 1 |", "| NSFP + steps | 1 |", "| EulerFlow | 1 |", "| EulerFlow + steps | 1 |",
-                "| nearest neighbour | 1 |", "| EulerFlow | 2 |", "| zero flow | 2 |"):
+                "| nearest neighbour | 1 |", "| EulerFlow | 2 |", "| zero flow | 2 |",
+                "| EulerFlow, as the pipeline labels | 1 |", "| EulerFlow, as the pipeline labels | 2 |",
+                "| NSFP, as the pipeline labels | 1 |"):
         assert row in out, row

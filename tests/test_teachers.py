@@ -137,6 +137,20 @@ def test_nsfp_with_steps_runs_the_runtime_steps_on_its_output(monkeypatch):
     assert np.isnan(flow[3]).all() and np.array_equal(np.delete(flow, 3, axis=0), np.zeros((len(pc0) - 1, 3)))
 
 
+def test_runtime_steps_leave_motion_below_the_floor_to_the_gate_and_search(monkeypatch):
+    import flowkit.refine
+    from flowkit.train.teachers.prior import STEPS_MIN_MOTION_M, runtime_steps
+
+    seen = []
+    monkeypatch.setattr(flowkit.refine, "after_network", lambda a, b, m, *rest: (seen.append(m.copy()) or m, 0, 0))
+    pts = np.zeros((3, 3))
+    motion = np.array([[0.9 * STEPS_MIN_MOTION_M, 0, 0], [0, 1.1 * STEPS_MIN_MOTION_M, 0], [0.5, 0.5, 0]], np.float32)
+    out = runtime_steps(pts, pts, motion)
+    assert np.array_equal(seen[0], [[0, 0, 0], motion[1], motion[2]]) and np.array_equal(out, seen[0])
+    assert motion[0, 0] > 0  # the caller's array is not modified
+    assert EulerFlow(steps=True).config_dict()["steps_min_motion_m"] == STEPS_MIN_MOTION_M
+
+
 def test_best_keeper_restores_best_weights_and_stops():
     net = mlp(3, 4, 1)
     keeper = BestKeeper(net, patience=2, min_delta=0.0)

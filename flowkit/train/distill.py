@@ -50,8 +50,10 @@ from flowkit.train.train_loop import TrainConfig, load_checkpoint
 # the teachers' defaults) so that the pseudo-label store's config hash, and
 # therefore every cached label, survives a change of those defaults.
 TEACHER_CONFIGS = {
+    # EulerFlow, then the runtime's gate, refinement and search on each pair (steps=True): 0.48x
+    # NSFP on sim TEST where the bare field is 0.75x (docs/teachers.md, "The teacher table").
     "eulerflow": dict(width=128, depth=8, window=3, cycle_weight=0.01, lr=1e-3, max_epochs=60,
-                      patience=10, min_delta=1e-4, sample=2048, seed=0),
+                      patience=10, min_delta=1e-4, sample=2048, seed=0, steps=True),
     # NSFP: the published optimizer settings with the iteration budget and loss sample size
     # that docs/teachers.md measured to converge on CPU.
     "nsfp": dict(width=128, depth=8, lr=8e-3, max_iters=450, patience=100, min_delta=5e-5, ema=0.9,
@@ -63,7 +65,7 @@ TEACHER_CONFIGS = {
 # --quick: a smaller field and budget, only to exercise every stage end to end.
 QUICK_TEACHER_CONFIGS = {
     "eulerflow": dict(width=64, depth=4, window=3, cycle_weight=0.01, lr=2e-3, max_epochs=15,
-                      patience=5, min_delta=1e-4, sample=1024, seed=0),
+                      patience=5, min_delta=1e-4, sample=1024, seed=0, steps=True),
     "nsfp": dict(width=64, depth=4, lr=8e-3, max_iters=150, patience=50, min_delta=5e-5, ema=0.9,
                  sample=2048, seed=0),
     "model": dict(),

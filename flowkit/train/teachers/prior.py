@@ -22,7 +22,13 @@ def mlp(in_dim: int, width: int = 128, depth: int = 8, out_dim: int = 3) -> nn.S
 
 
 # Keys that config_dict() adds when the runtime's steps are on; constructors accept them back.
-STEPS_DERIVED = ("refine_settings", "gate_settings")
+STEPS_DERIVED = ("refine_settings", "gate_settings", "steps_min_motion_m")
+
+# A teacher's motion slower than this (m per frame) is set to zero before the steps. A field fitted
+# by Chamfer cannot resolve motion below the lidar's point spacing, and a slow wrong motion escapes
+# both the refinement (which refits only faster clusters) and the search (which tries only the
+# clusters left at rest); at rest, the search and the gate decide. Chosen on sim VAL (docs/teachers.md).
+STEPS_MIN_MOTION_M = 0.15
 
 
 def steps_config_dict(config) -> dict:
@@ -37,17 +43,21 @@ def steps_config_dict(config) -> dict:
     from flowkit.gate import GateConfig
     from flowkit.refine import RefineConfig
 
-    return {**out, "steps": True, "refine_settings": asdict(RefineConfig()), "gate_settings": asdict(GateConfig())}
+    return {**out, "steps": True, "refine_settings": asdict(RefineConfig()), "gate_settings": asdict(GateConfig()),
+            "steps_min_motion_m": STEPS_MIN_MOTION_M}
 
 
 def runtime_steps(xyz_t: np.ndarray, xyz_t1: np.ndarray, motion: np.ndarray) -> np.ndarray:
-    """A teacher's motion of one pair after the runtime's steps after the network: the static gate,
-    the rigid refinement and the search for small movers (:func:`flowkit.refine.after_network`,
-    default settings). Both clouds finite, ground removed, in one frame with z up."""
+    """A teacher's motion of one pair after the runtime's steps after the network: motion slower
+    than :data:`STEPS_MIN_MOTION_M` set to zero, then the static gate, the rigid refinement and the
+    search for small movers (:func:`flowkit.refine.after_network`, default settings). Both clouds
+    finite, ground removed, in one frame with z up."""
     from flowkit.gate import GateConfig
     from flowkit.refine import RefineConfig, after_network
 
-    out, _, _ = after_network(xyz_t, xyz_t1, np.asarray(motion, np.float32), np.ones(len(xyz_t), bool),
+    motion = np.array(motion, np.float32)
+    motion[np.linalg.norm(motion, axis=1) < STEPS_MIN_MOTION_M] = 0.0
+    out, _, _ = after_network(xyz_t, xyz_t1, motion, np.ones(len(xyz_t), bool),
                               GateConfig(), RefineConfig(), {})
     return out
 
