@@ -10,7 +10,7 @@ and on the real Argoverse 2 pair:
 - (in ``quality``) EulerFlow quality and time vs its epoch budget, scored during the fit.
 - (in ``quality``) drift of Euler-integrated point tracks on movers over 10+ frames.
 - ``profile``: where the time of one fit goes (cProfile, grouped).
-- ``clips`` (not in the default run): NSFP on every real raw pair and on pair a, through
+- ``clips`` (not in the default run): NSFP (or ``--clips-teacher eulerflow``) on every real raw pair and on pair a, through
   ``flowkit.real_checks``: phantom motion, Chamfer after warping, pair a's score and vehicle speeds.
 
 Usage: ``python benchmarks/teachers.py [profile real quality] [--threads 2] [--json OUT]
@@ -298,12 +298,16 @@ def real(args, out):
     out["real"] = rows
 
 
-def nsfp_predict(cfg: dict):
-    """NSFP as a ``predict(pc_t, pc_t1, ego_motion)`` on raw sweeps: ground removed from both clouds
-    (``flowkit.ground``; skipped for a ground-free pair), ``pc_t`` moved by the ego motion, NSFP
-    fitted on what is left; ground rows get the ego motion alone."""
+def teacher_predict(teacher: str, cfg: dict):
+    """A teacher as a ``predict(pc_t, pc_t1, ego_motion)`` on raw sweeps: ground removed from both
+    clouds (``flowkit.ground``; skipped for a ground-free pair), ``pc_t`` moved by the ego motion,
+    the teacher fitted on what is left (EulerFlow on the two frames as a sequence); ground rows get
+    the ego motion alone."""
     from flowkit.ground import ground_mask
-    from flowkit.train.teachers import NSFP
+    from flowkit.train.teachers import NSFP, EulerFlow
+
+    def fit(a, b):
+        return NSFP(**cfg).fit(a, b) if teacher == "nsfp" else EulerFlow(**cfg).fit([a, b])[0]
 
     def build(ground_removed):
         def predict(pc_t, pc_t1, ego_motion=None):
@@ -313,28 +317,34 @@ def nsfp_predict(cfg: dict):
             flow = moved - a
             keep_a = np.ones(len(a), bool) if ground_removed else ~ground_mask(a)
             keep_b = np.ones(len(b), bool) if ground_removed else ~ground_mask(b)
-            flow[keep_a] += NSFP(**cfg).fit(moved[keep_a], b[keep_b])
+            flow[keep_a] += fit(moved[keep_a], b[keep_b])
             return flow.astype(np.float32)
         return predict
     return build
 
 
 def clips(args, out):
-    """NSFP on every real raw pair (phantom motion, Chamfer after warping) and on pair a (score,
-    vehicle speeds): flowkit.real_checks with the same ego motion for every method."""
+    """A teacher (NSFP by default; ``--clips-teacher eulerflow``: the pipeline's EulerFlow config,
+    steps included) on every real raw pair (phantom motion, Chamfer after warping) and on pair a
+    (score, vehicle speeds): flowkit.real_checks with the same ego motion for every method."""
     from flowkit import real_checks as rc
     from flowkit.evaluation import pairs_from_real
+    from flowkit.train.distill import TEACHER_CONFIGS
 
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
     labelled = list(pairs_from_real(REAL)) if REAL.exists() else None
-    cfg = nsfp_config(args)
+    if args.clips_teacher == "nsfp":
+        cfg = nsfp_config(args)
+        label = "(--quick)" if args.quick else json.dumps(args.nsfp_config) if args.nsfp_config else "(CPU default)"
+        name = f"NSFP {label}"
+    else:
+        cfg = {**TEACHER_CONFIGS["eulerflow"], "num_threads": args.threads}
+        name = "EulerFlow (pipeline config, steps on)"
     t0 = time.perf_counter()
-    label = "(--quick)" if args.quick else json.dumps(args.nsfp_config) if args.nsfp_config else "(CPU default)"
-    results = {f"NSFP {label}":
-               rc.check_method(nsfp_predict(cfg), raw, labelled)}
-    print(f"\n## NSFP on the real pairs ({time.perf_counter() - t0:.0f} s for {len(raw) + bool(labelled)} fits)\n")
+    results = {name: rc.check_method(teacher_predict(args.clips_teacher, cfg), raw, labelled)}
+    print(f"\n## {name} on the real pairs ({time.perf_counter() - t0:.0f} s for {len(raw) + bool(labelled)} fits)\n")
     print(rc.markdown(results))
-    out["clips"] = results
+    out.setdefault("clips", {}).update(results)
 
 
 def profile(args, out):
@@ -404,6 +414,8 @@ def main(argv=None):
     p.add_argument("--real-runs", type=int, default=1)
     p.add_argument("--json", default=None, help="also write all results here")
     p.add_argument("--quick", action="store_true", help="tiny teacher configs: checks the script runs, numbers mean nothing")
+    p.add_argument("--clips-teacher", choices=("nsfp", "eulerflow"), default="nsfp",
+                   help="the teacher of the clips section")
     p.add_argument("--nsfp-config", type=nsfp_overrides, default={},
                    help="NSFP settings over the CPU default: 'paper' or a JSON object, e.g. '{\"lr\": 0.003}'")
     args = p.parse_args(argv)

@@ -1,4 +1,4 @@
-"""benchmarks/realism.py and benchmarks/teacher_table.py: their statistics on small inputs."""
+"""benchmarks/realism.py, benchmarks/teacher_table.py and benchmarks/teachers.py: their statistics on small inputs."""
 from __future__ import annotations
 
 import numpy as np
@@ -53,3 +53,24 @@ def test_teacher_table_runs_and_prints_every_row(capsys):
                 "| EulerFlow, as the pipeline labels | 1 |", "| EulerFlow, as the pipeline labels | 2 |",
                 "| NSFP, as the pipeline labels | 1 |"):
         assert row in out, row
+
+
+@pytest.mark.parametrize("teacher, cfg", [
+    ("nsfp", {"max_iters": 3, "sample": 256, "width": 16, "depth": 2}),
+    ("eulerflow", {"max_epochs": 1, "sample": 256, "width": 16, "depth": 2, "steps": True}),
+])
+def test_teacher_on_a_raw_pair_gives_ground_the_ego_motion_alone(teacher, cfg):
+    pytest.importorskip("torch")
+    from flowkit.frame import ego_motion
+    from flowkit.geometry import transform
+    from flowkit.ground import ground_mask
+    from flowkit.sim import make_sequence
+
+    f0, f1 = make_sequence(4, frames=2)
+    T = ego_motion(f0, f1)
+    predict = load_script("benchmarks/teachers.py").teacher_predict(teacher, cfg)(False)
+    flow = predict(f0.xyz, f1.xyz, ego_motion=T)
+    ground = ground_mask(f0.xyz.astype(np.float64))
+    assert flow.shape == f0.xyz.shape and flow.dtype == np.float32 and np.isfinite(flow).all()
+    ego = transform(T, f0.xyz.astype(np.float64)) - f0.xyz
+    np.testing.assert_allclose(flow[ground], ego[ground], atol=1e-5)

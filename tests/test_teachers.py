@@ -111,7 +111,7 @@ def test_steps_off_keep_the_label_config_and_on_add_their_settings(teacher):
 
     off = teacher().config_dict()
     assert "steps" not in off and "refine_settings" not in off  # earlier label stores keep their keys
-    assert off == {k: v for k, v in asdict(teacher().config).items() if k != "steps"}
+    assert off == {k: v for k, v in asdict(teacher().config).items() if k not in ("steps", "min_steps")}
     on = teacher(steps=True).config_dict()
     assert on["steps"] is True and "refine_settings" in on and "gate_settings" in on
     assert teacher(**on).config_dict() == on  # a stored config builds the same teacher
@@ -305,8 +305,8 @@ def test_valid_configs_are_kept_as_given():
 
     from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
 
-    def stored(config):  # "steps" is left out while off (see the test above)
-        return {k: v for k, v in asdict(config).items() if k != "steps"}
+    def stored(config):  # "steps" and the later "min_steps" are left out while off (see the test above)
+        return {k: v for k, v in asdict(config).items() if k not in ("steps", "min_steps")}
 
     assert NSFP(lr=1, num_threads=None).config_dict() == {**stored(NSFPConfig()), "lr": 1, "num_threads": None}
     assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**stored(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}
@@ -385,3 +385,17 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     assert gated.config_dict()["static_gate"] is True and teacher.config_dict()["static_gate"] is False
     with pytest.raises(ValueError, match="static_gate"):
         ModelTeacher(path=str(model), static_gate=1)
+
+
+def test_eulerflow_min_steps_stretches_short_sequences_only():
+    clouds, _ = box_scene(2, n_bg=200, n_box=50)
+    cfg = dict(SMALL, sample=128, max_epochs=2, patience=100, min_delta=0.0)
+    short = EulerFlow(**cfg, min_steps=20)
+    short.fit(clouds)
+    assert short.stats_["steps"] == 20 and short.stats_["epochs"] == 10  # 2 frames x 10 epochs
+    long_clouds, _ = box_scene(12, n_bg=200, n_box=50)
+    fit = EulerFlow(**cfg, min_steps=20)
+    fit.fit(long_clouds)
+    assert fit.stats_["epochs"] == 2  # 12 frames x 2 epochs already pass the floor
+    assert "min_steps" not in EulerFlow(**cfg).config_dict()  # unset: earlier label keys stay
+    assert EulerFlow(**cfg, min_steps=20).config_dict()["min_steps"] == 20

@@ -56,10 +56,17 @@ class EulerFlowConfig:
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
     steps: bool = False           # then the runtime's gate, refinement and search on each pair (prior.runtime_steps)
+    # At least this many optimizer steps however short the sequence (0: no floor). An epoch is one
+    # step per frame, so a two-frame sequence gets a fifth of a ten-frame one's steps; below the
+    # floor, max_epochs and patience are stretched by the same factor.
+    min_steps: int = 0
 
     def __post_init__(self):
         check_config(self, counts=("width", "depth", "window", "max_epochs", "patience", "sample"),
-                     positive=("lr", "truncate"), non_negative=("cycle_weight", "min_delta"), fractions=("ema",))
+                     positive=("lr", "truncate"), non_negative=("cycle_weight", "min_delta", "min_steps"),
+                     fractions=("ema",))
+        if isinstance(self.min_steps, bool) or not isinstance(self.min_steps, int):
+            raise ValueError(f"EulerFlowConfig.min_steps must be an int >= 0, got {self.min_steps!r}")
 
 
 class EulerFlow:
@@ -156,12 +163,14 @@ class EulerFlow:
         opt = torch.optim.Adam(self.net_.parameters(), lr=cfg.lr)
         targets = [Target(c) for c in clouds]  # one tree per frame, reused all run
         self._targets = targets
-        keeper = BestKeeper(self.net_, cfg.patience, cfg.min_delta)
+        stretch = max(1, -(-cfg.min_steps // (len(targets) * cfg.max_epochs)))  # ceil; 1 without a floor
+        max_epochs = cfg.max_epochs * stretch
+        keeper = BestKeeper(self.net_, cfg.patience * stretch, cfg.min_delta)
         self.history_ = []
         smooth = None
         t_setup = time.perf_counter() - t0
-        bar = progress(cfg.max_epochs, "EulerFlow epochs", cfg.progress)
-        for _ in range(cfg.max_epochs):
+        bar = progress(max_epochs, "EulerFlow epochs", cfg.progress)
+        for _ in range(max_epochs):
             total = 0.0
             for i in rng.permutation(len(targets)):
                 loss = self._frame_loss(int(i), targets, rng)

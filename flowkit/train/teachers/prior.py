@@ -38,6 +38,10 @@ def steps_config_dict(config) -> dict:
     from dataclasses import asdict
 
     out = asdict(config)
+    # Fields added later are part of the label config only when set, so earlier stores keep their keys.
+    for later in ("min_steps",):
+        if later in out and not out[later]:
+            del out[later]
     if not out.pop("steps"):
         return out
     from flowkit.gate import GateConfig
