@@ -161,6 +161,9 @@ class Prediction:
 class Estimator:
     """A FastFlow3D scene-flow model from a flowkit ONNX file.
 
+    ``path``: the ONNX file; None (the default) is the shipped model, or ``$FLOWKIT_MODEL`` when
+    set (:func:`flowkit.paths.default_model`).
+
     ``num_threads``: onnxruntime intra-op threads (None: one per physical core).
     ``remove_ground``: None follows the model metadata; True/False overrides it.
     ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
@@ -176,8 +179,12 @@ class Estimator:
     predicts on real static structure (docs/runtime.md, "After the network").
     """
 
-    def __init__(self, path, *, num_threads: int | None = None, remove_ground: bool | None = None,
+    def __init__(self, path=None, *, num_threads: int | None = None, remove_ground: bool | None = None,
                  allow_spinning: bool = False, refine=True, static_gate=True):
+        if path is None:
+            from flowkit.paths import default_model
+
+            path = default_model()
         if not isinstance(path, (str, Path)) and not hasattr(path, "__fspath__"):
             raise TypeError(f"path must be a path to a flowkit ONNX file, got {type(path).__name__}")
         if remove_ground is not None and not isinstance(remove_ground, (bool, np.bool_)):

@@ -1,14 +1,17 @@
 """Where flowkit finds its default model when a caller names none.
 
-The model ships in ``models/`` of the source checkout, not inside the
-package, so a non-editable install has no copy of its own. The lookup order,
-first match wins:
+The default model ships in ``models/`` of the source checkout and, in a built
+wheel, inside the package as ``flowkit/models/`` (pyproject.toml maps the
+folder to that package), so ``flowkit.Estimator()`` works after a plain
+``pip install``. The lookup order, first match wins:
 
 1. ``$FLOWKIT_MODEL``, when set (returned even when missing, so the error
    names the file the user asked for);
-2. ``models/zeroflow.onnx`` under the current directory;
+2. ``models/zeroflow.onnx`` under the current directory (a model the user
+   distilled there);
 3. ``models/zeroflow.onnx`` of the source checkout this package runs from
-   (an editable install); an installed wheel has no checkout.
+   (an editable install);
+4. the copy inside the installed package.
 
 When nothing exists, the last candidate is returned and the caller's
 "file not found" message names it.
@@ -23,6 +26,7 @@ MODEL_NAME = Path("models") / "zeroflow.onnx"
 _ROOT = Path(__file__).resolve().parents[1]
 # In a checkout the package sits next to models/ and pyproject.toml; installed, _ROOT is site-packages.
 CHECKOUT_MODEL = _ROOT / MODEL_NAME if (_ROOT / "pyproject.toml").exists() else None
+PACKAGED_MODEL = Path(__file__).resolve().parent / "models" / "zeroflow.onnx"
 
 
 def default_model() -> Path:
@@ -30,8 +34,10 @@ def default_model() -> Path:
     env = os.environ.get(MODEL_ENV)
     if env:
         return Path(env)
-    here = Path.cwd() / MODEL_NAME
-    return here if here.exists() or CHECKOUT_MODEL is None else CHECKOUT_MODEL
+    for candidate in (Path.cwd() / MODEL_NAME, CHECKOUT_MODEL):
+        if candidate is not None and candidate.exists():
+            return candidate
+    return PACKAGED_MODEL
 
 
 REAL_ENV = "FLOWKIT_REAL_DATA"

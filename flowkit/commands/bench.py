@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
     p.add_argument("--model", action="append", metavar="PATH",
-                   help=f"ONNX model to time (repeatable; default ${MODEL_ENV}, else {MODEL_NAME} here or in the source checkout)")
+                   help=f"ONNX model to time (repeatable; default ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--paper", action="store_true",
                    help="also time the paper configuration (6.8M parameters), exported with random weights")
     p.add_argument("--sizes", default="10k,50k,100k,300k,1M", metavar="LIST",

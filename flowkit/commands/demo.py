@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
     p.add_argument("--model", default=None, metavar="PATH",
-                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else the shipped {MODEL_NAME} here or in the source checkout)")
+                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--real", nargs="?", const="", default=None, metavar="NPZ",
                    help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim; "
                         "nearest neighbour then runs without ground removal, the model and TrackFlow with it")

@@ -18,7 +18,7 @@ def add_arguments(p):
     p.add_argument("pc_t1", help="cloud at time t+1")
     p.add_argument("-o", "--output", required=True, help="where to write the (N, 3) float32 flow (.npy)")
     p.add_argument("--model", default=None,
-                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here or in the source checkout)")
+                   help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--ego-motion", default=None,
                    help="4x4 rigid transform frame t+1 <- frame t (.npy or whitespace text), or 'estimate'; "
                         "omit when both clouds are in one frame")
