@@ -1,0 +1,23 @@
+# Two commands on a fresh machine (Python >= 3.10, make):
+#   make demo   sets everything up in .venv and runs the main job (flowkit demo)
+#   make test   sets everything up in .venv and runs the test suite (what CI runs)
+# The set-up runs once; it runs again when pyproject.toml changes.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: demo test
+
+demo: $(VENV)/.installed
+	$(BIN)/flowkit demo
+
+test: $(VENV)/.installed
+	$(BIN)/python -m pytest -q
+
+# CPU torch goes in first: a loose torch requirement could otherwise pull a multi-GB CUDA build.
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip "setuptools>=77"
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e ".[all]"
+	touch $@
