@@ -259,11 +259,12 @@ def _read_pcd(path):
     return _columns(path, names, cols)
 
 
-# LZF's densest code is a 2-byte back reference that repeats 9 bytes, and a 3-byte one repeats up to 264.
+# LZF's densest code: a 3-byte back reference repeats up to 264 bytes (a 2-byte one at most 8), so a
+# block expands at most 88-fold.
 _LZF_MAX_RATIO = 88
 
 
-def _lzf_decompress(src: bytes, size: int, path) -> bytes:
+def _lzf_decompress(src: bytes, size: int, path) -> bytearray:
     """LZF (liblzf) decompression, as used by PCD binary_compressed."""
     out = bytearray(size)
     i = o = 0
@@ -297,7 +298,7 @@ def _lzf_decompress(src: bytes, size: int, path) -> bytes:
         raise ValueError(f"{path}: corrupt LZF data in PCD binary_compressed block") from None
     if o != size:
         raise ValueError(f"{path}: LZF block decompressed to {o} bytes, header says {size}")
-    return bytes(out)
+    return out  # np.frombuffer reads the bytearray without a copy
 
 
 def write_pcd(path, points, data: str = "binary") -> None:
@@ -525,9 +526,10 @@ def read_manifest(directory) -> dict:
         raise ValueError(f"{path}: manifest lists no frames")
     for k, entry in enumerate(manifest["frames"]):
         name = entry.get("file") if isinstance(entry, dict) else None
-        # A plain file name in the directory: a manifest must not point a reader elsewhere on disk.
-        if not isinstance(name, str) or not name or Path(name).name != name or name in (".", ".."):
-            raise ValueError(f"{path}: frames[{k}] needs a 'file' naming a file in the directory, got {entry!r}")
+        # A path relative to the directory and inside it: a manifest must not point a reader elsewhere on disk.
+        parts = Path(name).parts if isinstance(name, str) and name else ()
+        if not parts or Path(name).is_absolute() or ".." in parts:
+            raise ValueError(f"{path}: frames[{k}] needs a 'file' relative to the directory and inside it, got {entry!r}")
     names = manifest.get("class_names", [])
     if not isinstance(names, list) or not all(isinstance(c, str) for c in names):
         raise ValueError(f"{path}: class_names must be a list of strings, got {names!r}")

@@ -90,16 +90,25 @@ def test_kill_9_anywhere_then_resume_gives_the_uninterrupted_result(tmp_path):
     labels_dir = killed / "work" / "labels"
     ck = killed / "work" / "checkpoints" / "tiny.pt"
     kills = []
+    n_labels = len(_labels(ref))
     # 1: while the first sequences are labelled (some label files written, not all).
     proc = _start(killed)
     kills.append(_kill_when(proc, lambda: labels_dir.exists() and any(labels_dir.rglob("000000.npz"))))
-    # 2: in training, right after the first checkpoint (steps done since it are lost, not reused).
-    proc = _start(killed)
-    kills.append(_kill_when(proc, ck.exists))
-    # 3: in training again, half a second into the resumed run.
-    proc = _start(killed)
-    mtime = ck.stat().st_mtime_ns if ck.exists() else 0
-    kills.append(_kill_when(proc, lambda: ck.exists() and ck.stat().st_mtime_ns != mtime))
+    assert 0 < len(_labels(killed)) < n_labels  # it landed mid-labelling
+    # 2 and 3: in training, a little after a checkpoint, so the steps since it are lost and run again
+    # (a kill right at a checkpoint would lose nothing).
+    for _ in range(2):
+        proc = _start(killed)
+        mtime = ck.stat().st_mtime_ns if ck.exists() else 0
+        ready = []
+
+        def later():
+            if ck.exists() and ck.stat().st_mtime_ns != mtime and not ready:
+                ready.append(time.monotonic())
+            return bool(ready) and time.monotonic() - ready[0] > 0.3
+
+        kills.append(_kill_when(proc, later))
+        assert 0 < _weights(killed)[1] < 40  # it landed mid-training
     _finish(_start(killed))
     assert all(kills), kills  # every kill landed before the run had finished
 

@@ -291,13 +291,31 @@ def _sample_files(directory: Path) -> dict:
         write(directory / name)
         files[name] = (directory / name).read_bytes()
     files["lzf.pcd"] = _compressed_pcd(pts[:, :3])
+    files["zeros.pcd"] = _compressed_pcd(np.zeros((3000, 3), np.float32), dense=True)
     return files
 
 
-def _compressed_pcd(xyz: np.ndarray) -> bytes:
-    """A binary_compressed PCD whose LZF block is all literal runs (valid LZF, column-major data)."""
+def _lzf_zeros(size: int) -> bytes:
+    """LZF of ``size`` zero bytes at LZF's densest: one literal, then 264-byte back references."""
+    out, o = bytearray([0, 0]), 1
+    while size - o >= 3:
+        n = min(264, size - o)
+        out += bytes([0xE0, n - 9, 0]) if n >= 9 else bytes([(n - 2) << 5, 0])
+        o += n
+    for _ in range(size - o):
+        out += bytes([0, 0])
+    return bytes(out)
+
+
+def _compressed_pcd(xyz: np.ndarray, dense: bool = False) -> bytes:
+    """A binary_compressed PCD (column-major data): LZF of all literal runs, or with ``dense`` a
+    cloud of zeros at LZF's densest (about 88 bytes out per byte in)."""
     raw = b"".join(np.ascontiguousarray(xyz[:, j], "<f4").tobytes() for j in range(3))
-    lzf = b"".join(bytes([len(raw[i:i + 32]) - 1]) + raw[i:i + 32] for i in range(0, len(raw), 32))
+    if dense:
+        raw = bytes(len(raw))
+        lzf = _lzf_zeros(len(raw))
+    else:
+        lzf = b"".join(bytes([len(raw[i:i + 32]) - 1]) + raw[i:i + 32] for i in range(0, len(raw), 32))
     header = (f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {len(xyz)}\nHEIGHT 1\n"
               f"POINTS {len(xyz)}\nDATA binary_compressed\n").encode()
     return header + np.array([len(lzf), len(raw)], "<u4").tobytes() + lzf
@@ -345,7 +363,8 @@ _FILES = _sample_files(Path(__import__("tempfile").mkdtemp()))
 @given(case=mutated(_FILES))
 def test_mutated_files_read_or_fail_naming_the_file(tmp_path_factory, case):
     """read_points on a truncated or mutated file: an (N, 3|4) float32 array, or a ValueError whose
-    message names the file; never another exception, and never a large allocation for a small file."""
+    message names the file; never another exception, and never more memory than twice what the
+    densest LZF could expand the file to (88x), plus 1 MB."""
     from flowkit.io import read_points
 
     name, data = case
@@ -360,8 +379,17 @@ def test_mutated_files_read_or_fail_naming_the_file(tmp_path_factory, case):
     finally:
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        assert peak < 64 * len(data) + 2**20, f"{peak} bytes allocated reading a {len(data)}-byte file"
+        assert peak < 2 * 88 * len(data) + 2**20, f"{peak} bytes allocated reading a {len(data)}-byte file"
     assert pts.dtype == np.float32 and pts.ndim == 2 and pts.shape[1] in (3, 4)
+
+
+def test_the_densest_compressed_pcd_reads():
+    from flowkit.io import read_points
+
+    path = Path(__import__("tempfile").mkdtemp()) / "zeros.pcd"
+    path.write_bytes(_FILES["zeros.pcd"])
+    assert len(_FILES["zeros.pcd"]) * 60 < 3000 * 12  # the LZF block itself is near the 88-fold limit
+    assert np.array_equal(read_points(path), np.zeros((3000, 3), np.float32))
 
 
 # -- the command line ------------------------------------------------------------------------------

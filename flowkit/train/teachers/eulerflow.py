@@ -56,9 +56,9 @@ class EulerFlowConfig:
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
     steps: bool = False           # then the runtime's gate, refinement and search on each pair (prior.runtime_steps)
-    # At least this many optimizer steps however short the sequence (0: no floor). An epoch is one
-    # step per frame, so a two-frame sequence gets a fifth of a ten-frame one's steps; below the
-    # floor, max_epochs and patience are stretched by the same factor.
+    # A budget of at least this many optimizer steps however short the sequence (0: no floor; early
+    # stopping may still end sooner). An epoch is one step per frame, so a two-frame sequence gets a
+    # fifth of a ten-frame one's steps; below the floor, max_epochs and patience are stretched alike.
     min_steps: int = 0
 
     def __post_init__(self):
