@@ -279,7 +279,8 @@ def test_estimator_refine_argument_is_checked():
     with pytest.raises(ValueError, match="num_threads"):
         flowkit.Estimator(SHIPPED, num_threads=10**6)
     with pytest.raises(TypeError, match="path"):
-        flowkit.Estimator(None)
+        flowkit.Estimator(3)
+    assert flowkit.Estimator(None).path == flowkit.Estimator().path  # None: the default model
 
 
 def test_stream_with_refine_matches_predict_with_refine(sim_pair):
