@@ -50,8 +50,8 @@ from flowkit.train.train_loop import TrainConfig, load_checkpoint
 # the teachers' defaults) so that the pseudo-label store's config hash, and
 # therefore every cached label, survives a change of those defaults.
 TEACHER_CONFIGS = {
-    # EulerFlow, then the runtime's gate, refinement and search on each pair (steps=True): 0.48x
-    # NSFP on sim TEST where the bare field is 0.75x (docs/teachers.md, "The teacher table").
+    # EulerFlow, then the runtime's gate, refinement and search on each pair (steps=True): better
+    # than the bare field on sim TEST (docs/teachers.md, "The teacher table").
     # min_steps: a sequence shorter than 10 frames still gets the 600 optimizer steps of a 10-frame one.
     "eulerflow": dict(width=128, depth=8, window=3, cycle_weight=0.01, lr=1e-3, max_epochs=60,
                       patience=10, min_delta=1e-4, sample=2048, seed=0, steps=True, min_steps=600),
