@@ -440,6 +440,14 @@ def write_points(path, points) -> None:
         raise ValueError(f"{path}: cannot write extension {ext!r}; use .npy, .bin, .pcd, .ply, .xyz, .txt or .csv")
 
 
+def read_bag(path, topic: str | None = None):
+    """``(timestamp_s, points)`` for every ``sensor_msgs/PointCloud2`` message of a ROS1 ``.bag`` or a
+    ROS2 bag (``.db3``, ``.mcap`` or its folder), without ROS; see :mod:`flowkit.bag` (``flowkit[ros]``)."""
+    from flowkit.bag import read_bag as read
+
+    return read(path, topic)
+
+
 # ---------------------------------------------------------------------------------------------
 # real fixture pairs
 

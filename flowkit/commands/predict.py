@@ -1,4 +1,5 @@
-"""``flowkit predict A B -o flow.npy``: per-point scene flow for one pair of point clouds."""
+"""``flowkit predict A B -o flow.npy``: per-point scene flow for one pair of point clouds;
+``flowkit predict --bag BAG [--topic T] -o OUT_DIR``: for every consecutive pair of a ROS bag."""
 from __future__ import annotations
 
 import io
@@ -14,9 +15,15 @@ HELP = "Predict per-point scene flow from cloud A (time t) to cloud B (time t+1)
 
 
 def add_arguments(p):
-    p.add_argument("pc_t", help="cloud at time t (.npy, .npz, KITTI .bin, .pcd, .ply, ...)")
-    p.add_argument("pc_t1", help="cloud at time t+1")
-    p.add_argument("-o", "--output", required=True, help="where to write the (N, 3) float32 flow (.npy)")
+    p.add_argument("pc_t", nargs="?", help="cloud at time t (.npy, .npz, KITTI .bin, .pcd, .ply, ...)")
+    p.add_argument("pc_t1", nargs="?", help="cloud at time t+1")
+    p.add_argument("-o", "--output", required=True,
+                   help="where to write the (N, 3) float32 flow (.npy); with --bag, a folder")
+    p.add_argument("--bag", default=None, metavar="PATH",
+                   help="a ROS1 .bag or ROS2 bag (folder, .db3 or .mcap) instead of two clouds: the flow of every "
+                        "consecutive pair of its PointCloud2 messages goes to OUTPUT/000000.npy, ... with "
+                        "OUTPUT/index.json (needs flowkit[ros]); ego motion is estimated unless --ego-motion none")
+    p.add_argument("--topic", default=None, help="with --bag: the PointCloud2 topic (default: the only one)")
     p.add_argument("--model", default=None,
                    help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--ego-motion", default=None,
@@ -96,6 +103,14 @@ def run(args) -> int:
     if not model.exists():
         raise FileNotFoundError(f"model file not found: {model} (pass --model PATH to a flowkit ONNX file, "
                                 f"or set ${MODEL_ENV})")
+    if args.bag is not None:
+        if args.pc_t is not None or args.pc_t1 is not None:
+            raise ValueError("give --bag or two clouds, not both")
+        return _run_bag(args, model)
+    if args.pc_t is None or args.pc_t1 is None:
+        raise ValueError("give two clouds (pc_t pc_t1), or --bag PATH")
+    if args.topic is not None:
+        raise ValueError("--topic needs --bag")
     key_t, key_t1 = _keys(args)
     pc_t = read_points(args.pc_t, key=key_t)
     pc_t1 = read_points(args.pc_t1, key=key_t1)
@@ -123,3 +138,62 @@ def run(args) -> int:
           f"out of range {int((~pred.in_range & pred.valid).sum())}, invalid {int((~pred.valid).sum())}; "
           f"{t['total']:.0f} ms)")
     return 0
+
+
+def _run_bag(args, model: Path) -> int:
+    """Every consecutive pair of the bag's clouds, one flow file per pair, resumable.
+
+    Each flow is written atomically; ``index.json`` (rewritten after every pair) names the bag, topic,
+    model and settings, so a re-run with the same ones skips the pairs already written, and one with
+    others is refused instead of mixing outputs.
+    """
+    import hashlib
+    import json
+    import time
+
+    from flowkit.estimator import Estimator
+    from flowkit.fileutil import atomic_write
+    from flowkit.io import read_bag
+
+    if args.ego_motion not in (None, "estimate", "none"):
+        raise ValueError(f"with --bag, --ego-motion is 'estimate' (the default) or 'none', got {args.ego_motion!r}")
+    ego = None if args.ego_motion == "none" else "estimate"
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--output {out}: with --bag it is a folder, and this is a file")
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {"bag": str(Path(args.bag).resolve()), "topic": args.topic, "ego_motion": ego,
+                "refine": not args.no_refine,
+                "model_sha256": hashlib.sha256(model.read_bytes()).hexdigest()}
+    index_path = out / "index.json"
+    index = {"settings": settings, "pairs": []}
+    if index_path.exists():
+        old = json.loads(index_path.read_text())
+        if old.get("settings") != settings:
+            raise ValueError(f"--output {out} holds flows of another bag, topic, model or setting "
+                             f"({index_path}); give an empty folder")
+        index = old
+    done = {e["file"] for e in index["pairs"] if (out / e["file"]).exists()}
+    est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
+    prev = None
+    t_start = time.perf_counter()
+    for k, (stamp, points) in enumerate(read_bag(args.bag, topic=args.topic)):
+        if prev is not None:
+            name = f"{k - 1:06d}.npy"
+            if name not in done:
+                pred = est.predict_details(prev[1], points, ego_motion=ego)
+                _save_atomic(out / name, pred.flow)
+                index["pairs"] = [e for e in index["pairs"] if e["file"] != name] + [{
+                    "file": name, "timestamp_t": prev[0], "timestamp_t1": stamp, "points": int(len(prev[1])),
+                    "ego_motion": None if pred.ego_motion is None else pred.ego_motion.tolist(),
+                    "ms": round(pred.timings_ms["total"], 1)}]
+                index["pairs"].sort(key=lambda e: e["file"])
+                atomic_write(index_path, json.dumps(index, indent=1).encode())
+                print(f"pair {k - 1}: {len(prev[1])} points -> {out / name} ({pred.timings_ms['total']:.0f} ms)",
+                      flush=True)
+        prev = (stamp, points)
+    if prev is None:
+        raise ValueError(f"{args.bag}: the topic holds no messages")
+    print(f"{len(index['pairs'])} pairs in {out} ({time.perf_counter() - t_start:.1f} s); index: {index_path}")
+    return 0
+

@@ -1,0 +1,110 @@
+"""Point clouds from ROS bags without ROS: ``sensor_msgs/PointCloud2`` in ROS1 ``.bag``, ROS2
+``.db3`` (sqlite3) and ``.mcap`` recordings, read with the ``rosbags`` library (``flowkit[ros]``).
+
+``read_bag(path, topic=None)`` yields ``(timestamp_s, points)`` per message, points as an (N, 3)
+or (N, 4) float32 array (x, y, z and, when the message has it, intensity), decoded by field name
+from any point layout: any ``point_step``, field order, padding, row padding and byte order.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+# sensor_msgs/PointField datatypes.
+_FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def bag_root(path) -> Path:
+    """What the reader opens: a ROS2 bag is a folder (metadata.yaml and storage files), so a lone
+    .db3 or .mcap file is read through its folder; a ROS1 bag is its one file."""
+    path = Path(path)
+    return path.parent if path.suffix in (".db3", ".mcap") and path.is_file() else path
+
+
+def _reader(path: Path):
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise ImportError("reading ROS bags needs rosbags: pip install 'flowkit[ros]'") from None
+    # Bags without embedded definitions (ROS2 sqlite) decode with the standard message types.
+    return AnyReader([bag_root(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def read_bag(path, topic: str | None = None) -> Iterator[tuple[float, np.ndarray]]:
+    """Yield ``(timestamp_s, points)`` for every PointCloud2 message of ``topic`` in time order.
+
+    ``topic`` None: the bag's only PointCloud2 topic (a ValueError lists them when there are
+    several). The timestamp is the message header's stamp (the bag's receive time when the stamp
+    is zero). Raises FileNotFoundError for a missing path and ValueError naming the bag for one
+    that cannot be read, has no such topic, or holds a malformed message.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no such bag: {path}")
+    reader = _reader(path)
+    try:
+        reader.open()
+    except Exception as exc:  # rosbags' own error types
+        raise ValueError(f"{path}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+    try:
+        clouds = sorted({c.topic for c in reader.connections if c.msgtype == POINTCLOUD2})
+        if topic is None:
+            if not clouds:
+                raise ValueError(f"{path}: no {POINTCLOUD2} topic")
+            if len(clouds) > 1:
+                raise ValueError(f"{path}: {len(clouds)} {POINTCLOUD2} topics {clouds}; pass topic= to pick one")
+            topic = clouds[0]
+        elif topic not in clouds:
+            raise ValueError(f"{path}: no {POINTCLOUD2} topic {topic!r} (PointCloud2 topics: {clouds})")
+        conns = [c for c in reader.connections if c.topic == topic]
+        for k, (conn, t_ns, raw) in enumerate(reader.messages(connections=conns)):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                points = decode_pointcloud2(msg)
+            except ValueError as exc:
+                raise ValueError(f"{path}: message {k} on {topic}: {exc}") from None
+            except Exception as exc:
+                raise ValueError(f"{path}: message {k} on {topic} cannot be decoded "
+                                 f"({type(exc).__name__}: {exc})") from None
+            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            yield (stamp if stamp > 0 else t_ns * 1e-9), points
+    finally:
+        reader.close()
+
+
+def decode_pointcloud2(msg) -> np.ndarray:
+    """x, y, z [, intensity] of a PointCloud2 message as float32, by field name."""
+    from flowkit.io import INTENSITY_NAMES
+
+    fields = {f.name.lower(): f for f in msg.fields}
+    for axis in "xyz":
+        if axis not in fields:
+            raise ValueError(f"no '{axis}' field (fields: {sorted(fields)})")
+    names = list("xyz") + [n for n in INTENSITY_NAMES if n in fields][:1]
+    order = ">" if msg.is_bigendian else "<"
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step <= 0 or width < 0 or height < 0 or int(msg.row_step) < width * step:
+        raise ValueError(f"inconsistent layout: point_step {step}, width {width}, row_step {msg.row_step}")
+    if data.size < height * int(msg.row_step):
+        raise ValueError(f"data holds {data.size} bytes, the layout needs {height * int(msg.row_step)}")
+    dtypes = {}
+    for n in names:
+        f = fields[n]
+        if f.datatype not in _FIELD_TYPES:
+            raise ValueError(f"field {n!r} has unknown datatype {f.datatype}")
+        dt = np.dtype(order + _FIELD_TYPES[f.datatype])
+        if f.offset + dt.itemsize > step:
+            raise ValueError(f"field {n!r} at offset {f.offset} does not fit a {step}-byte point")
+        dtypes[n] = (dt, int(f.offset))
+    record = np.dtype({"names": names, "formats": [dtypes[n][0] for n in names],
+                       "offsets": [dtypes[n][1] for n in names], "itemsize": step})
+    # Rows may be padded past width * point_step: cut each row to its points.
+    rows = data[:height * int(msg.row_step)].reshape(height, int(msg.row_step))[:, :width * step]
+    points = np.ascontiguousarray(rows).view(record).reshape(-1)
+    return np.column_stack([points[n].astype(np.float32) for n in names]) if len(points) else \
+        np.zeros((0, len(names)), np.float32)
