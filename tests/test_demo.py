@@ -41,3 +41,25 @@ def test_demo_rejects_a_seed_outside_the_test_split(tmp_path, capsys):
         assert main(["demo", "--seed", seed, "--no-trackflow", "--out", str(tmp_path)]) == 2
         assert "--seed" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing was rendered or written
+
+
+def test_demo_real_sweeps_report_phantom_motion_and_draw_each_method(tmp_path, monkeypatch, capsys):
+    """``flowkit demo --real``'s last step on a raw pair (a sim pair stands in for the real clips)."""
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("scipy")
+    import flowkit
+    from flowkit import real_checks as rc
+    from flowkit.commands.demo import _real_sweeps
+    from flowkit.frame import ego_motion
+    from flowkit.sim import make_sequence
+
+    f0, f1 = make_sequence(2, frames=2)
+    pair = rc.RawPair("sim:0-1", "sim VLP-32", f0.points, f1.points, ego_motion(f0, f1))
+    monkeypatch.setattr(rc, "raw_pairs", lambda: [pair])
+    _real_sweeps({"model (cpu)": flowkit.Estimator(cpu_model(), num_threads=1).predict}, tmp_path)
+    out = capsys.readouterr().out
+    assert "| model (cpu) | " in out and "Phantom motion" in out and "Mean distance to pc_t1" in out
+    assert (tmp_path / "real_sim_0_1_model_cpu.png").read_bytes()[:4] == b"\x89PNG"
+    monkeypatch.setattr(rc, "raw_pairs", lambda: [])
+    _real_sweeps({}, tmp_path)
+    assert "no real sweeps found" in capsys.readouterr().out

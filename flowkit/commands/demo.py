@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--real", nargs="?", const="", default=None, metavar="NPZ",
                    help="use the labelled real pair (default ../shared/data/real/av2_pair_a.npz) instead of sim; "
-                        "nearest neighbour then runs without ground removal, the model and TrackFlow with it")
+                        "nearest neighbour then runs without ground removal, the model and TrackFlow with it; "
+                        "then phantom motion and pictures on every raw real sweep pair present")
     p.add_argument("--frames", type=int, default=3, help="synthetic frames, giving frames-1 pairs (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="which synthetic test-split scene (default: %(default)s)")
     p.add_argument("--no-trackflow", action="store_true", help="skip TrackFlow (it needs scipy and filterpy)")
@@ -71,7 +72,7 @@ def run(args) -> int:
     if args.model and not model_path.exists():
         raise FileNotFoundError(f"--model {model_path}: file not found")
     out = Path(args.out)
-    step = _Steps(5)
+    step = _Steps(6 if args.real is not None else 5)
     failed = []
 
     if args.real is not None:
@@ -150,6 +151,14 @@ def run(args) -> int:
         failed.append("pictures")
         print(f"      no pictures: {exc}", flush=True)
 
+    if args.real is not None:
+        step("real raw sweeps: phantom motion, Chamfer after warping and BEV pictures of each method")
+        try:
+            _real_sweeps({k: v for k, v in methods.items() if k.startswith(("model", "TrackFlow"))}, out)
+        except ImportError as exc:
+            failed.append("real sweeps")
+            print(f"      no real-sweep check: {exc}", flush=True)
+
     if failed:
         print(f"demo finished with problems: {', '.join(failed)}", flush=True)
         return 1
@@ -174,3 +183,40 @@ def _pictures(pair, preds: dict, out: Path) -> list:
         slug = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
         written.append(viz.bev_flow_png(out / f"{slug}.png", points[keep], comp[keep], title=f"{name} ({pair.name})"))
     return written
+
+
+def _real_sweeps(methods: dict, out: Path) -> None:
+    """The raw real sweeps that are present (``flowkit.real_checks.raw_pairs``): every method's phantom
+    motion and Chamfer after warping, and a BEV picture of its object motion on each pair."""
+    import re
+
+    from flowkit import paths
+    from flowkit import real_checks as rc
+
+    raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
+    if not raw:
+        print(f"      no real sweeps found (looked in {paths.real_clips_dir()} and {paths.real_data_dir()}; "
+              f"${paths.CLIPS_ENV} / ${paths.REAL_ENV} point elsewhere)", flush=True)
+        return
+    results, flows = {}, {}
+    for name, predict in methods.items():
+        def build(ground_removed, predict=predict, name=name):
+            def run(pc_t, pc_t1, ego_motion=None):
+                flow = predict(pc_t, pc_t1, ego_motion=ego_motion)
+                flows.setdefault(name, []).append(flow)
+                return flow
+            return run
+        results[name] = rc.check_method(build, raw)
+    print(rc.markdown(results), flush=True)
+    try:
+        from flowkit import viz
+    except ImportError:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    for name, per_pair in flows.items():
+        for pair, flow in zip(raw, per_pair):
+            slug = re.sub(r"[^a-z0-9]+", "_", f"real {pair.name} {name}".lower()).strip("_")
+            path = viz.bev_flow_png(out / f"{slug}.png", pair.pc_t[:, :3], flow, ego_motion=pair.ego_motion,
+                                    title=f"{name}: {pair.sensor} ({pair.name}), object motion")
+            print(f"      {path}", flush=True)
+
