@@ -47,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-trackflow", action="store_true", help="skip TrackFlow (it needs scipy and filterpy)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
     p.add_argument("--out", default="demo_out", metavar="DIR", help="folder for the PNGs (default: %(default)s)")
+    p.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                   help="also log the model's flow on every pair to a rerun recording (needs flowkit[rerun])")
 
 
 class _Steps:
@@ -137,6 +139,16 @@ def run(args) -> int:
             print(f"      {name} FAILED: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
             continue
         print(f"      {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+    if args.rerun and model_path.exists():
+        from flowkit.rerun_log import FlowRecording
+
+        rec = FlowRecording(args.rerun)
+        for k, pair in enumerate(pairs):
+            rec.log(frame=k, points=pair.pc_t, flow=est.predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion),
+                    ego_motion=pair.ego_motion)
+        rec.close()
+        print(f"      rerun recording of the model's flow: {args.rerun}", flush=True)
 
     step("scores (Bucket Normalized EPE, points within 35 m; lower is better)")
     if reports:

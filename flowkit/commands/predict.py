@@ -24,6 +24,9 @@ def add_arguments(p):
                         "consecutive pair of its PointCloud2 messages goes to OUTPUT/000000.npy, ... with "
                         "OUTPUT/index.json (needs flowkit[ros]); ego motion is estimated unless --ego-motion none")
     p.add_argument("--topic", default=None, help="with --bag: the PointCloud2 topic (default: the only one)")
+    p.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                   help="also log the points coloured by their object motion, with arrows, to a rerun recording "
+                        "(one frame per pair; needs flowkit[rerun])")
     p.add_argument("--model", default=None,
                    help=f"flowkit ONNX model (default: ${MODEL_ENV}, else {MODEL_NAME} here, else the shipped model)")
     p.add_argument("--ego-motion", default=None,
@@ -133,6 +136,13 @@ def run(args) -> int:
         _save_atomic(details, flow=pred.flow, ego_flow=pred.ego_flow, object_flow=pred.object_flow,
                      valid=pred.valid, ground=pred.ground, in_range=pred.in_range, predicted=pred.predicted,
                      ego_motion=ego_motion)
+    if args.rerun:
+        from flowkit.rerun_log import FlowRecording
+
+        rec = FlowRecording(args.rerun)
+        rec.log(frame=0, points=pc_t, flow=pred.flow, ego_motion=pred.ego_motion)
+        rec.close()
+        print(f"rerun recording -> {args.rerun}")
     t = pred.timings_ms
     print(f"{len(pred.flow)} points -> {out}  (network on {int(pred.predicted.sum())}, ground {int(pred.ground.sum())}, "
           f"out of range {int((~pred.in_range & pred.valid).sum())}, invalid {int((~pred.valid).sum())}; "
@@ -175,6 +185,11 @@ def _run_bag(args, model: Path) -> int:
         index = old
     done = {e["file"] for e in index["pairs"] if (out / e["file"]).exists()}
     est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
+    rec = None
+    if args.rerun:
+        from flowkit.rerun_log import FlowRecording
+
+        rec = FlowRecording(args.rerun)
     prev = None
     t_start = time.perf_counter()
     for k, (stamp, points) in enumerate(read_bag(args.bag, topic=args.topic)):
@@ -191,7 +206,13 @@ def _run_bag(args, model: Path) -> int:
                 atomic_write(index_path, json.dumps(index, indent=1).encode())
                 print(f"pair {k - 1}: {len(prev[1])} points -> {out / name} ({pred.timings_ms['total']:.0f} ms)",
                       flush=True)
+                if rec is not None:
+                    rec.log(frame=k - 1, points=prev[1], flow=pred.flow, ego_motion=pred.ego_motion,
+                            timestamp_s=prev[0])
         prev = (stamp, points)
+    if rec is not None:
+        rec.close()
+        print(f"rerun recording -> {args.rerun} (pairs computed in this run)")
     if prev is None:
         raise ValueError(f"{args.bag}: the topic holds no messages")
     print(f"{len(index['pairs'])} pairs in {out} ({time.perf_counter() - t_start:.1f} s); index: {index_path}")
