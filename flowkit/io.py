@@ -247,7 +247,7 @@ def _read_pcd(path):
                              f"({need} bytes)")
         if usize > _LZF_MAX_RATIO * csize:
             raise ValueError(f"{path}: PCD compressed block of {csize} bytes cannot hold {usize} bytes of LZF data")
-        flat = _lzf_decompress(body[8:8 + csize], usize, path)
+        flat = _lzf(body[8:8 + csize], usize, path)
         # Compressed PCD stores the data column by column (structure of arrays).
         cols, pos = [], 0
         for dt in cols_dtype:
@@ -262,6 +262,22 @@ def _read_pcd(path):
 # LZF's densest code: a 3-byte back reference repeats up to 264 bytes (a 2-byte one at most 8), so a
 # block expands at most 88-fold.
 _LZF_MAX_RATIO = 88
+
+
+def _lzf(src: bytes, size: int, path):
+    """LZF-decompress a PCD block with the liblzf C library (python-neo-lzf, ``flowkit[io]``) when it is
+    installed, about 60x faster than the pure-Python decoder below (benchmarks/io_libraries.py)."""
+    try:
+        import lzf
+    except ImportError:
+        return _lzf_decompress(src, size, path)
+    try:
+        out = lzf.decompress(src, size)
+    except ValueError:
+        out = None
+    if out is None or len(out) != size:
+        raise ValueError(f"{path}: corrupt LZF data in PCD binary_compressed block (not {size} bytes)")
+    return out
 
 
 def _lzf_decompress(src: bytes, size: int, path) -> bytearray:

@@ -246,3 +246,18 @@ def test_load_real_pair_checks_label_shapes(tmp_path, cloud):
     np.savez(tmp_path / "q.npz", pc0=cloud)
     with pytest.raises(ValueError, match="missing array 'pc1'"):
         io.load_real_pair(tmp_path / "q.npz")
+
+
+def test_the_library_comparison_runs_and_every_reader_reads_the_valid_files(capsys):
+    pytest.importorskip("plyfile")
+    pytest.importorskip("pypcd4")
+    from scripts import load_script
+
+    assert load_script("benchmarks/io_libraries.py").main(["--points", "2000", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and "---" not in line]
+    valid = [r for r in rows if r.split(" | ")[0].lstrip("| ").startswith(("flowkit_", "plyfile_", "pypcd4_", "pcl_"))
+             and " ms " not in r]
+    assert len(valid) == 9 and all("WRONG" not in r and "error" not in r for r in valid), valid
+    bad = [r for r in rows if r.startswith(("| ply_", "| pcd_"))]
+    assert len(bad) == 8 and all(r.split(" | ")[1] == "error" for r in bad), bad  # flowkit: a ValueError each

@@ -248,3 +248,26 @@ def test_checkpoints_are_also_time_based(tmp_path, monkeypatch):
     L.train(samples, [], student, replace(cfg, checkpoint_seconds=1e-9), tmp_path / "b.pt", progress=False)
     assert saved == [1, 2, 3, 4]  # every step once the interval has passed
     assert L.config_hash(student, cfg, "") == L.config_hash(student, replace(cfg, checkpoint_seconds=5.0), "")
+
+
+@pytest.mark.parametrize("with_c_library", [True, False])
+def test_compressed_pcd_reads_with_and_without_the_lzf_library(tmp_path, monkeypatch, with_c_library):
+    """The C decoder (python-neo-lzf) and the pure-Python one give the same points and the same errors."""
+    import sys
+
+    if with_c_library:
+        pytest.importorskip("lzf")
+    else:
+        monkeypatch.setitem(sys.modules, "lzf", None)
+    pts = np.random.default_rng(0).normal(0, 10, (300, 3)).astype(np.float32)
+    raw = b"".join(np.ascontiguousarray(pts[:, j], "<f4").tobytes() for j in range(3))
+    block = b"".join(bytes([len(raw[i:i + 32]) - 1]) + raw[i:i + 32] for i in range(0, len(raw), 32))
+    header = f"{PCD_XYZ}WIDTH 300\nHEIGHT 1\nPOINTS 300\nDATA binary_compressed\n".encode()
+    path = tmp_path / "c.pcd"
+    path.write_bytes(header + struct.pack("<II", len(block), len(raw)) + block)
+    assert np.array_equal(read_points(path), pts)
+    bad = bytearray(block)
+    bad[0] = 0xE0  # a back reference before any output
+    path.write_bytes(header + struct.pack("<II", len(bad), len(raw)) + bytes(bad))
+    with pytest.raises(ValueError, match="corrupt LZF"):
+        read_points(path)
