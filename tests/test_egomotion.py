@@ -173,3 +173,16 @@ def test_max_range_is_validated_and_applies_around_the_median():
                      max_range=200.0)
     t_err, r_err = _errors(invert_rigid(S) @ T_map @ S, truth)
     assert t_err <= 5.0 and r_err <= 0.3, (t_err, r_err)
+
+
+def test_the_library_comparison_runs_with_every_method(capsys):
+    pytest.importorskip("kiss_icp")
+    pytest.importorskip("small_gicp")
+    from scripts import load_script
+
+    assert load_script("benchmarks/egomotion_libraries.py").main(["--sequences", "1", "--frames", "2"]) == 0
+    out = capsys.readouterr().out
+    for row in ("| flowkit.egomotion | ", "| small_gicp | ", "| kiss-icp | "):
+        assert row in out
+    flowkit_row = next(line for line in out.splitlines() if line.startswith("| flowkit.egomotion"))
+    assert float(flowkit_row.split(" | ")[1].split(" / ")[0]) < 0.1  # metres, on a sim pair
