@@ -2,16 +2,17 @@
 
     python benchmarks/egomotion_libraries.py [--sequences 3] [--frames 6]
 
-Pairs: consecutive frames of sim TEST sequences (exact poses, moving traffic) and the real clips
-whose poses are known (``flowkit.real_checks.raw_pairs``: KITTI's GPS/IMU poses). Each method
+Pairs: consecutive frames of sim TEST sequences (exact poses, moving traffic, about 50k points) and
+the real clip pairs whose poses are known (``flowkit.real_checks.raw_pairs``: the Ouster OS-1-128
+clip's shipped poses, about 107k points per sweep). Each method
 estimates the motion frame t+1 <- frame t from the two raw sweeps alone:
 - flowkit: ``flowkit.egomotion.estimate`` with its defaults;
 - small_gicp: ``small_gicp.align`` (GICP, 0.25 m downsampling, 1 m correspondences, 2 threads);
 - kiss-icp: a fresh ``KissICP`` pipeline (default config, no deskewing) fed frame t and then t+1.
 
 For every pair it reports the translation error (m) and rotation error (deg) against the true
-motion, as medians and 90th percentiles, and the median time per pair with its ratio to flowkit's
-time measured in the same run.
+motion, as medians and 90th percentiles, and the median time per pair on each kind of pair with its
+ratio to flowkit's time measured in the same run.
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def pairs(sequences: int, frames: int) -> list:
         seq = make_sequence(seed, frames=frames)
         out += [(f"sim {seed}:{t}", seq[t].xyz.astype(np.float64), seq[t + 1].xyz.astype(np.float64),
                  ego_motion(seq[t], seq[t + 1])) for t in range(frames - 1)]
-    for p in rc.raw_pairs():
+    for p in rc.raw_pairs() + rc.raw_pairs(frames=(1, 2)):
         if p.ego_motion is not None:
             out.append((f"real {p.name}", p.pc_t[:, :3].astype(np.float64), p.pc_t1[:, :3].astype(np.float64),
                         p.ego_motion))
@@ -76,28 +77,34 @@ def main(argv=None) -> int:
     M = methods()
     data = pairs(args.sequences, args.frames)
     errors = {m: {"sim": [], "real": []} for m in M}
-    times = {m: [] for m in M}
+    times = {m: {"sim": [], "real": []} for m in M}
     for name, a, b, T in data:
         kind = name.split()[0]
         for m, fn in M.items():  # round-robin, so a busy spell hits every method alike
             t0 = time.perf_counter()
             E = fn(a, b)
-            times[m].append(time.perf_counter() - t0)
+            times[m][kind].append(time.perf_counter() - t0)
             D = np.linalg.inv(T) @ E
             errors[m][kind].append((float(np.linalg.norm(D[:3, 3])), rotation_deg(D[:3, :3])))
     n_sim = sum(n.startswith("sim") for n, *_ in data)
     print(f"CPU: {cpu_description()}; {n_sim} sim test pairs, {len(data) - n_sim} real pairs with poses\n")
     print("| method | sim: translation error median / p90 (m) | sim: rotation median / p90 (deg) "
-          "| real: translation (m), each pair | real: rotation (deg) | time per pair, median (x flowkit) |")
-    print("| --- | --- | --- | --- | --- | ---: |")
-    base = float(np.median(times["flowkit.egomotion"]))
+          "| real: translation (m), each pair | real: rotation (deg) | time per sim pair (x flowkit) "
+          "| time per real pair (x flowkit) |")
+    print("| --- | --- | --- | --- | --- | ---: | ---: |")
+
+    def timing(m, kind):
+        if not times[m][kind]:
+            return "-"
+        med, base = float(np.median(times[m][kind])), float(np.median(times["flowkit.egomotion"][kind]))
+        return f"{1e3 * med:.0f} ms ({med / base:.2f}x)"
+
     for m in M:
         sim = np.array(errors[m]["sim"]).reshape(-1, 2)
         real = errors[m]["real"]
         cell = (lambda c: f"{np.median(sim[:, c]):.3f} / {np.percentile(sim[:, c], 90):.3f}") if len(sim) else (lambda c: "-")
-        med = float(np.median(times[m]))
         print(f"| {m} | {cell(0)} | {cell(1)} | {', '.join(f'{e[0]:.3f}' for e in real) or '-'} | "
-              f"{', '.join(f'{e[1]:.2f}' for e in real) or '-'} | {1e3 * med:.0f} ms ({med / base:.2f}x) |")
+              f"{', '.join(f'{e[1]:.2f}' for e in real) or '-'} | {timing(m, 'sim')} | {timing(m, 'real')} |")
     return 0
 
 
