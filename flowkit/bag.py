@@ -7,6 +7,7 @@ from any point layout: any ``point_step``, field order, padding, row padding and
 """
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Iterator
 
@@ -34,6 +35,21 @@ def _reader(path: Path):
     return AnyReader([bag_root(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
+@contextlib.contextmanager
+def _opened(path: Path):
+    if not path.exists():
+        raise FileNotFoundError(f"no such bag: {path}")
+    reader = _reader(path)
+    try:
+        reader.open()
+    except Exception as exc:  # rosbags' own error types
+        raise ValueError(f"{path}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
 def read_bag(path, topic: str | None = None) -> Iterator[tuple[float, np.ndarray]]:
     """Yield ``(timestamp_s, points)`` for every PointCloud2 message of ``topic`` in time order.
 
@@ -43,14 +59,7 @@ def read_bag(path, topic: str | None = None) -> Iterator[tuple[float, np.ndarray
     that cannot be read, has no such topic, or holds a malformed message.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no such bag: {path}")
-    reader = _reader(path)
-    try:
-        reader.open()
-    except Exception as exc:  # rosbags' own error types
-        raise ValueError(f"{path}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
-    try:
+    with _opened(path) as reader:
         clouds = sorted({c.topic for c in reader.connections if c.msgtype == POINTCLOUD2})
         if topic is None:
             if not clouds:
@@ -72,8 +81,6 @@ def read_bag(path, topic: str | None = None) -> Iterator[tuple[float, np.ndarray
                                  f"({type(exc).__name__}: {exc})") from None
             stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
             yield (stamp if stamp > 0 else t_ns * 1e-9), points
-    finally:
-        reader.close()
 
 
 def decode_pointcloud2(msg) -> np.ndarray:
@@ -108,3 +115,66 @@ def decode_pointcloud2(msg) -> np.ndarray:
     points = np.ascontiguousarray(rows).view(record).reshape(-1)
     return np.column_stack([points[n].astype(np.float32) for n in names]) if len(points) else \
         np.zeros((0, len(names)), np.float32)
+
+
+TF_TOPICS = ("/tf", "/tf_static")
+TFMESSAGE = "tf2_msgs/msg/TFMessage"
+
+
+def cloud_frame_id(path, topic: str | None = None) -> str:
+    """The ``header.frame_id`` of the first PointCloud2 message of ``topic`` (see :func:`read_bag`)."""
+    path = Path(path)
+    with _opened(path) as reader:
+        conns = [c for c in reader.connections if c.msgtype == POINTCLOUD2 and (topic is None or c.topic == topic)]
+        for conn, _, raw in reader.messages(connections=conns[:1]):
+            return reader.deserialize(raw, conn.msgtype).header.frame_id
+    raise ValueError(f"{path}: no {POINTCLOUD2} message{' on ' + topic if topic else ''}")
+
+
+def tf_poses(path, frame_id: str):
+    """``pose_at(timestamp_s) -> 4x4 | None`` from the bag's ``/tf`` and ``/tf_static``: the pose of
+    ``frame_id`` in the root frame of its transform tree (``odom``, ``map``, ...), each moving edge
+    interpolated in time (translation linearly, rotation by slerp) and None outside its recorded
+    span. None when the bag has no transforms reaching ``frame_id``."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    path = Path(path)
+    edges = {}  # child -> (parent, static, [(t, translation, quaternion xyzw)])
+    with _opened(path) as reader:
+        conns = [c for c in reader.connections if c.topic in TF_TOPICS and c.msgtype == TFMESSAGE]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            for tr in reader.deserialize(raw, conn.msgtype).transforms:
+                t = tr.header.stamp.sec + 1e-9 * tr.header.stamp.nanosec or t_ns * 1e-9
+                v, q = tr.transform.translation, tr.transform.rotation
+                entry = edges.setdefault(tr.child_frame_id, (tr.header.frame_id, conn.topic == "/tf_static", []))
+                entry[2].append((t, (v.x, v.y, v.z), (q.x, q.y, q.z, q.w)))
+    chain, frame = [], frame_id
+    while frame in edges and len(chain) <= len(edges):
+        chain.append(edges[frame])
+        frame = edges[frame][0]
+    if not chain:
+        return None
+    lookups = []
+    for parent, static, samples in chain:
+        samples.sort(key=lambda s: s[0])
+        times = np.array([s[0] for s in samples])
+        trans = np.array([s[1] for s in samples])
+        rots = Rotation.from_quat([s[2] for s in samples])
+        slerp = Slerp(times, rots) if len(samples) > 1 and not static else None
+        lookups.append((static or len(samples) == 1, times, trans, rots, slerp))
+
+    def pose_at(t: float):
+        T = np.eye(4)
+        for fixed, times, trans, rots, slerp in lookups:  # child up to the root
+            if fixed:
+                R, p = rots[-1].as_matrix(), trans[-1]
+            elif not times[0] <= t <= times[-1]:
+                return None
+            else:
+                R, p = slerp([t]).as_matrix()[0], np.array([np.interp(t, times, trans[:, j]) for j in range(3)])
+            E = np.eye(4)
+            E[:3, :3], E[:3, 3] = R, p
+            T = E @ T  # parent <- child, composed towards the root
+        return T
+
+    return pose_at

@@ -132,3 +132,66 @@ def test_the_node_style_example_publishes_a_flow_per_pair(tmp_path, capsys):
     rc = load_script("examples/ros_callback.py").main([str(path), "--model", str(ROOT / "models" / "zeroflow.onnx")])
     out = capsys.readouterr().out
     assert rc == 0 and "2 flows published" in out and out.count(" points, ") == 2
+
+
+def _rigid(yaw, t):
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:3, 3] = t
+    return T
+
+
+def test_predict_takes_the_ego_motion_from_tf(tmp_path):
+    """A sensor driving through a static scene: odom -> base_link on /tf (10 Hz poses at the sweeps'
+    times and between them), base_link -> lidar on /tf_static. The pairs' ego motion is the true one."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from scipy.spatial.transform import Rotation
+
+    from flowkit.bag import tf_poses
+    from flowkit.cli import main
+    from flowkit.geometry import invert_rigid, transform
+
+    rng = np.random.default_rng(1)
+    world = np.column_stack([rng.uniform(-30, 30, (3000, 2)), rng.uniform(-1.5, 2.5, 3000), np.zeros(3000)])
+    mount = _rigid(0.0, [1.2, 0.0, 1.8])  # base_link <- lidar
+
+    def base(t):  # odom <- base_link: 10 m/s with a slow turn
+        return _rigid(0.05 * t, [10.0 * t, 0.5 * t * t, 0.0])
+
+    stamps = [100.0, 100.1, 100.2]
+    path = tmp_path / "tf"
+    T_ = TS.types
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        pc = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=TS)
+        tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=TS)
+        tfs = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=TS)
+
+        def tf_msg(parent, child, T, t):
+            q = Rotation.from_matrix(T[:3, :3]).as_quat()
+            sec = int(t)
+            return T_["tf2_msgs/msg/TFMessage"](transforms=[T_["geometry_msgs/msg/TransformStamped"](
+                header=T_["std_msgs/msg/Header"](stamp=T_["builtin_interfaces/msg/Time"](
+                    sec=sec, nanosec=int(round((t - sec) * 1e9))), frame_id=parent), child_frame_id=child,
+                transform=T_["geometry_msgs/msg/Transform"](
+                    translation=T_["geometry_msgs/msg/Vector3"](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                    rotation=T_["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))])
+
+        w.write(tfs, int(99.9e9), TS.serialize_cdr(tf_msg("base_link", "lidar", mount, 99.9), "tf2_msgs/msg/TFMessage"))
+        for t in np.arange(99.95, 100.26, 0.05):
+            w.write(tf, int(t * 1e9), TS.serialize_cdr(tf_msg("odom", "base_link", base(t), t), "tf2_msgs/msg/TFMessage"))
+        for t in stamps:
+            sensor = base(t) @ mount  # odom <- lidar
+            pts = transform(invert_rigid(sensor), world[:, :3])
+            w.write(pc, int(t * 1e9), TS.serialize_cdr(cloud_msg(np.column_stack([pts, np.zeros(len(pts))])
+                                                                  .astype(np.float32), stamp=t), "sensor_msgs/msg/PointCloud2"))
+    pose_at = tf_poses(path, "lidar")
+    np.testing.assert_allclose(pose_at(100.1), base(100.1) @ mount, atol=1e-4)
+    np.testing.assert_allclose(pose_at(100.125), base(100.125) @ mount, atol=2e-3)  # between samples
+    assert pose_at(101.0) is None  # outside the recorded span
+    out = tmp_path / "flows"
+    assert main(["predict", "--bag", str(path), "-o", str(out), "--model", str(ROOT / "models" / "zeroflow.onnx")]) == 0
+    index = json.loads((out / "index.json").read_text())
+    for k, entry in enumerate(index["pairs"]):
+        want = np.linalg.solve(base(stamps[k + 1]) @ mount, base(stamps[k]) @ mount)
+        assert entry["ego_source"] == "tf"
+        np.testing.assert_allclose(np.array(entry["ego_motion"]), want, atol=2e-3)

@@ -22,7 +22,8 @@ def add_arguments(p):
     p.add_argument("--bag", default=None, metavar="PATH",
                    help="a ROS1 .bag or ROS2 bag (folder, .db3 or .mcap) instead of two clouds: the flow of every "
                         "consecutive pair of its PointCloud2 messages goes to OUTPUT/000000.npy, ... with "
-                        "OUTPUT/index.json (needs flowkit[ros]); ego motion is estimated unless --ego-motion none")
+                        "OUTPUT/index.json (needs flowkit[ros]); the ego motion comes from the bag's /tf when it "
+                        "reaches the clouds' frame, else it is estimated (--ego-motion tf|estimate|none forces one)")
     p.add_argument("--topic", default=None, help="with --bag: the PointCloud2 topic (default: the only one)")
     p.add_argument("--rerun", default=None, metavar="OUT.rrd",
                    help="also log the points coloured by their object motion, with arrows, to a rerun recording "
@@ -165,9 +166,20 @@ def _run_bag(args, model: Path) -> int:
     from flowkit.fileutil import atomic_write
     from flowkit.io import read_bag
 
-    if args.ego_motion not in (None, "estimate", "none"):
-        raise ValueError(f"with --bag, --ego-motion is 'estimate' (the default) or 'none', got {args.ego_motion!r}")
-    ego = None if args.ego_motion == "none" else "estimate"
+    from flowkit.bag import cloud_frame_id, tf_poses
+
+    if args.ego_motion not in (None, "tf", "estimate", "none"):
+        raise ValueError(f"with --bag, --ego-motion is 'tf', 'estimate' or 'none' (default: tf when the bag "
+                         f"has it, else estimate), got {args.ego_motion!r}")
+    pose_at = None
+    if args.ego_motion in (None, "tf"):
+        frame = cloud_frame_id(args.bag, args.topic)
+        pose_at = tf_poses(args.bag, frame)
+        if pose_at is None and args.ego_motion == "tf":
+            raise ValueError(f"{args.bag}: no /tf or /tf_static transforms reach the clouds' frame {frame!r}")
+        print(f"ego motion: {'/tf (frame ' + repr(frame) + ')' if pose_at else 'estimated (no /tf for ' + repr(frame) + ')'}",
+              flush=True)
+    ego = None if args.ego_motion == "none" else ("tf" if pose_at else "estimate")
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--output {out}: with --bag it is a folder, and this is a file")
@@ -196,11 +208,17 @@ def _run_bag(args, model: Path) -> int:
         if prev is not None:
             name = f"{k - 1:06d}.npy"
             if name not in done:
-                pred = est.predict_details(prev[1], points, ego_motion=ego)
+                motion = ego
+                if ego == "tf":
+                    P0, P1 = pose_at(prev[0]), pose_at(stamp)
+                    # frame t+1 <- frame t from the two poses; outside the recorded /tf span: estimated
+                    motion = np.linalg.solve(P1, P0) if P0 is not None and P1 is not None else "estimate"
+                pred = est.predict_details(prev[1], points, ego_motion=motion)
                 _save_atomic(out / name, pred.flow)
                 index["pairs"] = [e for e in index["pairs"] if e["file"] != name] + [{
                     "file": name, "timestamp_t": prev[0], "timestamp_t1": stamp, "points": int(len(prev[1])),
                     "ego_motion": None if pred.ego_motion is None else pred.ego_motion.tolist(),
+                    "ego_source": "none" if ego is None else "tf" if not isinstance(motion, str) else "estimated",
                     "ms": round(pred.timings_ms["total"], 1)}]
                 index["pairs"].sort(key=lambda e: e["file"])
                 atomic_write(index_path, json.dumps(index, indent=1).encode())
