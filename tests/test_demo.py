@@ -63,3 +63,21 @@ def test_demo_real_sweeps_report_phantom_motion_and_draw_each_method(tmp_path, m
     monkeypatch.setattr(rc, "raw_pairs", lambda: [])
     _real_sweeps({}, tmp_path)
     assert "no real sweeps found" in capsys.readouterr().out
+
+
+def test_demo_without_optional_extras_skips_them_and_succeeds(tmp_path, monkeypatch, capsys):
+    """A plain ``pip install .`` has no filterpy or matplotlib: the demo runs the model and says what it skipped."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "filterpy", None)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    for name in [m for m in sys.modules if m.startswith(("flowkit.trackflow", "flowkit.viz"))]:
+        monkeypatch.delitem(sys.modules, name)
+    import flowkit
+
+    monkeypatch.delattr(flowkit, "TrackFlow", raising=False)
+    rc = main(["demo", "--model", str(cpu_model()), "--frames", "2", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "| model (cpu) |" in out and "TrackFlow skipped" in out
+    assert "skipped, for want of an optional extra: TrackFlow (pip install 'flowkit[trackflow]'), pictures" in out

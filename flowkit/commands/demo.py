@@ -76,6 +76,7 @@ def run(args) -> int:
     out = Path(args.out)
     step = _Steps(6 if args.real is not None else 5)
     failed = []
+    skipped = []  # parts whose optional extra is not installed: named, not a failure
 
     if args.real is not None:
         path = Path(args.real) if args.real else E.DEFAULT_REAL_PAIR
@@ -115,8 +116,8 @@ def run(args) -> int:
             import flowkit
             methods["TrackFlow"] = flowkit.TrackFlow().predict
         except ImportError as exc:
-            failed.append("TrackFlow unavailable")
-            print(f"      TrackFlow unavailable ({exc}); install flowkit[trackflow]", flush=True)
+            skipped.append("TrackFlow (pip install 'flowkit[trackflow]')")
+            print(f"      TrackFlow skipped: {exc}", flush=True)
     from flowkit.baselines import nearest_neighbor_flow, zero_flow
     methods["nearest neighbour"] = nearest_neighbor_flow
     methods["zero (ego only)"] = zero_flow
@@ -160,7 +161,7 @@ def run(args) -> int:
         for p in written:
             print(f"      {p}", flush=True)
     except ImportError as exc:
-        failed.append("pictures")
+        skipped.append("pictures (pip install 'flowkit[viz]')")
         print(f"      no pictures: {exc}", flush=True)
 
     if args.real is not None:
@@ -168,13 +169,14 @@ def run(args) -> int:
         try:
             _real_sweeps({k: v for k, v in methods.items() if k.startswith(("model", "TrackFlow"))}, out)
         except ImportError as exc:
-            failed.append("real sweeps")
+            skipped.append("real sweeps")
             print(f"      no real-sweep check: {exc}", flush=True)
 
+    note = f"; skipped, for want of an optional extra: {', '.join(skipped)}" if skipped else ""
     if failed:
-        print(f"demo finished with problems: {', '.join(failed)}", flush=True)
+        print(f"demo finished with problems: {', '.join(failed)}{note}", flush=True)
         return 1
-    print("demo finished", flush=True)
+    print(f"demo finished{note}", flush=True)
     return 0
 
 
