@@ -126,7 +126,8 @@ def cloud_frame_id(path, topic: str | None = None) -> str:
     path = Path(path)
     with _opened(path) as reader:
         conns = [c for c in reader.connections if c.msgtype == POINTCLOUD2 and (topic is None or c.topic == topic)]
-        for conn, _, raw in reader.messages(connections=conns[:1]):
+        # (rosbags reads every connection when given none)
+        for conn, _, raw in reader.messages(connections=conns[:1]) if conns else ():
             return reader.deserialize(raw, conn.msgtype).header.frame_id
     raise ValueError(f"{path}: no {POINTCLOUD2} message{' on ' + topic if topic else ''}")
 
@@ -142,7 +143,7 @@ def tf_poses(path, frame_id: str):
     edges = {}  # child -> (parent, static, [(t, translation, quaternion xyzw)])
     with _opened(path) as reader:
         conns = [c for c in reader.connections if c.topic in TF_TOPICS and c.msgtype == TFMESSAGE]
-        for conn, t_ns, raw in reader.messages(connections=conns):
+        for conn, t_ns, raw in reader.messages(connections=conns) if conns else ():  # none: rosbags would read all
             for tr in reader.deserialize(raw, conn.msgtype).transforms:
                 t = tr.header.stamp.sec + 1e-9 * tr.header.stamp.nanosec or t_ns * 1e-9
                 v, q = tr.transform.translation, tr.transform.rotation

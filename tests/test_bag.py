@@ -108,6 +108,15 @@ def test_a_lone_storage_file_and_topic_choice(tmp_path):
         list(read_bag(tmp_path / "junk.bag"))
 
 
+def test_a_bag_without_tf_has_no_poses_and_names_its_frame(tmp_path):
+    from flowkit.bag import cloud_frame_id, tf_poses
+
+    path = write_bag(tmp_path / "b.bag", "ros1", _frames(2))
+    assert tf_poses(path, cloud_frame_id(path)) is None and cloud_frame_id(path) == "lidar"
+    with pytest.raises(ValueError, match="no sensor_msgs/msg/PointCloud2 message on /nope"):
+        cloud_frame_id(path, "/nope")
+
+
 def test_predict_streams_every_pair_of_a_bag(tmp_path):
     from flowkit.cli import main
 
@@ -123,6 +132,11 @@ def test_predict_streams_every_pair_of_a_bag(tmp_path):
         assert flow.shape == (400, 3) and flow.dtype == np.float32
         assert entry["timestamp_t"] == pytest.approx(frames[k][0])
     assert main(["predict", "--bag", str(path), "pc_t.npy", "-o", str(out)]) == 2  # a bag or two clouds, not both
+    # By default, without /tf in the bag, the ego motion is estimated.
+    assert main(["predict", "--bag", str(path), "-o", str(tmp_path / "est"), "--model", str(ROOT / "models" / "zeroflow.onnx")]) == 0
+    estimated = json.loads((tmp_path / "est" / "index.json").read_text())["pairs"]
+    assert len(estimated) == 3 and all(e["ego_source"] == "estimated" and e["ego_motion"] for e in estimated)
+    assert main(["predict", "--bag", str(path), "-o", str(tmp_path / "tf"), "--ego-motion", "tf"]) == 2  # no /tf here
 
 
 def test_the_node_style_example_publishes_a_flow_per_pair(tmp_path, capsys):
