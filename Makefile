@@ -4,6 +4,9 @@
 # The set-up runs once; it runs again when pyproject.toml changes.
 PYTHON ?= python3
 VENV ?= .venv
+# Where pip finds CPU torch: empty for an index that serves the CPU build (as on the project's
+# machines); elsewhere make TORCH_INDEX="--index-url https://download.pytorch.org/whl/cpu".
+TORCH_INDEX ?=
 BIN := $(VENV)/bin
 
 .PHONY: demo test
@@ -18,6 +21,6 @@ test: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip "setuptools>=77"
-	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet $(TORCH_INDEX) torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e ".[all]"
 	touch $@

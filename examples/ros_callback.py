@@ -31,7 +31,9 @@ class FlowNode:
     def on_cloud(self, msg) -> None:
         points = decode_pointcloud2(msg)
         stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-        if self.last is not None and len(points):
+        if not len(points):  # an empty sweep (start-up, dropout): keep the last one
+            return
+        if self.last is not None:
             pred = self.estimator.predict_details(self.last[1], points, ego_motion="estimate")
             self.publish(self.last[0], pred)
         self.last = (stamp, points)

@@ -147,17 +147,23 @@ def tf_poses(path, frame_id: str):
             for tr in reader.deserialize(raw, conn.msgtype).transforms:
                 t = tr.header.stamp.sec + 1e-9 * tr.header.stamp.nanosec or t_ns * 1e-9
                 v, q = tr.transform.translation, tr.transform.rotation
-                entry = edges.setdefault(tr.child_frame_id, (tr.header.frame_id, conn.topic == "/tf_static", []))
+                # tf2 drops a leading "/" (ROS1 bags often keep it in /tf but not in the clouds' header).
+                child, parent = tr.child_frame_id.lstrip("/"), tr.header.frame_id.lstrip("/")
+                entry = edges.setdefault(child, [parent, True, []])
+                entry[1] = entry[1] and conn.topic == "/tf_static"  # one sample on /tf: a moving edge
                 entry[2].append((t, (v.x, v.y, v.z), (q.x, q.y, q.z, q.w)))
-    chain, frame = [], frame_id
-    while frame in edges and len(chain) <= len(edges):
+    chain, frame, seen = [], frame_id.lstrip("/"), set()
+    while frame in edges and frame not in seen:  # a cycle in the tree ends the chain
+        seen.add(frame)
         chain.append(edges[frame])
         frame = edges[frame][0]
-    if not chain:
+    if not chain or frame in seen:
         return None
     lookups = []
     for parent, static, samples in chain:
         samples.sort(key=lambda s: s[0])
+        # One sample per stamp (several publishers, replays): interpolation needs increasing times.
+        samples = [smp for k, smp in enumerate(samples) if k == 0 or smp[0] > samples[k - 1][0]]
         times = np.array([s[0] for s in samples])
         trans = np.array([s[1] for s in samples])
         rots = Rotation.from_quat([s[2] for s in samples])

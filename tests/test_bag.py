@@ -209,3 +209,43 @@ def test_predict_takes_the_ego_motion_from_tf(tmp_path):
         want = np.linalg.solve(base(stamps[k + 1]) @ mount, base(stamps[k]) @ mount)
         assert entry["ego_source"] == "tf"
         np.testing.assert_allclose(np.array(entry["ego_motion"]), want, atol=2e-3)
+
+
+def test_an_empty_sweep_skips_its_pairs_and_the_run_goes_on(tmp_path):
+    from flowkit.cli import main
+
+    frames = _frames(4, points=300)
+    frames[2] = (frames[2][0], np.zeros((0, 4), np.float32))  # a dropout
+    path = write_bag(tmp_path / "b.bag", "ros1", frames)
+    out = tmp_path / "flows"
+    model = str(ROOT / "models" / "zeroflow.onnx")
+    assert main(["predict", "--bag", str(path), "-o", str(out), "--model", model, "--ego-motion", "none"]) == 0
+    pairs = {e["file"]: e for e in json.loads((out / "index.json").read_text())["pairs"]}
+    assert sorted(pairs) == ["000000.npy", "000001.npy", "000002.npy"]
+    assert "skipped" in pairs["000001.npy"] and "skipped" in pairs["000002.npy"]
+    assert np.load(out / "000000.npy").shape == (300, 3)
+    assert main(["predict", "--bag", str(path), "-o", str(out), "--model", model, "--ego-motion", "none"]) == 0
+    assert main(["predict", "--bag", str(path), "-o", str(out), "--details", "d.npz"]) == 2  # not with --bag
+
+
+def test_tf_with_repeated_stamps_and_leading_slashes(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from flowkit.bag import tf_poses
+
+    T_ = TS.types
+
+    def tf_msg(parent, child, x, t):
+        return T_["tf2_msgs/msg/TFMessage"](transforms=[T_["geometry_msgs/msg/TransformStamped"](
+            header=T_["std_msgs/msg/Header"](stamp=T_["builtin_interfaces/msg/Time"](sec=int(t), nanosec=0),
+                                             frame_id=parent), child_frame_id=child,
+            transform=T_["geometry_msgs/msg/Transform"](translation=T_["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
+                                                        rotation=T_["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))])
+
+    path = tmp_path / "tf"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=TS)
+        for t, x in ((1.0, 1.0), (1.0, 1.0), (2.0, 2.0), (3.0, 3.0)):  # stamp 1 twice, as two publishers do
+            w.write(tf, int(t * 1e9), TS.serialize_cdr(tf_msg("/odom", "/velodyne", x, t), "tf2_msgs/msg/TFMessage"))
+    pose_at = tf_poses(path, "velodyne")  # the cloud's header has no slash
+    assert pose_at is not None and pose_at(1.5)[0, 3] == pytest.approx(1.5)

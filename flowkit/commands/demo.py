@@ -142,14 +142,21 @@ def run(args) -> int:
         print(f"      {name}: {time.perf_counter() - t0:.1f} s", flush=True)
 
     if args.rerun and model_path.exists():
-        from flowkit.rerun_log import FlowRecording
+        try:
+            from flowkit.rerun_log import FlowRecording
 
-        rec = FlowRecording(args.rerun)
-        for k, pair in enumerate(pairs):
-            rec.log(frame=k, points=pair.pc_t, flow=est.predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion),
-                    ego_motion=pair.ego_motion)
-        rec.close()
-        print(f"      rerun recording of the model's flow: {args.rerun}", flush=True)
+            rec = FlowRecording(args.rerun)
+            for k, pair in enumerate(pairs):
+                rec.log(frame=k, points=pair.pc_t, ego_motion=pair.ego_motion,
+                        flow=est.predict(pair.pc_t, pair.pc_t1, ego_motion=pair.ego_motion))
+            rec.close()
+            print(f"      rerun recording of the model's flow: {args.rerun}", flush=True)
+        except ImportError as exc:
+            skipped.append("rerun recording (pip install 'flowkit[rerun]')")
+            print(f"      no rerun recording: {exc}", flush=True)
+        except Exception as exc:  # reported with the rest, not a crash of the demo
+            failed.append("rerun recording")
+            print(f"      rerun recording FAILED: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
 
     step("scores (Bucket Normalized EPE, points within 35 m; lower is better)")
     if reports:

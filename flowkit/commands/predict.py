@@ -110,6 +110,9 @@ def run(args) -> int:
     if args.bag is not None:
         if args.pc_t is not None or args.pc_t1 is not None:
             raise ValueError("give --bag or two clouds, not both")
+        for flag, value in (("--details", args.details), ("--key-t", args.key_t), ("--key-t1", args.key_t1)):
+            if value is not None:
+                raise ValueError(f"{flag} is for two clouds, not --bag")
         return _run_bag(args, model)
     if args.pc_t is None or args.pc_t1 is None:
         raise ValueError("give two clouds (pc_t pc_t1), or --bag PATH")
@@ -163,7 +166,6 @@ def _run_bag(args, model: Path) -> int:
     import time
 
     from flowkit.estimator import Estimator
-    from flowkit.fileutil import atomic_write
     from flowkit.io import read_bag
 
     from flowkit.bag import cloud_frame_id, tf_poses
@@ -195,7 +197,7 @@ def _run_bag(args, model: Path) -> int:
             raise ValueError(f"--output {out} holds flows of another bag, topic, model or setting "
                              f"({index_path}); give an empty folder")
         index = old
-    done = {e["file"] for e in index["pairs"] if (out / e["file"]).exists()}
+    done = {e["file"] for e in index["pairs"] if "skipped" in e or (out / e["file"]).exists()}
     est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
     rec = None
     if args.rerun:
@@ -207,7 +209,13 @@ def _run_bag(args, model: Path) -> int:
     for k, (stamp, points) in enumerate(read_bag(args.bag, topic=args.topic)):
         if prev is not None:
             name = f"{k - 1:06d}.npy"
-            if name not in done:
+            if name not in done and (len(prev[1]) == 0 or len(points) == 0):
+                # A driver may publish an empty sweep (start-up, dropout): no flow for its pairs.
+                index["pairs"] = [e for e in index["pairs"] if e["file"] != name] + [{
+                    "file": name, "timestamp_t": prev[0], "timestamp_t1": stamp, "points": int(len(prev[1])),
+                    "skipped": "an empty cloud"}]
+                print(f"pair {k - 1}: skipped (an empty cloud)", flush=True)
+            elif name not in done:
                 motion = ego
                 if ego == "tf":
                     P0, P1 = pose_at(prev[0]), pose_at(stamp)
@@ -220,14 +228,15 @@ def _run_bag(args, model: Path) -> int:
                     "ego_motion": None if pred.ego_motion is None else pred.ego_motion.tolist(),
                     "ego_source": "none" if ego is None else "tf" if not isinstance(motion, str) else "estimated",
                     "ms": round(pred.timings_ms["total"], 1)}]
-                index["pairs"].sort(key=lambda e: e["file"])
-                atomic_write(index_path, json.dumps(index, indent=1).encode())
+                if k % 20 == 0:  # the index every 20 pairs and at the end: a long bag must not rewrite it per pair
+                    _write_index(index_path, index)
                 print(f"pair {k - 1}: {len(prev[1])} points -> {out / name} ({pred.timings_ms['total']:.0f} ms)",
                       flush=True)
                 if rec is not None:
                     rec.log(frame=k - 1, points=prev[1], flow=pred.flow, ego_motion=pred.ego_motion,
                             timestamp_s=prev[0])
         prev = (stamp, points)
+    _write_index(index_path, index)
     if rec is not None:
         rec.close()
         print(f"rerun recording -> {args.rerun} (pairs computed in this run)")
@@ -235,4 +244,13 @@ def _run_bag(args, model: Path) -> int:
         raise ValueError(f"{args.bag}: the topic holds no messages")
     print(f"{len(index['pairs'])} pairs in {out} ({time.perf_counter() - t_start:.1f} s); index: {index_path}")
     return 0
+
+
+def _write_index(path: Path, index: dict) -> None:
+    import json
+
+    from flowkit.fileutil import atomic_write
+
+    index["pairs"].sort(key=lambda e: e["file"])
+    atomic_write(path, json.dumps(index, indent=1).encode())
 
