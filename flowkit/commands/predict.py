@@ -211,9 +211,8 @@ def _run_bag(args, model: Path) -> int:
             name = f"{k - 1:06d}.npy"
             if name not in done and (len(prev[1]) == 0 or len(points) == 0):
                 # A driver may publish an empty sweep (start-up, dropout): no flow for its pairs.
-                index["pairs"] = [e for e in index["pairs"] if e["file"] != name] + [{
-                    "file": name, "timestamp_t": prev[0], "timestamp_t1": stamp, "points": int(len(prev[1])),
-                    "skipped": "an empty cloud"}]
+                _record(index, {"file": name, "timestamp_t": prev[0], "timestamp_t1": stamp,
+                                "points": int(len(prev[1])), "skipped": "an empty cloud"})
                 print(f"pair {k - 1}: skipped (an empty cloud)", flush=True)
             elif name not in done:
                 motion = ego
@@ -223,11 +222,11 @@ def _run_bag(args, model: Path) -> int:
                     motion = np.linalg.solve(P1, P0) if P0 is not None and P1 is not None else "estimate"
                 pred = est.predict_details(prev[1], points, ego_motion=motion)
                 _save_atomic(out / name, pred.flow)
-                index["pairs"] = [e for e in index["pairs"] if e["file"] != name] + [{
+                _record(index, {
                     "file": name, "timestamp_t": prev[0], "timestamp_t1": stamp, "points": int(len(prev[1])),
                     "ego_motion": None if pred.ego_motion is None else pred.ego_motion.tolist(),
                     "ego_source": "none" if ego is None else "tf" if not isinstance(motion, str) else "estimated",
-                    "ms": round(pred.timings_ms["total"], 1)}]
+                    "ms": round(pred.timings_ms["total"], 1)})
                 if k % 20 == 0:  # the index every 20 pairs and at the end: a long bag must not rewrite it per pair
                     _write_index(index_path, index)
                 print(f"pair {k - 1}: {len(prev[1])} points -> {out / name} ({pred.timings_ms['total']:.0f} ms)",
@@ -244,6 +243,11 @@ def _run_bag(args, model: Path) -> int:
         raise ValueError(f"{args.bag}: the topic holds no messages")
     print(f"{len(index['pairs'])} pairs in {out} ({time.perf_counter() - t_start:.1f} s); index: {index_path}")
     return 0
+
+
+def _record(index: dict, entry: dict) -> None:
+    """Put one pair's entry in the index, replacing an earlier one of the same file."""
+    index["pairs"] = [e for e in index["pairs"] if e["file"] != entry["file"]] + [entry]
 
 
 def _write_index(path: Path, index: dict) -> None:

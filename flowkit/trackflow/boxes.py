@@ -242,13 +242,11 @@ class Boxes:
                         np.abs(s) * half[:, 0] + np.abs(c) * half[:, 1]], axis=1)  # BEV half-extent, axis-aligned
         lo = np.floor((self.center[:, :2] - ext) / cell).astype(np.int64)
         hi = np.floor((self.center[:, :2] + ext) / cell).astype(np.int64)
-        # Only rows near the boxes reach the integer cells (a finite 3e38 has no int64 cell).
-        xy = xyz[rows, :2]
-        near = ((xy >= lo.min(axis=0) * cell - cell) & (xy <= (hi.max(axis=0) + 2) * cell)).all(axis=1)
-        rows, xy = rows[near], xy[near]
-        pc = np.floor(xy / cell).astype(np.int64)
-        inside_any = ((pc[:, None, :] >= lo.min(axis=0)) & (pc[:, None, :] <= hi.max(axis=0))).all(axis=(1, 2))
-        rows, pc = rows[inside_any], pc[inside_any]
+        # Rows whose cell floor(v) lies in the boxes' span of cells, tested before the integer cast
+        # (a finite 3e38 has no int64 cell): floor(v) >= lo is v >= lo, floor(v) <= hi is v < hi + 1.
+        v = xyz[rows, :2] / cell
+        inside_any = ((v >= lo.min(axis=0)) & (v < hi.max(axis=0) + 1)).all(axis=1)
+        rows, pc = rows[inside_any], np.floor(v[inside_any]).astype(np.int64)
         if len(rows) == 0:
             return out
         base = lo.min(axis=0)

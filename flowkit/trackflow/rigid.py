@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from flowkit.geometry import invert_rigid
+from flowkit.geometry import finite_rows, invert_rigid
 
 from .boxes import Boxes
 
@@ -51,7 +51,7 @@ def rigid_point_flow(xyz: np.ndarray, boxes_t: Boxes, motions: np.ndarray, *, ma
     with np.errstate(over="ignore"):
         flow = flow.astype(np.float32)
     # Rows that are not finite, or whose flow does not fit in float32, are NaN rows.
-    flow[~(np.isfinite(xyz).all(axis=1) & np.isfinite(flow).all(axis=1))] = np.nan
+    flow[~(finite_rows(xyz) & finite_rows(flow))] = np.nan
     return flow, which
 
 
