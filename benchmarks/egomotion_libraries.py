@@ -1,12 +1,12 @@
-"""flowkit.egomotion against kiss-icp and small_gicp: ego-motion error and time per pair, in one run.
+"""flowkit.runtime.egomotion against kiss-icp and small_gicp: ego-motion error and time per pair, in one run.
 
     python benchmarks/egomotion_libraries.py [--sequences 3] [--frames 6]
 
 Pairs: consecutive frames of sim TEST sequences (exact poses, moving traffic, about 50k points) and
-the real clip pairs whose poses are known (``flowkit.real_checks.raw_pairs``: the Ouster OS-1-128
+the real clip pairs whose poses are known (``flowkit.eval.real_checks.raw_pairs``: the Ouster OS-1-128
 clip's shipped poses, about 107k points per sweep). Each method
 estimates the motion frame t+1 <- frame t from the two raw sweeps alone:
-- flowkit: ``flowkit.egomotion.estimate`` with its defaults;
+- flowkit: ``flowkit.runtime.egomotion.estimate`` with its defaults;
 - small_gicp: ``small_gicp.align`` (GICP, 0.25 m downsampling, 1 m correspondences, 2 threads);
 - kiss-icp: a fresh ``KissICP`` pipeline (default config, no deskewing) fed frame t and then t+1.
 
@@ -31,7 +31,7 @@ def methods() -> dict:
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
-    from flowkit.egomotion import estimate
+    from flowkit.runtime.egomotion import estimate
 
     def gicp(a, b):
         res = small_gicp.align(b, a, registration_type="GICP", downsampling_resolution=0.25,
@@ -46,13 +46,13 @@ def methods() -> dict:
         odo.register_frame(b, np.zeros(len(b)))
         return np.linalg.inv(np.asarray(odo.last_pose))  # pose of t+1 in frame t's coordinates, inverted
 
-    return {"flowkit.egomotion": estimate, "small_gicp": gicp, "kiss-icp": kiss}
+    return {"flowkit.runtime.egomotion": estimate, "small_gicp": gicp, "kiss-icp": kiss}
 
 
 def pairs(sequences: int, frames: int) -> list:
     """(name, pc_t, pc_t1, true T) for sim test pairs and the real clips with poses."""
-    from flowkit import real_checks as rc
-    from flowkit.frame import ego_motion
+    from flowkit.eval import real_checks as rc
+    from flowkit.data.frame import ego_motion
     from flowkit.sim import make_sequence, split_seeds
 
     out = []
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     def timing(m, kind):
         if not times[m][kind]:
             return "-"
-        med, base = float(np.median(times[m][kind])), float(np.median(times["flowkit.egomotion"][kind]))
+        med, base = float(np.median(times[m][kind])), float(np.median(times["flowkit.runtime.egomotion"][kind]))
         return f"{1e3 * med:.0f} ms ({med / base:.2f}x)"
 
     for m in M:

@@ -21,7 +21,7 @@ def main(argv=None) -> int:
     import torch
 
     import flowkit
-    from flowkit import evaluation as E
+    from flowkit.eval import evaluation as E
     from flowkit.train.export_onnx import export
     from flowkit.train.student import FastFlow3D, FastFlow3DConfig
     from flowkit.train.train_loop import averaged_weights

@@ -14,7 +14,7 @@ Ego motion: translation and rotation error against the known poses of
 synthetic sequences and ray-cast pairs, the real pair a (compensated: the
 truth is the identity) and the real pair b (no poses: pc1 is moved by a known
 transform and the estimate must move with it). Baseline in the same run:
-flowkit.baselines.icp_transform (point-to-point trimmed ICP).
+flowkit.eval.baselines.icp_transform (point-to-point trimmed ICP).
 
 Latency: median wall and CPU time of ``--runs`` runs after a warm-up, with
 BLAS limited to 2 threads (the KD-tree queries run on one). On a shared
@@ -37,10 +37,10 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the ray-cast scene used by the tests
 
-from flowkit.baselines import icp_transform  # noqa: E402
-from flowkit.egomotion import estimate  # noqa: E402
-from flowkit.geometry import invert_rigid, transform, yaw_transform  # noqa: E402
-from flowkit.ground import GroundConfig, ground_mask  # noqa: E402
+from flowkit.eval.baselines import icp_transform  # noqa: E402
+from flowkit.runtime.egomotion import estimate  # noqa: E402
+from flowkit.runtime.geometry import invert_rigid, transform, yaw_transform  # noqa: E402
+from flowkit.runtime.ground import GroundConfig, ground_mask  # noqa: E402
 from flowkit.sim import make_sequence  # noqa: E402
 from raycast_scene import scan_pair  # noqa: E402
 
@@ -158,9 +158,9 @@ def ground_section(methods, sensors, seeds, runs):
 
 def clips_section(methods):
     """Raw real sweeps (frames 0 and 1 of each clip, inside 35 m) against the label-free road
-    reference of flowkit.real_checks.surface_shape, plus the labelled boxes of the AV2 sweep."""
-    from flowkit.paths import real_clips_dir
-    from flowkit.real_checks import CLIPS, ground_check
+    reference of flowkit.eval.real_checks.surface_shape, plus the labelled boxes of the AV2 sweep."""
+    from flowkit.data.locations import real_clips_dir
+    from flowkit.eval.real_checks import CLIPS, ground_check
 
     clips = real_clips_dir()
     if not clips.exists():
@@ -231,7 +231,7 @@ def ego_section(quick, runs):
 
     for name, items in groups.items():
         motion = np.mean([np.linalg.norm(t[:3, 3]) for _, _, t, _ in items])
-        for mname, fn in (("flowkit.egomotion.estimate", ours), ("baseline point-to-point ICP", p2p)):
+        for mname, fn in (("flowkit.runtime.egomotion.estimate", ours), ("baseline point-to-point ICP", p2p)):
             errs, times = [], []
             for a, b, truth, seed in items:
                 t0 = time.process_time()

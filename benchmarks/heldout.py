@@ -24,7 +24,7 @@ their ``predict`` outputs (a measurement of what averaging would give; each memb
 runs its own preprocessing, so its latency is the sum of the members'). Students are compared
 on what they learned: a plain ``A.onnx`` runs without the rigid refinement
 (``Estimator(..., refine=False)``; the static gate stays on). ``A.onnx@refine`` is ``A`` as
-``predict`` runs it, with the refinement (:mod:`flowkit.refine`); ``A.onnx@refine{"max_fit_points": 400}``
+``predict`` runs it, with the refinement (:mod:`flowkit.runtime.refine`); ``A.onnx@refine{"max_fit_points": 400}``
 overrides fields of :class:`flowkit.RefineConfig` (a JSON object), to compare settings.
 ``--nsfp-stride K`` compares every model with NSFP on every K-th pair of the test
 sequences whose NSFP fits the distillation's evaluation has stored
@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.metrics import DYNAMIC_META_CLASSES as CLASSES
+from flowkit.eval.metrics import DYNAMIC_META_CLASSES as CLASSES
 
 
 REFINE = "@refine"
@@ -55,7 +55,7 @@ def split_spec(spec: str) -> tuple:
     Raises ValueError on a refine suffix that is not a JSON object of RefineConfig fields."""
     import json
 
-    from flowkit.refine import RefineConfig
+    from flowkit.runtime.refine import RefineConfig
 
     files, sep, options = spec.partition(REFINE)
     if not sep:
@@ -101,7 +101,7 @@ def load_method(spec: str, threads: int):
 
 def per_sequence(method, sequences, name: str, frames_of, stride: int = 1) -> list:
     """One BucketedResult per sequence (in ``sequences`` order), on every ``stride``-th pair."""
-    from flowkit.evaluation import evaluate, pairs_from_frames
+    from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.train.distill import on_stride
 
     def pairs(seq):
@@ -112,7 +112,7 @@ def per_sequence(method, sequences, name: str, frames_of, stride: int = 1) -> li
 
 def bootstrap(results: dict, draws: int, seed: int = 0) -> dict:
     """``{name: array of pooled scores, one per draw}``, the same sequence draws for every name."""
-    from flowkit.metrics import BucketedResult
+    from flowkit.eval.metrics import BucketedResult
 
     n = len(next(iter(results.values())))
     idx = np.random.default_rng(seed).integers(0, n, size=(draws, n))
@@ -151,7 +151,7 @@ def stored_nsfp(store: Path, names: list, frames_of, stride: int):
 
 def ratio_table(results: dict, ref_name: str, draws: int) -> None:
     """Each model's pooled score over the reference method's, with a bootstrap interval over sequences."""
-    from flowkit.metrics import BucketedResult
+    from flowkit.eval.metrics import BucketedResult
 
     boot = bootstrap(results, draws, seed=1)
     ref = BucketedResult.pool(results[ref_name]).mean_dynamic_norm_epe
@@ -214,8 +214,8 @@ def main(argv=None) -> int:
     if args.frames is not None and args.frames < 2:
         ap.error(f"--frames must be >= 2, got {args.frames}")
 
-    from flowkit.io import read_sequence
-    from flowkit.metrics import BucketedResult
+    from flowkit.data.io import read_sequence
+    from flowkit.eval.metrics import BucketedResult
     from flowkit.train import data as D
 
     # The frame count must be the work directory's: another count would render its sequences again.
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
                       "to compare with an NSFP score of the same pairs made elsewhere:\n")
                 ratio_table(sub, next(iter(sub)), args.bootstrap)
     if args.real_pair is not None:
-        from flowkit.evaluation import evaluate, pairs_from_real
+        from flowkit.eval.evaluation import evaluate, pairs_from_real
 
         pairs = list(pairs_from_real(args.real_pair))
         print(f"\n### real pair {args.real_pair.name}\n")

@@ -1,4 +1,4 @@
-"""flowkit.io's PCD and PLY readers against plyfile and pypcd4: correctness on odd and malformed
+"""flowkit.data.io's PCD and PLY readers against plyfile and pypcd4: correctness on odd and malformed
 files, and read speed, in one run.
 
     python benchmarks/io_libraries.py [--points 100000] [--repeats 7]
@@ -34,7 +34,7 @@ def valid_files(d: Path, pts: np.ndarray) -> dict:
     import plyfile
     from pypcd4 import Encoding, PointCloud
 
-    from flowkit.io import write_pcd, write_ply
+    from flowkit.data.io import write_pcd, write_ply
 
     out = {}
     write_ply(d / "flowkit_bin.ply", pts)
@@ -87,7 +87,7 @@ def readers() -> dict:
     import plyfile
     from pypcd4 import PointCloud
 
-    from flowkit.io import read_points
+    from flowkit.data.io import read_points
 
     def ply(path):
         v = plyfile.PlyData.read(str(path))["vertex"]
@@ -96,7 +96,7 @@ def readers() -> dict:
     def pcd(path):
         return PointCloud.from_path(path).numpy(("x", "y", "z")).astype(np.float32)
 
-    return {"flowkit.io": (lambda p: read_points(p)[:, :3], (".ply", ".pcd")),
+    return {"flowkit.data.io": (lambda p: read_points(p)[:, :3], (".ply", ".pcd")),
             "plyfile": (ply, (".ply",)), "pypcd4": (pcd, (".pcd",))}
 
 
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
 
     big = rng.normal(0, 20, (args.points, 3)).astype(np.float32)
     files = valid_files(d, big)
-    print(f"\n### Read time, {args.points} points, median of {args.repeats} (ratio to flowkit.io in this run)\n")
+    print(f"\n### Read time, {args.points} points, median of {args.repeats} (ratio to flowkit.data.io in this run)\n")
     print("| file | " + " | ".join(R) + " |\n| --- |" + " ---: |" * len(R))
     for name in ("flowkit_bin.ply", "plyfile_bigendian_faces.ply", "flowkit_bin.pcd", "pypcd4_binary_compressed.pcd",
                  "pcl_padding.pcd", "flowkit_ascii.pcd"):
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
                 fn(path)
                 ts.append(time.perf_counter() - t0)
             times[reader] = float(np.median(ts))
-        base = times["flowkit.io"]
+        base = times["flowkit.data.io"]
         cells = [f"{1e3 * times[r]:.1f} ms ({times[r] / base:.2f}x)" if r in times else "-" for r in R]
         print(f"| {name} | " + " | ".join(cells) + " |")
     return 0

@@ -21,9 +21,9 @@ import numpy as np
 
 
 def sequence_errors(seq_dir: Path, label_dir: Path) -> dict:
-    from flowkit.frame import ego_motion
-    from flowkit.geometry import rigid_flow
-    from flowkit.io import read_sequence
+    from flowkit.data.frame import ego_motion
+    from flowkit.runtime.geometry import rigid_flow
+    from flowkit.data.io import read_sequence
     from flowkit.train.pseudolabel import read_labels
 
     frames = read_sequence(seq_dir)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.paths import real_data_dir
+from flowkit.data.locations import real_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PAIR = real_data_dir() / "av2_pair_a.npz"
@@ -33,8 +33,8 @@ STAGES = ("validate", "compensate", "ground", "voxelize", "network", "assemble",
 
 
 def load_pair(path=DEFAULT_PAIR):
-    """(pc_t, pc_t1) float32 from an .npz with pc0 / pc1 (read by :func:`flowkit.io.load_real_pair`)."""
-    from flowkit.io import load_real_pair
+    """(pc_t, pc_t1) float32 from an .npz with pc0 / pc1 (read by :func:`flowkit.data.io.load_real_pair`)."""
+    from flowkit.data.io import load_real_pair
 
     d = load_real_pair(path)
     return d["pc0"], d["pc1"]
@@ -56,8 +56,8 @@ def parse_models(specs) -> dict:
 
 
 def export_configs(names, directory, seed: int = 0) -> dict:
-    """Export random-weight students of the named configs (:func:`flowkit.bench.export_random`); returns {name: path}."""
-    from flowkit.bench import export_random
+    """Export random-weight students of the named configs (:func:`flowkit.train.export_onnx.export_random`); returns {name: path}."""
+    from flowkit.train.export_onnx import export_random
 
     return {name: export_random(name, Path(directory) / f"{name}.onnx", seed=seed) for name in names}
 

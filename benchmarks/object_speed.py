@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 def main(argv=None) -> int:
-    from flowkit.evaluation import DEFAULT_REAL_PAIR, pairs_from_real, pairs_from_sim
-    from flowkit.real_checks import MOVING_M_PER_FRAME, speed_table
-    from flowkit.paths import default_model
+    from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, pairs_from_real, pairs_from_sim
+    from flowkit.eval.real_checks import MOVING_M_PER_FRAME, speed_table
+    from flowkit.runtime.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model()))
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
         pairs, where = pairs_from_sim("test", args.sim_test, frames=10), f"{args.sim_test} sim test sequences"
         est = flowkit.Estimator(args.model, refine=not args.no_refine)
     else:
-        # The real pair holds no ground, so no ground filter runs on it (as in flowkit.evaluation).
+        # The real pair holds no ground, so no ground filter runs on it (as in flowkit.eval.evaluation).
         pairs, where = pairs_from_real(args.pair), Path(args.pair).name
         est = flowkit.Estimator(args.model, remove_ground=False, refine=not args.no_refine)
     print(f"{args.model}{' without refine' if args.no_refine else ''} on {where}, 10 Hz\n")

@@ -8,7 +8,7 @@ suffixes: ``@norefine`` (the rigid refinement off) and ``@nogate`` (the static g
 model as ``predict`` runs it, without refinement, as the network alone, and TrackFlow.
 
 Raw pairs (no labels): AV2 pair b and frames 0-1 of each clip in the real clips folder
-(:mod:`flowkit.real_checks`); ego motion from the clip's poses where it has them, else
+(:mod:`flowkit.eval.real_checks`); ego motion from the clip's poses where it has them, else
 estimated once by ICP and given to every method. Columns: the share of points in the 35 m box
 whose object motion exceeds 0.1 m/frame (truly moving: a few percent), and the mean
 nearest-neighbour distance after warping (with ego motion alone in the last column).
@@ -30,7 +30,7 @@ import numpy as np
 def build(spec: str, threads: int, ground_removed: bool):
     """``predict`` of one method spec (see the module docstring)."""
     import flowkit
-    from flowkit.baselines import zero_flow
+    from flowkit.eval.baselines import zero_flow
 
     if spec == "zero":
         return zero_flow
@@ -47,9 +47,9 @@ def build(spec: str, threads: int, ground_removed: bool):
 
 
 def main(argv=None) -> int:
-    from flowkit import real_checks as rc
-    from flowkit.evaluation import DEFAULT_REAL_PAIR, pairs_from_real
-    from flowkit.paths import default_model
+    from flowkit.eval import real_checks as rc
+    from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, pairs_from_real
+    from flowkit.runtime.paths import default_model
 
     model = default_model()
     if model.is_absolute() and model.is_relative_to(Path.cwd()):

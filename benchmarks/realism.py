@@ -11,7 +11,7 @@ frame 0 of ``--seeds`` VAL streets rendered with the matching preset in each sty
 | KITTI HDL-64E | frame 0 of both KITTI clips | hdl64 |
 | Ouster OS-1-128 | frame 0 of the Ouster clip | os1_128 |
 
-Columns: points; ground share (``flowkit.ground.ground_mask``); median nearest-neighbour
+Columns: points; ground share (``flowkit.runtime.ground.ground_mask``); median nearest-neighbour
 spacing at 0-10, 10-20 and 20-35 m; the local shape of the non-ground points from their 16
 nearest neighbours (median planarity, share "scattered": smallest / largest eigenvalue > 0.1,
 as foliage and noise are); ground roughness (the spread of ground points around a plane
@@ -42,7 +42,7 @@ BINS = ((0, 10), (10, 20), (20, 35))
 
 def _shape(xyz, k=16):
     """Planarity and scattering per point from its k nearest neighbours."""
-    from flowkit.real_checks import local_shape
+    from flowkit.eval.real_checks import local_shape
 
     if len(xyz) <= k:
         return np.zeros(0), np.zeros(0)
@@ -78,7 +78,7 @@ def sweep_stats(points, boxes=None, vehicle=None) -> dict:
     """``boxes`` (M, >=7) x y z l w h yaw (box centre), ``vehicle`` (M,) bool."""
     from scipy.spatial import cKDTree
 
-    from flowkit.ground import ground_mask
+    from flowkit.runtime.ground import ground_mask
     from flowkit.trackflow.boxes import Boxes
 
     xyz = np.asarray(points[:, :3], np.float64)
@@ -117,7 +117,7 @@ def sweep_stats(points, boxes=None, vehicle=None) -> dict:
 
 
 def real_sweeps(rig):
-    from flowkit.paths import real_clips_dir
+    from flowkit.data.locations import real_clips_dir
 
     clips = real_clips_dir()
     for file, key in rig[2:]:
@@ -188,8 +188,8 @@ def part1(seeds):
 
 def part2(model, pairs, frames):
     import flowkit
-    from flowkit.evaluation import compensate, evaluate, pairs_from_sim
-    from flowkit.real_checks import speed_table
+    from flowkit.eval.evaluation import compensate, evaluate, pairs_from_sim
+    from flowkit.eval.real_checks import speed_table
 
     shown = Path(model).name if Path(model).is_absolute() else model
     print(f"\n## {shown} on both worlds ({pairs} VAL streets x {frames} frames, av2 preset)\n")
@@ -222,7 +222,7 @@ def part2(model, pairs, frames):
 def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from flowkit.bench import cpu_description
-    from flowkit.paths import default_model
+    from flowkit.runtime.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2, help="VAL streets per preset and style")

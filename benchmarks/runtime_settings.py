@@ -9,7 +9,7 @@ fields; a missing option keeps the default. ``{}`` is the default ``predict``. `
 takes the VAL sequences from the mesh world (:mod:`flowkit.sim.meshes`). Sim VAL is the split
 to choose settings on (the TEST split is for reporting). Columns: mean Dynamic Normalized EPE and the
 per-class figures on VAL, its mean Static EPE, the phantom-motion share on each real raw pair
-(:mod:`flowkit.real_checks`) and the mean Dynamic Normalized EPE on pair a (``remove_ground=False``,
+(:mod:`flowkit.eval.real_checks`) and the mean Dynamic Normalized EPE on pair a (``remove_ground=False``,
 its ground is already removed) with its per-class figures.
 """
 from __future__ import annotations
@@ -34,9 +34,9 @@ def options(text: str) -> dict:
 
 def main(argv=None) -> int:
     import flowkit
-    from flowkit import real_checks as rc
-    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real, pairs_from_sim
-    from flowkit.paths import default_model
+    from flowkit.eval import real_checks as rc
+    from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real, pairs_from_sim
+    from flowkit.runtime.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model()))

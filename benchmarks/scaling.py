@@ -15,7 +15,7 @@ What runs (all through :mod:`flowkit.bench`, the library behind ``flowkit bench`
   methods timed round-robin per cloud, one-thread CPU time alongside;
 - peak RSS per model and cloud, each in a fresh subprocess;
 - nearest neighbour, NSFP (fixed small budget) and TrackFlow in the same run;
-- streaming (``flowkit.stream.FlowStream``) against pairwise ``predict``, for
+- streaming (``flowkit.runtime.stream.FlowStream``) against pairwise ``predict``, for
   the shipped model and the paper config (stream pairs made in the temporary folder).
 
 Writes bench.md, bench.json and scaling.png into ``--out``.
@@ -29,7 +29,7 @@ import tempfile
 from pathlib import Path
 
 from flowkit import bench
-from flowkit.paths import default_model
+from flowkit.runtime.paths import default_model
 
 
 def main(argv=None) -> int:
@@ -70,7 +70,8 @@ def main(argv=None) -> int:
         else:
             print(f"NOTE: {shipped} not found; timing a random-weight 'cpu' config export in its place",
                   file=sys.stderr)
-            models["cpu-random"] = bench.export_random("cpu", tmp / "cpu-random.onnx")
+            from flowkit.train.export_onnx import export_random
+            models["cpu-random"] = export_random("cpu", tmp / "cpu-random.onnx")
         main_label = next(iter(models), None)
         if main_label and not args.no_stream:
             from flowkit.train.export_stream import export_from_onnx
@@ -81,8 +82,9 @@ def main(argv=None) -> int:
             models[f"{main_label}.int8"] = tmp / f"{main_label}.int8.onnx"
             quantize(models[main_label], models[f"{main_label}.int8"])
         if not args.no_paper:
+            from flowkit.train.export_onnx import export_random
             print("exporting the paper configuration (random weights) ...", file=sys.stderr, flush=True)
-            models["paper"] = bench.export_random("paper", tmp / "paper.onnx", stream=not args.no_stream)
+            models["paper"] = export_random("paper", tmp / "paper.onnx", stream=not args.no_stream)
             if args.paper_int8:
                 from flowkit.quantize import quantize
                 models["paper.int8"] = tmp / "paper.int8.onnx"

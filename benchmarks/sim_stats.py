@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.metrics import AV2_META_CLASSES
+from flowkit.eval.metrics import AV2_META_CLASSES
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 from flowkit.sim.sequence import build_world, _render_frame
 

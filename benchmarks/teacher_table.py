@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 def after_steps(frames, flows):
     """``flows`` (AV2 convention, one per pair of ``frames``) after the gate, refinement and search:
     the teachers' own ``runtime_steps``, on frame t's non-ground points in frame t+1's coordinates."""
-    from flowkit.frame import ego_motion
-    from flowkit.geometry import transform
-    from flowkit.ground import ground_mask
+    from flowkit.data.frame import ego_motion
+    from flowkit.runtime.geometry import transform
+    from flowkit.runtime.ground import ground_mask
     from flowkit.train.teachers.prior import runtime_steps
 
     out = []
@@ -56,9 +56,9 @@ def after_steps(frames, flows):
 def main(argv=None) -> int:
     from teachers import baseline_flows, evaluate
 
-    from flowkit.baselines import nearest_neighbor_flow, zero_flow
+    from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
     from flowkit.bench import cpu_description
-    from flowkit.metrics import BucketedEPE
+    from flowkit.eval.metrics import BucketedEPE
     from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
     from flowkit.train.distill import TEACHER_CONFIGS
     from flowkit.train.teachers import NSFP, EulerFlow, label_frames

@@ -30,7 +30,7 @@ def fit_teacher(seed: int, frames: int) -> tuple:
 
 
 def main(argv=None) -> int:
-    from flowkit.paths import default_model
+    from flowkit.runtime.paths import default_model
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model()))
@@ -40,8 +40,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import flowkit
-    from flowkit import baselines as B
-    from flowkit import evaluation as E
+    from flowkit.eval import baselines as B
+    from flowkit.eval import evaluation as E
     from flowkit.sim import SIM_VERSION, make_sequence, split_seeds
 
     seeds = split_seeds("test", args.sequences)

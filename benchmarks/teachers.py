@@ -11,7 +11,7 @@ and on the real Argoverse 2 pair:
 - (in ``quality``) drift of Euler-integrated point tracks on movers over 10+ frames.
 - ``profile``: where the time of one fit goes (cProfile, grouped).
 - ``clips`` (not in the default run): NSFP (or ``--clips-teacher eulerflow``) on every real raw pair and on pair a, through
-  ``flowkit.real_checks``: phantom motion, Chamfer after warping, pair a's score and vehicle speeds.
+  ``flowkit.eval.real_checks``: phantom motion, Chamfer after warping, pair a's score and vehicle speeds.
 
 Usage: ``python benchmarks/teachers.py [profile real quality] [--threads 2] [--json OUT]
 [--nsfp-config paper|JSON]``; ``--nsfp-config`` sets NSFP fields over the CPU default (``paper``:
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.baselines import nearest_neighbor_flow, zero_flow
-from flowkit.frame import ego_motion
-from flowkit.geometry import transform
-from flowkit.metrics import BucketedEPE
+from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
+from flowkit.data.frame import ego_motion
+from flowkit.runtime.geometry import transform
+from flowkit.eval.metrics import BucketedEPE
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
@@ -208,14 +208,14 @@ def quality_and_length(args, out):
 
 def _box_pose(box):
     """4x4 ego <- box from an (x y z l w h yaw cls id) row."""
-    from flowkit.geometry import yaw_transform
+    from flowkit.runtime.geometry import yaw_transform
 
     return yaw_transform(box[6], box[0], box[1], box[2])
 
 
 def track_drift(frames, prep, ef, horizons=(1, 5, 10, 15)):
     """Drift of Euler tracks from frame 0 vs the true positions of the same object points."""
-    from flowkit.geometry import invert_rigid
+    from flowkit.runtime.geometry import invert_rigid
 
     f0 = frames[0]
     speed = np.linalg.norm(f0.flow_compensated, axis=1)
@@ -265,7 +265,7 @@ def print_budget(rows, n_frames, stats):
 
 def real(args, out):
     """NSFP on the real pair a (already ground-removed and compensated) vs nearest neighbour."""
-    from flowkit.metrics import AV2_CATEGORIES
+    from flowkit.eval.metrics import AV2_CATEGORIES
     from flowkit.train.teachers import NSFP
 
     if not REAL.exists():
@@ -300,10 +300,10 @@ def real(args, out):
 
 def teacher_predict(teacher: str, cfg: dict):
     """A teacher as a ``predict(pc_t, pc_t1, ego_motion)`` on raw sweeps: ground removed from both
-    clouds (``flowkit.ground``; skipped for a ground-free pair), ``pc_t`` moved by the ego motion,
+    clouds (``flowkit.runtime.ground``; skipped for a ground-free pair), ``pc_t`` moved by the ego motion,
     the teacher fitted on what is left (EulerFlow on the two frames as a sequence); ground rows get
     the ego motion alone."""
-    from flowkit.ground import ground_mask
+    from flowkit.runtime.ground import ground_mask
     from flowkit.train.teachers import NSFP, EulerFlow
 
     def fit(a, b):
@@ -326,9 +326,9 @@ def teacher_predict(teacher: str, cfg: dict):
 def clips(args, out):
     """A teacher (NSFP by default; ``--clips-teacher eulerflow``: the pipeline's EulerFlow config,
     steps included) on every real raw pair (phantom motion, Chamfer after warping) and on pair a
-    (score, vehicle speeds): flowkit.real_checks with the same ego motion for every method."""
-    from flowkit import real_checks as rc
-    from flowkit.evaluation import pairs_from_real
+    (score, vehicle speeds): flowkit.eval.real_checks with the same ego motion for every method."""
+    from flowkit.eval import real_checks as rc
+    from flowkit.eval.evaluation import pairs_from_real
     from flowkit.train.distill import TEACHER_CONFIGS
 
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]

@@ -3,9 +3,9 @@
 Give it a folder of sweeps in time order (KITTI ``.bin``, ``.pcd``, ``.ply``,
 ``.npy`` ...; sorted by file name). For each consecutive pair it
 
-1. reads both files with :func:`flowkit.io.read_points`,
-2. finds the ground (:func:`flowkit.ground.ground_mask`, no map needed),
-3. estimates the ego motion (:func:`flowkit.egomotion.estimate`, ICP on the
+1. reads both files with :func:`flowkit.data.io.read_points`,
+2. finds the ground (:func:`flowkit.runtime.ground.ground_mask`, no map needed),
+3. estimates the ego motion (:func:`flowkit.runtime.egomotion.estimate`, ICP on the
    non-ground points), chaining the motions into a trajectory (odometry),
 4. computes the flow in the Argoverse 2 convention (``pc_t + flow`` lies in
    ``pc_t1``'s frame, ego motion included) with the ONNX model when
@@ -32,12 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit import io
-from flowkit.baselines import nearest_neighbor_flow
-from flowkit.egomotion import estimate
+from flowkit.data import io
+from flowkit.eval.baselines import nearest_neighbor_flow
+from flowkit.runtime.egomotion import estimate
 from flowkit.fileutil import atomic_write
-from flowkit.geometry import invert_rigid, rigid_flow
-from flowkit.ground import ground_mask
+from flowkit.runtime.geometry import invert_rigid, rigid_flow
+from flowkit.runtime.ground import ground_mask
 
 EXTENSIONS = (".bin", ".pcd", ".ply", ".npy", ".feather", ".txt", ".xyz", ".csv")
 

@@ -4,7 +4,7 @@ What you need per sweep: the points (N, 3+) in the sensor/ego frame, the pose
 (4x4, world <- ego, e.g. from your localization or odometry) and a timestamp.
 No labels, no ground masks, no maps.
 
-1. Write each drive as a sequence directory (``flowkit.io.write_sequence``).
+1. Write each drive as a sequence directory (``flowkit.data.io.write_sequence``).
 2. Run the pipeline on the parent directory with ``--data``.
 
 This example fakes "your logs" with unlabelled sweeps from the simulator so
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.frame import Frame
-from flowkit.io import write_sequence
+from flowkit.data.frame import Frame
+from flowkit.data.io import write_sequence
 
 
 def my_sweeps(drive: int, frames: int):

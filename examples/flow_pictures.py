@@ -1,4 +1,4 @@
-"""Read scene flow back as pictures (flowkit.viz).
+"""Read scene flow back as pictures (flowkit.eval.viz).
 
 For one labelled pair (synthetic by default, or the real Argoverse 2 pair with
 --real) this writes:
@@ -23,10 +23,10 @@ import sys
 from pathlib import Path
 
 import flowkit
-from flowkit import evaluation as E
-from flowkit import viz
-from flowkit.baselines import nearest_neighbor_flow, zero_flow
-from flowkit.paths import default_model
+from flowkit.eval import evaluation as E
+from flowkit.eval import viz
+from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
+from flowkit.runtime.paths import default_model
 
 
 def main(argv=None) -> int:

@@ -17,7 +17,7 @@ yields ``(timestamp, points, pose)`` at the sensor's rate.
     python examples/robotics_loop.py --model my.onnx --threads 2
     python examples/robotics_loop.py --stream             # reuse each sweep's encoding (FlowStream)
 
-With ``--stream`` the worker uses :class:`flowkit.stream.FlowStream`, which
+With ``--stream`` the worker uses :class:`flowkit.runtime.stream.FlowStream`, which
 encodes each sweep once and reuses it for the next pair. A stream needs its
 sweeps in one coordinate frame, so they are moved into an anchor frame (the
 pose of the sweep that started the stream); the anchor moves on (and the
@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 import flowkit
-from flowkit.geometry import invert_rigid
-from flowkit.paths import default_model
+from flowkit.runtime.geometry import invert_rigid
+from flowkit.runtime.paths import default_model
 
 REANCHOR_M = 15.0
 
@@ -110,14 +110,14 @@ class StreamPredictor:
     """Pairs of consecutive processed sweeps through FlowStream, in a moving anchor frame."""
 
     def __init__(self, model, threads):
-        from flowkit.stream import FlowStream
+        from flowkit.runtime.stream import FlowStream
 
         self.stream = FlowStream(model, num_threads=threads)
         self.anchor = None  # world <- anchor
 
     def __call__(self, points, pose):
         """Flow of the previous sweep (anchor-frame axes; static points ~0) or None."""
-        from flowkit.geometry import transform
+        from flowkit.runtime.geometry import transform
 
         if self.anchor is None or np.linalg.norm(pose[:3, 3] - self.anchor[:3, 3]) > REANCHOR_M:
             self.stream.reset()
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=10.0, help="sensor rate in Hz (default: %(default)s)")
     p.add_argument("--model", default=str(default_model()), help="flowkit ONNX model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)")
-    p.add_argument("--stream", action="store_true", help="use flowkit.stream.FlowStream (see the module docstring)")
+    p.add_argument("--stream", action="store_true", help="use flowkit.runtime.stream.FlowStream (see the module docstring)")
     args = p.parse_args(argv)
     if args.frames < 2 or args.rate <= 0:
         p.error("--frames must be >= 2 and --rate > 0")

@@ -5,7 +5,7 @@ A ROS node would register ``FlowNode.on_cloud`` as the subscriber callback of a
 
     python examples/ros_callback.py drive.bag [--topic /points] [--model M.onnx]
 
-Each callback decodes the message (``flowkit.bag.decode_pointcloud2``), estimates the ego motion
+Each callback decodes the message (``flowkit.data.bag.decode_pointcloud2``), estimates the ego motion
 against the previous sweep and publishes (here: prints) the previous sweep's flow. Needs
 ``flowkit[ros]``.
 """
@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 import flowkit
-from flowkit.bag import decode_pointcloud2
+from flowkit.data.bag import decode_pointcloud2
 
 
 class FlowNode:
@@ -58,8 +58,8 @@ def main(argv=None) -> int:
 
     node = FlowNode(flowkit.Estimator(args.model), publish)
     t0 = time.perf_counter()
-    with AnyReader([flowkit.bag.bag_root(args.bag)], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-        conns = [c for c in reader.connections if c.msgtype == flowkit.bag.POINTCLOUD2
+    with AnyReader([flowkit.data.bag.bag_root(args.bag)], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        conns = [c for c in reader.connections if c.msgtype == flowkit.data.bag.POINTCLOUD2
                  and (args.topic is None or c.topic == args.topic)]
         if not conns:
             print(f"{args.bag}: no PointCloud2 topic{' ' + args.topic if args.topic else ''}", file=sys.stderr)

@@ -1,42 +1,52 @@
 """flowkit: CPU scene flow for point clouds.
 
-Public API (imported lazily so that ``import flowkit`` stays light and never
-imports torch):
+The public API, imported lazily so that ``import flowkit`` stays light and never imports torch:
 
-- :class:`flowkit.Estimator` - ONNX FastFlow3D runtime, ``predict(pc_t, pc_t1)``
-- :class:`flowkit.TrackFlow` - detector + Kalman tracking -> rigid per-point flow
-- :class:`flowkit.RefineConfig` - settings of ``Estimator(refine=...)``, the rigid refinement
-  of moving clusters (:mod:`flowkit.refine`)
-- :class:`flowkit.GateConfig` - settings of ``Estimator(static_gate=...)``, which zeroes motion
-  the next cloud does not support (:mod:`flowkit.gate`)
-- :mod:`flowkit.metrics`, :mod:`flowkit.baselines`, :mod:`flowkit.io`,
-  :mod:`flowkit.sim`, :mod:`flowkit.egomotion`, :mod:`flowkit.ground`
+- :class:`flowkit.Estimator`: the ONNX FastFlow3D runtime, ``predict(pc_t, pc_t1)``;
+- :class:`flowkit.FlowStream`: the same model on a stream of sweeps, each sweep encoded once;
+- :class:`flowkit.TrackFlow`: detector + Kalman tracking, rigid flow per point;
+- :class:`flowkit.RefineConfig` and :class:`flowkit.GateConfig`: the settings of the steps after
+  the network (``Estimator(refine=..., static_gate=...)``);
+- :class:`flowkit.ModelMeta`: what a flowkit ONNX file says about itself.
+
+The packages: :mod:`flowkit.runtime` (numpy, onnxruntime and scipy only: what an embedder ships),
+:mod:`flowkit.data` (frames, file formats, bags), :mod:`flowkit.eval` (metrics, evaluation,
+baselines, pictures), :mod:`flowkit.sim`, :mod:`flowkit.trackflow`, :mod:`flowkit.bench`, and
+:mod:`flowkit.train` (torch).
 """
 from __future__ import annotations
 
 import importlib
 
+from flowkit import _moved
+
 __version__ = "0.1.0"
 
 _LAZY = {
-    "Estimator": ("flowkit.estimator", "Estimator"),
+    "Estimator": ("flowkit.runtime.estimator", "Estimator"),
+    "Prediction": ("flowkit.runtime.estimator", "Prediction"),
+    "FlowStream": ("flowkit.runtime.stream", "FlowStream"),
     "TrackFlow": ("flowkit.trackflow", "TrackFlow"),
-    "RefineConfig": ("flowkit.refine", "RefineConfig"),
-    "GateConfig": ("flowkit.gate", "GateConfig"),
+    "RefineConfig": ("flowkit.runtime.refine", "RefineConfig"),
+    "GateConfig": ("flowkit.runtime.gate", "GateConfig"),
+    "ModelMeta": ("flowkit.runtime.model_meta", "ModelMeta"),
 }
-_SUBMODULES = {"metrics", "evaluation", "baselines", "io", "sim", "egomotion", "ground", "geometry", "preprocess", "viz", "trackflow", "refine", "gate", "real_checks"}
+_PACKAGES = ("runtime", "data", "eval", "sim", "trackflow", "bench")
 
-__all__ = ["__version__", *_LAZY, *sorted(_SUBMODULES)]
+__all__ = ["__version__", *_LAZY, *_PACKAGES]
+
+_moved.install()
 
 
 def __getattr__(name):
     if name in _LAZY:
         module, attr = _LAZY[name]
         value = getattr(importlib.import_module(module), attr)
-        globals()[name] = value
-        return value
-    if name in _SUBMODULES:
+    elif name in _PACKAGES:
         value = importlib.import_module(f"flowkit.{name}")
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'flowkit' has no attribute {name!r}")
+    elif f"flowkit.{name}" in _moved.MOVED:
+        value = _moved.forward(f"flowkit.{name}")
+    else:
+        raise AttributeError(f"module 'flowkit' has no attribute {name!r}")
+    globals()[name] = value
+    return value

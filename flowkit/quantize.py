@@ -10,7 +10,7 @@ multiply-accumulates. The rest stays float32 on purpose:
 - CumSum, Gather and ScatterND move indices and features around; quantizing
   around them adds quantize/dequantize pairs and no speed.
 
-Calibration data: network inputs built by :func:`flowkit.preprocess.prepare_pair`
+Calibration data: network inputs built by :func:`flowkit.runtime.preprocess.prepare_pair`
 on synthetic sequences of the ``val`` split (never ``test``), with the
 model's own preprocessing (ground removal as its metadata says, ego
 compensation with the true poses). ``quant_pre_process`` runs first, as
@@ -26,20 +26,19 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit import model_meta
-from flowkit import preprocess as pp
+from flowkit.runtime import model_meta
+from flowkit.runtime import preprocess as pp
 
 DEFAULT_OP_TYPES = ("Conv",)
 
 
-def calibration_inputs(meta: dict, *, sequences: int = 4, frames: int = 3, split: str = "val",
+def calibration_inputs(meta, *, sequences: int = 4, frames: int = 3, split: str = "val",
                        sensor: str = "vlp32", progress: bool = False):
     """Yield network input dicts (``PairInputs.arrays()``) for calibration, from a sim split."""
-    from flowkit.frame import ego_motion
+    from flowkit.data.frame import ego_motion
     from flowkit.sim import make_split
 
-    grid = pp.Grid.from_dict(meta["grid"])
-    remove_ground = meta["preprocessing"]["ground_removed"]
+    grid, remove_ground = meta.grid, meta.ground_removed
     it = make_split(split, sequences, frames=frames, sensor=sensor)
     if progress:
         it = _tqdm(it, sequences, "calibration sequences")
@@ -90,8 +89,8 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
 
     model_path, output_path = Path(model_path), Path(output_path)
     meta = model_meta.read(model_path)  # validates: a missing or non-flowkit file fails here
-    if "quantization" in meta:
-        raise ValueError(f"{model_path} is already quantized ({meta['quantization'].get('scheme')})")
+    if meta.quantization is not None:
+        raise ValueError(f"{model_path} is already quantized ({meta.quantization.get('scheme')})")
     methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}
     if calibrate_method not in methods:
         raise ValueError(f"calibrate_method must be one of {sorted(methods)}, got {calibrate_method!r}")
@@ -116,13 +115,12 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
             extra_options={"ActivationSymmetric": True, "WeightSymmetric": True},
         )
         proto = onnx.load(str(quantized))
-        meta = dict(meta)
-        meta["quantization"] = {
+        meta = meta.replace(quantization={
             "scheme": "static QDQ S8S8", "op_types": list(op_types), "per_channel": per_channel,
             "calibration": {"split": "val", "sequences": sequences, "pairs": len(inputs),
                             "method": calibrate_method},
             "source": model_path.name,
-        }
+        })
         model_meta.write(proto, meta)
         tmp_out = Path(tmp) / "out.onnx"
         onnx.save(proto, str(tmp_out))
@@ -132,7 +130,7 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
 
 def compare(float_path, int8_path, pairs, *, num_threads: int = 2) -> dict:
     """Max and mean abs difference (m) of the two models' flow on ``pairs`` [(pc_t, pc_t1, ego_motion)]."""
-    from flowkit.estimator import Estimator
+    from flowkit.runtime.estimator import Estimator
 
     a = Estimator(float_path, num_threads=num_threads)
     b = Estimator(int8_path, num_threads=num_threads)
@@ -149,14 +147,14 @@ def compare(float_path, int8_path, pairs, *, num_threads: int = 2) -> dict:
 
 def quality(float_path, int8_path, *, sequences: int = 2, frames: int = 4, real: bool = True,
             num_threads: int = 2) -> dict:
-    """Bucket Normalized EPE of both models (flowkit.evaluation) on the sim test split and the real pair a.
+    """Bucket Normalized EPE of both models (flowkit.eval.evaluation) on the sim test split and the real pair a.
 
     Returns {"sim": [report_fp32, report_int8], "real": [...] or absent} with
-    :class:`flowkit.evaluation.EvalReport` values; the ``test`` split is never
+    :class:`flowkit.eval.evaluation.EvalReport` values; the ``test`` split is never
     used for calibration (that is ``val``).
     """
-    from flowkit import evaluation as E
-    from flowkit.estimator import Estimator
+    from flowkit.eval import evaluation as E
+    from flowkit.runtime.estimator import Estimator
 
     methods = {"fp32": Estimator(float_path, num_threads=num_threads).predict,
                "int8": Estimator(int8_path, num_threads=num_threads).predict}
@@ -167,7 +165,7 @@ def quality(float_path, int8_path, *, sequences: int = 2, frames: int = 4, real:
 
 
 def quality_table(result: dict) -> str:
-    from flowkit import evaluation as E
+    from flowkit.eval import evaluation as E
 
     parts = []
     for key, label in (("sim", "sim test split"), ("real", "real Argoverse 2 pair a")):

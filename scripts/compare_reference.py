@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Check flowkit.metrics against the reference evaluation, bucketed-scene-flow-eval.
+"""Check flowkit.eval.metrics against the reference evaluation, bucketed-scene-flow-eval.
 
 Usage:  python scripts/compare_reference.py [--venv DIR] [--data PATH]
 
@@ -38,11 +38,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from flowkit import metrics as M  # noqa: E402
+from flowkit.data.locations import labelled_pair  # noqa: E402
+from flowkit.eval import metrics as M  # noqa: E402
 
 REFERENCE = "bucketed-scene-flow-eval==2.0.25"
 TOL = 1e-6
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+DEFAULT_DATA = labelled_pair()
 
 # Modules the reference imports but its evaluation math never calls.
 _STUB = textwrap.dedent('''
@@ -142,7 +143,7 @@ def _cases(data_path: Path):
         cases.append({"name": name, "frames": frames, "size": size, "rate": rate})
 
     if data_path.exists():
-        from flowkit.io import load_real_pair
+        from flowkit.data.io import load_real_pair
 
         d = load_real_pair(data_path)
         if not d["labelled"]:
@@ -225,7 +226,7 @@ def main() -> int:
         ref = json.loads((tmp / "ref.json").read_text())
 
     worst_all = 0.0
-    print(f"\nflowkit.metrics vs {REFERENCE} (tolerance {TOL:g})")
+    print(f"\nflowkit.eval.metrics vs {REFERENCE} (tolerance {TOL:g})")
     print("| case | Hz | frames | points | dyn of CAR or MEDIUM (ours / ref) | mean dyn (ours / ref) | "
           "Threeway FG dyn (ours / ref) | max abs diff |")
     print("| --- | ---: | ---: | ---: | --- | --- | --- | ---: |")

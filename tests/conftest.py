@@ -1,13 +1,12 @@
 """Shared test fixtures."""
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REAL_DIR = Path(os.environ.get("FLOWKIT_REAL_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"))
+from flowkit.data.locations import real_data_dir
+
+REAL_DIR = real_data_dir()
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 """Small random-weight flowkit models for tests (exported to ONNX in a tmp dir)."""
 from __future__ import annotations
 
-from flowkit.preprocess import Grid
+from flowkit.runtime.preprocess import Grid
 
 
 def tiny_config(pillar: float = 1.6):

@@ -1,4 +1,4 @@
-"""Small synthetic scenes for the runtime's steps after the network (tests of flowkit.gate and flowkit.refine)."""
+"""Small synthetic scenes for the runtime's steps after the network (tests of flowkit.runtime.gate and flowkit.runtime.refine)."""
 from __future__ import annotations
 
 import numpy as np

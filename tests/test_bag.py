@@ -1,5 +1,5 @@
 """ROS bags without ROS: bags written by rosbags itself (ROS1 .bag, ROS2 sqlite3 and mcap), with odd
-point layouts, read back by flowkit.io.read_bag and streamed by ``flowkit predict --bag``."""
+point layouts, read back by flowkit.data.io.read_bag and streamed by ``flowkit predict --bag``."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("rosbags")
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from flowkit.io import read_bag  # noqa: E402
+from flowkit.data.io import read_bag  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TS = get_typestore(Stores.ROS2_HUMBLE)
@@ -109,7 +109,7 @@ def test_a_lone_storage_file_and_topic_choice(tmp_path):
 
 
 def test_a_bag_without_tf_has_no_poses_and_names_its_frame(tmp_path):
-    from flowkit.bag import cloud_frame_id, tf_poses
+    from flowkit.data.bag import cloud_frame_id, tf_poses
 
     path = write_bag(tmp_path / "b.bag", "ros1", _frames(2))
     assert tf_poses(path, cloud_frame_id(path)) is None and cloud_frame_id(path) == "lidar"
@@ -161,9 +161,9 @@ def test_predict_takes_the_ego_motion_from_tf(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from scipy.spatial.transform import Rotation
 
-    from flowkit.bag import tf_poses
+    from flowkit.data.bag import tf_poses
     from flowkit.cli import main
-    from flowkit.geometry import invert_rigid, transform
+    from flowkit.runtime.geometry import invert_rigid, transform
 
     rng = np.random.default_rng(1)
     world = np.column_stack([rng.uniform(-30, 30, (3000, 2)), rng.uniform(-1.5, 2.5, 3000), np.zeros(3000)])
@@ -231,7 +231,7 @@ def test_an_empty_sweep_skips_its_pairs_and_the_run_goes_on(tmp_path):
 def test_tf_with_repeated_stamps_and_leading_slashes(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from flowkit.bag import tf_poses
+    from flowkit.data.bag import tf_poses
 
     T_ = TS.types
 

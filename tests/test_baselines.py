@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit import baselines as B
-from flowkit.geometry import rigid_flow, transform, yaw_transform
+from flowkit.eval import baselines as B
+from flowkit.runtime.geometry import rigid_flow, transform, yaw_transform
 
 
 def _world(seed=0, n=3000):
@@ -45,7 +45,7 @@ def test_nearest_neighbor_follows_a_moving_block_and_truncates():
     assert np.median(np.linalg.norm(obj[car_rows] - T[:3, :3] @ move, axis=1)) < 0.15
     assert np.median(np.linalg.norm(obj[len(ground):car_rows.start], axis=1)) < 0.1
     np.testing.assert_allclose(obj[-1], 0, atol=1e-5)               # truncated at 2 m
-    from flowkit.ground import ground_mask
+    from flowkit.runtime.ground import ground_mask
     is_ground = ground_mask(pc_t)
     assert is_ground[: len(ground)].mean() > 0.9
     np.testing.assert_allclose(obj[is_ground], 0, atol=1e-5)         # ground: ego only
@@ -82,7 +82,7 @@ def test_nan_rows_in_give_nan_rows_out_and_bad_input_is_named():
 
 
 def test_real_pair_nn_beats_zero_on_cars(real_pair_a):
-    from flowkit import metrics as M
+    from flowkit.eval import metrics as M
 
     d = real_pair_a
     scores = {}

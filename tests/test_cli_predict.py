@@ -13,7 +13,7 @@ pytest.importorskip("onnx")
 
 import flowkit  # noqa: E402
 from flowkit.cli import main  # noqa: E402
-from flowkit.geometry import transform, yaw_transform  # noqa: E402
+from flowkit.runtime.geometry import transform, yaw_transform  # noqa: E402
 from model_fixtures import export_tiny  # noqa: E402
 
 
@@ -51,7 +51,7 @@ def test_predict_npy_matches_the_api(model, clouds, tmp_path):
 def test_predict_refine_matches_the_api(tmp_path):
     """--no-refine is Estimator(refine=False): on a sim street with movers it changes the flow."""
     pytest.importorskip("scipy")
-    from flowkit.evaluation import pairs_from_sim
+    from flowkit.eval.evaluation import pairs_from_sim
 
     shipped = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
     if not shipped.exists():

@@ -48,9 +48,9 @@ def test_demo_real_sweeps_report_phantom_motion_and_draw_each_method(tmp_path, m
     pytest.importorskip("matplotlib")
     pytest.importorskip("scipy")
     import flowkit
-    from flowkit import real_checks as rc
+    from flowkit.eval import real_checks as rc
     from flowkit.commands.demo import _real_sweeps
-    from flowkit.frame import ego_motion
+    from flowkit.data.frame import ego_motion
     from flowkit.sim import make_sequence
 
     f0, f1 = make_sequence(2, frames=2)
@@ -71,7 +71,7 @@ def test_demo_without_optional_extras_skips_them_and_succeeds(tmp_path, monkeypa
 
     monkeypatch.setitem(sys.modules, "filterpy", None)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    for name in [m for m in sys.modules if m.startswith(("flowkit.trackflow", "flowkit.viz"))]:
+    for name in [m for m in sys.modules if m.startswith(("flowkit.trackflow", "flowkit.eval.viz"))]:
         monkeypatch.delitem(sys.modules, name)
     import flowkit
 

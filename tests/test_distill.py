@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("scipy")
 pytest.importorskip("tqdm")
 
-from flowkit import preprocess as pp  # noqa: E402
+from flowkit.runtime import preprocess as pp  # noqa: E402
 from flowkit.sim import make_sequence  # noqa: E402
 from flowkit.train import data as D  # noqa: E402
 from flowkit.train import train_loop as L  # noqa: E402
@@ -226,8 +226,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     assert (tmp_path / "work" / "labels" / "eulerflow" / "sim-train-0000000" / "_done.json").exists()
 
     est = flowkit.Estimator(out, num_threads=1)
-    assert est.meta["training"]["trained"] is True
-    assert est.meta["training"]["teacher"]["config"]["width"] == 32
+    assert est.meta.training["trained"] is True
+    assert est.meta.training["teacher"]["config"]["width"] == 32
     flow = est.predict(real_pair_a["pc0"], real_pair_a["pc1"])
     assert flow.shape == real_pair_a["pc0"].shape and np.isfinite(flow).all()
 
@@ -279,12 +279,12 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     export(load_student(tmp_path / "work" / "checkpoints" / "tiny2.pt"), alone)
     want = (est.predict(*pair) + flowkit.Estimator(alone, num_threads=1).predict(*pair)) / 2
     got = flowkit.Estimator(cfg2.out, num_threads=1)
-    assert got.meta["model"]["members"] == 2
+    assert got.meta.members == 2
     assert np.abs(got.predict(*pair) - want).max() <= 1e-5
     md2 = cfg2.out.with_suffix(".md").read_text()
     # The card names the work directory WORK, not this machine's folder.
     assert "## Ensemble" in md2 and "`WORK/checkpoints/tiny.pt`" in md2 and "the mean of 2 `tiny` students" in md2
-    assert str(tmp_path) not in md2 and str(tmp_path) not in json.dumps(got.meta)
+    assert str(tmp_path) not in md2 and str(tmp_path) not in json.dumps(got.meta.to_dict())
     # Self-training: the first run's model labels the data; EulerFlow's stored test outputs stay in the table.
     from flowkit.train.distill import gather, label
 
@@ -301,7 +301,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     card4 = json.loads(cfg4.out.with_suffix(".json").read_text())
     rows = {r["method"] for r in card4["sim_test"]["reports"]}
     assert {"tiny_self (ONNX student)", "model (teacher)", "eulerflow (stored)"} <= rows
-    from flowkit.io import read_sequence
+    from flowkit.data.io import read_sequence
 
     test_name = next(iter(test_seq))
     n_pairs = len(range(0, len(read_sequence(test_seq[test_name])) - 1, 2))
@@ -340,13 +340,13 @@ def test_example_distills_own_unlabelled_logs(tmp_path):
     out = tmp_path / "mine.onnx"
     assert mod.main(["--tiny", "--logs", str(tmp_path / "logs"), "--out", str(out)]) == 0
     est = flowkit.Estimator(out, num_threads=1)
-    assert est.meta["training"]["data"]["validation_target"] == "pseudo-labels"
-    assert len(est.meta["training"]["data"]["train_sequences"]) == 1  # one drive held out for validation
+    assert est.meta.training["data"]["validation_target"] == "pseudo-labels"
+    assert len(est.meta.training["data"]["train_sequences"]) == 1  # one drive held out for validation
 
 
 def test_gather_sim_rerenders_stale_cache(tmp_path):
     """A cached render from another sim version or with another frame count is rendered again."""
-    from flowkit.io import read_manifest
+    from flowkit.data.io import read_manifest
     from flowkit.sim import SIM_VERSION
 
     path = D.gather_sim("train", 1, tmp_path, frames=2, progress=False)["sim-train-0000000"]

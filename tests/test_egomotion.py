@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.egomotion import estimate
-from flowkit.geometry import invert_rigid, transform, yaw_transform
+from flowkit.runtime.egomotion import estimate
+from flowkit.runtime.geometry import invert_rigid, transform, yaw_transform
 from raycast_scene import Box, World, ego_pose, scan, scan_pair
 
 
@@ -182,7 +182,7 @@ def test_the_library_comparison_runs_with_every_method(capsys):
 
     assert load_script("benchmarks/egomotion_libraries.py").main(["--sequences", "1", "--frames", "2"]) == 0
     out = capsys.readouterr().out
-    for row in ("| flowkit.egomotion | ", "| small_gicp | ", "| kiss-icp | "):
+    for row in ("| flowkit.runtime.egomotion | ", "| small_gicp | ", "| kiss-icp | "):
         assert row in out
-    flowkit_row = next(line for line in out.splitlines() if line.startswith("| flowkit.egomotion"))
+    flowkit_row = next(line for line in out.splitlines() if line.startswith("| flowkit.runtime.egomotion"))
     assert float(flowkit_row.split(" | ")[1].split(" / ")[0]) < 0.1  # metres, on a sim pair

@@ -8,9 +8,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 import flowkit  # noqa: E402
-from flowkit import model_meta  # noqa: E402
-from flowkit.bench import common_frame_sequence  # noqa: E402
-from flowkit.stream import FlowStream  # noqa: E402
+from flowkit.runtime import model_meta  # noqa: E402
+from flowkit.sim.pairs import common_frame_sequence  # noqa: E402
+from flowkit.runtime.stream import FlowStream  # noqa: E402
 from flowkit.train.export_onnx import export  # noqa: E402
 from flowkit.train.export_stream import export_from_onnx, export_stream  # noqa: E402
 from flowkit.train.student import (  # noqa: E402
@@ -50,8 +50,8 @@ def test_ensemble_graph_is_the_mean_of_its_members(files):
     assert np.nanmax(np.abs(one["ab"] - want)) <= 1e-5
     assert np.nanmax(np.abs(one["a"] - one["b"])) > 1e-3  # the members differ, so the mean is not trivial
     meta = model_meta.read(files["ab"])
-    assert meta["model"]["members"] == 2
-    assert "members" not in model_meta.read(files["a"])["model"]  # single students keep the old metadata
+    assert meta.members == 2
+    assert "members" not in model_meta.read(files["a"]).to_dict()["model"]  # single students keep the old metadata
 
 
 def test_ensemble_streams_like_its_one_graph_model(files, tmp_path):
@@ -77,7 +77,7 @@ def test_ensemble_size_and_checks():
     ens = StudentEnsemble([a, b])
     assert members_of(ens) == [a, b] and members_of(a) == [a]
     assert count_parameters(ens) == 2 * count_parameters(a)
-    from flowkit.preprocess import prepare_pair
+    from flowkit.runtime.preprocess import prepare_pair
 
     frames = common_frame_sequence(2, seed=7)
     inputs = to_tensors(prepare_pair(frames[0], frames[1], CONFIGS["cpu"].grid).arrays())
@@ -93,7 +93,7 @@ def test_ensemble_size_and_checks():
 
 
 def test_metadata_members_must_be_a_count(files):
-    meta = model_meta.read(files["ab"])
+    meta = model_meta.read(files["ab"]).to_dict()
     for bad in (0, -1, 1.5, "2", True):
         broken = {**meta, "model": {**meta["model"], "members": bad}}
         with pytest.raises(ValueError, match="model.members"):

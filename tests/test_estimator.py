@@ -12,7 +12,7 @@ pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
 import flowkit  # noqa: E402
-from flowkit.geometry import transform, yaw_transform  # noqa: E402
+from flowkit.runtime.geometry import transform, yaw_transform  # noqa: E402
 from model_fixtures import export_tiny  # noqa: E402
 
 T = yaw_transform(0.05, 1.2, -0.4, 0.02)  # frame t+1 <- frame t: a car turning slightly while driving
@@ -246,14 +246,14 @@ def test_one_million_points(est):
     assert flow.shape == (n, 3) and np.isfinite(flow).all()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("flowkit.egomotion") is not None, reason="flowkit.egomotion exists")
+@pytest.mark.skipif(importlib.util.find_spec("flowkit.runtime.egomotion") is not None, reason="flowkit.runtime.egomotion exists")
 def test_estimate_without_egomotion_module_is_a_clear_error(est):
     pc = _scene(seed=12)
-    with pytest.raises(RuntimeError, match="flowkit.egomotion"):
+    with pytest.raises(RuntimeError, match="flowkit.runtime.egomotion"):
         est.predict(pc, pc, ego_motion="estimate")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("flowkit.egomotion") is None, reason="flowkit.egomotion not written yet")
+@pytest.mark.skipif(importlib.util.find_spec("flowkit.runtime.egomotion") is None, reason="flowkit.runtime.egomotion not written yet")
 def test_estimate_recovers_a_synthetic_ego_motion(models):
     pc_t = _scene(seed=13)
     pc_t1 = transform(T, pc_t.astype(np.float64)).astype(np.float32)

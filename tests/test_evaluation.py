@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from flowkit import baselines as B
-from flowkit import evaluation as E
-from flowkit import metrics as M
-from flowkit.frame import Frame
-from flowkit.geometry import invert_rigid, rigid_flow, transform, yaw_transform
+from flowkit.eval import baselines as B
+from flowkit.eval import evaluation as E
+from flowkit.eval import metrics as M
+from flowkit.data.frame import Frame
+from flowkit.runtime.geometry import invert_rigid, rigid_flow, transform, yaw_transform
 
 CAR = M.AV2_CATEGORIES.index("REGULAR_VEHICLE")
 PED = M.AV2_CATEGORIES.index("PEDESTRIAN")
@@ -176,7 +176,7 @@ def _cli(argv):
 
 
 def test_cli_sequence_dir_baselines_and_saved_flows(tmp_path, capsys):
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     seq = write_sequence(tmp_path / "seq", _frames())
     (pair,) = E.pairs_from_frames(_frames())
@@ -207,7 +207,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert _cli(["--method", "zero", "--data", "nowhere"]) == 2
     assert _cli(["--method", "zero", "--data", "sim:test:two"]) == 2
     assert _cli(["--data", str(tmp_path)]) == 2
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     seq = write_sequence(tmp_path / "seq", _frames())
     assert _cli(["--method", "magic", "--data", str(seq)]) == 2
@@ -222,7 +222,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 
 def test_cli_plots(tmp_path, capsys):
     pytest.importorskip("matplotlib")
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     seq = write_sequence(tmp_path / "seq", _frames())
     assert _cli(["--method", "zero", "--data", str(seq), "--plots", str(tmp_path / "plots")]) == 0
@@ -237,7 +237,7 @@ def test_cli_model(tmp_path, capsys):
     pytest.importorskip("onnx")
     from model_fixtures import export_tiny
 
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     model = tmp_path / "still.onnx"
     export_tiny(model, constant_flow=(0.0, 0.0, 0.0))
@@ -290,7 +290,7 @@ def test_without_ego_motion_methods_must_find_it():
 
 
 def test_report_json_round_trip_and_cli_resume(tmp_path, capsys):
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     (pair,) = _pairs()
     rep = E.evaluate(B.nearest_neighbor_flow, [pair], name="nn")
@@ -368,7 +368,7 @@ def test_unlabelled_or_corrupt_real_pair_is_a_value_error(tmp_path):
 
 
 def test_cli_json_directory_fails_before_any_work(tmp_path, capsys, monkeypatch):
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
 
     seq = write_sequence(tmp_path / "seq", _frames())
     monkeypatch.setattr(E, "evaluate", lambda *a, **k: pytest.fail("evaluated before checking --json"))

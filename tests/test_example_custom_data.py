@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.geometry import invert_rigid, rigid_flow
+from flowkit.runtime.geometry import invert_rigid, rigid_flow
 from scripts import load_script
 
 
@@ -45,7 +45,7 @@ def test_pcd_drive_with_model_and_cli(tmp_path):
     poses = ex.write_synthetic_drive(sweeps, frames=2, fmt="pcd")
     assert ex.main([str(sweeps), "--model", str(model), "--out", str(tmp_path / "out")]) == 0
     flow = np.load(tmp_path / "out" / "flow_000000.npy")
-    from flowkit.io import read_points
+    from flowkit.data.io import read_points
 
     pc0 = read_points(sweeps / "000000.pcd")
     truth = invert_rigid(poses[1]) @ poses[0]

@@ -9,8 +9,8 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
-from flowkit import model_meta  # noqa: E402
-from flowkit import preprocess as pp  # noqa: E402
+from flowkit.runtime import model_meta  # noqa: E402
+from flowkit.runtime import preprocess as pp  # noqa: E402
 from flowkit.train.export_onnx import export, parity  # noqa: E402
 from flowkit.train.student import CONFIGS, FastFlow3D  # noqa: E402
 from model_fixtures import tiny_config  # noqa: E402
@@ -38,13 +38,13 @@ def test_metadata_describes_the_model(tiny_export):
     proto = onnx.load(path)
     stored = {p.key: p.value for p in proto.metadata_props}
     loaded = json.loads(stored[model_meta.METADATA_KEY])
-    assert loaded == meta
+    assert loaded == json.loads(model_meta.dumps(meta))
     assert loaded["format"] == model_meta.FORMAT and loaded["format_version"] == model_meta.FORMAT_VERSION
     assert loaded["model"]["name"] == "tiny" and loaded["model"]["config"] == model.cfg.to_dict()
     assert pp.Grid.from_dict(loaded["grid"]) == model.cfg.grid
     assert loaded["features"]["layout"] == list(pp.FEATURE_LAYOUT)
     assert loaded["preprocessing"] == {"ego_compensated": True, "ground_removed": True,
-                                       "ground_method": "flowkit.ground.ground_mask"}
+                                       "ground_method": "flowkit.runtime.ground.ground_mask"}
     assert loaded["training"] == {"data": "none", "epochs": 0}
     assert loaded["export_check"]["max_abs_diff_m"] <= 1e-4
     assert model_meta.read(path) == meta
@@ -83,12 +83,13 @@ def test_cpu_config_parity_on_real_pair(real_pair_a, tmp_path):
     model = FastFlow3D(CONFIGS["cpu"])
     path = tmp_path / "cpu.onnx"
     meta = export(model, path, verify_with=(real_pair_a["pc0"], real_pair_a["pc1"]))
-    check = meta["export_check"]
+    check = meta.export_check
     assert check["max_abs_diff_m"] <= 1e-4 and check["num_points"] > 50_000
 
 
 def test_metadata_validation_names_the_problem(tiny_export):
     _, _, meta = tiny_export
+    meta = meta.to_dict()
     bad = dict(meta, format_version=99)
     with pytest.raises(ValueError, match="format_version 99"):
         model_meta.validate(bad)
@@ -104,9 +105,9 @@ def test_export_checks_itself_without_verify_with(tmp_path):
     torch.manual_seed(0)
     model = FastFlow3D(tiny_config())
     meta = export(model, tmp_path / "ok.onnx")
-    check = meta["export_check"]
+    check = meta.export_check
     assert check["data"] == "synthetic" and check["num_points"] > 0 and check["max_abs_diff_m"] <= 1e-4
-    assert model_meta.read(tmp_path / "ok.onnx")["export_check"] == check
+    assert model_meta.read(tmp_path / "ok.onnx").export_check == check
     with pytest.raises(RuntimeError, match="export check failed"):
         export(model, tmp_path / "bad.onnx", tolerance=-1.0)
     assert not (tmp_path / "bad.onnx").exists()
@@ -114,7 +115,7 @@ def test_export_checks_itself_without_verify_with(tmp_path):
 
 def _broken(meta, path, value):
     """Copy of ``meta`` with the entry at ``path`` (tuple of keys) replaced by ``value``."""
-    out = json.loads(json.dumps(meta))
+    out = json.loads(model_meta.dumps(meta))
     node = out
     for key in path[:-1]:
         node = node[key]

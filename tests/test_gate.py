@@ -1,4 +1,4 @@
-"""Static gate (flowkit.gate): motion the next cloud does not support becomes zero; real movers keep theirs."""
+"""Static gate (flowkit.runtime.gate): motion the next cloud does not support becomes zero; real movers keep theirs."""
 import numpy as np
 import pytest
 
@@ -6,7 +6,7 @@ pytest.importorskip("scipy")
 
 from scenes import box_faces, flat_wall, moved  # noqa: E402
 
-from flowkit.gate import GateConfig, gate_config, static_gate  # noqa: E402
+from flowkit.runtime.gate import GateConfig, gate_config, static_gate  # noqa: E402
 
 
 def car(rng, n=1500):

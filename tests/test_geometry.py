@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from flowkit.geometry import as_points, as_rigid, invert_rigid, rigid_flow, transform, yaw_transform
+from flowkit.runtime.geometry import as_points, as_rigid, invert_rigid, rigid_flow, transform, yaw_transform
 
 
 def test_as_points_accepts_float_kinds_and_extra_columns():
@@ -79,7 +79,7 @@ def test_as_rigid_tolerance_rejects_small_scales_and_keeps_float32_poses():
 
 
 def test_finite_rows_and_xyz32_overflow():
-    from flowkit.geometry import finite_rows, xyz32
+    from flowkit.runtime.geometry import finite_rows, xyz32
 
     a = np.zeros((4, 4))
     a[1, 0], a[2, 2], a[3, 3] = np.nan, 1e39, np.inf  # column 3 (intensity) is not looked at

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.ground import GroundConfig, ground_mask
+from flowkit.runtime.ground import GroundConfig, ground_mask
 from raycast_scene import World, scan, ego_pose, street_world
 
 
@@ -132,7 +132,7 @@ def test_runtime_path_needs_numpy_only():
     import subprocess
     import sys
 
-    code = ("import sys, numpy as np; from flowkit.ground import ground_mask; import flowkit.egomotion; "
+    code = ("import sys, numpy as np; from flowkit.runtime.ground import ground_mask; import flowkit.runtime.egomotion; "
             "ground_mask(np.random.default_rng(0).normal(size=(1000, 3))); "
             "bad = [m for m in ('scipy', 'torch') if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -189,10 +189,10 @@ def test_multipath_below_the_road_does_not_reject_the_road_around_it(street_scan
 
 
 def test_real_clips_road_is_found():
-    # Label-free (flowkit.real_checks.ground_check): frame 0 of KITTI raw 0002 has a multipath
+    # Label-free (flowkit.eval.real_checks.ground_check): frame 0 of KITTI raw 0002 has a multipath
     # arc under the road that made the filter drop a 10 m block of it.
-    from flowkit.paths import real_clips_dir
-    from flowkit.real_checks import ground_check
+    from flowkit.data.locations import real_clips_dir
+    from flowkit.eval.real_checks import ground_check
 
     path = real_clips_dir() / "kitti_raw_0002_3frames.npz"
     if not path.exists():

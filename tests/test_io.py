@@ -7,8 +7,8 @@ import struct
 import numpy as np
 import pytest
 
-from flowkit import io
-from flowkit.frame import Frame
+from flowkit.data import io
+from flowkit.data.frame import Frame
 from flowkit.sim import make_sequence
 
 

@@ -22,7 +22,7 @@ TESTS = Path(__file__).resolve().parent
 
 def run_pipeline(work: str) -> None:
     """The pipeline run that the test kills: a tiny student and teacher, sim data, no real pair."""
-    from flowkit import preprocess as pp
+    from flowkit.runtime import preprocess as pp
     from flowkit.train.distill import DistillConfig, run
     from flowkit.train.student import FastFlow3DConfig
     from flowkit.train.train_loop import TrainConfig

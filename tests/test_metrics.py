@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from flowkit import metrics as M
+from flowkit.eval import metrics as M
 
 NAMES = M.AV2_CATEGORIES
 CAR = NAMES.index("REGULAR_VEHICLE")
@@ -258,7 +258,7 @@ def test_threeway_dynamic_threshold_must_be_positive_finite():
 
 
 def test_dynamic_meta_classes_follow_the_meta_class_table():
-    from flowkit import evaluation, viz
+    from flowkit.eval import evaluation, viz
 
     assert M.DYNAMIC_META_CLASSES == ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
     assert evaluation.DYNAMIC_COLUMNS is M.DYNAMIC_META_CLASSES and viz.DYNAMIC_CLASSES is M.DYNAMIC_META_CLASSES

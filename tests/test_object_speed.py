@@ -1,11 +1,11 @@
-"""flowkit.real_checks.speed_table (behind benchmarks/object_speed.py and real_check.py): speed ratio and heading."""
+"""flowkit.eval.real_checks.speed_table (behind benchmarks/object_speed.py and real_check.py): speed ratio and heading."""
 import numpy as np
 
 
 def test_speed_table_reports_ratio_and_cosine_of_moving_points_per_category():
-    from flowkit.evaluation import Pair
+    from flowkit.eval.evaluation import Pair
 
-    from flowkit.real_checks import speed_table
+    from flowkit.eval.real_checks import speed_table
 
     rng = np.random.default_rng(0)
     pc = rng.uniform(-10, 10, (300, 3)).astype(np.float32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit import paths
+from flowkit.runtime import paths
 from flowkit.cli import main
 
 

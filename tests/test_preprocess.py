@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowkit import preprocess as pp
-from flowkit.geometry import transform, yaw_transform
+from flowkit.runtime import preprocess as pp
+from flowkit.runtime.geometry import transform, yaw_transform
 
 GRID = pp.Grid(pillar_size=(3.2, 3.2))
 
@@ -113,7 +113,7 @@ def test_extra_columns_are_ignored():
 
 def test_ground_is_found_inside_the_grid_footprint_only():
     """Ground removal runs on the grid's x, y footprint (z kept): same mask there, False outside."""
-    from flowkit.ground import ground_mask
+    from flowkit.runtime.ground import ground_mask
 
     rng = np.random.default_rng(3)
     ground = np.c_[rng.uniform(-80, 80, (6000, 2)), rng.normal(-1.8, 0.02, 6000)].astype(np.float32)

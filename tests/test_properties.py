@@ -20,7 +20,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from flowkit.geometry import finite_rows, xyz32  # noqa: E402
+from flowkit.runtime.geometry import finite_rows, xyz32  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "zeroflow.onnx"
@@ -210,8 +210,8 @@ def _street(seed: int) -> np.ndarray:
 def test_egomotion_recovers_small_rigid_motions(seed, yaw, tx, ty):
     """egomotion.estimate on a structured scene moved by a known small motion: a rigid 4x4 within
     5 cm and 0.2 degrees of it, not flagged degenerate."""
-    from flowkit.egomotion import estimate
-    from flowkit.geometry import as_rigid, transform
+    from flowkit.runtime.egomotion import estimate
+    from flowkit.runtime.geometry import as_rigid, transform
 
     pc = _street(seed)
     T = np.eye(4)
@@ -228,8 +228,8 @@ def test_egomotion_recovers_small_rigid_motions(seed, yaw, tx, ty):
 @given(pc_t=clouds(), pc_t1=clouds())
 def test_egomotion_on_any_cloud_is_rigid_or_a_clear_error(pc_t, pc_t1):
     """Any input: a valid rigid transform, or a ValueError naming pc_t / pc_t1 (too few points)."""
-    from flowkit.egomotion import estimate
-    from flowkit.geometry import as_rigid
+    from flowkit.runtime.egomotion import estimate
+    from flowkit.runtime.geometry import as_rigid
 
     try:
         T = estimate(pc_t, pc_t1)
@@ -241,7 +241,7 @@ def test_egomotion_on_any_cloud_is_rigid_or_a_clear_error(pc_t, pc_t1):
 
 def test_degenerate_clouds_warn_and_say_so(est):
     """A wall seen twice constrains no motion along it: predict warns and predict_details says so."""
-    from flowkit.egomotion import DegenerateEgoMotionWarning
+    from flowkit.runtime.egomotion import DegenerateEgoMotionWarning
 
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-20, 20, 3000), np.full(3000, 5.0), rng.uniform(0, 3, 3000)])
@@ -265,7 +265,7 @@ FORMATS = (".npy", ".bin", ".pcd", ".ply", ".xyz", ".txt", ".csv")
        ext=st.sampled_from(FORMATS))
 def test_write_then_read_gives_the_same_points(tmp_path_factory, seed, n, cols, ext):
     """write_points then read_points: the same float32 values (KITTI .bin adds a zero intensity)."""
-    from flowkit.io import read_points, write_points
+    from flowkit.data.io import read_points, write_points
 
     rng = np.random.default_rng(seed)
     pts = (rng.normal(0, 30, (n, cols)) * rng.choice([1e-3, 1, 1e3], (n, 1))).astype(np.float32)
@@ -279,7 +279,7 @@ def test_write_then_read_gives_the_same_points(tmp_path_factory, seed, n, cols, 
 
 
 def _sample_files(directory: Path) -> dict:
-    from flowkit.io import write_pcd, write_ply, write_points
+    from flowkit.data.io import write_pcd, write_ply, write_points
 
     rng = np.random.default_rng(0)
     pts = rng.normal(0, 10, (40, 4)).astype(np.float32)
@@ -365,7 +365,7 @@ def test_mutated_files_read_or_fail_naming_the_file(tmp_path_factory, case):
     """read_points on a truncated or mutated file: an (N, 3|4) float32 array, or a ValueError whose
     message names the file; never another exception, and never more memory than twice what the
     densest LZF could expand the file to (88x), plus 1 MB."""
-    from flowkit.io import read_points
+    from flowkit.data.io import read_points
 
     name, data = case
     path = tmp_path_factory.mktemp("mut") / name
@@ -384,7 +384,7 @@ def test_mutated_files_read_or_fail_naming_the_file(tmp_path_factory, case):
 
 
 def test_the_densest_compressed_pcd_reads():
-    from flowkit.io import read_points
+    from flowkit.data.io import read_points
 
     path = Path(__import__("tempfile").mkdtemp()) / "zeros.pcd"
     path.write_bytes(_FILES["zeros.pcd"])
@@ -396,7 +396,7 @@ def test_the_densest_compressed_pcd_reads():
 
 @pytest.fixture(scope="module")
 def cli_files(tmp_path_factory):
-    from flowkit.io import write_points
+    from flowkit.data.io import write_points
 
     d = tmp_path_factory.mktemp("cli")
     rng = np.random.default_rng(0)
@@ -450,8 +450,8 @@ def test_mutated_manifests_read_or_fail_clearly(tmp_path_factory, seed, edits):
     ValueError / FileNotFoundError; never a TypeError, KeyError or AttributeError from inside."""
     import json
 
-    from flowkit.frame import Frame
-    from flowkit.io import read_sequence, write_sequence
+    from flowkit.data.frame import Frame
+    from flowkit.data.io import read_sequence, write_sequence
 
     rng = np.random.default_rng(seed)
     d = tmp_path_factory.mktemp("seq")

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("tqdm")
 
-from flowkit.ground import GroundConfig  # noqa: E402
+from flowkit.runtime.ground import GroundConfig  # noqa: E402
 from flowkit.train import pseudolabel as pl  # noqa: E402
 from test_teachers import ConstantTeacher, ego_frames  # noqa: E402
 
@@ -150,8 +150,8 @@ def test_ray_and_local_give_identical_labels(tmp_path):
 
 def test_cli_labels_a_sequence_directory(tmp_path, capsys):
     from flowkit.cli import main
-    from flowkit.frame import Frame
-    from flowkit.io import write_sequence
+    from flowkit.data.frame import Frame
+    from flowkit.data.io import write_sequence
 
     frames, _ = ego_frames(3)
     write_sequence(tmp_path / "data" / "seq_a", [Frame(points=f.points, pose=f.pose, timestamp=0.1 * i)

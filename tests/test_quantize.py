@@ -23,8 +23,9 @@ def quantized(tmp_path_factory):
 def test_quantized_model_loads_with_metadata_and_is_close(quantized, real_pair_a):
     src, out = quantized
     est_f, est_q = flowkit.Estimator(src, num_threads=2), flowkit.Estimator(out, num_threads=2)
-    assert est_q.meta["quantization"]["scheme"] == "static QDQ S8S8"
-    assert est_q.meta["model"] == est_f.meta["model"] and est_q.meta["grid"] == est_f.meta["grid"]
+    assert est_q.meta.quantization["scheme"] == "static QDQ S8S8"
+    assert (est_q.meta.name, est_q.meta.config) == (est_f.meta.name, est_f.meta.config)
+    assert est_q.meta.grid == est_f.meta.grid
     pc0, pc1 = real_pair_a["pc0"], real_pair_a["pc1"]
     f, q = est_f.predict(pc0, pc1), est_q.predict(pc0, pc1)
     assert q.shape == f.shape and np.isfinite(q).all()

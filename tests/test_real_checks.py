@@ -1,10 +1,10 @@
-"""flowkit.real_checks: the label-free real-data figures mean what they say; the shipped default passes them."""
+"""flowkit.eval.real_checks: the label-free real-data figures mean what they say; the shipped default passes them."""
 import numpy as np
 import pytest
 
 pytest.importorskip("scipy")
 
-from flowkit import real_checks as rc  # noqa: E402
+from flowkit.eval import real_checks as rc  # noqa: E402
 
 
 def yaw(deg, t):
@@ -75,7 +75,7 @@ def test_raw_pairs_reads_clips_and_their_poses(tmp_path):
 def test_shipped_default_has_little_phantom_motion_on_every_real_raw_pair():
     """The issue's bar: 3 % or less of the points move in real street sweeps (truly moving: a few %)."""
     import flowkit
-    from flowkit.paths import CHECKOUT_MODEL
+    from flowkit.runtime.paths import CHECKOUT_MODEL
 
     pairs = rc.raw_pairs()
     if not pairs:
@@ -92,8 +92,8 @@ def test_shipped_default_has_little_phantom_motion_on_every_real_raw_pair():
 def test_shipped_default_gives_real_vehicles_their_speed_on_pair_a():
     """Pair a's moving vehicles at 0.9-1.1x their true speed (the network alone gives about half)."""
     import flowkit
-    from flowkit.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real
-    from flowkit.paths import CHECKOUT_MODEL
+    from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, evaluate, pairs_from_real
+    from flowkit.runtime.paths import CHECKOUT_MODEL
 
     if not DEFAULT_REAL_PAIR.exists():
         pytest.skip("real pair a not found (FLOWKIT_REAL_DATA)")

@@ -61,9 +61,9 @@ def test_teacher_table_runs_and_prints_every_row(capsys):
 ])
 def test_teacher_on_a_raw_pair_gives_ground_the_ego_motion_alone(teacher, cfg):
     pytest.importorskip("torch")
-    from flowkit.frame import ego_motion
-    from flowkit.geometry import transform
-    from flowkit.ground import ground_mask
+    from flowkit.data.frame import ego_motion
+    from flowkit.runtime.geometry import transform
+    from flowkit.runtime.ground import ground_mask
     from flowkit.sim import make_sequence
 
     f0, f1 = make_sequence(4, frames=2)

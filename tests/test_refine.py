@@ -1,4 +1,4 @@
-"""Rigid refinement (flowkit.refine): recovers rigid motion the network under-predicts, leaves the rest."""
+"""Rigid refinement (flowkit.runtime.refine): recovers rigid motion the network under-predicts, leaves the rest."""
 import numpy as np
 import pytest
 
@@ -6,7 +6,7 @@ pytest.importorskip("scipy")
 
 from scenes import box_faces, flat_wall, moved  # noqa: E402
 
-from flowkit.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
+from flowkit.runtime.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
 
 
 def kabsch(src, dst):
@@ -208,7 +208,7 @@ SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "models" /
 
 @pytest.fixture(scope="module")
 def sim_pair():
-    from flowkit.evaluation import pairs_from_sim
+    from flowkit.eval.evaluation import pairs_from_sim
 
     return next(iter(pairs_from_sim("test", 1, frames=2)))
 
@@ -223,7 +223,7 @@ def shipped():
 
 
 def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim_pair):
-    from flowkit.evaluation import compensate
+    from flowkit.eval.evaluation import compensate
 
     plain, refined = shipped
     args = (sim_pair.pc_t, sim_pair.pc_t1)
@@ -240,7 +240,7 @@ def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim
     assert "refine" in b.timings_ms and "refine" not in a.timings_ms
     # Only rows the network saw change: its movers, and small clusters it left static (the search);
     # the ego part is untouched.
-    from flowkit.refine import STATIC_M
+    from flowkit.runtime.refine import STATIC_M
 
     changed = np.any(a.flow != b.flow, axis=1)
     assert not changed[~b.predicted].any()
@@ -286,7 +286,7 @@ def test_estimator_refine_argument_is_checked():
 def test_stream_with_refine_matches_predict_with_refine(sim_pair):
     """Estimator.stream() carries refine over; on a common-frame pair it equals predict."""
     import flowkit
-    from flowkit.geometry import transform
+    from flowkit.runtime.geometry import transform
 
     if not all(p.exists() for p in (SHIPPED, SHIPPED.with_name("zeroflow.encoder.onnx"))):
         pytest.skip("shipped model or its streaming pair not found")
@@ -382,7 +382,7 @@ def test_batched_kabsch_matches_kabsch_per_group_and_never_reflects():
 def test_near_any_keeps_every_point_within_reach_of_an_anchor():
     from scipy.spatial import cKDTree
 
-    from flowkit.refine import _near_any
+    from flowkit.runtime.refine import _near_any
 
     rng = np.random.default_rng(12)
     q = rng.uniform(-30, 30, (5000, 3))

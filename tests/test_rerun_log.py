@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("matplotlib")
 
-from flowkit.rerun_log import FlowRecording  # noqa: E402
+from flowkit.eval.rerun_log import FlowRecording  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "zeroflow.onnx"

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowkit.io import read_points
+from flowkit.data.io import read_points
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "zeroflow.onnx"
@@ -198,8 +198,8 @@ def test_a_crafted_checkpoint_is_refused_without_running_it(tmp_path):
 
 def test_the_evaluation_cache_is_json(tmp_path):
     pytest.importorskip("torch")
-    from flowkit.baselines import zero_flow
-    from flowkit.evaluation import evaluate, pairs_from_frames
+    from flowkit.eval.baselines import zero_flow
+    from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.sim import make_sequence
     from flowkit.train.distill import DistillConfig, _cached_report
 
@@ -230,7 +230,7 @@ def test_checkpoints_are_also_time_based(tmp_path, monkeypatch):
     from flowkit.sim import make_sequence
     from flowkit.train import data as D
     from flowkit.train import train_loop as L
-    from flowkit.preprocess import Grid
+    from flowkit.runtime.preprocess import Grid
     from flowkit.train.student import FastFlow3DConfig
 
     student = FastFlow3DConfig(name="t", grid=Grid(x_range=(-12.8, 12.8), y_range=(-12.8, 12.8), pillar_size=(0.8, 0.8)),

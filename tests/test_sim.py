@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.frame import Frame, ego_motion
-from flowkit.geometry import rigid_flow, transform
+from flowkit.data.frame import Frame, ego_motion
+from flowkit.runtime.geometry import rigid_flow, transform
 from flowkit.sim import CLASS_NAMES, make_sequence, make_split, split_seeds
 from flowkit.sim.sequence import build_world, render
 

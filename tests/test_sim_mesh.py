@@ -83,7 +83,7 @@ def test_mesh_flow_labels_land_on_the_actor_at_the_next_time():
     import trimesh
     from scipy.spatial import cKDTree
 
-    from flowkit.geometry import transform
+    from flowkit.runtime.geometry import transform
     from flowkit.sim import mesh_cast
 
     world, cfg = build_world(4, 2, sensor="vlp32", style="mesh", noise=False)

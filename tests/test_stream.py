@@ -11,7 +11,7 @@ import pytest
 from random_models import cpu_model
 
 import flowkit
-from flowkit.stream import FlowStream, stream_paths
+from flowkit.runtime.stream import FlowStream, stream_paths
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def test_stream_matches_pairwise_on_real_pair(model, real_pair_a):
 
 
 def test_stream_over_a_sequence_equals_each_pair(model):
-    from flowkit.bench import common_frame_sequence
+    from flowkit.sim.pairs import common_frame_sequence
 
     frames = common_frame_sequence(4, seed=3)
     est = flowkit.Estimator(model, num_threads=2)
@@ -111,7 +111,7 @@ def test_stream_pair_from_an_exported_file_alone(model, tmp_path, real_pair_a):
 
 
 def test_estimator_stream_gives_the_same_flow_as_predict(model):
-    from flowkit.bench import common_frame_sequence
+    from flowkit.sim.pairs import common_frame_sequence
 
     frames = common_frame_sequence(3, seed=5)
     est = flowkit.Estimator(model, num_threads=1)
@@ -122,7 +122,7 @@ def test_estimator_stream_gives_the_same_flow_as_predict(model):
 
 
 def test_sessions_do_not_spin_unless_asked():
-    from flowkit.estimator import session_options
+    from flowkit.runtime.session import session_options
 
     assert session_options(2).get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert session_options(2, allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning") == "1"
@@ -130,7 +130,7 @@ def test_sessions_do_not_spin_unless_asked():
 
 def test_a_reused_input_buffer_does_not_change_the_kept_frame(model):
     # A driver that refills one buffer per sweep: the previous frame must be what was pushed.
-    from flowkit import preprocess as pp
+    from flowkit.runtime import preprocess as pp
 
     rng = np.random.default_rng(7)
     f0 = np.c_[rng.uniform(-40, 40, (5000, 2)), rng.uniform(-1.5, 2.0, 5000)].astype(np.float32)
@@ -188,7 +188,7 @@ def test_shipped_pairs_load_with_their_own_models(name):
     if not all(p.exists() for p in (path, *stream_paths(path))):
         pytest.skip(f"shipped model or its streaming pair not found next to {path}")
     stream = flowkit.Estimator(path, num_threads=1).stream()
-    assert isinstance(stream, FlowStream) and stream.meta["model"]["name"] == name
+    assert isinstance(stream, FlowStream) and stream.meta.name == name
 
 
 def test_shipped_ensemble_pair_is_refused_for_the_single_model(tmp_path):

@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from flowkit import preprocess as pp  # noqa: E402
+from flowkit.runtime import preprocess as pp  # noqa: E402
 from flowkit.train.student import (  # noqa: E402
     CONFIGS, FastFlow3D, FastFlow3DConfig, count_macs, count_parameters, to_tensors,
 )

@@ -9,7 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("scipy")
 
-from flowkit.geometry import invert_rigid, rigid_flow, transform, yaw_transform  # noqa: E402
+from flowkit.runtime.geometry import invert_rigid, rigid_flow, transform, yaw_transform  # noqa: E402
 from flowkit.train.teachers import NSFP, EulerFlow, label_frames  # noqa: E402
 from flowkit.train.teachers.chamfer import Target, truncated_chamfer  # noqa: E402
 from flowkit.train.teachers.prior import BestKeeper, mlp  # noqa: E402
@@ -138,11 +138,11 @@ def test_nsfp_with_steps_runs_the_runtime_steps_on_its_output(monkeypatch):
 
 
 def test_runtime_steps_leave_motion_below_the_floor_to_the_gate_and_search(monkeypatch):
-    import flowkit.refine
+    import flowkit.runtime.steps
     from flowkit.train.teachers.prior import STEPS_MIN_MOTION_M, runtime_steps
 
     seen = []
-    monkeypatch.setattr(flowkit.refine, "after_network", lambda a, b, m, *rest: (seen.append(m.copy()) or m, 0, 0))
+    monkeypatch.setattr(flowkit.runtime.steps, "after_network", lambda a, b, m, *rest: (seen.append(m.copy()) or m, 0, 0))
     pts = np.zeros((3, 3))
     motion = np.array([[0.9 * STEPS_MIN_MOTION_M, 0, 0], [0, 1.1 * STEPS_MIN_MOTION_M, 0], [0.5, 0.5, 0]], np.float32)
     out = runtime_steps(pts, pts, motion)

@@ -8,7 +8,7 @@ pytest.importorskip("filterpy")
 pytest.importorskip("scipy")
 
 import flowkit  # noqa: E402
-from flowkit.geometry import rigid_flow, yaw_transform  # noqa: E402
+from flowkit.runtime.geometry import rigid_flow, yaw_transform  # noqa: E402
 from flowkit.trackflow import (  # noqa: E402
     Boxes, GeometricDetector, OnnxDetector, PrecomputedDetector, TrackFlow, Tracker, box_motion,
     giou_matrix, rigid_point_flow,
@@ -481,7 +481,7 @@ def test_oversized_or_broken_boxes_are_rejected():
 
 
 def test_av2_labels_follow_the_meta_classes():
-    from flowkit.metrics import AV2_CATEGORIES, AV2_META_CLASSES
+    from flowkit.eval.metrics import AV2_CATEGORIES, AV2_META_CLASSES
     from flowkit.trackflow.boxes import CYCLIST, LARGE_VEHICLE, UNKNOWN, label_of_class_name
 
     want = {"CAR": CAR, "OTHER_VEHICLES": LARGE_VEHICLE, "PEDESTRIAN": PEDESTRIAN, "WHEELED_VRU": CYCLIST}

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from flowkit import metrics as M
-from flowkit import viz
+from flowkit.eval import metrics as M
+from flowkit.eval import viz
 
 pytest.importorskip("matplotlib")
 

@@ -25,8 +25,9 @@ Writes bench.md, bench.json and scaling.png into --out.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from flowkit.bench import BASELINES, NSFP_ITERATIONS
-    from flowkit.paths import MODEL_ENV, MODEL_NAME
+    from flowkit.bench import BASELINES
+    from flowkit.eval.methods import NSFP_ITERATIONS
+    from flowkit.runtime.paths import MODEL_ENV, MODEL_NAME
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
@@ -53,7 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from flowkit import bench
-    from flowkit.paths import default_model
+    from flowkit.data.locations import real_data_dir
+    from flowkit.runtime.paths import default_model
 
     if args.repeats < 1 or args.threads < 1 or args.warmup < 0:
         raise ValueError("--repeats and --threads must be >= 1 and --warmup >= 0")
@@ -69,14 +71,16 @@ def run(args) -> int:
     models = {p.stem: p for p in paths}
     clouds = [] if args.no_real else bench.real_clouds()
     if not args.no_real and not clouds:
-        print(f"note: real pairs not found under {bench.REAL_DIR}; timing synthetic clouds only")
+        print(f"note: real pairs not found under {real_data_dir()}; timing synthetic clouds only")
     clouds += [bench.sim_pair(n) for n in sizes]
     if not clouds:
         raise ValueError("nothing to time: give --sizes or drop --no-real")
     with tempfile.TemporaryDirectory() as tmp:
         if args.paper:
+            from flowkit.train.export_onnx import export_random
+
             print("exporting the paper configuration with random weights ...", flush=True)
-            models["paper"] = bench.export_random("paper", Path(tmp) / "paper.onnx")
+            models["paper"] = export_random("paper", Path(tmp) / "paper.onnx")
         cfg = bench.BenchConfig(models=models, clouds=clouds, baselines=baselines, threads=args.threads,
                                 repeats=args.repeats, warmup=args.warmup, memory=not args.no_memory,
                                 nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames)

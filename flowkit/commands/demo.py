@@ -32,7 +32,7 @@ that does not exist (nothing runs).
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from flowkit.paths import MODEL_ENV, MODEL_NAME
+    from flowkit.runtime.paths import MODEL_ENV, MODEL_NAME
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = EPILOG
@@ -63,8 +63,8 @@ class _Steps:
 
 
 def run(args) -> int:
-    from flowkit import evaluation as E
-    from flowkit.paths import default_model
+    from flowkit.eval import evaluation as E
+    from flowkit.runtime.paths import default_model
 
     if args.frames < 2 or args.threads < 1:
         raise ValueError("--frames must be >= 2 and --threads >= 1")
@@ -99,7 +99,7 @@ def run(args) -> int:
     if model_path.exists():
         import flowkit
         est = flowkit.Estimator(model_path, num_threads=args.threads)
-        training = est.meta.get("training", {})
+        training = est.meta.training
         print(f"      model: {est!r}", flush=True)
         if not training.get("trained", True):
             print("      note: this model file has untrained (random) weights; its scores mean nothing", flush=True)
@@ -118,7 +118,7 @@ def run(args) -> int:
         except ImportError as exc:
             skipped.append("TrackFlow (pip install 'flowkit[trackflow]')")
             print(f"      TrackFlow skipped: {exc}", flush=True)
-    from flowkit.baselines import nearest_neighbor_flow, zero_flow
+    from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
     methods["nearest neighbour"] = nearest_neighbor_flow
     methods["zero (ego only)"] = zero_flow
 
@@ -143,7 +143,7 @@ def run(args) -> int:
 
     if args.rerun and model_path.exists():
         try:
-            from flowkit.rerun_log import FlowRecording
+            from flowkit.eval.rerun_log import FlowRecording
 
             rec = FlowRecording(args.rerun)
             for k, pair in enumerate(pairs):
@@ -191,7 +191,7 @@ def _pictures(pair, preds: dict, out: Path) -> list:
     """BEV PNGs of the true flow and of each method's flow on the first pair (motion-compensated)."""
     import re
 
-    from flowkit import viz
+    from flowkit.eval import viz
 
     out.mkdir(parents=True, exist_ok=True)
     points = pair.pc_t[:, :3]
@@ -207,17 +207,17 @@ def _pictures(pair, preds: dict, out: Path) -> list:
 
 
 def _real_sweeps(methods: dict, out: Path) -> None:
-    """The raw real sweeps that are present (``flowkit.real_checks.raw_pairs``): every method's phantom
+    """The raw real sweeps that are present (``flowkit.eval.real_checks.raw_pairs``): every method's phantom
     motion and Chamfer after warping, and a BEV picture of its object motion on each pair."""
     import re
 
-    from flowkit import paths
-    from flowkit import real_checks as rc
+    from flowkit.data import locations
+    from flowkit.eval import real_checks as rc
 
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
     if not raw:
-        print(f"      no real sweeps found (looked in {paths.real_clips_dir()} and {paths.real_data_dir()}; "
-              f"${paths.CLIPS_ENV} / ${paths.REAL_ENV} point elsewhere)", flush=True)
+        print(f"      no real sweeps found (looked in {locations.real_clips_dir()} and {locations.real_data_dir()}; "
+              f"${locations.CLIPS_ENV} / ${locations.REAL_ENV} point elsewhere)", flush=True)
         return
     results, flows = {}, {}
     for name, predict in methods.items():
@@ -230,7 +230,7 @@ def _real_sweeps(methods: dict, out: Path) -> None:
         results[name] = rc.check_method(build, raw)
     print(rc.markdown(results), flush=True)
     try:
-        from flowkit import viz
+        from flowkit.eval import viz
     except ImportError:
         return
     out.mkdir(parents=True, exist_ok=True)

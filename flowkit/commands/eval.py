@@ -5,7 +5,7 @@ Methods (any mix, each adds a row):
   --no-refine              also score each model without the rigid refinement
   --no-gate                also score each model without the static gate
   --method zero,nn,icp,trackflow
-                           baselines (flowkit.baselines) and TrackFlow, comma-separated
+                           baselines (flowkit.eval.baselines) and TrackFlow, comma-separated
   --pred-dir DIR           precomputed flows: DIR/000000.npy, 000001.npy, ... one (N, 3)
                            float array per pair in dataset order (AV2 convention, ego
                            motion included); --list-pairs prints that order. Repeatable.
@@ -58,7 +58,7 @@ def add_arguments(p):
 
 def load_pairs(spec: str, sim_frames: int = 6) -> list:
     """The pairs a ``--data`` spec names (see the module docstring)."""
-    from flowkit import evaluation as E
+    from flowkit.eval import evaluation as E
 
     if spec.startswith("sim:"):
         parts = spec.split(":")
@@ -83,7 +83,7 @@ def load_pairs(spec: str, sim_frames: int = 6) -> list:
     directory = Path(spec)
     if not directory.is_dir():
         raise FileNotFoundError(f"--data {spec!r}: not sim:SPLIT[:N], real[:PATH] or an existing directory")
-    from flowkit.io import read_sequence
+    from flowkit.data.io import read_sequence
 
     dirs = [directory] if (directory / "manifest.json").exists() else sorted(
         d for d in directory.iterdir() if (d / "manifest.json").exists())
@@ -120,15 +120,15 @@ def build_methods(args, ground_removed: bool = False) -> dict:
 
     ``ground_removed``: the data holds no ground (the real pair a), so the
     model and TrackFlow are built without their ground filter; the baselines
-    get ``remove_ground=False`` from :func:`flowkit.evaluation.evaluate`.
+    get ``remove_ground=False`` from :func:`flowkit.eval.evaluation.evaluate`.
     """
-    from flowkit import baselines as B
+    from flowkit.eval import baselines as B
 
     methods = {}
     for path in args.model:
         if not Path(path).exists():
             raise FileNotFoundError(f"--model {path}: file not found")
-        from flowkit.estimator import Estimator
+        from flowkit.runtime.estimator import Estimator
 
         name, k = Path(path).stem, 2
         while name in methods:  # two models with one file name stay two rows
@@ -162,7 +162,7 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
-    from flowkit import viz
+    from flowkit.eval import viz
 
     safe = lambda n: "".join(c if c.isalnum() or c in "-_." else "_" for c in n)  # noqa: E731
     written = [viz.class_bar_chart_png(directory / "dynamic_norm_epe.png", {r.method: r for r in reports},
@@ -181,7 +181,7 @@ def _write_plots(directory: Path, reports, residuals, first, data: str) -> None:
 
 def _resumable(path: Path, header: dict) -> dict:
     """Reports of an earlier run with the same data, pairs and ego setting, by method name."""
-    from flowkit.evaluation import EvalReport
+    from flowkit.eval.evaluation import EvalReport
 
     if not path.exists():
         return {}
@@ -197,7 +197,7 @@ def _resumable(path: Path, header: dict) -> dict:
 
 
 def run(args) -> int:
-    from flowkit import evaluation as E
+    from flowkit.eval import evaluation as E
 
     if args.resume and not args.json:
         raise ValueError("--resume needs --json (the file that keeps finished methods)")
@@ -222,7 +222,7 @@ def run(args) -> int:
         if plots is None:
             collect = None
         else:
-            from flowkit.viz import rotated_residuals
+            from flowkit.eval.viz import rotated_residuals
 
             residuals[name] = []
 

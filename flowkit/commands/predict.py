@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from flowkit.fileutil import check_output_path
-from flowkit.paths import MODEL_ENV, MODEL_NAME, default_model
+from flowkit.runtime.paths import MODEL_ENV, MODEL_NAME, default_model
 
 NAME = "predict"
 HELP = "Predict per-point scene flow from cloud A (time t) to cloud B (time t+1) with an ONNX model."
@@ -100,8 +100,8 @@ def _keys(args) -> tuple:
 
 
 def run(args) -> int:
-    from flowkit.estimator import Estimator
-    from flowkit.io import read_points
+    from flowkit.runtime.estimator import Estimator
+    from flowkit.data.io import read_points
 
     model = Path(args.model) if args.model else default_model()
     if not model.exists():
@@ -141,7 +141,7 @@ def run(args) -> int:
                      valid=pred.valid, ground=pred.ground, in_range=pred.in_range, predicted=pred.predicted,
                      ego_motion=ego_motion)
     if args.rerun:
-        from flowkit.rerun_log import FlowRecording
+        from flowkit.eval.rerun_log import FlowRecording
 
         rec = FlowRecording(args.rerun)
         rec.log(frame=0, points=pc_t, flow=pred.flow, ego_motion=pred.ego_motion)
@@ -165,10 +165,10 @@ def _run_bag(args, model: Path) -> int:
     import json
     import time
 
-    from flowkit.estimator import Estimator
-    from flowkit.io import read_bag
+    from flowkit.runtime.estimator import Estimator
+    from flowkit.data.io import read_bag
 
-    from flowkit.bag import cloud_frame_id, tf_poses
+    from flowkit.data.bag import cloud_frame_id, tf_poses
 
     if args.ego_motion not in (None, "tf", "estimate", "none"):
         raise ValueError(f"with --bag, --ego-motion is 'tf', 'estimate' or 'none' (default: tf when the bag "
@@ -201,7 +201,7 @@ def _run_bag(args, model: Path) -> int:
     est = Estimator(model, num_threads=args.threads, refine=not args.no_refine)
     rec = None
     if args.rerun:
-        from flowkit.rerun_log import FlowRecording
+        from flowkit.eval.rerun_log import FlowRecording
 
         rec = FlowRecording(args.rerun)
     prev = None

@@ -1,7 +1,7 @@
 """``flowkit pseudolabel``: label unlabelled sequences with a teacher, resumably.
 
 DATA_DIR is a sequence-format directory (``manifest.json``, see
-``flowkit.io.write_sequence``) or a directory whose sub-directories are. Labels
+``flowkit.data.io.write_sequence``) or a directory whose sub-directories are. Labels
 go to ``OUT/<sequence>/000000.npz ...`` (see ``flowkit.train.pseudolabel``).
 Re-running skips finished sequences and resumes unfinished ones; labels made
 with another config stop the run unless ``--overwrite``.
@@ -31,7 +31,7 @@ def add_arguments(p):
 
 
 def find_sequences(data_dir) -> dict:
-    from flowkit.io import MANIFEST
+    from flowkit.data.io import MANIFEST
 
     root = Path(data_dir)
     if not root.is_dir():

@@ -61,7 +61,7 @@ def run(args) -> int:
     meta = q.quantize(src, dst, sequences=args.sequences, frames=args.frames, calibrate_method=args.method,
                       progress=True)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB, from {src.stat().st_size / 1e6:.2f} MB); "
-          f"scheme {meta['quantization']['scheme']}, ops {meta['quantization']['op_types']}")
+          f"scheme {meta.quantization['scheme']}, ops {meta.quantization['op_types']}")
     if not args.no_check:
         print("checking: Bucket Normalized EPE of both models on the sim test split and the real pair ...", flush=True)
         print(q.quality_table(q.quality(src, dst, sequences=args.check_sequences)))

@@ -2,7 +2,7 @@
 
 ``make_sequence(seed, frames, **options)`` renders a procedural street (or a
 tabletop scene for a depth camera) with a ray-cast sensor and returns a list
-of :class:`flowkit.frame.Frame` with classes, instances, boxes, ground masks and
+of :class:`flowkit.data.frame.Frame` with classes, instances, boxes, ground masks and
 exact flow in the Argoverse 2 convention.
 """
 from __future__ import annotations

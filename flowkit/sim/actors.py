@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.geometry import yaw_transform
+from flowkit.runtime.geometry import yaw_transform
 from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
 
 

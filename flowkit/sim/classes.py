@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 # The 30 AV2 Sensor categories, alphabetical: label index i means CLASS_NAMES[i],
-# -1 means background (ground, buildings, poles, vegetation). One list, kept in flowkit.metrics.
-from flowkit.metrics import AV2_CATEGORIES as CLASS_NAMES  # noqa: E402
+# -1 means background (ground, buildings, poles, vegetation). One list, kept in flowkit.eval.metrics.
+from flowkit.eval.metrics import AV2_CATEGORIES as CLASS_NAMES  # noqa: E402
 
 BACKGROUND = -1
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowkit.frame import Frame
-from flowkit.geometry import invert_rigid
+from flowkit.data.frame import Frame
+from flowkit.runtime.geometry import invert_rigid
 from flowkit.sim.raycast import GROUND, MISS, cast, rotate
 from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld

@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from flowkit.geometry import yaw_transform
+from flowkit.runtime.geometry import yaw_transform
 from flowkit.sim.actors import Actor, car_parts, cone_parts, cyclist_parts, pedestrian_parts, truck_parts
 from flowkit.sim.classes import CLASS_NAMES, class_index
 from flowkit.sim.motion import FixedMotion, PathMotion

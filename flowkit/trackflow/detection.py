@@ -16,8 +16,8 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 from scipy import ndimage
 
-from flowkit.geometry import as_points, describe
-from flowkit.ground import GroundConfig, ground_mask
+from flowkit.runtime.geometry import as_points, describe
+from flowkit.runtime.ground import GroundConfig, ground_mask
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, check_box_params
 
@@ -119,7 +119,7 @@ def size_label(l: float, w: float, h: float) -> int:
 class GeometricDetector:
     """Class-agnostic boxes from geometry alone (see :class:`GeometricConfig`).
 
-    Steps: ground removal (``flowkit.ground.ground_mask``), a BEV occupancy
+    Steps: ground removal (``flowkit.runtime.ground.ground_mask``), a BEV occupancy
     grid of the remaining points, connected components
     (``scipy.ndimage.label``), then one oriented box per component. A
     component too tall or too long for an object is split once more by 3D
@@ -252,26 +252,11 @@ class OnnxDetector:
 
     def __init__(self, model, preprocess: Callable, postprocess: Callable, *, min_score: float = 0.2,
                  num_threads: int | None = None):
-        import onnxruntime as ort
+        from flowkit.runtime.session import open_session
 
         if not callable(preprocess) or not callable(postprocess):
             raise TypeError("preprocess and postprocess must be callables")
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if num_threads is not None:
-            opts.intra_op_num_threads = int(num_threads)
-        if hasattr(model, "SerializeToString"):  # an onnx.ModelProto
-            model = model.SerializeToString()
-        if not isinstance(model, (bytes, bytearray)):
-            import os
-
-            model = os.fspath(model)
-            if not os.path.exists(model):
-                raise FileNotFoundError(f"ONNX detector not found: {model}")
-        try:
-            self.session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:
-            raise ValueError(f"cannot load the ONNX detector: {exc}") from None
+        self.session = open_session(model, num_threads=num_threads, what="ONNX detector")
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.preprocess, self.postprocess, self.min_score = preprocess, postprocess, float(min_score)
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from flowkit.geometry import as_points, as_rigid, finite_rows, invert_rigid, xyz32
+from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, invert_rigid, xyz32
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes

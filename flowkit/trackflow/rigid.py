@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from flowkit.geometry import finite_rows, invert_rigid
+from flowkit.runtime.geometry import finite_rows, invert_rigid
 
 from .boxes import Boxes
 

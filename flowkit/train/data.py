@@ -2,12 +2,12 @@
 
 Stage 1 (:func:`gather_sim`, :func:`gather_dir`, :func:`gather_av2`) puts every
 source into one on-disk form, the project's sequence format
-(:func:`flowkit.io.write_sequence`), so that the pseudo-label store and Ray
+(:func:`flowkit.data.io.write_sequence`), so that the pseudo-label store and Ray
 workers read sequences by path and a re-run skips what is already there.
 
 Stage 2 (:func:`pair_samples`) runs the runtime's own preprocessing,
-:func:`flowkit.preprocess.prepare_pair` (ego compensation into frame t+1,
-ground removal with :func:`flowkit.ground.ground_mask`), once per pair and
+:func:`flowkit.runtime.preprocess.prepare_pair` (ego compensation into frame t+1,
+ground removal with :func:`flowkit.runtime.ground.ground_mask`), once per pair and
 keeps the non-ground points near the grid together with their training
 target: the pseudo-label's object motion in frame t+1's axes, which is what
 the network predicts (the runtime adds the ego part back). Augmentation
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit import preprocess as pp
-from flowkit.geometry import finite_rows
+from flowkit.runtime import preprocess as pp
+from flowkit.runtime.geometry import finite_rows
 
 SIM_FRAMES = 10
 
@@ -109,7 +109,7 @@ def run_jobs(fn, jobs: list, workers: int | None, bar=None) -> list:
 
 def _render_sim(path: Path, name: str, meta: dict) -> None:
     """Render one sim sequence (module level so that worker processes can run it)."""
-    from flowkit.io import write_sequence
+    from flowkit.data.io import write_sequence
     from flowkit.sim import make_sequence
 
     frames = make_sequence(meta["seed"], frames=meta["frames"], style=meta.get("style", "boxes"))
@@ -118,7 +118,7 @@ def _render_sim(path: Path, name: str, meta: dict) -> None:
 
 def _cached_sim(path: Path, meta: dict) -> bool:
     """True when ``path`` holds a complete render with exactly this sim version, seed and frame count."""
-    from flowkit.io import MANIFEST, read_manifest
+    from flowkit.data.io import MANIFEST, read_manifest
 
     if not (path / MANIFEST).exists():
         return False
@@ -131,7 +131,7 @@ def _cached_sim(path: Path, meta: dict) -> bool:
 
 def gather_dir(data_dir) -> dict:
     """Sequences of a user directory: every sub-directory with a ``manifest.json`` (or the directory itself)."""
-    from flowkit.io import MANIFEST
+    from flowkit.data.io import MANIFEST
 
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
@@ -166,8 +166,8 @@ def read_av2_log(log_dir) -> list:
     """
     import pyarrow.feather as feather
 
-    from flowkit.frame import Frame
-    from flowkit.io import read_points
+    from flowkit.data.frame import Frame
+    from flowkit.data.io import read_points
 
     log_dir = Path(log_dir)
     sweeps = sorted((log_dir / "sensors" / "lidar").glob("*.feather"))
@@ -189,7 +189,7 @@ def read_av2_log(log_dir) -> list:
 
 def gather_av2(root, out_dir) -> dict:
     """Convert every AV2 log under ``root`` (directories with ``sensors/lidar``) to the sequence format."""
-    from flowkit.io import MANIFEST, write_sequence
+    from flowkit.data.io import MANIFEST, write_sequence
 
     logs = [p for p in sorted(Path(root).iterdir()) if (p / "sensors" / "lidar").is_dir()]
     out = {}
@@ -235,7 +235,7 @@ def make_sample(xyz_t, xyz_t1, label_flow, grid: pp.Grid, ego_motion=None, frame
                 name: str = "") -> Sample:
     """A :class:`Sample` from two raw clouds and a flow label of ``xyz_t`` in the AV2 convention.
 
-    Uses :func:`flowkit.preprocess.prepare_pair` (the runtime's compensation
+    Uses :func:`flowkit.runtime.preprocess.prepare_pair` (the runtime's compensation
     and ground removal); the target is ``xyz_t + label - compensated(xyz_t)``,
     i.e. what the network must add to the compensated point.
     """
@@ -303,7 +303,7 @@ def sample_key(label_key: str, grid: pp.Grid) -> str:
     """Cache key of a sequence's samples: its label key plus the grid (the crop depends on it)."""
     import hashlib
 
-    from flowkit.ground import GroundConfig
+    from flowkit.runtime.ground import GroundConfig
     from dataclasses import asdict
 
     text = json.dumps({"labels": label_key, "grid": grid.to_dict(), "ground": asdict(GroundConfig()), "v": 1},

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.evaluation import DEFAULT_REAL_PAIR, EvalReport
+from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, EvalReport
 from flowkit.fileutil import atomic_write
 from flowkit.train import data as D
 from flowkit.train.train_loop import TrainConfig, load_checkpoint
@@ -160,7 +160,7 @@ def teacher_ground_config(cfg: DistillConfig):
     """
     from dataclasses import fields
 
-    from flowkit.ground import GroundConfig
+    from flowkit.runtime.ground import GroundConfig
 
     path = Path(cfg.work) / "ground_config.json"
     if path.exists():
@@ -228,7 +228,7 @@ def samples_for(cfg: DistillConfig, sequences: dict, label_root: Path | None, gr
 
 def _preprocess_sequence(name, path, label_root, grid, file, key) -> None:
     """Preprocess one sequence into its cache ``file`` (module level so that worker processes can run it)."""
-    from flowkit.io import read_sequence
+    from flowkit.data.io import read_sequence
     from flowkit.train.pseudolabel import read_labels
 
     frames = read_sequence(path)
@@ -304,7 +304,7 @@ def export_model(cfg: DistillConfig, model, summary: dict, test_seq: dict) -> di
 
     verify = cfg.real_pair if cfg.real_pair is not None and Path(cfg.real_pair).exists() else None
     if verify is None and test_seq:
-        from flowkit.io import read_sequence
+        from flowkit.data.io import read_sequence
 
         frames = read_sequence(next(iter(test_seq.values())))
         verify = (frames[0].points[:, :3], frames[1].points[:, :3])
@@ -338,8 +338,8 @@ class StoredFlow:
 
 def teacher_method(name: str, config: dict):
     """A teacher as an evaluation method on one pair: ground removal, compensation, fit, AV2 flow."""
-    from flowkit.frame import Frame
-    from flowkit.geometry import invert_rigid
+    from flowkit.data.frame import Frame
+    from flowkit.runtime.geometry import invert_rigid
     from flowkit.train.pseudolabel import make_teacher
     from flowkit.train.teachers import label_frames
 
@@ -414,9 +414,9 @@ def _file_hash(path) -> str:
 def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
     """Stage 6: ``{"sim_test": [EvalReport...], "real": [EvalReport...]}`` for the model and its comparisons."""
     import flowkit
-    from flowkit import baselines
-    from flowkit.evaluation import pairs_from_frames, pairs_from_real
-    from flowkit.io import read_sequence
+    from flowkit.eval import baselines
+    from flowkit.eval.evaluation import pairs_from_frames, pairs_from_real
+    from flowkit.data.io import read_sequence
     from flowkit.train.pseudolabel import DONE
 
     student_key = _file_hash(cfg.out)
@@ -483,11 +483,11 @@ def evaluate_all(cfg: DistillConfig, test_seq: dict) -> dict:
 
 
 def _real_checks(cfg: DistillConfig) -> dict:
-    """The label-free real-lidar check (:mod:`flowkit.real_checks`) of the student, with and without
+    """The label-free real-lidar check (:mod:`flowkit.eval.real_checks`) of the student, with and without
     the refinement, on the real raw pairs present, plus vehicle speeds on the labelled pair."""
     import flowkit
-    from flowkit import real_checks as rc
-    from flowkit.evaluation import pairs_from_real
+    from flowkit.eval import real_checks as rc
+    from flowkit.eval.evaluation import pairs_from_real
 
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
     labelled = list(pairs_from_real(cfg.real_pair)) if cfg.real_pair is not None and Path(cfg.real_pair).exists() else None
@@ -501,7 +501,7 @@ def _real_checks(cfg: DistillConfig) -> dict:
 
 
 def _eval_set(cfg: DistillConfig, tag: str, pairs, methods, data_key: str) -> list:
-    from flowkit.evaluation import evaluate
+    from flowkit.eval.evaluation import evaluate
 
     out = []
     for mname, fn, key in methods:
@@ -514,7 +514,7 @@ def _eval_set(cfg: DistillConfig, tag: str, pairs, methods, data_key: str) -> li
 def latency(cfg: DistillConfig, runs: int = 7) -> dict:
     """Median ``predict`` time on the real pair (or a sim pair) with 2 threads, and the NN baseline's in the same run."""
     import flowkit
-    from flowkit import baselines
+    from flowkit.eval import baselines
 
     if cfg.real_pair is not None and Path(cfg.real_pair).exists():
         with np.load(cfg.real_pair) as d:
@@ -628,7 +628,7 @@ def run(cfg: DistillConfig) -> dict:
     lat = latency(cfg)
     lap("latency", t0)
     times["total"] = round(time.perf_counter() - t_start, 1)
-    summary.update({"export_check": meta.get("export_check"), "latency": lat, "stage_seconds": times,
+    summary.update({"export_check": meta.export_check, "latency": lat, "stage_seconds": times,
                     "validation_curve": train_summary["validation"]})
     if cfg.card:
         from flowkit.train.model_card import write_card

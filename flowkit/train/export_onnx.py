@@ -5,7 +5,7 @@ into the BEV canvases, U-Net, per-point head); point and pillar counts are
 dynamic axes. Ops used: Gemm/MatMul, CumSum, Gather, ScatterND (unique
 indices, no reduction), Conv, Resize. No reduction scatter is needed because
 the pillar average is computed from a cumulative sum over pillar-sorted points
-(see :mod:`flowkit.preprocess`).
+(see :mod:`flowkit.runtime.preprocess`).
 
 ``export`` always checks itself: it runs torch and onnxruntime on the same pair
 (``verify_with`` when given, else the synthetic pair the graph was traced on)
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowkit import model_meta
-from flowkit import preprocess as pp
+from flowkit.runtime import model_meta
+from flowkit.runtime import preprocess as pp
 from flowkit.fileutil import atomic_write
 from flowkit.train.student import FastFlow3D, members_of, to_tensors
 
@@ -58,7 +58,7 @@ def _dynamic_axes() -> dict:
 def _load_pair(verify_with):
     """(xyz_t, xyz_t1) from an .npz path with pc0/pc1 or a pair of arrays."""
     if isinstance(verify_with, (str, os.PathLike)):
-        from flowkit.io import load_real_pair
+        from flowkit.data.io import load_real_pair
 
         d = load_real_pair(verify_with)
         return d["pc0"][:, :3], d["pc1"][:, :3], str(verify_with)
@@ -76,12 +76,10 @@ def _synthetic_pair(grid: pp.Grid, n: int = 2000, seed: int = 0):
 
 def parity(model: FastFlow3D, onnx_path, pair: pp.PairInputs, num_threads: int = 2) -> float:
     """Max abs difference (m) between torch and onnxruntime outputs on one prepared pair."""
-    import onnxruntime as ort
+    from flowkit.runtime.session import open_session
 
-    from flowkit.estimator import session_options
-
-    # The runtime's options, so the check covers the graph optimizations the runtime applies.
-    sess = ort.InferenceSession(str(onnx_path), session_options(num_threads), providers=["CPUExecutionProvider"])
+    # The runtime's session, so the check covers the graph optimizations the runtime applies.
+    sess = open_session(onnx_path, num_threads=num_threads)
     arrays = pair.arrays()
     got = sess.run(None, arrays)[0]
     was_training = model.training
@@ -96,7 +94,7 @@ def parity(model: FastFlow3D, onnx_path, pair: pp.PairInputs, num_threads: int =
 
 def export(model: FastFlow3D, path, *, name: str | None = None, training_summary: dict | None = None,
            verify_with=None, tolerance: float = DEFAULT_TOLERANCE,
-           ego_compensated: bool = True, ground_removed: bool = True) -> dict:
+           ego_compensated: bool = True, ground_removed: bool = True) -> model_meta.ModelMeta:
     """Write ``model`` (a FastFlow3D or a StudentEnsemble) to ``path`` as ONNX with flowkit metadata; return the metadata.
 
     ``verify_with``: an .npz path holding ``pc0``/``pc1`` (e.g. the real AV2
@@ -139,8 +137,9 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
                 f"export check failed: torch and onnxruntime differ by {diff:.3g} m on {label} "
                 f"(tolerance {tolerance:g} m); no file written"
             )
-        meta["export_check"] = {"max_abs_diff_m": diff, "data": label,
-                                "num_points": pair.t.num_points, "tolerance_m": tolerance}
+        nonlocal meta
+        meta = meta.replace(export_check={"max_abs_diff_m": diff, "data": label,
+                                          "num_points": pair.t.num_points, "tolerance_m": tolerance})
         import onnx
 
         proto = onnx.load(tmp)
@@ -150,6 +149,31 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
 
     atomic_write(path, write)  # a reader never sees a half-written model
     return meta
+
+
+def export_random(config: str, path, *, stream: bool = False, seed: int = 0) -> Path:
+    """Export a FastFlow3D ``config`` (a name in ``flowkit.train.student.CONFIGS``) with random weights to ``path`` (needs torch).
+
+    For latency and memory the weights do not matter, only the architecture.
+    BatchNorm statistics are randomized too, so the graph is not degenerate.
+    ``stream=True`` also writes the streaming pair next to it.
+    """
+    from flowkit.train.student import FastFlow3D
+
+    torch.manual_seed(seed)
+    model = FastFlow3D(config).eval()
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    path = Path(path)
+    export(model, path, name=f"{config}-random", training_summary={"trained": False, "note": "random weights, for benchmarks/tests"})
+    if stream:
+        from flowkit.train.export_stream import export_stream
+
+        export_stream(model, path)
+    return path
 
 
 def main(argv=None) -> int:
@@ -175,9 +199,9 @@ def main(argv=None) -> int:
     line = {"config": args.config, "parameters": count_parameters(model), "output": args.output}
     if args.verify_with:
         xyz_t, xyz_t1, _ = _load_pair(args.verify_with)
-        pair = pp.prepare_pair(xyz_t, xyz_t1, cfg.grid, remove_ground=meta["preprocessing"]["ground_removed"])
+        pair = pp.prepare_pair(xyz_t, xyz_t1, cfg.grid, remove_ground=meta.ground_removed)
         line["gmac_per_pair"] = round(count_macs(cfg, pair.arrays())["total"] / 1e9, 3)
-        line["export_check"] = meta["export_check"]
+        line["export_check"] = meta.export_check
     print(json.dumps(line))
     return 0
 

@@ -9,7 +9,7 @@ reused: each new frame then costs one encoder pass instead of two.
 This module cuts the network along that seam, without changing the student:
 
 - **encoder** graph, once per frame: ``points, pillar_offsets, pillar_cells``
-  (one frame's :class:`flowkit.preprocess.Voxels`) -> the frame's pyramid
+  (one frame's :class:`flowkit.runtime.preprocess.Voxels`) -> the frame's pyramid
   ``level0`` (pseudo-image, C x H x W), ``level1`` .. ``levelK`` (encoder stages).
 - **decoder** graph, once per pair: both pyramids, plus ``points_t``,
   ``pillar_cells_t`` and ``point_pillars_t`` of frame t (for the per-point
@@ -20,7 +20,7 @@ decoder steps, head), so the composition computes what ``FastFlow3D.forward``
 computes; ``tests/test_stream.py`` checks the outputs against the one-graph
 model. Each file carries the same flowkit metadata as the one-graph export plus
 a ``stream`` entry naming its role and a fingerprint of the weights, so the
-runtime (:class:`flowkit.stream.FlowStream`) refuses a mismatched pair.
+runtime (:class:`flowkit.runtime.stream.FlowStream`) refuses a mismatched pair.
 
 Usage::
 
@@ -28,7 +28,7 @@ Usage::
     python -m flowkit.train.export_stream student.pt -o models/zeroflow.onnx  # from a checkpoint
 
 Either writes ``models/zeroflow.encoder.onnx`` and ``models/zeroflow.decoder.onnx``
-(the names :class:`~flowkit.stream.FlowStream` looks for next to a model).
+(the names :class:`~flowkit.runtime.stream.FlowStream` looks for next to a model).
 From an exported file the weights are carried over by :func:`export_from_onnx`
 and the result is checked against the file itself.
 """
@@ -45,8 +45,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from flowkit import model_meta
-from flowkit.stream import STREAM_KEY, stream_paths
+from flowkit.runtime import model_meta
+from flowkit.runtime.stream import STREAM_KEY, stream_paths
 from flowkit.train.student import FastFlow3D, StudentEnsemble, members_of
 
 STREAM_FORMAT = 1
@@ -155,7 +155,7 @@ def weights_fingerprint(model: nn.Module) -> str:
 
 def _example_inputs(model: FastFlow3D, seed: int = 0):
     """Small random voxelized pair, only to trace the graphs (the axes are dynamic)."""
-    from flowkit.preprocess import prepare_pair
+    from flowkit.runtime.preprocess import prepare_pair
 
     rng = np.random.default_rng(seed)
     g = model.cfg.grid
@@ -166,7 +166,7 @@ def _example_inputs(model: FastFlow3D, seed: int = 0):
     return prepare_pair(cloud(3000), cloud(3100), g, remove_ground=False)
 
 
-def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -> dict:
+def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -> model_meta.ModelMeta:
     """The one-graph model's flowkit metadata: read from ``model_path`` when it exists, else built.
 
     Reading it keeps the training summary and preprocessing flags of the shipped
@@ -174,14 +174,14 @@ def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -
     """
     if model_path.exists():
         meta = model_meta.read(model_path)
-        if meta["model"]["config"] != model.cfg.to_dict() or meta["model"].get("members", 1) != len(members_of(model)):
+        if meta.config != model.cfg.to_dict() or meta.members != len(members_of(model)):
             raise ValueError(f"{model_path} holds a different model config than the weights being exported")
         return meta
     return model_meta.build(name=model.cfg.name, config=model.cfg.to_dict(), grid=model.cfg.grid, training=training,
                             members=len(members_of(model)))
 
 
-def _save(onnx_path: Path, meta: dict, role: str, fingerprint: str, levels: int) -> None:
+def _save(onnx_path: Path, meta: model_meta.ModelMeta, role: str, fingerprint: str, levels: int) -> None:
     import onnx
 
     proto = onnx.load(str(onnx_path))
@@ -207,7 +207,7 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     """Write the encoder and decoder graphs of ``model`` next to ``model_path``.
 
     ``model_path`` names the one-graph model; the files written are
-    :func:`flowkit.stream.stream_paths` of it. When it exists its flowkit
+    :func:`flowkit.runtime.stream.stream_paths` of it. When it exists its flowkit
     metadata is copied (and must describe the same config); otherwise it is
     built as :func:`flowkit.train.export_onnx.export` would, with ``training``.
     ``verify`` runs both graphs in onnxruntime against the torch wrappers on a
@@ -250,10 +250,9 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
 
 
 def _verify(enc_path, dec_path, enc_args, dec_args, levels_t, flow, tol: float = 1e-4) -> None:
-    import onnxruntime as ort
+    from flowkit.runtime.session import open_session
 
-    enc = ort.InferenceSession(str(enc_path), providers=["CPUExecutionProvider"])
-    dec = ort.InferenceSession(str(dec_path), providers=["CPUExecutionProvider"])
+    enc, dec = open_session(enc_path), open_session(dec_path)
     got_levels = enc.run(None, {i.name: a.numpy() for i, a in zip(enc.get_inputs(), enc_args)})
     diff_enc = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got_levels, levels_t))
     got_flow = dec.run(None, {i.name: a.numpy() for i, a in zip(dec.get_inputs(), dec_args)})[0]
@@ -314,8 +313,8 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
 
     model_path = Path(model_path)
     meta = model_meta.read(model_path)
-    cfg = FastFlow3DConfig.from_dict(meta["model"]["config"])
-    members = meta["model"].get("members", 1)
+    cfg = FastFlow3DConfig.from_dict(meta.config)
+    members = meta.members
     shipped = onnx.load(str(model_path))
     shipped_init = {i.name: i for i in shipped.graph.initializer}
     enc_path, dec_path = stream_paths(model_path)
@@ -365,17 +364,17 @@ def _file_fingerprint(path) -> str:
 
 def _check_against_one_graph(model_path, enc, dec, verify_pair=None) -> float:
     """Max abs difference (m) between Estimator.predict and FlowStream on one pair."""
-    from flowkit.bench import REAL_DIR, sim_pair
-    from flowkit.estimator import Estimator
-    from flowkit.stream import FlowStream
+    from flowkit.data.locations import labelled_pair
+    from flowkit.sim.pairs import street_pair
+    from flowkit.runtime.estimator import Estimator
+    from flowkit.runtime.stream import FlowStream
 
-    verify_pair = verify_pair or REAL_DIR / "av2_pair_a.npz"
+    verify_pair = verify_pair or labelled_pair()
     if Path(verify_pair).exists():
         with np.load(verify_pair) as d:
             a, b = d["pc0"][:, :3], d["pc1"][:, :3]
     else:
-        c = sim_pair(30_000)
-        a, b = c.pc_t, c.pc_t1  # one common frame is not needed for the comparison itself
+        a, b, _ = street_pair(30_000)  # one common frame is not needed for the comparison itself
     want = Estimator(model_path, num_threads=2).predict(a, b)
     stream = FlowStream(encoder=enc, decoder=dec, num_threads=2)
     stream.push(a)
@@ -387,7 +386,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m flowkit.train.export_stream",
         description="Write the streaming pair (X.encoder.onnx, X.decoder.onnx) of a FastFlow3D student, "
-                    "for flowkit.stream.FlowStream.")
+                    "for flowkit.runtime.stream.FlowStream.")
     parser.add_argument("source", help="an exported model X.onnx (its weights are carried over; writes next to it), "
                         "a training checkpoint (.pt, flowkit.train.train_loop), or a config name "
                         "(a name in flowkit.train.student.CONFIGS, e.g. 'cpu') for random weights")

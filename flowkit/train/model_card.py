@@ -12,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from flowkit.evaluation import comparison_table
+from flowkit.eval.evaluation import comparison_table
 
 
 def _write(path: Path, text: str) -> None:
@@ -87,7 +87,7 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           f"- Student: {_student_words(summary)}, {summary['student']['parameters']:,} parameters, "
           f"{summary['student']['macs_per_pair_on_val_pair'] / 1e9:.2f} GMAC per pair (measured on a validation pair).",
           "- Input: two clouds in one frame, or raw frames plus `ego_motion`; the runtime removes ground "
-          "(`flowkit.ground.ground_mask`) and crops to the grid, as in training.",
+          "(`flowkit.runtime.ground.ground_mask`) and crops to the grid, as in training.",
           f"- Labels: none. Trained only on {teacher} pseudo-labels (ZeroFlow recipe).", ""]
     L += ["## Data", "",
           f"- Source: {d['source']}; {len(d['train_sequences'])} train sequences "
@@ -157,11 +157,11 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
             L += ["Student per class (real pair):", "", s.bucketed.to_markdown(), ""]
     checks = results.get("real_checks")
     if checks:
-        from flowkit.real_checks import markdown
+        from flowkit.eval.real_checks import markdown
 
         L += ["## Real lidar, label-free", "",
               "The student as `predict` runs it, without the refinement, and the network alone, on the real raw "
-              "pairs present (AV2 pair b and frames 0-1 of each real clip; `flowkit.real_checks`; truly moving: "
+              "pairs present (AV2 pair b and frames 0-1 of each real clip; `flowkit.eval.real_checks`; truly moving: "
               "a few percent) and, with `remove_ground=False`, the labelled pair:", "", markdown(checks), ""]
     L += ["## Latency", "",
           f"`Estimator.predict` on {lat['data']} ({lat['points']} points), {lat['threads']} threads, median of "

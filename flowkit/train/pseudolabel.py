@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from flowkit.fileutil import atomic_write_fileobj
-from flowkit.ground import GroundConfig
+from flowkit.runtime.ground import GroundConfig
 
 FORMAT = 1
 DONE = "_done.json"
@@ -127,7 +127,7 @@ def _stored_keys(seq_dir: Path) -> dict:
 # -- one sequence ------------------------------------------------------------------
 def _load_frames(source):
     if isinstance(source, (str, os.PathLike)):
-        from flowkit.io import read_sequence
+        from flowkit.data.io import read_sequence
 
         seq = read_sequence(source)
         return list(getattr(seq, "frames", seq))

@@ -8,7 +8,7 @@ channel concatenation, and a per-point head on [joined pseudo-image feature,
 U-Net output, offset from the pillar centre].
 
 Input contract (the same tensors, names and order as the ONNX graph; build
-them with :func:`flowkit.preprocess.prepare_pair` and ``.arrays()``, then
+them with :func:`flowkit.runtime.preprocess.prepare_pair` and ``.arrays()``, then
 ``torch.from_numpy`` each one):
 
 ==================  ===========  =======  ================================================
@@ -26,7 +26,7 @@ pillar_cells_t1     (Q,)         int64
 Output: (N, 3) float32 flow for the rows of ``points_t`` (metres per frame, in
 the common frame), i.e. for input rows ``pair.t.point_index`` of pc_t.
 
-Batching: :func:`flowkit.preprocess.collate` concatenates several pairs (cell
+Batching: :func:`flowkit.runtime.preprocess.collate` concatenates several pairs (cell
 indices shifted by ``b * grid.num_cells``); call ``model(**batch,
 batch_size=B)``. The ONNX export always has ``batch_size=1``. BatchNorm sees all
 points / pixels of the batch, so batches of several pairs train best.
@@ -39,7 +39,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from flowkit.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
+from flowkit.runtime.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
 
 
 _ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowkit import preprocess as pp
+from flowkit.runtime import preprocess as pp
 from flowkit.train import data as D
 from flowkit.train.student import FastFlow3D, FastFlow3DConfig, to_tensors
 

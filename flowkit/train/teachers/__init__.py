@@ -3,7 +3,7 @@
 - :class:`NSFP` fits one pair of clouds.
 - :class:`EulerFlow` fits one velocity field to a whole sequence and tracks points through it.
 - :class:`ModelTeacher` labels with a flowkit ONNX model (a student or an ensemble), for self-training.
-- :func:`label_frames` runs any of them on a list of :class:`flowkit.frame.Frame` (raw ego frames):
+- :func:`label_frames` runs any of them on a list of :class:`flowkit.data.frame.Frame` (raw ego frames):
   ground removal, ego compensation into one frame, fit, and conversion back to per-frame flow.
 
 Requires torch (the ``train`` extra).

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from flowkit.geometry import as_points, describe, finite_rows
+from flowkit.runtime.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
 from .nsfp import check_config

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.geometry import as_points, describe, finite_rows
+from flowkit.runtime.geometry import as_points, describe, finite_rows
 
 
 @dataclass
@@ -27,8 +27,8 @@ class ModelTeacherConfig:
     sha256: str | None = None     # its hash; None: read from the file (and stored with the labels)
     num_threads: int | None = 1   # onnxruntime intra-op threads
     progress: bool = False
-    refine: bool = False          # the runtime's rigid refinement (flowkit.refine) on the model's output
-    static_gate: bool = False     # the runtime's static gate (flowkit.gate); off keeps older label stores valid
+    refine: bool = False          # the runtime's rigid refinement (flowkit.runtime.refine) on the model's output
+    static_gate: bool = False     # the runtime's static gate (flowkit.runtime.gate); off keeps older label stores valid
 
     def __post_init__(self):
         if not self.path:
@@ -66,8 +66,8 @@ class ModelTeacher:
     def config_dict(self) -> dict:
         """The label config. With the refinement or the gate on, their settings are part of it, so
         labels made by an earlier version of those steps are not reused as if they were current."""
-        from flowkit.gate import GateConfig
-        from flowkit.refine import RefineConfig
+        from flowkit.runtime.gate import GateConfig
+        from flowkit.runtime.refine import RefineConfig
 
         out = asdict(self.config)
         if self.config.refine:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from flowkit.geometry import as_points, describe, finite_rows
+from flowkit.runtime.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
 from .prior import (STEPS_DERIVED, BestKeeper, batched, mlp, progress, runtime_steps, seeded, steps_config_dict,
@@ -174,3 +174,37 @@ class NSFP:
         }
         return out
 
+
+
+def baseline_method(threads: int = 2, ground_removed: bool = False, iterations: int | None = None):
+    """NSFP as a baseline with a fixed budget of ``iterations`` optimizer steps and no early stop:
+    ``f(pc_t, pc_t1, *, ego_motion=None)`` for :mod:`flowkit.eval.methods` (the "nsfp" entry).
+
+    It compensates ``pc_t`` with ``ego_motion``, removes the ground from both clouds unless
+    ``ground_removed`` (NSFP expects clouds without it), fits, and returns flow for every row in
+    the Argoverse 2 convention: ground rows get the ego motion alone, non-finite rows NaN.
+    """
+    from flowkit.eval.methods import NSFP_ITERATIONS
+    from flowkit.runtime.geometry import transform
+    from flowkit.runtime.ground import ground_mask
+
+    iterations = NSFP_ITERATIONS if iterations is None else int(iterations)
+
+    def nsfp_flow(pc_t, pc_t1, *, ego_motion=None):
+        a = as_points(pc_t, "pc_t")[:, :3].astype(np.float64)
+        b = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
+        T = np.eye(4) if ego_motion is None else np.asarray(ego_motion, np.float64)
+        fa = finite_rows(a)
+        moved = transform(T, np.where(fa[:, None], a, 0.0)).astype(np.float32)
+        flow = (moved - a).astype(np.float32)
+        src = fa.copy()
+        b = b[finite_rows(b)]
+        if not ground_removed:
+            src[fa] = ~ground_mask(moved[fa])
+            b = b[~ground_mask(b)]
+        if src.any() and len(b):
+            flow[src] += NSFP(max_iters=iterations, patience=10 ** 9, num_threads=threads).fit(moved[src], b)
+        flow[~fa] = np.nan
+        return flow
+
+    return nsfp_flow

@@ -44,8 +44,8 @@ def steps_config_dict(config) -> dict:
             del out[later]
     if not out.pop("steps"):
         return out
-    from flowkit.gate import GateConfig
-    from flowkit.refine import RefineConfig
+    from flowkit.runtime.gate import GateConfig
+    from flowkit.runtime.refine import RefineConfig
 
     return {**out, "steps": True, "refine_settings": asdict(RefineConfig()), "gate_settings": asdict(GateConfig()),
             "steps_min_motion_m": STEPS_MIN_MOTION_M}
@@ -54,10 +54,11 @@ def steps_config_dict(config) -> dict:
 def runtime_steps(xyz_t: np.ndarray, xyz_t1: np.ndarray, motion: np.ndarray) -> np.ndarray:
     """A teacher's motion of one pair after the runtime's steps after the network: motion slower
     than :data:`STEPS_MIN_MOTION_M` set to zero, then the static gate, the rigid refinement and the
-    search for small movers (:func:`flowkit.refine.after_network`, default settings). Both clouds
+    search for small movers (:func:`flowkit.runtime.steps.after_network`, default settings). Both clouds
     finite, ground removed, in one frame with z up."""
-    from flowkit.gate import GateConfig
-    from flowkit.refine import RefineConfig, after_network
+    from flowkit.runtime.gate import GateConfig
+    from flowkit.runtime.refine import RefineConfig
+    from flowkit.runtime.steps import after_network
 
     motion = np.array(motion, np.float32)
     motion[np.linalg.norm(motion, axis=1) < STEPS_MIN_MOTION_M] = 0.0

@@ -1,6 +1,6 @@
 """Run a teacher on raw sensor frames and return labels in each frame's own coordinates.
 
-Steps: label-free ground removal (:func:`flowkit.ground.ground_mask`, never a
+Steps: label-free ground removal (:func:`flowkit.runtime.ground.ground_mask`, never a
 dataset's ground-truth mask, so the same code runs on a user's logs), ego
 compensation with the poses, the teacher fit, and conversion back to the
 Argoverse 2 convention: ``points + flow`` is the point's position at ``t+1``
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.geometry import as_points, as_rigid, finite_rows, invert_rigid, transform
-from flowkit.ground import GroundConfig, ground_mask
+from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, invert_rigid, transform
+from flowkit.runtime.ground import GroundConfig, ground_mask
 
 
 @dataclass

@@ -1,14 +1,14 @@
 """Preprocessing shared by training and inference (numpy only).
 
 Both the torch student (``flowkit.train.student``) and the ONNX runtime
-(``flowkit.estimator``) get their network inputs from :func:`prepare_pair`, so
+(``flowkit.runtime.estimator``) get their network inputs from :func:`prepare_pair`, so
 the two cannot drift apart.
 
 Steps, each a plain function of arrays:
 
 1. :func:`compensate` - bring ``pc_t`` into ``pc_t1``'s frame with a known ego motion
-   (float64 arithmetic, :func:`flowkit.geometry.rigid_flow`).
-2. ground removal - :func:`flowkit.ground.ground_mask` on the points of both clouds
+   (float64 arithmetic, :func:`flowkit.runtime.geometry.rigid_flow`).
+2. ground removal - :func:`flowkit.runtime.ground.ground_mask` on the points of both clouds
    inside the grid's x, y footprint (when the model expects ground-free input).
 3. :func:`in_range` - finite points inside the model's grid.
 4. :func:`voxelize` - sort the kept points by pillar and build the 9 point
@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from flowkit.geometry import rigid_flow, xyz32
+from flowkit.runtime.geometry import rigid_flow, xyz32
 
 # Order of the 9 per-point feature columns (recorded in the model metadata).
 FEATURE_LAYOUT = (
@@ -156,7 +156,7 @@ def compensate(xyz: np.ndarray, ego_motion: np.ndarray) -> np.ndarray:
 def _compensate(points, ego_motion):
     """(compensated xyz, ego flow), both float32, from float64 arithmetic on the original values.
 
-    The ego flow is :func:`flowkit.geometry.rigid_flow` of the input as given
+    The ego flow is :func:`flowkit.runtime.geometry.rigid_flow` of the input as given
     (float64 input keeps its precision); each result is rounded to float32 once.
     """
     p = np.asarray(points)[:, :3]
@@ -254,7 +254,7 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     that are ground, out of range or non-finite get no prediction.
     ``timings``, when given, receives milliseconds per stage.
     """
-    from flowkit.ground import ground_mask  # local: ground.py is replaced independently
+    from flowkit.runtime.ground import ground_mask  # local: ground.py is replaced independently
 
     clock = _Clock(timings)
     ego_flow_t = None
@@ -282,8 +282,8 @@ def ground_in_footprint(xyz, grid: Grid, ground_mask) -> np.ndarray:
 
     The per-cloud ground step of :func:`prepare_pair` (each cloud is classified
     on its own), so a caller that keeps one frame's mask for two pairs, such
-    as :class:`flowkit.stream.FlowStream`, gets exactly the same rows.
-    ``ground_mask`` is the classifier, :func:`flowkit.ground.ground_mask`.
+    as :class:`flowkit.runtime.stream.FlowStream`, gets exactly the same rows.
+    ``ground_mask`` is the classifier, :func:`flowkit.runtime.ground.ground_mask`.
 
     Points outside the footprint never reach the network, so classifying them
     is wasted work (about half the ground time on a real AV2 sweep). z is not

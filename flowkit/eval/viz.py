@@ -23,8 +23,8 @@ from typing import Mapping
 import numpy as np
 
 from flowkit.fileutil import atomic_write
-from flowkit.geometry import as_points, describe
-from flowkit.metrics import DYNAMIC_META_CLASSES, DYNAMIC_THRESHOLD_MPS
+from flowkit.runtime.geometry import as_points, describe
+from flowkit.eval.metrics import DYNAMIC_META_CLASSES, DYNAMIC_THRESHOLD_MPS
 
 MOVING_THRESHOLD_M = DYNAMIC_THRESHOLD_MPS / 10.0  # m/frame at 10 Hz: the Threeway EPE split
 DYNAMIC_CLASSES = DYNAMIC_META_CLASSES
@@ -89,8 +89,8 @@ def bev_flow_png(path, points, flow, *, ego_motion=None, extent_m: float | None 
     xyz = pts[:, :3].astype(np.float64)
     f = fl.astype(np.float64)
     if ego_motion is not None:
-        from flowkit.evaluation import compensate
-        from flowkit.geometry import as_rigid
+        from flowkit.eval.evaluation import compensate
+        from flowkit.runtime.geometry import as_rigid
         f = compensate(f, xyz, as_rigid(ego_motion, "ego_motion"))
     ok = np.isfinite(xyz).all(1) & np.isfinite(f).all(1)
     if extent_m is not None:
@@ -193,8 +193,8 @@ def residual_heatmaps_png(path, residuals, *, extent_m: float | None = None, bin
 def class_bar_chart_png(path, results: Mapping, *, classes=DYNAMIC_CLASSES, title: str | None = None) -> Path:
     """Grouped bars of Dynamic Normalized EPE per meta-class, one colour per method.
 
-    ``results`` maps a method name to a :class:`flowkit.metrics.BucketedResult`
-    or a :class:`flowkit.evaluation.EvalReport`. Classes a method has no
+    ``results`` maps a method name to a :class:`flowkit.eval.metrics.BucketedResult`
+    or a :class:`flowkit.eval.evaluation.EvalReport`. Classes a method has no
     moving points of are marked "n/a" instead of drawn as zero.
     """
     if not results:

@@ -36,14 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit import model_meta
-from flowkit import preprocess as pp
-from flowkit.estimator import check_graph
-from flowkit.geometry import as_points, describe, finite_rows, xyz32
-from flowkit.gate import gate_config
-from flowkit.refine import after_network, refine_config
+from flowkit.runtime import model_meta
+from flowkit.runtime import preprocess as pp
+from flowkit.runtime.geometry import as_points, describe, finite_rows, xyz32
+from flowkit.runtime.gate import gate_config
+from flowkit.runtime.refine import refine_config
+from flowkit.runtime.steps import after_network
+from flowkit.runtime.session import check_graph, check_threads, custom_metadata, open_session
 
-STREAM_KEY = "flowkit.stream"
+STREAM_KEY = "flowkit.stream"  # the metadata key (a name in the file format, not a module path)
 
 
 def stream_paths(model_path) -> tuple[Path, Path]:
@@ -66,7 +67,7 @@ class _Frame:
 
 @dataclass
 class StreamResult:
-    """Flow of the previous frame, with the same fields as ``flowkit.estimator.Prediction``
+    """Flow of the previous frame, with the same fields as ``flowkit.runtime.estimator.Prediction``
     for a common-frame pair (``ego_flow`` is zero there, so ``flow == object_flow``)."""
 
     flow: np.ndarray
@@ -79,57 +80,17 @@ class StreamResult:
     gated_clusters: int = 0
 
 
-def _check_threads(num_threads):
-    """None (onnxruntime's default) or a whole number >= 1; nothing is coerced (int("2"), int(2.7), True).
-
-    ValueError for every bad value, as :class:`flowkit.Estimator` raises for the same argument.
-    """
-    if num_threads is None:
-        return None
-    if isinstance(num_threads, (bool, np.bool_)) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
-        raise ValueError(f"num_threads must be None or an int >= 1, got {num_threads!r} "
-                         f"({type(num_threads).__name__})")
-    return int(num_threads)
-
-
 def _session(path: Path, num_threads, allow_spinning: bool):
-    import onnxruntime as ort
-
-    if not path.exists():
-        raise FileNotFoundError(f"stream model file not found: {path}")
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.intra_op_num_threads = num_threads or 0
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 4
-    # Two sessions take turns here, and numpy preprocessing runs between them: spinning
-    # worker threads of the idle session would take the cores the busy one needs.
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
-    try:
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    except Exception as exc:
-        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
-    custom = sess.get_modelmeta().custom_metadata_map
+    """A streaming graph's session, its flowkit metadata and its streaming entry."""
+    # Two sessions take turns here, and numpy preprocessing runs between them: spinning worker
+    # threads of the idle session would take the cores the busy one needs (session.py's rule).
+    sess = open_session(path, num_threads=num_threads, allow_spinning=allow_spinning, what="stream model")
+    custom = custom_metadata(sess)
     meta = model_meta.from_custom_map(custom, str(path))
     if STREAM_KEY not in custom:
         raise ValueError(f"{path} is a flowkit model but not a streaming graph (no {STREAM_KEY!r} metadata); "
                          "write one with python -m flowkit.train.export_stream")
     return sess, meta, json.loads(custom[STREAM_KEY])
-
-
-def _model_metadata(path: Path) -> dict:
-    """The flowkit metadata of the one-graph model ``path`` (a bare session: it is only read, never run)."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # ~4x faster to open
-    so.intra_op_num_threads = 1
-    so.log_severity_level = 4
-    try:
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    except Exception as exc:
-        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
-    return model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
 
 
 def _check_source(model: Path, enc_path: Path, dec_path: Path, *stream_metas: dict) -> None:
@@ -143,13 +104,14 @@ def _check_source(model: Path, enc_path: Path, dec_path: Path, *stream_metas: di
     one-graph file existed carries metadata built without the export check and
     is refused too: write it again from the file.
     """
-    want = _model_metadata(model)
+    want = model_meta.read(model).to_dict()
     for stream_meta in stream_metas:
-        if stream_meta == want:
+        got = stream_meta.to_dict()
+        if got == want:
             continue
-        keys = sorted(k for k in set(want) | set(stream_meta) if want.get(k) != stream_meta.get(k))
+        keys = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
         raise ValueError(f"{enc_path} / {dec_path} were not exported from {model}: their flowkit metadata "
-                         f"differs in {keys} (model {stream_meta['model'].get('name')!r} vs "
+                         f"differs in {keys} (model {got['model'].get('name')!r} vs "
                          f"{want['model'].get('name')!r}); write the pair again with "
                          f"python -m flowkit.train.export_stream {model}")
 
@@ -167,8 +129,8 @@ class FlowStream:
     because the encoder and decoder sessions and the numpy preprocessing take
     turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
     machine, see docs/speed.md). ``refine``: as for :class:`flowkit.Estimator`
-    (the rigid refinement of :mod:`flowkit.refine`, onto the new frame; on by default). ``static_gate``: as
-    for :class:`flowkit.Estimator` (on by default, :mod:`flowkit.gate`).
+    (the rigid refinement of :mod:`flowkit.runtime.refine`, onto the new frame; on by default). ``static_gate``: as
+    for :class:`flowkit.Estimator` (on by default, :mod:`flowkit.runtime.gate`).
 
     ``push`` is serialized by a lock (a stream has one order of frames); use
     one ``FlowStream`` per sensor.
@@ -183,7 +145,7 @@ class FlowStream:
             enc_default, dec_default = stream_paths(model)
             encoder = enc_default if encoder is None else encoder
             decoder = dec_default if decoder is None else decoder
-        num_threads = _check_threads(num_threads)
+        num_threads = check_threads(num_threads)
         self.refine = refine_config(refine)
         self.gate = gate_config(static_gate)
         self.encoder_path, self.decoder_path = Path(encoder), Path(decoder)
@@ -197,15 +159,14 @@ class FlowStream:
         if (enc_info.get("role"), dec_info.get("role")) != ("encoder", "decoder"):
             raise ValueError(f"{self.encoder_path} / {self.decoder_path}: expected an encoder and a decoder graph, "
                              f"got roles {enc_info.get('role')!r} / {dec_info.get('role')!r}")
-        if enc_info.get("weights") != dec_info.get("weights") or self.meta["model"] != dec_meta["model"]:
+        if enc_info.get("weights") != dec_info.get("weights") or (self.meta.name, self.meta.config, self.meta.members) != (dec_meta.name, dec_meta.config, dec_meta.members):
             raise ValueError(f"{self.encoder_path} and {self.decoder_path} come from different weights "
                              f"({enc_info.get('weights')} vs {dec_info.get('weights')}); export them together")
         # Without the one-graph file there is nothing to compare against; the pair stands alone.
         if model is not None and Path(model).is_file():
             _check_source(Path(model), self.encoder_path, self.decoder_path, self.meta, dec_meta)
-        self.grid = pp.Grid.from_dict(self.meta["grid"])
-        pre = self.meta["preprocessing"]
-        self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
+        self.grid = self.meta.grid
+        self.remove_ground = self.meta.ground_removed if remove_ground is None else bool(remove_ground)
         self._enc_inputs = [i.name for i in self._enc.get_inputs()]
         self._dec_inputs = [i.name for i in self._dec.get_inputs()]
         self._lock = threading.Lock()
@@ -294,12 +255,12 @@ class FlowStream:
 
 
 def _frame_ground(xyz: np.ndarray, grid: pp.Grid) -> np.ndarray:
-    """The per-cloud ground step of :func:`flowkit.preprocess.prepare_pair`, for one frame.
+    """The per-cloud ground step of :func:`flowkit.runtime.preprocess.prepare_pair`, for one frame.
 
     prepare_pair classifies each cloud on its own (only the rows inside the
     grid's footprint), so one frame's mask serves both pairs it belongs to.
     """
-    from flowkit.ground import ground_mask
+    from flowkit.runtime.ground import ground_mask
 
     return pp.ground_in_footprint(xyz, grid, ground_mask)
 

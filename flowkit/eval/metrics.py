@@ -11,14 +11,14 @@ checked to 1e-6 by ``scripts/compare_reference.py``):
   point with speed ``s`` lies in the bucket ``[lo, hi)`` with ``lo <= s < hi``.
 - Only points strictly inside a ``max_distance_m`` box (L-infinity norm of x, y)
   count. The reference measures this on the first cloud brought into the second
-  cloud's ego frame; :mod:`flowkit.evaluation` passes points that way.
+  cloud's ego frame; :mod:`flowkit.eval.evaluation` passes points that way.
 - Per meta-class: Static EPE = mean EPE of the first bucket; Dynamic Normalized
   EPE = nanmean over the other non-empty buckets of ``mean EPE / mean speed``.
   The summary means are nanmeans over meta-classes, so an empty class does not
   pull the mean either way.
 
 All flows given to ``update`` are motion-compensated (object motion only; zero
-on static points) and in meters per frame. :mod:`flowkit.evaluation` converts
+on static points) and in meters per frame. :mod:`flowkit.eval.evaluation` converts
 raw, ego-motion-including flows before they reach these classes.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from flowkit.geometry import as_points, describe
+from flowkit.runtime.geometry import as_points, describe
 
 # Argoverse 2 Sensor categories, alphabetical: the index is the class id AV2 labels use.
 AV2_CATEGORIES = (
@@ -236,7 +236,7 @@ def _check_finite(name: str, a: np.ndarray, scored: np.ndarray) -> None:
     bad = ~np.isfinite(a[scored]).all(axis=1)
     if bad.any():
         raise ValueError(f"{name} has {int(bad.sum())} non-finite rows among the evaluated points; "
-                         "replace or mask them (flowkit.evaluation counts and fills NaN predictions)")
+                         "replace or mask them (flowkit.eval.evaluation counts and fills NaN predictions)")
 
 
 def _nanmean(values) -> float:

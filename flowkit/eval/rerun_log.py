@@ -1,5 +1,5 @@
 """Flow into a rerun recording (``.rrd``, open with ``rerun out.rrd``): per frame, the points
-coloured by the direction and speed of their object motion (the colours of :mod:`flowkit.viz`) and
+coloured by the direction and speed of their object motion (the colours of :mod:`flowkit.eval.viz`) and
 an arrow on every mover. Needs ``flowkit[rerun]`` (rerun-sdk and matplotlib).
 
     rec = FlowRecording("flow.rrd")
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.geometry import as_points, describe, finite_rows, rigid_flow
+from flowkit.runtime.geometry import as_points, describe, finite_rows, rigid_flow
 
 
 class FlowRecording:
@@ -33,7 +33,7 @@ class FlowRecording:
         """``points`` (N, >=3) at time t and their ``flow`` (N, 3) in the convention of
         :meth:`flowkit.Estimator.predict`; with ``ego_motion`` (4x4, t+1 <- t) the ego part is taken
         out, so colours and arrows show object motion. NaN rows are left out."""
-        from flowkit.viz import flow_colors
+        from flowkit.eval.viz import flow_colors
 
         rr = self.rr
         pts = as_points(points, "points")[:, :3].astype(np.float64)

@@ -18,7 +18,7 @@ Real sweeps with flow labels are scarce, so most real-domain checks here need no
 - **vehicle speeds** on the labelled pair (:func:`speed_table`): median predicted /
   true speed and cosine of moving points per category.
 
-Clips without poses get their ego motion from :func:`flowkit.egomotion.estimate`; clips
+Clips without poses get their ego motion from :func:`flowkit.runtime.egomotion.estimate`; clips
 with poses use them. Every method sees the same ego motion.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from flowkit.paths import real_clips_dir, real_data_dir
+from flowkit.data.locations import real_clips_dir, real_data_dir
 
 PHANTOM_THRESHOLD_M = 0.1     # object motion per frame (1 m/s at 10 Hz)
 BOX_M = 35.0                  # the evaluation's box around the sensor, metres
@@ -88,7 +88,7 @@ def with_ego_motion(pair: RawPair) -> RawPair:
     """``pair`` with its ego motion filled in by ICP when the data has no poses."""
     if pair.ego_motion is not None:
         return pair
-    from flowkit.egomotion import estimate
+    from flowkit.runtime.egomotion import estimate
 
     T = estimate(pair.pc_t[:, :3], pair.pc_t1[:, :3])
     return RawPair(pair.name, pair.sensor, pair.pc_t, pair.pc_t1, T, "estimated")
@@ -183,7 +183,7 @@ def speed_table(method: Callable, pairs: Iterable) -> list[dict]:
     points, median true speed (m/s at 10 Hz), median ratio |predicted| / |true| of the object
     motion and median cosine between the two. A ratio well below 1 with a cosine near 1 is a
     method that points the right way and under-predicts the speed."""
-    from flowkit.evaluation import compensate
+    from flowkit.eval.evaluation import compensate
 
     pred_all, true_all, names_all = [], [], []
     for pair in pairs:
@@ -212,10 +212,10 @@ def check_method(build: Callable, raw: list[RawPair], labelled: list | None = No
     ``build(ground_removed)`` returns the method's ``predict`` (``ground_removed=True`` for the
     labelled pair, whose ground is already removed, so no ground filter eats into its objects).
     ``raw``: pairs with their ego motion (:func:`with_ego_motion`). ``labelled``: the labelled
-    pair's :class:`flowkit.evaluation.Pair` list, or None; its entry holds the mean Dynamic
+    pair's :class:`flowkit.eval.evaluation.Pair` list, or None; its entry holds the mean Dynamic
     Normalized EPE, the per-class figures and :func:`speed_table` by category.
     """
-    from flowkit.evaluation import evaluate
+    from flowkit.eval.evaluation import evaluate
 
     method = build(False)
     out = {"raw": {p.name: phantom_check(method(p.pc_t, p.pc_t1, ego_motion=p.ego_motion), p) for p in raw},

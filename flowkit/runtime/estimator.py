@@ -5,7 +5,7 @@ Flow convention (Argoverse 2 labels): ``pc_t + flow`` is where each point of
 ``T`` (4x4, frame t+1 <- frame t) the flow is ``(T p - p) + object_motion``.
 
 What ``predict`` does, in order (every stage is a plain function in
-:mod:`flowkit.preprocess`):
+:mod:`flowkit.runtime.preprocess`):
 
 1. validate both clouds ((N, 3) or (N, >3), float16/32/64 or integer; extra
    columns such as intensity are ignored) and ``ego_motion``;
@@ -14,16 +14,16 @@ What ``predict`` does, in order (every stage is a plain function in
    it both clouds must already be in ``pc_t1``'s sensor frame (the grid is
    centred on that sensor; clouds in a map frame fall outside it, which gives a
    UserWarning and zero flow);
-3. remove ground from both clouds (:func:`flowkit.ground.ground_mask`, on the
+3. remove ground from both clouds (:func:`flowkit.runtime.ground.ground_mask`, on the
    points inside the grid's x, y footprint) when the model metadata says the
    model was trained without ground;
 4. crop to the model's grid and voxelize (vectorized numpy);
 5. run the network on the kept points;
 6. zero the motion of every cluster of movers that the next cloud does not
-   support (``static_gate``, on by default: :mod:`flowkit.gate`; needs scipy);
+   support (``static_gate``, on by default: :mod:`flowkit.runtime.gate`; needs scipy);
 7. fit each cluster of moving points rigidly onto ``pc_t1`` by ICP, and search
    the small clusters the network left static for motion (``refine``, on by
-   default: :mod:`flowkit.refine`; needs scipy);
+   default: :mod:`flowkit.runtime.refine`; needs scipy);
 8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows
@@ -44,83 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit import model_meta
-from flowkit import preprocess as pp
-from flowkit.gate import gate_config
-from flowkit.geometry import as_points, as_rigid, describe, finite_rows, xyz32
-from flowkit.refine import after_network, refine_config
-
-
-# More intra-op threads than this is a mistake (onnxruntime would try to start them all).
-MAX_THREADS = 1024
-
-
-def session_options(num_threads: int | None = None, allow_spinning: bool = False):
-    """The onnxruntime SessionOptions the runtime uses (also used by the export check).
-
-    Idle intra-op workers do not spin by default: ``predict`` runs numpy stages
-    (ground removal, voxelization) between network runs on the same cores, and a
-    spinning worker takes the core those stages need. On 2 cores this cut the
-    end-to-end median on the real pair from 97.6 to 60.1 ms (docs/speed.md).
-    """
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.intra_op_num_threads = int(num_threads or 0)  # 0: onnxruntime's default (physical cores)
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 4  # onnxruntime would log to the host application's stderr; its errors reach the caller as exceptions
-    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
-    return so
-
-
-def open_session(path, *, num_threads: int | None = None, allow_spinning: bool = False):
-    """onnxruntime CPU session plus validated flowkit metadata for an ONNX file.
-
-    Raises FileNotFoundError for a missing file and ValueError for a file that
-    is not ONNX, is corrupt, or is ONNX without flowkit metadata.
-    """
-    import onnxruntime as ort
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"model file not found: {path}")
-    if not path.is_file():
-        raise ValueError(f"model path is not a file: {path}")
-    if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer))
-                                    or not 1 <= num_threads <= MAX_THREADS):
-        raise ValueError(f"num_threads must be None or an integer from 1 to {MAX_THREADS}, got {num_threads!r}")
-    try:
-        sess = ort.InferenceSession(str(path), session_options(num_threads, allow_spinning), providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
-        raise ValueError(f"{path} is not a readable ONNX model: {exc}") from None
-    meta = model_meta.from_custom_map(sess.get_modelmeta().custom_metadata_map, str(path))
-    names = [i.name for i in sess.get_inputs()]
-    if names != list(pp.INPUT_NAMES):
-        raise ValueError(f"{path}: network inputs {names} do not match its flowkit metadata {list(pp.INPUT_NAMES)}")
-    return sess, meta
-
-
-def check_graph(run, grid: pp.Grid, path) -> None:
-    """Run a model once on the first and the last pillar of its metadata's grid.
-
-    ``run(xyz)`` gives the network's (N, 3) flow of an (N, 3) cloud paired with itself. A graph
-    built for a smaller grid than its metadata describes would otherwise load and then fail
-    inside onnxruntime on the first real cloud; this names the file at load instead.
-    """
-    sx, sy = grid.pillar_size
-    z = 0.5 * (grid.z_range[0] + grid.z_range[1])
-    corners = np.array([[grid.x_range[0] + sx / 2, grid.y_range[0] + sy / 2, z],
-                        [grid.x_range[1] - sx / 2, grid.y_range[1] - sy / 2, z]], np.float32)
-    try:
-        out = run(corners)
-    except Exception as exc:  # onnxruntime's own error types
-        raise ValueError(f"{path}: the network does not run on the {grid.nx}x{grid.ny}-pillar grid its flowkit "
-                         f"metadata describes (graph and metadata disagree): {exc}") from None
-    if getattr(out, "shape", None) != (2, 3):
-        raise ValueError(f"{path}: the network returned shape {getattr(out, 'shape', None)} for 2 points, "
-                         "expected (2, 3) (graph and metadata disagree)")
+from flowkit.runtime import model_meta
+from flowkit.runtime import preprocess as pp
+from flowkit.runtime.gate import gate_config
+from flowkit.runtime.geometry import as_points, as_rigid, describe, finite_rows, xyz32
+from flowkit.runtime.refine import refine_config
+from flowkit.runtime.steps import after_network
+from flowkit.runtime.session import check_graph, check_threads, open_session
 
 
 @dataclass
@@ -140,7 +70,7 @@ class Prediction:
       refine with ``refine``)
     - ``refined_clusters``: clusters whose rigid fit replaced the network's motion (0 without ``refine``)
     - ``gated_clusters``: clusters whose motion the static gate set to zero (0 without ``static_gate``)
-    - ``ego_info``: the :class:`flowkit.egomotion.EgoMotionInfo` of ``ego_motion="estimate"`` (else None);
+    - ``ego_info``: the :class:`flowkit.runtime.egomotion.EgoMotionInfo` of ``ego_motion="estimate"`` (else None);
       when its ``degenerate`` is set, ``predict`` has also warned with ``DegenerateEgoMotionWarning``
     """
 
@@ -162,18 +92,18 @@ class Estimator:
     """A FastFlow3D scene-flow model from a flowkit ONNX file.
 
     ``path``: the ONNX file; None (the default) is the shipped model, or ``$FLOWKIT_MODEL`` when
-    set (:func:`flowkit.paths.default_model`).
+    set (:func:`flowkit.runtime.paths.default_model`).
 
     ``num_threads``: onnxruntime intra-op threads (None: one per physical core).
     ``remove_ground``: None follows the model metadata; True/False overrides it.
     ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
-    default; see :func:`session_options`).
-    ``refine``: True (default), False or a :class:`flowkit.refine.RefineConfig`: fit each
+    default; see :mod:`flowkit.runtime.session`).
+    ``refine``: True (default), False or a :class:`flowkit.runtime.refine.RefineConfig`: fit each
     cluster of moving points rigidly onto ``pc_t1`` after the network, and search the small
     clusters it left static (pedestrians) for motion (needs scipy). It gives real vehicles
     their full speed; ``refine=False, static_gate=False`` is the network alone, the fastest
     and least accurate setting (docs/runtime.md).
-    ``static_gate``: True (default), False or a :class:`flowkit.gate.GateConfig`: set to zero the
+    ``static_gate``: True (default), False or a :class:`flowkit.runtime.gate.GateConfig`: set to zero the
     motion of every cluster of movers whose predicted motion does not bring it closer to ``pc_t1``
     than no motion does (needs scipy). It removes the motion a network trained in simulation
     predicts on real static structure (docs/runtime.md, "After the network").
@@ -182,7 +112,7 @@ class Estimator:
     def __init__(self, path=None, *, num_threads: int | None = None, remove_ground: bool | None = None,
                  allow_spinning: bool = False, refine=True, static_gate=True):
         if path is None:
-            from flowkit.paths import default_model
+            from flowkit.runtime.paths import default_model
 
             path = default_model()
         if not isinstance(path, (str, Path)) and not hasattr(path, "__fspath__"):
@@ -192,10 +122,10 @@ class Estimator:
         self.refine = refine_config(refine)
         self.gate = gate_config(static_gate)
         self.path = Path(path)
-        self.session, self.meta = open_session(self.path, num_threads=num_threads, allow_spinning=allow_spinning)
-        self.grid = pp.Grid.from_dict(self.meta["grid"])
-        pre = self.meta["preprocessing"]
-        if not pre["ego_compensated"]:
+        self.session = open_session(self.path, num_threads=check_threads(num_threads), allow_spinning=allow_spinning)
+        self.meta = model_meta.from_session(self.session, str(self.path))
+        self.grid = self.meta.grid
+        if not self.meta.ego_compensated:
             # predict always moves pc_t into pc_t1's frame before the network; a model trained on
             # uncompensated pairs would silently get input unlike its training data.
             raise ValueError(
@@ -203,20 +133,20 @@ class Estimator:
                 "(metadata preprocessing.ego_compensated is false); the runtime only supports "
                 "ego_compensated models"
             )
-        self.remove_ground = pre["ground_removed"] if remove_ground is None else bool(remove_ground)
+        self.remove_ground = self.meta.ground_removed if remove_ground is None else bool(remove_ground)
         self.num_threads = num_threads
         check_graph(lambda xyz: self.session.run(None, pp.prepare_pair(xyz, xyz, self.grid, remove_ground=False)
                                                  .arrays())[0], self.grid, self.path)
 
     @property
     def name(self) -> str:
-        return self.meta["model"]["name"]
+        return self.meta.name
 
     def stream(self):
-        """A :class:`flowkit.stream.FlowStream` for this model: ``push(pc)`` returns the previous
+        """A :class:`flowkit.runtime.stream.FlowStream` for this model: ``push(pc)`` returns the previous
         frame's flow and encodes every frame once. Needs the streaming pair next to the model
         file (``python -m flowkit.train.export_stream MODEL.onnx`` writes it)."""
-        from flowkit.stream import FlowStream
+        from flowkit.runtime.stream import FlowStream
 
         return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground,
                           refine=self.refine or False, static_gate=self.gate or False)
@@ -235,7 +165,7 @@ class Estimator:
 
         ``ego_motion``: None (clouds share one frame), a 4x4 rigid transform
         (frame t+1 <- frame t), or ``"estimate"`` to estimate it with
-        :func:`flowkit.egomotion.estimate`.
+        :func:`flowkit.runtime.egomotion.estimate`.
         """
         t_start = time.perf_counter()
         timings = {}
@@ -312,12 +242,12 @@ class Estimator:
             if ego_motion != "estimate":
                 raise ValueError(f"ego_motion must be None, a 4x4 rigid transform or 'estimate', got {ego_motion!r}")
             try:
-                egomotion = importlib.import_module("flowkit.egomotion")
+                egomotion = importlib.import_module("flowkit.runtime.egomotion")
             except ModuleNotFoundError as exc:
-                if exc.name != "flowkit.egomotion":
+                if exc.name != "flowkit.runtime.egomotion":
                     raise
                 raise RuntimeError(
-                    "ego_motion='estimate' needs flowkit.egomotion, which this installation lacks; "
+                    "ego_motion='estimate' needs flowkit.runtime.egomotion, which this installation lacks; "
                     "pass a 4x4 ego_motion or None"
                 ) from None
             T, info = egomotion.estimate(xyz_t, xyz_t1, return_info=True)

@@ -21,8 +21,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from flowkit.geometry import as_points, as_rigid, invert_rigid
+from flowkit.runtime.geometry import as_points, as_rigid, invert_rigid
 
+# The names a point file or a PointCloud2 may give its intensity field, in the order they are tried.
+INTENSITY_NAMES = ("intensity", "reflectance", "i", "remission", "scalar_intensity")
 LABEL_FIELDS = ("classes", "instance", "boxes", "is_ground", "flow", "flow_compensated")
 
 

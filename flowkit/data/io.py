@@ -21,13 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from flowkit.fileutil import atomic_write_fileobj
-from flowkit.frame import LABEL_FIELDS, Frame
-from flowkit.geometry import as_points
+from flowkit.data.frame import INTENSITY_NAMES, LABEL_FIELDS, Frame
+from flowkit.runtime.geometry import as_points
 
 FORMAT_NAME = "flowkit-sequence"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-INTENSITY_NAMES = ("intensity", "reflectance", "i", "remission", "scalar_intensity")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,8 +457,8 @@ def write_points(path, points) -> None:
 
 def read_bag(path, topic: str | None = None):
     """``(timestamp_s, points)`` for every ``sensor_msgs/PointCloud2`` message of a ROS1 ``.bag`` or a
-    ROS2 bag (``.db3``, ``.mcap`` or its folder), without ROS; see :mod:`flowkit.bag` (``flowkit[ros]``)."""
-    from flowkit.bag import read_bag as read
+    ROS2 bag (``.db3``, ``.mcap`` or its folder), without ROS; see :mod:`flowkit.data.bag` (``flowkit[ros]``)."""
+    from flowkit.data.bag import read_bag as read
 
     return read(path, topic)
 
@@ -519,7 +518,7 @@ def write_sequence(directory, frames, compress: bool = False, name: str | None =
     saver = np.savez_compressed if compress else np.savez
     for k, frame in enumerate(frames):
         if not isinstance(frame, Frame):
-            raise TypeError(f"frames[{k}] must be a flowkit.frame.Frame, got {type(frame).__name__}")
+            raise TypeError(f"frames[{k}] must be a flowkit.data.frame.Frame, got {type(frame).__name__}")
         fname = f"frame_{k:06d}.npz"
         atomic_write_fileobj(directory / fname, lambda fh, f=frame: saver(fh, **_frame_arrays(f)))
         entries.append({"file": fname, "timestamp": frame.timestamp, "points": int(len(frame.points))})

@@ -46,7 +46,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from flowkit.geometry import as_points
+from flowkit.runtime.geometry import as_points
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from flowkit.geometry import as_points, as_rigid, finite_rows, rigid_flow, transform
-from flowkit.ground import ground_mask
+from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, rigid_flow, transform
+from flowkit.runtime.ground import ground_mask
 
 NN_MAX_DISTANCE_M = 2.0
 
@@ -71,7 +71,7 @@ def nearest_neighbor_flow(pc_t, pc_t1, *, ego_motion=None, max_distance_m: float
     """Move each non-ground point of ``pc_t`` to its nearest non-ground point of ``pc_t1``.
 
     Matches further than ``max_distance_m`` (after ego compensation) and ground
-    points (``flowkit.ground.ground_mask``; skip with ``remove_ground=False``
+    points (``flowkit.runtime.ground.ground_mask``; skip with ``remove_ground=False``
     for clouds that are already ground-removed) get ego-only flow.
     """
     xa, xb, T, fa, fb = _prepare(pc_t, pc_t1, ego_motion)

@@ -85,7 +85,7 @@ def read_bag(path, topic: str | None = None) -> Iterator[tuple[float, np.ndarray
 
 def decode_pointcloud2(msg) -> np.ndarray:
     """x, y, z [, intensity] of a PointCloud2 message as float32, by field name."""
-    from flowkit.io import INTENSITY_NAMES
+    from flowkit.data.frame import INTENSITY_NAMES
 
     fields = {f.name.lower(): f for f in msg.fields}
     for axis in "xyz":

@@ -6,7 +6,7 @@
 
 How, and why:
 
-- Ground points are removed first (:func:`flowkit.ground.ground_mask`). A
+- Ground points are removed first (:func:`flowkit.runtime.ground.ground_mask`). A
   spinning lidar draws the same rings on the road in every sweep, wherever
   the vehicle is, so point-to-point matches on the road pull the estimate
   towards "no motion". A thinned set of ground points is kept for the
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.geometry import as_points, as_rigid, finite_rows, xyz32
-from flowkit.ground import ground_mask
+from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, xyz32
+from flowkit.runtime.ground import ground_mask
 
 
 class DegenerateEgoMotionWarning(UserWarning):
@@ -176,7 +176,7 @@ def estimate(pc_t, pc_t1, *, init=None, voxels=(1.0, 0.3), gates=(3.0, 0.5),
     try:
         from scipy.spatial import cKDTree  # lazy: scipy is not a core dependency
     except ImportError:
-        raise ImportError("flowkit.egomotion.estimate needs scipy: pip install 'flowkit[trackflow]' "
+        raise ImportError("flowkit.runtime.egomotion.estimate needs scipy: pip install 'flowkit[trackflow]' "
                           "(or pass a known 4x4 ego_motion instead)") from None
 
     src_all = _clean(pc_t, "pc_t")

@@ -314,27 +314,6 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
     return q[inside][np.isin(_pack(cq, span), dilated)]
 
 
-def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timings: dict):
-    """The runtime's steps after the network, in order: the static gate (``gate``, a
-    :class:`flowkit.gate.GateConfig` or None: off), then the refinement and search (``refine_cfg``,
-    a :class:`RefineConfig` or None). Arguments as for :func:`refine`; each step that runs adds its
-    milliseconds to ``timings`` ("gate", "refine"). Returns ``(object_flow, gated, refined)``."""
-    import time
-
-    gated = refined = 0
-    if gate is not None:
-        from flowkit.gate import static_gate
-
-        t0 = time.perf_counter()
-        object_flow, gated = static_gate(xyz_t, xyz_t1, object_flow, candidates, gate)
-        timings["gate"] = 1e3 * (time.perf_counter() - t0)
-    if refine_cfg is not None:
-        t0 = time.perf_counter()
-        object_flow, refined = refine(xyz_t, xyz_t1, object_flow, candidates, refine_cfg)
-        timings["refine"] = 1e3 * (time.perf_counter() - t0)
-    return object_flow, gated, refined
-
-
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
     """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
 

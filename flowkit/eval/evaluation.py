@@ -5,15 +5,15 @@ the same way:
 
 1. A method is any callable ``method(pc_t, pc_t1, ego_motion=T) -> (N, 3)``
    returning flow in the Argoverse 2 convention (ego motion included), e.g.
-   :func:`flowkit.baselines.zero_flow`, ``flowkit.Estimator(path).predict`` or
+   :func:`flowkit.eval.baselines.zero_flow`, ``flowkit.Estimator(path).predict`` or
    ``flowkit.TrackFlow().predict``. It receives read-only views of the raw
    clouds (ground included where the data has ground) and the true ego motion.
 2. Prediction and ground truth are converted to motion-compensated flow the
    same way: ``flow - (T p - p)`` (object motion, in frame t+1's axes).
 3. Only points that are valid (``Pair.mask``), not ground (``Pair.is_ground``)
    and inside the 35 m box (measured on ``T p``, frame t+1's ego frame, as the
-   reference does) are scored, with :class:`flowkit.metrics.BucketedEPE`,
-   :class:`flowkit.metrics.ThreewayEPE` and, when boxes are known, the
+   reference does) are scored, with :class:`flowkit.eval.metrics.BucketedEPE`,
+   :class:`flowkit.eval.metrics.ThreewayEPE` and, when boxes are known, the
    size-based Bucket Normalized EPE.
 4. Prediction rows that are NaN/inf, or a prediction of the wrong shape, are
    not silently dropped: non-finite rows among the scored points are scored as
@@ -21,8 +21,8 @@ the same way:
    counted in ``EvalReport.nan_rows``; a wrong shape raises ``ValueError``.
 5. The method's wall time per pair is recorded (``time.perf_counter``).
 
-Data sources: :func:`pairs_from_frames` (lists of :class:`flowkit.frame.Frame`,
-e.g. from :func:`flowkit.sim.make_sequence` or ``flowkit.io.read_sequence``),
+Data sources: :func:`pairs_from_frames` (lists of :class:`flowkit.data.frame.Frame`,
+e.g. from :func:`flowkit.sim.make_sequence` or ``flowkit.data.io.read_sequence``),
 :func:`pairs_from_sim` (named sim splits) and :func:`pairs_from_real` (the
 labelled Argoverse 2 pair).
 """
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import inspect
 import math
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -39,12 +38,12 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from flowkit import metrics as M
-from flowkit.geometry import as_points, as_rigid, describe, rigid_flow, transform
+from flowkit.eval import metrics as M
+from flowkit.data.locations import labelled_pair
+from flowkit.runtime.geometry import as_points, as_rigid, describe, rigid_flow, transform
 
-# The project's shared fixtures sit next to the checkout; FLOWKIT_REAL_DATA (a folder) overrides.
-DEFAULT_REAL_PAIR = Path(os.environ.get("FLOWKIT_REAL_DATA", Path(__file__).resolve().parents[1].parent / "shared"
-                                        / "data" / "real")) / "av2_pair_a.npz"
+# The labelled real pair (flowkit.data.locations; $FLOWKIT_REAL_DATA names another folder).
+DEFAULT_REAL_PAIR = labelled_pair()
 DYNAMIC_COLUMNS = M.DYNAMIC_META_CLASSES
 
 
@@ -152,7 +151,7 @@ def _box_volumes(frame) -> np.ndarray | None:
 
 
 def pairs_from_frames(frames: Sequence, name: str = "seq") -> Iterable[Pair]:
-    """Consecutive labelled pairs of one sequence of :class:`flowkit.frame.Frame`.
+    """Consecutive labelled pairs of one sequence of :class:`flowkit.data.frame.Frame`.
 
     The ego motion is ``inv(pose_t1) @ pose_t``; frames without flow labels are
     skipped. Pair names are ``<name>/<index of frame t>``.
@@ -191,7 +190,7 @@ def pairs_from_real(path: str | Path = DEFAULT_REAL_PAIR) -> Iterable[Pair]:
     pair is marked ``ground_removed``. A file without flow labels, or not a
     readable pair, raises ``ValueError`` naming it.
     """
-    from flowkit.io import load_real_pair
+    from flowkit.data.io import load_real_pair
 
     path = Path(path)
     if not path.exists():

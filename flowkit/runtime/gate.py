@@ -11,7 +11,7 @@ Steps, in the common frame:
 1. rows the network saw whose object motion is at most ``min_motion_m`` per
    frame get zero object motion: a motion that small is the network's noise on
    static structure, not a mover it saw. The faster rows are the candidates;
-2. clusters of candidates (:func:`flowkit.refine.clusters`, the same voxel
+2. clusters of candidates (:func:`flowkit.runtime.refine.clusters`, the same voxel
    components the rigid refinement uses, split where predicted motions differ);
 3. per cluster, the mean distance from each point to its nearest neighbour in
    ``pc_t1`` (clipped at ``match_radius_m``), once without motion (``c0``) and
@@ -55,8 +55,8 @@ class GateConfig:
 
 def gate_config(gate) -> GateConfig | None:
     """The config of a runtime ``static_gate`` argument: False/None (off), True (the defaults) or a
-    :class:`GateConfig` (see :func:`flowkit.refine.runtime_option`)."""
-    from flowkit.refine import runtime_option
+    :class:`GateConfig` (see :func:`flowkit.runtime.refine.runtime_option`)."""
+    from flowkit.runtime.refine import runtime_option
 
     return runtime_option(gate, GateConfig, "static_gate")
 
@@ -70,7 +70,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     """
     from scipy.spatial import cKDTree
 
-    from flowkit.refine import clusters, even_stride
+    from flowkit.runtime.refine import clusters, even_stride
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
     candidates = np.asarray(candidates, bool)

@@ -23,10 +23,10 @@ from pathlib import Path
 
 MODEL_ENV = "FLOWKIT_MODEL"
 MODEL_NAME = Path("models") / "zeroflow.onnx"
-_ROOT = Path(__file__).resolve().parents[1]
+_ROOT = Path(__file__).resolve().parents[2]
 # In a checkout the package sits next to models/ and pyproject.toml; installed, _ROOT is site-packages.
 CHECKOUT_MODEL = _ROOT / MODEL_NAME if (_ROOT / "pyproject.toml").exists() else None
-PACKAGED_MODEL = Path(__file__).resolve().parent / "models" / "zeroflow.onnx"
+PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "models" / "zeroflow.onnx"
 
 
 def default_model() -> Path:
@@ -38,21 +38,3 @@ def default_model() -> Path:
         if candidate is not None and candidate.exists():
             return candidate
     return PACKAGED_MODEL
-
-
-REAL_ENV = "FLOWKIT_REAL_DATA"
-CLIPS_ENV = "FLOWKIT_REAL_CLIPS"
-
-
-def real_data_dir() -> Path:
-    """The folder of the real Argoverse 2 pairs: ``$FLOWKIT_REAL_DATA``, else ``../shared/data/real``
-    beside the checkout (present only on the project's own machines)."""
-    env = os.environ.get(REAL_ENV)
-    return Path(env) if env else _ROOT.parent / "shared" / "data" / "real"
-
-
-def real_clips_dir() -> Path:
-    """The folder of the short real lidar clips: ``$FLOWKIT_REAL_CLIPS``, else ``real_clips`` beside
-    :func:`real_data_dir`."""
-    env = os.environ.get(CLIPS_ENV)
-    return Path(env) if env else real_data_dir().parent / "real_clips"

@@ -1,0 +1,28 @@
+"""The runtime's steps after the network, in their order: the static gate, then the refinement.
+
+Both the one-graph :class:`flowkit.Estimator` and :class:`flowkit.FlowStream` run them, and so
+does the teachers' prior (the training side), through :func:`after_network`.
+"""
+from __future__ import annotations
+
+import time
+
+from flowkit.runtime.gate import static_gate
+from flowkit.runtime.refine import refine
+
+
+def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timings: dict):
+    """The runtime's steps after the network, in order: the static gate (``gate``, a
+    :class:`flowkit.runtime.gate.GateConfig` or None: off), then the refinement and search (``refine_cfg``,
+    a :class:`RefineConfig` or None). Arguments as for :func:`flowkit.runtime.refine.refine`; each step that runs adds its
+    milliseconds to ``timings`` ("gate", "refine"). Returns ``(object_flow, gated, refined)``."""
+    gated = refined = 0
+    if gate is not None:
+        t0 = time.perf_counter()
+        object_flow, gated = static_gate(xyz_t, xyz_t1, object_flow, candidates, gate)
+        timings["gate"] = 1e3 * (time.perf_counter() - t0)
+    if refine_cfg is not None:
+        t0 = time.perf_counter()
+        object_flow, refined = refine(xyz_t, xyz_t1, object_flow, candidates, refine_cfg)
+        timings["refine"] = 1e3 * (time.perf_counter() - t0)
+    return object_flow, gated, refined
