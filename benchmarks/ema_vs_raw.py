@@ -22,7 +22,7 @@ def main(argv=None) -> int:
 
     import flowkit
     from flowkit.eval import evaluation as E
-    from flowkit.train.export_onnx import export
+    from flowkit.train.export import export
     from flowkit.train.student import FastFlow3D, FastFlow3DConfig
     from flowkit.train.train_loop import averaged_weights
 

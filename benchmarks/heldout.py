@@ -86,15 +86,15 @@ def spec_name(spec: str) -> str:
 def load_method(spec: str, threads: int):
     """``predict`` of one ONNX student, or the mean of several given as ``A.onnx+B.onnx``;
     a trailing ``@refine`` runs the member(s) with ``Estimator(..., refine=...)``."""
-    import flowkit
+    from flowkit.eval import methods
 
     files, refine = split_spec(spec)
-    members = [flowkit.Estimator(p, num_threads=threads, refine=refine) for p in files]
+    members = [methods.model(p, threads=threads, refine=refine) for p in files]
     if len(members) == 1:
-        return members[0].predict
+        return members[0]
 
     def mean_flow(pc_t, pc_t1, *, ego_motion=None):
-        return np.mean([m.predict(pc_t, pc_t1, ego_motion=ego_motion) for m in members], axis=0)
+        return np.mean([m(pc_t, pc_t1, ego_motion=ego_motion) for m in members], axis=0)
 
     return mean_flow
 

@@ -56,8 +56,8 @@ def parse_models(specs) -> dict:
 
 
 def export_configs(names, directory, seed: int = 0) -> dict:
-    """Export random-weight students of the named configs (:func:`flowkit.train.export_onnx.export_random`); returns {name: path}."""
-    from flowkit.train.export_onnx import export_random
+    """Export random-weight students of the named configs (:func:`flowkit.train.export.export_random`); returns {name: path}."""
+    from flowkit.train.export import export_random
 
     return {name: export_random(name, Path(directory) / f"{name}.onnx", seed=seed) for name in names}
 

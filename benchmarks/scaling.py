@@ -70,11 +70,11 @@ def main(argv=None) -> int:
         else:
             print(f"NOTE: {shipped} not found; timing a random-weight 'cpu' config export in its place",
                   file=sys.stderr)
-            from flowkit.train.export_onnx import export_random
+            from flowkit.train.export import export_random
             models["cpu-random"] = export_random("cpu", tmp / "cpu-random.onnx")
         main_label = next(iter(models), None)
         if main_label and not args.no_stream:
-            from flowkit.train.export_stream import export_from_onnx
+            from flowkit.train.export import export_from_onnx
             export_from_onnx(models[main_label])
         if main_label and not args.no_int8:
             from flowkit.quantize import quantize
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
             models[f"{main_label}.int8"] = tmp / f"{main_label}.int8.onnx"
             quantize(models[main_label], models[f"{main_label}.int8"])
         if not args.no_paper:
-            from flowkit.train.export_onnx import export_random
+            from flowkit.train.export import export_random
             print("exporting the paper configuration (random weights) ...", file=sys.stderr, flush=True)
             models["paper"] = export_random("paper", tmp / "paper.onnx", stream=not args.no_stream)
             if args.paper_int8:

@@ -28,12 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.data.locations import labelled_pair, raw_pair
 from flowkit.eval.metrics import AV2_META_CLASSES
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 from flowkit.sim.sequence import build_world, _render_frame
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
-REAL_RAW = REAL.with_name("av2_pair_b_unlabeled.npz")
+REAL = labelled_pair()
+REAL_RAW = raw_pair()
 EVAL_BOX = 35.0
 
 

@@ -32,13 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.data.locations import labelled_pair
 from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
 from flowkit.data.frame import ego_motion
 from flowkit.runtime.geometry import transform
 from flowkit.eval.metrics import BucketedEPE
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "av2_pair_a.npz"
+REAL = labelled_pair()
 META_ORDER = ("CAR", "OTHER_VEHICLES", "PEDESTRIAN", "WHEELED_VRU")
 
 

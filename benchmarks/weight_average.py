@@ -6,7 +6,7 @@
 The counterpart of an ensemble (the mean of the students' outputs) at a single
 student's cost. It only works when the students sit in one basin of the loss,
 which students trained from scratch on different data do not: for the 40- and
-80-sequence students of docs/distillation.md the averaged weights score about
+80-sequence students of docs/results/distillation_log.md the averaged weights score about
 zero flow. BatchNorm statistics are averaged like the weights.
 """
 from __future__ import annotations
@@ -26,8 +26,8 @@ def main(argv=None) -> int:
     if missing:
         ap.error(f"no such checkpoint file(s): {missing}")
 
-    from flowkit.train.export_onnx import export
-    from flowkit.train.export_stream import load_student
+    from flowkit.train.export import export
+    from flowkit.train.export import load_student
 
     students = [load_student(p) for p in args.checkpoints]
     if any(s.cfg != students[0].cfg for s in students[1:]):

@@ -23,7 +23,7 @@ sweeps in one coordinate frame, so they are moved into an anchor frame (the
 pose of the sweep that started the stream); the anchor moves on (and the
 stream restarts) when the robot is more than ``REANCHOR_M`` from it, so the
 grid stays centred near the sensor. It needs ``X.encoder.onnx`` /
-``X.decoder.onnx`` next to the model (``python -m flowkit.train.export_stream X.onnx``).
+``X.decoder.onnx`` next to the model (``flowkit export-stream X.onnx``).
 """
 from __future__ import annotations
 

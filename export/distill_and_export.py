@@ -6,7 +6,8 @@
     python export/distill_and_export.py --data my_logs/ --out models/my_lidar.onnx --work /data/runs/my_lidar
 
 Every stage resumes where it stopped (run the same command again). See
-docs/distillation.md; the pipeline itself is flowkit/train/distill.py.
+docs/distillation.md; the pipeline itself is the package flowkit/train/distill/. The same
+options: `flowkit distill ...` and `python -m flowkit.train.distill ...`.
 """
 import sys
 

@@ -3,7 +3,8 @@
 Before the runtime, data and evaluation code moved into subpackages, every module sat at the root
 of ``flowkit``. ``import flowkit.estimator`` (or ``flowkit.metrics`` as an attribute) still works:
 it returns the module from its new place, the same object, and warns once with a
-DeprecationWarning naming the new path.
+DeprecationWarning naming the new path. The same holds for ``flowkit.train.export_onnx`` and
+``flowkit.train.export_stream`` (now the package ``flowkit.train.export``).
 """
 from __future__ import annotations
 
@@ -20,6 +21,13 @@ _PACKAGES = {
     "eval": ("metrics", "evaluation", "baselines", "viz", "real_checks", "rerun_log"),
 }
 MOVED = {f"flowkit.{name}": f"flowkit.{package}.{name}" for package, names in _PACKAGES.items() for name in names}
+# The exporters of flowkit.train became the package flowkit.train.export. export_random left
+# export_onnx (for flowkit.train.export.random), so that old path forwards to the package, which
+# holds every public name the module had (export, parity, export_random, OPSET, DEFAULT_TOLERANCE).
+MOVED.update({
+    "flowkit.train.export_onnx": "flowkit.train.export",
+    "flowkit.train.export_stream": "flowkit.train.export.stream",
+})
 
 
 def forward(old: str):

@@ -26,10 +26,16 @@ def _command_modules():
             yield info.name
 
 
+def _command_name(module: str) -> str:
+    """The command of a module that could not be imported: its name, dashed (export_stream -> export-stream)."""
+    return module.replace("_", "-")
+
+
 def _unavailable(name: str, exc: ImportError):
     """A placeholder for a command whose module failed to import: it reports why when run."""
     def run(args) -> int:
-        print(f"flowkit {name}: unavailable: importing flowkit.commands.{name} failed: {exc}", file=sys.stderr)
+        print(f"flowkit {_command_name(name)}: unavailable: importing flowkit.commands.{name} failed: {exc}",
+              file=sys.stderr)
         return 1
 
     def add_arguments(p):
@@ -50,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
             module = importlib.import_module(f"flowkit.commands.{name}")
             cmd, help_text, add_arguments, run = module.NAME, module.HELP, module.add_arguments, module.run
         except ImportError as exc:  # e.g. a missing optional dependency: only this command fails
-            cmd = name
+            cmd = _command_name(name)
             help_text, add_arguments, run = _unavailable(name, exc)
         p = sub.add_parser(cmd, help=help_text, description=help_text)
         add_arguments(p)

@@ -20,12 +20,12 @@ like any other model. Needs the ``onnx`` package (``flowkit[train]``).
 """
 from __future__ import annotations
 
-import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
 
@@ -122,9 +122,7 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
             "source": model_path.name,
         })
         model_meta.write(proto, meta)
-        tmp_out = Path(tmp) / "out.onnx"
-        onnx.save(proto, str(tmp_out))
-        os.replace(tmp_out, output_path)
+        atomic_write(output_path, lambda out: onnx.save(proto, str(out)))
     return meta
 
 

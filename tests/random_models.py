@@ -20,7 +20,7 @@ import pytest
 def _export(config: str) -> Path:
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
-    from flowkit.train.export_onnx import export_random
+    from flowkit.train.export import export_random
 
     folder = Path(tempfile.mkdtemp(prefix=f"flowkit-{config}-"))
     atexit.register(shutil.rmtree, folder, ignore_errors=True)

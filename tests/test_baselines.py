@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from flowkit.eval import baselines as B
+from flowkit.eval import methods
 from flowkit.runtime.geometry import rigid_flow, transform, yaw_transform
 
 
@@ -67,8 +68,8 @@ def test_nan_rows_in_give_nan_rows_out_and_bad_input_is_named():
     ground, static, car = _world(2, 1000)
     pc = np.r_[ground, static, car]
     pc[5] = np.nan
-    for fn in B.BASELINES.values():
-        out = fn(pc, pc)
+    for key in ("zero", "nn", "icp"):
+        out = methods.build(key)(pc, pc)
         assert np.isnan(out[5]).all() and np.isfinite(np.delete(out, 5, axis=0)).all()
     with pytest.raises(ValueError, match="pc_t1"):
         B.nearest_neighbor_flow(pc, np.zeros((4, 2)))
@@ -87,9 +88,27 @@ def test_real_pair_nn_beats_zero_on_cars(real_pair_a):
     d = real_pair_a
     scores = {}
     for name in ("zero", "nn"):
-        flow = B.BASELINES[name](d["pc0"], d["pc1"])
+        flow = methods.build(name)(d["pc0"], d["pc1"])
         m = M.BucketedEPE(list(d["category_names"]))
         m.update(d["pc0"], d["flow"], flow, d["classes"].astype(int), mask=d["flow_valid"])
         scores[name] = m.result().per_class["CAR"][1]
     assert scores["zero"] == 1.0
     assert scores["nn"] < 0.8  # nearest neighbour follows most of the car motion
+
+
+def test_the_method_registry_builds_every_core_method_and_names_the_rest():
+    ground, static, car = _world(3, 500)
+    pc = np.r_[ground, static, car]
+    for key in ("zero", "nn", "icp", "trackflow"):
+        flow = methods.build(key, threads=1)(pc, pc)
+        assert flow.shape == pc.shape and flow.dtype == np.float32, key
+        assert methods.label(key) == methods.METHODS[key].label
+    # On data without ground the ground filter is off: with it, ground rows get ego-only flow.
+    shifted = pc + np.float32([0.3, 0, 0])
+    with_filter = methods.build("nn")(pc, shifted)
+    without = methods.build("nn", ground_removed=True)(pc, shifted)
+    g = slice(0, len(ground))
+    assert np.mean(np.all(with_filter[g] == 0, axis=1)) > 0.9
+    assert np.mean(np.all(np.abs(without[g] - [0.3, 0, 0]) < 1e-3, axis=1)) > 0.9
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        methods.build("nope")

@@ -195,6 +195,9 @@ def test_portable_takes_this_machines_folders_out():
                                f"--real-pair {root.parent}/shared/data/real/p.npz", "n": 3}, work)
     assert got == {"command": "--work WORK --out WORK/m.onnx --init models/a.onnx "
                               "--real-pair ../shared/data/real/p.npz", "n": 3}
+    # Any other absolute path keeps its file name only; speeds and URLs are not paths.
+    got = portable({"teacher": "/mnt/logs/run1/teacher.onnx", "note": "5 m/s, https://example.org/a/b"}, work)
+    assert got == {"teacher": "teacher.onnx", "note": "5 m/s, https://example.org/a/b"}
 
 
 def test_stored_flow_method_matches_by_cloud(frames):
@@ -266,8 +269,8 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     # Another run (another seed) exported together with the first run's student: one graph, their mean flow.
     from dataclasses import replace
 
-    from flowkit.train.export_onnx import export
-    from flowkit.train.export_stream import load_student
+    from flowkit.train.export import export
+    from flowkit.train.export import load_student
 
     first_ck = tmp_path / "work" / "checkpoints" / "tiny.pt"
     cfg2 = replace(cfg, out=tmp_path / "tiny2.onnx", train=replace(cfg.train, seed=1), ensemble_with=(first_ck,))
@@ -309,7 +312,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
         [f"{test_name}-{t:06d}" for t in range(0, 2 * n_pairs, 2)]
     subset = {r["method"]: r for r in card4["sim_test_nsfp_subset"]["reports"]}
     assert {"tiny_self (ONNX student)", "nsfp"} <= set(subset)
-    assert card4["summary"]["teacher"]["config"]["path"] == str(out)
+    assert card4["summary"]["teacher"]["config"]["path"] == out.name  # no machine path in the card
     assert "distilled from `tiny.onnx` (a flowkit model as teacher: self-training) pseudo-labels" in \
         cfg4.out.with_suffix(".md").read_text()
     assert (tmp_path / "work" / "labels" / "model" / "sim-train-0000000" / "_done.json").exists()
@@ -456,7 +459,7 @@ def test_distill_main_reports_bad_input_as_exit_2(tmp_path, monkeypatch, capsys)
     def fail(cfg):
         raise TypeError("wrong type somewhere")
 
-    monkeypatch.setattr(distill, "run", fail)
+    monkeypatch.setattr(distill.pipeline, "run", fail)
     assert distill.main(base) == 2
     assert "wrong type somewhere" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
@@ -499,7 +502,7 @@ def test_distill_cli_offers_every_student_preset(capsys):
 
     for name in CONFIGS:
         cfg = distill.config_from_args(distill.build_parser().parse_args(["--student", name]))
-        assert distill._student_config(cfg) == CONFIGS[name]
+        assert distill.student_config(cfg) == CONFIGS[name]
     assert CONFIGS["cpu-wide"].encoder_channels == tuple(2 * c for c in CONFIGS["cpu"].encoder_channels)
     assert CONFIGS["cpu-deep"].grid == CONFIGS["cpu"].grid  # the same pillar samples serve all CPU presets
     with pytest.raises(SystemExit):
@@ -512,6 +515,72 @@ def test_distill_cli_offers_every_student_preset(capsys):
             ["--teacher", "model", "--teacher-config", '{"path": "/nonexistent/m.onnx"}']))
     with pytest.raises(ValueError, match="--ensemble-with: no such checkpoint"):
         distill.config_from_args(distill.build_parser().parse_args(["--ensemble-with", "/nonexistent/run.pt"]))
+
+
+def test_flowkit_distill_offers_the_options_of_the_pipeline(capsys):
+    from flowkit.cli import main
+    from flowkit.train import distill
+
+    with pytest.raises(SystemExit) as done:
+        main(["distill", "--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: flowkit distill")
+    flags = [f for a in distill.build_parser()._actions for f in a.option_strings]
+    assert "--ensemble-with" in flags and [f for f in flags if f not in out] == []
+
+
+def test_flowkit_distill_refuses_bad_option_values_before_any_work(tmp_path, monkeypatch, capsys):
+    from flowkit.cli import main
+    from flowkit.train import distill
+
+    def train_nothing(cfg):
+        raise AssertionError("the pipeline was started")
+
+    monkeypatch.setattr(distill.pipeline, "run", train_nothing)
+    base = ["distill", "--work", str(tmp_path / "w"), "--out", str(tmp_path / "m.onnx")]
+    assert main([*base, "--steps", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "flowkit distill: error: --steps must be > 0, got 0"
+    assert main([*base, "--teacher-config", '{"bogus": 1}']) == 2
+    assert "flowkit distill: error: --teacher-config: unknown field(s) ['bogus']" in capsys.readouterr().err
+    for bad in (["--student", "huge"], ["--steps", "many"], ["--teacher-config", "{"]):
+        with pytest.raises(SystemExit) as done:
+            main([*base, *bad])
+        assert done.value.code == 2
+        err = capsys.readouterr().err
+        assert "flowkit distill: error: argument" in err and "Traceback" not in err
+    assert not (tmp_path / "w").exists() and not (tmp_path / "m.onnx").exists()
+
+
+def test_flowkit_distill_runs_the_config_of_the_pipeline_cli(tmp_path, monkeypatch):
+    from flowkit.cli import main
+    from flowkit.train import distill
+
+    seen = []
+    monkeypatch.setattr(distill.pipeline, "run", lambda cfg: seen.append(cfg) or {})
+    argv = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "m.onnx"), "--steps", "3", "--augment"]
+    assert main(["distill", *argv]) == 0
+    (cfg,) = seen
+    want = distill.config_from_args(distill.build_parser().parse_args(argv), ["flowkit", "distill", *argv])
+    assert cfg == want and cfg.train.steps == 3 and cfg.command == "flowkit distill " + " ".join(argv)
+
+
+def test_the_flowkit_parser_leaves_torch_unimported():
+    import subprocess
+    import sys
+
+    code = "import sys, flowkit.cli as c; c.build_parser(); print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "False", done.stdout + done.stderr
+
+
+def test_python_m_flowkit_train_distill_still_works():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "flowkit.train.distill", "--steps", "0", "--work", "/nonexistent/w"],
+                          capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.strip() == "distill_and_export.py: error: --steps must be > 0, got 0"
 
 
 def test_latency_fallback_uses_a_test_split_scene(tmp_path, monkeypatch):
@@ -567,7 +636,7 @@ def test_weight_average_follows_its_decay_and_resumes(tmp_path, exact_samples):
     assert torch.load(ck, weights_only=False)["state"]["invocations"] == ["call 1", "call 2", "call 3", "call 4"]
 
     # The streaming export of this checkpoint uses the average too, like the one-graph export.
-    from flowkit.train.export_stream import load_student
+    from flowkit.train.export import load_student
 
     streamed = load_student(ck).state_dict()
     assert torch.allclose(streamed[name], expected[name], atol=1e-6)

@@ -8,6 +8,8 @@ from flowkit.runtime.egomotion import estimate
 from flowkit.runtime.geometry import invert_rigid, transform, yaw_transform
 from raycast_scene import Box, World, ego_pose, scan, scan_pair
 
+pytestmark = pytest.mark.runtime
+
 
 def _errors(T, truth):
     """Translation error (cm) and rotation error (deg) of T against the truth."""

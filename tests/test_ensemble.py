@@ -11,15 +11,15 @@ import flowkit  # noqa: E402
 from flowkit.runtime import model_meta  # noqa: E402
 from flowkit.sim.pairs import common_frame_sequence  # noqa: E402
 from flowkit.runtime.stream import FlowStream  # noqa: E402
-from flowkit.train.export_onnx import export  # noqa: E402
-from flowkit.train.export_stream import export_from_onnx, export_stream  # noqa: E402
+from flowkit.train.export import export  # noqa: E402
+from flowkit.train.export import export_from_onnx, export_stream  # noqa: E402
 from flowkit.train.student import (  # noqa: E402
     CONFIGS, FastFlow3D, StudentEnsemble, count_macs, count_parameters, members_of, to_tensors,
 )
 
 
 def _student(seed: int, name: str = "cpu") -> FastFlow3D:
-    from flowkit.train.export_stream import _randomize
+    from flowkit.train.export.stream import _randomize
 
     torch.manual_seed(seed)
     # BatchNorm varied like a trained student's: fresh ones/zeros would be equal across members

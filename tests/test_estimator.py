@@ -1,31 +1,30 @@
-"""flowkit.Estimator: flow convention, masks, bad input, threads, large clouds."""
+"""flowkit.Estimator: flow convention, masks, bad input, threads, large clouds.
+
+On the committed tiny models of tests/fixtures/ (see make_fixtures.py there): no torch needed.
+"""
 from __future__ import annotations
 
 import importlib.util
 import threading
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-onnx = pytest.importorskip("onnx")
+import flowkit
+from flowkit.runtime.geometry import transform, yaw_transform
 
-import flowkit  # noqa: E402
-from flowkit.runtime.geometry import transform, yaw_transform  # noqa: E402
-from model_fixtures import export_tiny  # noqa: E402
+pytestmark = pytest.mark.runtime
 
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 T = yaw_transform(0.05, 1.2, -0.4, 0.02)  # frame t+1 <- frame t: a car turning slightly while driving
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    d = tmp_path_factory.mktemp("models")
-    export_tiny(d / "random.onnx", seed=0)
-    export_tiny(d / "zero.onnx", constant_flow=(0.0, 0.0, 0.0))
-    export_tiny(d / "const.onnx", constant_flow=(0.5, -0.25, 0.125))
-    export_tiny(d / "keep_ground.onnx", seed=0, ground_removed=False)
-    return d
+def models():
+    """The folder of the committed models: random, zero, const (0.5, -0.25, 0.125), keep_ground, ..."""
+    return FIXTURES
 
 
 @pytest.fixture(scope="module")
@@ -190,14 +189,8 @@ def test_bad_model_files(tmp_path):
         flowkit.Estimator(corrupt)
     with pytest.raises(ValueError, match="not a file"):
         flowkit.Estimator(tmp_path)
-    # A valid ONNX file that flowkit did not write.
-    from onnx import TensorProto, helper
-
-    node = helper.make_node("Identity", ["x"], ["y"])
-    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
-    plain = tmp_path / "plain.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), plain)
+    # A valid ONNX file that flowkit did not write (an Identity node).
+    plain = FIXTURES / "plain.onnx"
     with pytest.raises(ValueError, match="not a flowkit model"):
         flowkit.Estimator(plain)
     with pytest.raises(ValueError, match="num_threads"):
@@ -264,12 +257,10 @@ def test_estimate_recovers_a_synthetic_ego_motion(models):
     assert est.predict(np.zeros((0, 3)), pc_t1, ego_motion="estimate").shape == (0, 3)
 
 
-def test_model_expecting_raw_frames_is_refused(tmp_path):
+def test_model_expecting_raw_frames_is_refused(models):
     """The runtime always compensates pc_t; a model trained on uncompensated pairs would get wrong input."""
-    path = tmp_path / "raw_frames.onnx"
-    export_tiny(path, ego_compensated=False)
     with pytest.raises(ValueError, match="ego_compensated"):
-        flowkit.Estimator(path)
+        flowkit.Estimator(models / "raw_frames.onnx")
 
 
 def test_ego_flow_is_exact_far_from_origin(models):
@@ -308,3 +299,49 @@ def test_latency_benchmark_model_specs_and_pair(real_pair_a):
     pc_t, pc_t1 = lat.load_pair()
     assert pc_t.dtype == np.float32 and np.array_equal(pc_t, real_pair_a["pc0"].astype(np.float32))
     assert len(pc_t1) == len(real_pair_a["pc1"])
+
+
+def _make_fixtures():
+    from scripts import load_script
+
+    return load_script("tests/fixtures/make_fixtures.py")
+
+
+@pytest.mark.slow
+def test_committed_fixtures_match_the_exporter(tmp_path):
+    """Regenerated with today's exporter, every committed model predicts what the committed file does.
+
+    On a failure: run ``python tests/fixtures/make_fixtures.py`` and commit the files it writes.
+    """
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from flowkit.runtime import model_meta
+    from flowkit.runtime.stream import FlowStream
+
+    make = _make_fixtures()
+    committed = {p.name for p in FIXTURES.glob("*.onnx")}
+    assert committed == {f for name in make.FIXTURES for f in make.files_of(name)}, "stale or missing fixtures"
+    pc_t, pc_t1 = _scene(seed=30), _scene(seed=31)
+    pc_t1 = transform(T, pc_t1.astype(np.float64)).astype(np.float32)
+    make.write_all(tmp_path)
+    for name, kwargs in make.FIXTURES.items():
+        old, new = FIXTURES / f"{name}.onnx", tmp_path / f"{name}.onnx"
+        if kwargs is None:  # not a flowkit model
+            assert old.read_bytes() == new.read_bytes(), name
+            continue
+        drop = dict(export_check=None, flowkit_version="")
+        assert model_meta.read(old).replace(**drop) == model_meta.read(new).replace(**drop), name
+        if not kwargs.get("ego_compensated", True):
+            continue  # the Estimator refuses it (above)
+        want, got = (flowkit.Estimator(p, num_threads=1, static_gate=False, refine=False).predict_details(pc_t, pc_t1)
+                     for p in (old, new))
+        assert np.array_equal(want.predicted, got.predicted) and np.isfinite(got.flow).all(), name
+        assert np.abs(got.flow - want.flow).max() <= 1e-6, name
+    name = make.STREAM_MODEL
+    frames = [_scene(seed=32), _scene(seed=33), _scene(seed=34)]
+    outs = []
+    for folder in (FIXTURES, tmp_path):
+        stream = FlowStream(folder / f"{name}.onnx", num_threads=1, static_gate=False, refine=False)
+        outs.append([stream.push(f) for f in frames][1:])
+    for want, got in zip(*outs):
+        assert np.abs(got - want).max() <= 1e-6

@@ -7,6 +7,8 @@ import pytest
 from flowkit.runtime.geometry import invert_rigid, rigid_flow
 from scripts import load_script
 
+pytestmark = pytest.mark.runtime
+
 
 def _load():
     return load_script("examples/custom_data_no_poses.py")

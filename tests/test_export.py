@@ -11,7 +11,7 @@ onnx = pytest.importorskip("onnx")
 
 from flowkit.runtime import model_meta  # noqa: E402
 from flowkit.runtime import preprocess as pp  # noqa: E402
-from flowkit.train.export_onnx import export, parity  # noqa: E402
+from flowkit.train.export import export, parity  # noqa: E402
 from flowkit.train.student import CONFIGS, FastFlow3D  # noqa: E402
 from model_fixtures import tiny_config  # noqa: E402
 
@@ -157,3 +157,19 @@ def test_exported_file_gets_umask_permissions(tiny_export):
     os.umask(mask)
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~mask
     assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+@pytest.mark.parametrize("old, new, names", [
+    ("flowkit.train.export_onnx", "flowkit.train.export", ("export", "parity", "export_random", "OPSET")),
+    ("flowkit.train.export_stream", "flowkit.train.export.stream",
+     ("export_stream", "export_from_onnx", "load_student", "student_from_checkpoint", "_randomize")),
+])
+def test_old_export_module_paths_forward_with_a_warning(old, new, names):
+    import importlib
+    import sys
+
+    sys.modules.pop(old, None)  # a forwarded module warns when it is imported, once per process
+    with pytest.warns(DeprecationWarning, match=f"{old} moved to {new}"):
+        module = importlib.import_module(old)
+    assert module is importlib.import_module(new)
+    assert all(hasattr(module, name) for name in names)

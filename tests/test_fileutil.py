@@ -9,6 +9,8 @@ import pytest
 
 from flowkit.fileutil import atomic_write
 
+pytestmark = pytest.mark.runtime
+
 
 def _umask():
     mask = os.umask(0o022)

@@ -8,6 +8,8 @@ from scenes import box_faces, flat_wall, moved  # noqa: E402
 
 from flowkit.runtime.gate import GateConfig, gate_config, static_gate  # noqa: E402
 
+pytestmark = pytest.mark.runtime
+
 
 def car(rng, n=1500):
     return box_faces(rng, n, 4.5, 1.8, 1.5, offset=[10, 3, 0])

@@ -3,6 +3,8 @@ import pytest
 
 from flowkit.runtime.geometry import as_points, as_rigid, invert_rigid, rigid_flow, transform, yaw_transform
 
+pytestmark = pytest.mark.runtime
+
 
 def test_as_points_accepts_float_kinds_and_extra_columns():
     for dt in (np.float16, np.float32, np.float64):

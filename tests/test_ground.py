@@ -7,6 +7,8 @@ import pytest
 from flowkit.runtime.ground import GroundConfig, ground_mask
 from raycast_scene import World, scan, ego_pose, street_world
 
+pytestmark = pytest.mark.runtime
+
 
 def _scores(mask, truth):
     tp = (mask & truth).sum()

@@ -105,10 +105,10 @@ def test_heldout_refine_options_reach_the_estimator(monkeypatch):
     assert heldout.split_spec("a.onnx@refine")[1].max_fit_points == 200
     assert heldout.split_spec("a.onnx")[1] is False
     assert heldout.spec_name('dir/a.onnx@refine{"max_fit_points": 400}') == 'a@refine{"max_fit_points":400}'
-    import flowkit
+    from flowkit.eval import methods
 
     seen = []
-    monkeypatch.setattr(flowkit, "Estimator", lambda path, **kw: seen.append(kw["refine"]) or type("E", (), {"predict": None})())
+    monkeypatch.setattr(methods, "model", lambda path, **kw: seen.append(kw["refine"]))
     heldout.load_method('m.onnx@refine{"iterations": 3}', threads=1)
     assert seen[0].iterations == 3
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.runtime
+
 PACKAGE = Path(__file__).resolve().parents[1] / "flowkit"
 
 

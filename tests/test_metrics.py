@@ -8,6 +8,8 @@ import pytest
 
 from flowkit.eval import metrics as M
 
+pytestmark = pytest.mark.runtime
+
 NAMES = M.AV2_CATEGORIES
 CAR = NAMES.index("REGULAR_VEHICLE")
 PED = NAMES.index("PEDESTRIAN")

@@ -1,5 +1,8 @@
 """flowkit.eval.real_checks.speed_table (behind benchmarks/object_speed.py and real_check.py): speed ratio and heading."""
 import numpy as np
+import pytest
+
+pytestmark = pytest.mark.runtime
 
 
 def test_speed_table_reports_ratio_and_cosine_of_moving_points_per_category():

@@ -10,6 +10,8 @@ import pytest
 from flowkit.runtime import preprocess as pp
 from flowkit.runtime.geometry import transform, yaw_transform
 
+pytestmark = pytest.mark.runtime
+
 GRID = pp.Grid(pillar_size=(3.2, 3.2))
 
 

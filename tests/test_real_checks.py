@@ -6,6 +6,8 @@ pytest.importorskip("scipy")
 
 from flowkit.eval import real_checks as rc  # noqa: E402
 
+pytestmark = pytest.mark.runtime
+
 
 def yaw(deg, t):
     c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))

@@ -8,6 +8,8 @@ from scripts import load_script
 
 pytest.importorskip("scipy")
 
+pytestmark = pytest.mark.runtime
+
 
 def _frame(style):
     from flowkit.sim import make_sequence

@@ -8,6 +8,8 @@ from scenes import box_faces, flat_wall, moved  # noqa: E402
 
 from flowkit.runtime.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
 
+pytestmark = pytest.mark.runtime
+
 
 def kabsch(src, dst):
     """Reference single-group fit (SVD of the cross-covariance), independent of the batched one."""

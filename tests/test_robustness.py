@@ -201,7 +201,7 @@ def test_the_evaluation_cache_is_json(tmp_path):
     from flowkit.eval.baselines import zero_flow
     from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.sim import make_sequence
-    from flowkit.train.distill import DistillConfig, _cached_report
+    from flowkit.train.distill import DistillConfig, cached_report as _cached_report
 
     frames = make_sequence(3, frames=2)
     cfg = DistillConfig(work=tmp_path)

@@ -9,6 +9,8 @@ from flowkit.runtime.geometry import rigid_flow, transform
 from flowkit.sim import CLASS_NAMES, make_sequence, make_split, split_seeds
 from flowkit.sim.sequence import build_world, render
 
+pytestmark = pytest.mark.runtime
+
 MOVING = 0.05  # m per frame (0.5 m/s at 10 Hz), the AV2 dynamic threshold
 
 

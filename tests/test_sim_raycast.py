@@ -9,6 +9,8 @@ from flowkit.sim.raycast import BOX, CYLINDER, MISS, SPHERE, Primitives, cast, g
 from flowkit.sim.sensor import VLP32C_ELEVATIONS
 from flowkit.sim.sequence import build_world
 
+pytestmark = pytest.mark.runtime
+
 
 def _rays(n=4000, seed=0):
     d = np.random.default_rng(seed).normal(size=(n, 3))

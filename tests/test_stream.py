@@ -1,7 +1,6 @@
 """FlowStream: the split encoder/decoder graphs give the one-graph Estimator's flow."""
 from __future__ import annotations
 
-import re
 import shutil
 from pathlib import Path
 
@@ -37,23 +36,6 @@ def test_stream_matches_pairwise_on_real_pair(model, real_pair_a):
     assert {"ground", "voxelize", "encoder", "decoder", "total"} <= set(got.timings_ms)
 
 
-def test_stream_over_a_sequence_equals_each_pair(model):
-    from flowkit.sim.pairs import common_frame_sequence
-
-    frames = common_frame_sequence(4, seed=3)
-    est = flowkit.Estimator(model, num_threads=2)
-    stream = FlowStream(model, num_threads=2)
-    outs = [stream.push(pc) for pc in frames]
-    assert outs[0] is None and stream.frames == 4
-    for k in range(1, 4):
-        want = est.predict(frames[k - 1], frames[k])
-        assert outs[k].shape == (len(frames[k - 1]), 3)
-        assert np.nanmax(np.abs(outs[k] - want)) <= 1e-5
-    # reset: the next frame starts a new stream
-    stream.reset()
-    assert stream.push(frames[0]) is None
-
-
 def test_empty_frame_is_refused_and_the_stream_keeps_its_state(model, real_pair_a):
     stream = FlowStream(model, num_threads=1)
     stream.push(real_pair_a["pc0"])
@@ -63,41 +45,10 @@ def test_empty_frame_is_refused_and_the_stream_keeps_its_state(model, real_pair_
     assert flow.shape == (len(real_pair_a["pc0"]), 3)
 
 
-def test_bad_input_names_the_argument(model):
-    stream = FlowStream(model, num_threads=1)
-    with pytest.raises(ValueError, match="pc"):
-        stream.push(np.zeros((10, 2), np.float32))
-    with pytest.raises(TypeError, match="pc"):
-        stream.push(np.array([["a", "b", "c"]]))
-
-
-def test_missing_or_mismatched_stream_files(model, tmp_path):
-    lone = tmp_path / "lone.onnx"
-    shutil.copy(model, lone)
-    with pytest.raises(FileNotFoundError, match="export_stream"):
-        FlowStream(lone)
-    # A decoder from other weights: same graph, different fingerprint.
-    onnx = pytest.importorskip("onnx")
-    enc, dec = stream_paths(model)
-    proto = onnx.load(str(dec))
-    for p in proto.metadata_props:
-        if p.key == "flowkit.stream":
-            p.value = p.value.replace('"weights": "', '"weights": "0')
-    other = tmp_path / "other.decoder.onnx"
-    onnx.save(proto, str(other))
-    with pytest.raises(ValueError, match="different weights"):
-        FlowStream(encoder=enc, decoder=other)
-    with pytest.raises(ValueError, match="encoder and a decoder"):
-        FlowStream(encoder=dec, decoder=dec)
-    # The one-graph Estimator refuses a streaming graph with a clear message.
-    with pytest.raises(ValueError, match="inputs"):
-        flowkit.Estimator(enc)
-
-
 def test_stream_pair_from_an_exported_file_alone(model, tmp_path, real_pair_a):
     """The weights of a shipped .onnx are carried into the stream graphs without its checkpoint."""
     pytest.importorskip("torch")
-    from flowkit.train.export_stream import export_from_onnx
+    from flowkit.train.export import export_from_onnx
 
     copy = tmp_path / "shipped.onnx"
     shutil.copy(model, copy)
@@ -108,56 +59,6 @@ def test_stream_pair_from_an_exported_file_alone(model, tmp_path, real_pair_a):
     got = stream.push(real_pair_a["pc1"])
     want = flowkit.Estimator(copy, num_threads=2).predict(real_pair_a["pc0"], real_pair_a["pc1"])
     assert np.nanmax(np.abs(got - want)) <= 1e-5
-
-
-def test_estimator_stream_gives_the_same_flow_as_predict(model):
-    from flowkit.sim.pairs import common_frame_sequence
-
-    frames = common_frame_sequence(3, seed=5)
-    est = flowkit.Estimator(model, num_threads=1)
-    stream = est.stream()
-    assert isinstance(stream, FlowStream) and stream.push(frames[0]) is None
-    for k in (1, 2):
-        assert np.nanmax(np.abs(stream.push(frames[k]) - est.predict(frames[k - 1], frames[k]))) <= 1e-5
-
-
-def test_sessions_do_not_spin_unless_asked():
-    from flowkit.runtime.session import session_options
-
-    assert session_options(2).get_session_config_entry("session.intra_op.allow_spinning") == "0"
-    assert session_options(2, allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning") == "1"
-
-
-def test_a_reused_input_buffer_does_not_change_the_kept_frame(model):
-    # A driver that refills one buffer per sweep: the previous frame must be what was pushed.
-    from flowkit.runtime import preprocess as pp
-
-    rng = np.random.default_rng(7)
-    f0 = np.c_[rng.uniform(-40, 40, (5000, 2)), rng.uniform(-1.5, 2.0, 5000)].astype(np.float32)
-    f1 = f0 + np.float32([30.0, 0.0, 0.0])  # many rows leave the grid: a different in_range
-    buf = np.empty_like(f0)
-    reused, fresh = FlowStream(model, num_threads=1), FlowStream(model, num_threads=1)
-    buf[:] = f0
-    reused.push(buf)
-    fresh.push(f0.copy())
-    buf[:] = f1
-    got = reused.push_details(buf)
-    want = fresh.push_details(f1.copy())
-    assert np.array_equal(got.in_range, pp.in_range(f0, reused.grid))
-    assert not np.array_equal(got.in_range, pp.in_range(f1, reused.grid))
-    assert np.array_equal(got.in_range, want.in_range) and np.array_equal(got.flow, want.flow, equal_nan=True)
-
-
-@pytest.mark.parametrize("bad", [-1, 0, "2", 2.7, True, np.float64(2.0)])
-def test_num_threads_is_validated(model, bad):
-    # ValueError for every bad value, as the Estimator raises for its num_threads.
-    with pytest.raises(ValueError, match=r"num_threads.*" + re.escape(repr(bad))):
-        FlowStream(model, num_threads=bad)
-
-
-def test_num_threads_accepts_none_and_integers(model):
-    for n in (None, 1, np.int64(2)):
-        assert FlowStream(model, num_threads=n).frames == 0
 
 
 def test_pair_from_another_model_is_refused(model, tmp_path):
@@ -202,3 +103,69 @@ def test_shipped_ensemble_pair_is_refused_for_the_single_model(tmp_path):
         shutil.copy(src, dst)
     with pytest.raises(ValueError, match=r"not exported from.*zeroflow_ensemble"):
         FlowStream(target, num_threads=1)
+
+
+def _stream_vs_estimator(path, frames) -> float:
+    """Max abs difference (m) between FlowStream and Estimator.predict over consecutive pairs of ``frames``."""
+    stream = FlowStream(path, num_threads=1)
+    est = flowkit.Estimator(path, num_threads=1)
+    assert stream.push(frames[0]) is None
+    return max(float(np.nanmax(np.abs(stream.push(frames[k]) - est.predict(frames[k - 1], frames[k]))))
+               for k in range(1, len(frames)))
+
+
+def test_cli_export_stream_from_an_exported_file(model, tmp_path, capsys):
+    from flowkit.cli import main
+    from flowkit.sim.pairs import common_frame_sequence
+
+    copy = tmp_path / "random.onnx"
+    shutil.copy(model, copy)  # the one-graph file alone: the pair is written next to it
+    assert main(["export-stream", str(copy)]) == 0
+    enc, dec = stream_paths(copy)
+    assert enc.is_file() and dec.is_file()
+    assert f"wrote {enc} and {dec}" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([copy.name, enc.name, dec.name])  # no temporary left
+    assert _stream_vs_estimator(copy, common_frame_sequence(3, seed=4)) <= 1e-4
+
+
+def test_cli_export_stream_from_a_checkpoint(tmp_path):
+    torch = pytest.importorskip("torch")
+    from model_fixtures import tiny_config
+
+    from flowkit.cli import main
+    from flowkit.sim.pairs import common_frame_sequence
+    from flowkit.train.export import export
+    from flowkit.train.student import FastFlow3D
+
+    torch.manual_seed(3)
+    student = FastFlow3D(tiny_config()).eval()
+    ckpt = tmp_path / "student.pt"
+    torch.save({"student": student.cfg.to_dict(), "model": student.state_dict()}, ckpt)  # as train_loop stores it
+    path = tmp_path / "tiny.onnx"
+    export(student, path)
+    assert main(["export-stream", str(ckpt), "-o", str(path)]) == 0
+    assert _stream_vs_estimator(path, common_frame_sequence(3, seed=8)) <= 1e-4
+
+
+def test_cli_export_stream_bad_usage_exits_2_and_writes_nothing(model, tmp_path, capsys):
+    pytest.importorskip("torch")
+    from flowkit.cli import main
+
+    copy = tmp_path / "m.onnx"
+    shutil.copy(model, copy)
+    cases = [
+        ([str(copy), "-o", str(tmp_path / "other.onnx")], "leave out -o"),
+        (["cpu"], "-o/--output is required"),
+        ([str(tmp_path / "missing.onnx")], "not found"),
+        ([str(tmp_path / "missing.pt"), "-o", str(tmp_path / "x.onnx")], "not a config name"),
+        (["cpu", "-o", str(tmp_path)], "is a directory"),
+    ]
+    for argv, message in cases:
+        assert main(["export-stream", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("flowkit export-stream: error:") and message in err, (argv, err)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["export-stream", str(bad), "-o", str(tmp_path / "y.onnx")]) == 2
+    assert "not a flowkit checkpoint" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.pt", "m.onnx"]

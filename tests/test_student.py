@@ -80,3 +80,56 @@ def test_training_step_reaches_every_parameter():
     out.pow(2).mean().backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
     assert not missing
+
+
+def _split(arrays: dict) -> tuple:
+    """Network inputs -> (frame t's encoder inputs, frame t+1's, frame t's head inputs)."""
+    t = to_tensors(arrays)
+    return ((t["points_t"], t["pillar_offsets_t"], t["pillar_cells_t"]),
+            (t["points_t1"], t["pillar_offsets_t1"], t["pillar_cells_t1"]),
+            (t["points_t"], t["pillar_cells_t"], t["point_pillars_t"]))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_forward_is_decode_of_two_encoded_frames(batch):
+    # What the streaming graphs compute (one frame encoded at a time) is the one-graph forward.
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    model = FastFlow3D(cfg).eval()
+    with torch.no_grad():
+        for m in model.modules():  # non-trivial BatchNorm, as in a trained student
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    pairs = [_pair(cfg, seed=s, n=2000 + 300 * s) for s in range(batch)]
+    arrays = pairs[0].arrays() if batch == 1 else pp.collate(pairs)
+    frame_t, frame_t1, head = _split(arrays)
+    with torch.no_grad():
+        want = model(**to_tensors(arrays), batch_size=batch)
+        levels_t = model.encode_frame(*frame_t, batch_size=batch)
+        levels_t1 = model.encode_frame(*frame_t1, batch_size=batch)
+        got = model.decode(levels_t, levels_t1, *head, batch_size=batch)
+    assert len(levels_t) == len(cfg.encoder_channels) + 1
+    assert levels_t[0].shape == (batch, cfg.pillar_channels, cfg.grid.ny, cfg.grid.nx)
+    assert [x.shape[1] for x in levels_t[1:]] == list(cfg.encoder_channels)
+    assert got.shape == want.shape == (sum(p.t.num_points for p in pairs), 3)
+    assert (got - want).abs().max().item() <= 1e-6
+    assert want.abs().max().item() > 1e-3  # not zeros on both sides
+
+
+def test_ensemble_encode_and_decode_average_the_members():
+    from flowkit.train.student import StudentEnsemble
+
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    ens = StudentEnsemble([FastFlow3D(cfg), FastFlow3D(cfg)]).eval()
+    arrays = _pair(cfg).arrays()
+    frame_t, frame_t1, head = _split(arrays)
+    with torch.no_grad():
+        levels_t, levels_t1 = ens.encode_frame(*frame_t), ens.encode_frame(*frame_t1)
+        got = ens.decode(levels_t, levels_t1, *head)
+        want = ens(**to_tensors(arrays))
+    # Each level holds both members' channels, member 0's first.
+    assert levels_t[0].shape[1] == 2 * cfg.pillar_channels
+    assert torch.equal(levels_t[1][:, :cfg.encoder_channels[0]], ens.members[0].encode_frame(*frame_t)[1])
+    assert (got - want).abs().max().item() <= 1e-6

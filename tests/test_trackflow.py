@@ -249,7 +249,7 @@ def test_onnx_detector_adapter(tmp_path):
         OnnxDetector(tmp_path / "missing.onnx", pre, post)
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")
-    with pytest.raises(ValueError, match="cannot load"):
+    with pytest.raises(ValueError, match="bad.onnx is not a readable ONNX model"):
         OnnxDetector(bad, pre, post)
     with pytest.raises(TypeError, match="callables"):
         OnnxDetector(path, None, post)

@@ -113,7 +113,7 @@ def run(cfg: BenchConfig) -> dict:
         for label, path in cfg.models.items():
             if not all(p.exists() for p in _stream_files(path)):
                 _log(cfg, f"[bench] no streaming pair next to {path}: stream timing skipped "
-                          f"(write it with: python -m flowkit.train.export_stream {path})")
+                          f"(write it with: flowkit export-stream {path})")
             else:
                 _log(cfg, f"[bench] stream vs pairwise for {label}")
                 stream.append({"method": label, **time_stream(path, frames=cfg.stream_frames, threads=cfg.threads,

@@ -77,7 +77,7 @@ def run(args) -> int:
         raise ValueError("nothing to time: give --sizes or drop --no-real")
     with tempfile.TemporaryDirectory() as tmp:
         if args.paper:
-            from flowkit.train.export_onnx import export_random
+            from flowkit.train.export import export_random
 
             print("exporting the paper configuration with random weights ...", flush=True)
             models["paper"] = export_random("paper", Path(tmp) / "paper.onnx")

@@ -26,7 +26,6 @@ from flowkit.fileutil import check_output_path
 
 NAME = "eval"
 HELP = "Score scene flow methods (ONNX model, baselines, TrackFlow or saved flows) on sim, real or sequence data."
-METHODS = ("zero", "nn", "icp", "trackflow")
 
 
 def add_arguments(p):
@@ -39,6 +38,8 @@ def add_arguments(p):
     p.add_argument("--no-gate", action="store_true",
                    help="also score each row of --model (and --no-refine) without the static gate "
                         "(Estimator(static_gate=False)), as a row 'NAME[ no refine] no gate'")
+    from flowkit.eval.methods import METHODS
+
     p.add_argument("--method", default=None, help=f"comma-separated: {', '.join(METHODS)}")
     p.add_argument("--pred-dir", action="append", default=[], metavar="DIR", help="directory of saved flows (repeatable)")
     p.add_argument("--data", required=True, help="sim:SPLIT[:N] | real[:PATH] | DIR")
@@ -122,31 +123,24 @@ def build_methods(args, ground_removed: bool = False) -> dict:
     model and TrackFlow are built without their ground filter; the baselines
     get ``remove_ground=False`` from :func:`flowkit.eval.evaluation.evaluate`.
     """
-    from flowkit.eval import baselines as B
+    from flowkit.eval import methods as registry
 
     methods = {}
     for path in args.model:
         if not Path(path).exists():
             raise FileNotFoundError(f"--model {path}: file not found")
-        from flowkit.runtime.estimator import Estimator
-
         name, k = Path(path).stem, 2
         while name in methods:  # two models with one file name stay two rows
             name, k = f"{Path(path).stem}-{k}", k + 1
         for refine in (True, False) if args.no_refine else (True,):
             for gate in (True, False) if args.no_gate else (True,):
                 row = name + ("" if refine else " no refine") + ("" if gate else " no gate")
-                methods[row] = Estimator(path, num_threads=args.threads, refine=refine, static_gate=gate,
-                                         remove_ground=False if ground_removed else None).predict
+                methods[row] = registry.model(path, threads=args.threads, refine=refine, static_gate=gate,
+                                              ground_removed=ground_removed)
     for name in [m.strip() for m in (args.method or "").split(",") if m.strip()]:
-        if name not in METHODS:
-            raise ValueError(f"--method {name!r}: choose from {', '.join(METHODS)}")
-        if name == "trackflow":
-            from flowkit.trackflow import GeometricDetector, TrackFlow
-
-            methods[name] = TrackFlow(GeometricDetector(remove_ground=not ground_removed)).predict
-        else:
-            methods[name] = B.BASELINES[name]
+        if name not in registry.METHODS:
+            raise ValueError(f"--method {name!r}: choose from {', '.join(registry.METHODS)}")
+        methods[name] = registry.build(name, threads=args.threads, ground_removed=ground_removed)
     for d in args.pred_dir:
         fn = saved_flows(d)
         methods[fn.__name__] = fn

@@ -265,7 +265,7 @@ _LZF_MAX_RATIO = 88
 
 def _lzf(src: bytes, size: int, path):
     """LZF-decompress a PCD block with the liblzf C library (python-neo-lzf, ``flowkit[io]``) when it is
-    installed, about 60x faster than the pure-Python decoder below (benchmarks/io_libraries.py)."""
+    installed, the pure-Python decoder below otherwise (benchmarks/io_libraries.py compares them)."""
     try:
         import lzf
     except ImportError:

@@ -154,5 +154,3 @@ def icp_flow(pc_t, pc_t1, *, ego_motion=None, remove_ground: bool = True, **icp_
     refine = icp_transform(moved[src], xb[dst], **icp_options)
     return _finish(transform(refine @ T, xa0) - xa0, fa)
 
-
-BASELINES = {"zero": zero_flow, "nn": nearest_neighbor_flow, "icp": icp_flow}

@@ -89,24 +89,44 @@ class Prediction:
 
 
 class Estimator:
-    """A FastFlow3D scene-flow model from a flowkit ONNX file.
+    """A FastFlow3D scene-flow model from a flowkit ONNX file: ``predict(pc_t, pc_t1)``.
 
-    ``path``: the ONNX file; None (the default) is the shipped model, or ``$FLOWKIT_MODEL`` when
-    set (:func:`flowkit.runtime.paths.default_model`).
+    Parameters
+    ----------
+    path : str or Path, optional
+        The ONNX file. None (the default) is ``$FLOWKIT_MODEL`` when set, else the shipped model
+        (:func:`flowkit.runtime.paths.default_model`).
+    num_threads : int, optional
+        onnxruntime intra-op threads, 1 to 1024; None is one per physical core.
+    remove_ground : bool, optional
+        None follows the model's metadata; True or False overrides it.
+    allow_spinning : bool
+        Let idle onnxruntime workers busy-wait between runs. Off by default: the numpy steps
+        between network runs need those cores (:mod:`flowkit.runtime.session`).
+    refine : bool or RefineConfig
+        After the network, fit each cluster of moving points rigidly onto ``pc_t1``, and search
+        the small clusters it left static (pedestrians) for motion. On by default: the network
+        alone under-predicts real vehicles' speed. ``refine=False, static_gate=False`` is the
+        network alone, the fastest and least accurate setting.
+    static_gate : bool or GateConfig
+        Set to zero the motion of every cluster of movers whose predicted motion does not bring it
+        closer to ``pc_t1`` than no motion does. On by default: it removes the motion a network
+        trained in simulation predicts on real static structure.
 
-    ``num_threads``: onnxruntime intra-op threads (None: one per physical core).
-    ``remove_ground``: None follows the model metadata; True/False overrides it.
-    ``allow_spinning``: let idle onnxruntime workers busy-wait between runs (off by
-    default; see :mod:`flowkit.runtime.session`).
-    ``refine``: True (default), False or a :class:`flowkit.runtime.refine.RefineConfig`: fit each
-    cluster of moving points rigidly onto ``pc_t1`` after the network, and search the small
-    clusters it left static (pedestrians) for motion (needs scipy). It gives real vehicles
-    their full speed; ``refine=False, static_gate=False`` is the network alone, the fastest
-    and least accurate setting (docs/runtime.md).
-    ``static_gate``: True (default), False or a :class:`flowkit.runtime.gate.GateConfig`: set to zero the
-    motion of every cluster of movers whose predicted motion does not bring it closer to ``pc_t1``
-    than no motion does (needs scipy). It removes the motion a network trained in simulation
-    predicts on real static structure (docs/runtime.md, "After the network").
+    Attributes
+    ----------
+    meta : ModelMeta
+        What the file says about itself (grid, preprocessing, training summary).
+    grid : Grid
+        The pillar grid the network was built for.
+
+    Raises
+    ------
+    FileNotFoundError
+        The file does not exist.
+    ValueError
+        The file is not a flowkit ONNX model, its metadata is malformed, or its graph does not
+        run on the grid its metadata describes.
     """
 
     def __init__(self, path=None, *, num_threads: int | None = None, remove_ground: bool | None = None,
@@ -145,7 +165,7 @@ class Estimator:
     def stream(self):
         """A :class:`flowkit.runtime.stream.FlowStream` for this model: ``push(pc)`` returns the previous
         frame's flow and encodes every frame once. Needs the streaming pair next to the model
-        file (``python -m flowkit.train.export_stream MODEL.onnx`` writes it)."""
+        file (``flowkit export-stream MODEL.onnx`` writes it)."""
         from flowkit.runtime.stream import FlowStream
 
         return FlowStream(self.path, num_threads=self.num_threads, remove_ground=self.remove_ground,

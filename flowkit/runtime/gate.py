@@ -31,6 +31,27 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GateConfig:
+    """Settings of the static gate (``Estimator(static_gate=GateConfig(...))``).
+
+    The movers are grouped into clusters, and a cluster keeps its predicted motion only when that
+    motion brings it closer to ``pc_t1`` than no motion does.
+
+    Parameters
+    ----------
+    min_motion_m : float
+        Rows moving this little per frame, or less, are set to zero without a test.
+    cluster_radius_m, max_flow_diff_m : float
+        Movers closer than ``cluster_radius_m`` are tested together, unless their predicted
+        motions differ by more than ``max_flow_diff_m``.
+    match_radius_m : float
+        Nearest-neighbour distances to ``pc_t1`` are clipped here.
+    margin, min_gain_m : float
+        The motion must lower the cluster's mean match distance by this fraction, and by at
+        least this many metres.
+    max_test_points : int
+        A cluster's means use at most this many of its points (an even stride).
+    """
+
     min_motion_m: float = 0.05     # per frame: rows this slow or slower are set to zero, not tested
     cluster_radius_m: float = 1.0  # candidates closer than this are tested together,
     max_flow_diff_m: float = 0.2   # unless their predicted motions differ by more than this

@@ -212,7 +212,7 @@ def from_custom_map(custom: dict, source: str = "model") -> ModelMeta:
     if METADATA_KEY not in custom:
         raise ValueError(
             f"{source} is an ONNX model but not a flowkit model: its metadata has no {METADATA_KEY!r} entry "
-            "(export models with flowkit.train.export_onnx.export)"
+            "(export models with flowkit.train.export.export)"
         )
     return loads(custom[METADATA_KEY], source)
 

@@ -55,6 +55,28 @@ LINE_COS = 0.9
 
 @dataclass(frozen=True)
 class RefineConfig:
+    """Settings of the rigid refinement (``Estimator(refine=RefineConfig(...))``). Each field carries
+    a comment where it is defined; in short:
+
+    Parameters
+    ----------
+    min_motion_m : float
+        Points moving less than this per frame keep the network's flow.
+    cluster_radius_m, max_flow_diff_m, min_points : float, float, int
+        How movers form clusters (closer than the radius, predicted motions within the
+        difference), and the smallest cluster that is fitted.
+    max_fit_points, iterations, start_scales : int, int, tuple
+        ICP's budget per cluster, and the multiples of the network's motion it starts from.
+    start_margin, accept_margin, match_radius_m, trim : float
+        How much better a fit must match ``pc_t1`` than the network's motion, which matches count,
+        and the fraction of the closest matches it fits on.
+    max_change_m, max_rotation_deg : float
+        Fits that move a cluster farther from the network's motion, or turn it more, are refused.
+    search : bool
+        Also search the small clusters the network left static (pedestrians) for motion; the
+        ``search_*`` fields set that search's clustering, thresholds and limits.
+    """
+
     min_motion_m: float = 0.15       # per frame: slower points keep the network's flow
     cluster_radius_m: float = 1.0    # candidates closer than this join one cluster,
     max_flow_diff_m: float = 0.1     # unless their predicted motions differ by more than this (per frame)

@@ -9,7 +9,7 @@ instead of two of each.
 
 It needs the model's two streaming graphs next to it (``X.encoder.onnx`` and
 ``X.decoder.onnx`` for ``X.onnx``), written from the same weights by
-``python -m flowkit.train.export_stream`` (a pair whose flowkit metadata is not
+``flowkit export-stream`` (a pair whose flowkit metadata is not
 ``X.onnx``'s is refused). The result is the one-graph
 :meth:`flowkit.Estimator.predict` on ``(previous frame, new frame)`` with
 ``ego_motion=None``, to float rounding (``tests/test_stream.py`` checks
@@ -89,7 +89,7 @@ def _session(path: Path, num_threads, allow_spinning: bool):
     meta = model_meta.from_custom_map(custom, str(path))
     if STREAM_KEY not in custom:
         raise ValueError(f"{path} is a flowkit model but not a streaming graph (no {STREAM_KEY!r} metadata); "
-                         "write one with python -m flowkit.train.export_stream")
+                         "write one with flowkit export-stream")
     return sess, meta, json.loads(custom[STREAM_KEY])
 
 
@@ -113,27 +113,35 @@ def _check_source(model: Path, enc_path: Path, dec_path: Path, *stream_metas: di
         raise ValueError(f"{enc_path} / {dec_path} were not exported from {model}: their flowkit metadata "
                          f"differs in {keys} (model {got['model'].get('name')!r} vs "
                          f"{want['model'].get('name')!r}); write the pair again with "
-                         f"python -m flowkit.train.export_stream {model}")
+                         f"flowkit export-stream {model}")
 
 
 class FlowStream:
-    """Flow for a stream of point clouds in one common frame; see the module docstring.
+    """Flow for a stream of point clouds in one common frame, each sweep encoded once.
 
-    ``model``: the one-graph model path ``X.onnx`` (its ``X.encoder.onnx`` and
-    ``X.decoder.onnx`` are loaded), or pass ``encoder=`` and ``decoder=``
-    paths; with ``model``, both must have been exported from that file (its
-    flowkit metadata), else ValueError. ``num_threads``: onnxruntime intra-op
-    threads per session, None (its default) or an int >= 1.
-    ``remove_ground``: None follows the model metadata. ``allow_spinning``:
-    let onnxruntime's worker threads spin after a run (its default); off here,
-    because the encoder and decoder sessions and the numpy preprocessing take
-    turns on the same cores (measured ~1.8x faster per frame on a busy 2-core
-    machine, see docs/speed.md). ``refine``: as for :class:`flowkit.Estimator`
-    (the rigid refinement of :mod:`flowkit.runtime.refine`, onto the new frame; on by default). ``static_gate``: as
-    for :class:`flowkit.Estimator` (on by default, :mod:`flowkit.runtime.gate`).
+    ``push(pc)`` returns the flow from the previous sweep to this one (None for the first);
+    see the module docstring for what it computes and when the result equals
+    :meth:`flowkit.Estimator.predict`.
 
-    ``push`` is serialized by a lock (a stream has one order of frames); use
-    one ``FlowStream`` per sensor.
+    Parameters
+    ----------
+    model : str or Path, optional
+        The one-graph model ``X.onnx``: its ``X.encoder.onnx`` and ``X.decoder.onnx`` are loaded,
+        and both must have been exported from that file (its flowkit metadata), else ValueError.
+    encoder, decoder : str or Path, optional
+        The two streaming graphs, named directly (instead of, or to override, ``model``'s).
+    num_threads : int, optional
+        onnxruntime intra-op threads per session, 1 to 1024; None is onnxruntime's default.
+    remove_ground : bool, optional
+        None follows the model's metadata.
+    allow_spinning : bool
+        Let onnxruntime's workers spin after a run. Off by default: the encoder and decoder
+        sessions and the numpy steps take turns on the same cores.
+    refine, static_gate : bool or RefineConfig / GateConfig
+        As for :class:`flowkit.Estimator` (both on by default).
+
+    ``push`` is serialized by a lock (a stream has one order of frames); use one ``FlowStream``
+    per sensor.
     """
 
     def __init__(self, model=None, *, encoder=None, decoder=None, num_threads: int | None = None,
@@ -153,7 +161,7 @@ class FlowStream:
             if not p.exists():
                 raise FileNotFoundError(
                     f"stream model file not found: {p} (write the streaming pair with "
-                    f"python -m flowkit.train.export_stream CHECKPOINT -o {model or 'MODEL.onnx'})")
+                    f"flowkit export-stream CHECKPOINT -o {model or 'MODEL.onnx'})")
         self._enc, self.meta, enc_info = _session(self.encoder_path, num_threads, allow_spinning)
         self._dec, dec_meta, dec_info = _session(self.decoder_path, num_threads, allow_spinning)
         if (enc_info.get("role"), dec_info.get("role")) != ("encoder", "decoder"):

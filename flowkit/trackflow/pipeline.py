@@ -48,28 +48,36 @@ class _Frame:
 
 
 class TrackFlow:
-    """Scene flow from tracked boxes.
+    """Scene flow from tracked boxes: detect, track, and move each box's points rigidly.
 
-    ``detector``: any ``callable(points) -> Boxes`` (None: the geometric
-    detector). ``box_margin``: metres added to each box's length and width for
-    the point-membership test (Argoverse 2 grows its label boxes by 0.2 m).
-    ``refine``: ICP-refine each box motion on the box's points, choosing
-    between the box motion and "static" by how well each aligns the points
-    (``static_margin``: metres of mean alignment gain a motion needs to win).
-    None: on for the geometric detector, whose boxes follow the visible part
-    of an object, off for other detectors (with exact boxes ICP only adds the
-    sampling noise of two sweeps). ``max_speed`` ({label: m/frame}) and
-    ``max_yaw_rate`` (rad/frame) reject implausible box motions;
-    ``max_climb`` (m/frame) drops the vertical part of a box motion above it.
-    ``static_speed``: motions whose translation is below this (m/frame) and
-    rotation below 1 deg are set to zero, which keeps detector jitter off
-    static objects (0 disables). Other keywords go to
-    :class:`~flowkit.trackflow.tracking.TrackerConfig` (metric, thresholds,
-    algorithm, match_labels, min_hits, max_age).
+    Parameters
+    ----------
+    detector : callable, optional
+        Any ``callable(points) -> Boxes``; None is the geometric detector.
+    box_margin : float
+        Metres added to each box's length and width for the point-membership test (Argoverse 2
+        grows its label boxes by 0.2 m).
+    refine : bool, optional
+        ICP-refine each box motion on the box's points, choosing between the box motion and
+        "static" by how well each aligns the points. None: on for the geometric detector, whose
+        boxes follow the visible part of an object; off for other detectors (with exact boxes ICP
+        only adds the sampling noise of two sweeps).
+    static_margin : float
+        Metres of mean alignment gain a motion needs to beat "static" in the refinement.
+    static_speed : float
+        Motions below this translation (m/frame) and below 1 degree of rotation are set to zero,
+        which keeps detector jitter off static objects (0 disables).
+    max_speed : dict, optional
+        ``{label: m/frame}``: faster box motions are refused.
+    max_yaw_rate, max_climb : float
+        Box motions turning faster (rad/frame) are refused; the vertical part of a motion above
+        ``max_climb`` (m/frame) is dropped.
+    **tracker_options
+        Fields of :class:`~flowkit.trackflow.tracking.TrackerConfig` (metric, thresholds,
+        algorithm, match_labels, min_hits, max_age).
 
-    After each ``predict``/``step``, ``last_info`` holds the boxes at t (ego
-    frame of t, with track ids), their motions, the box index of each point
-    and the time per stage in ms.
+    After each ``predict``/``step``, ``last_info`` holds the boxes at t (ego frame of t, with
+    track ids), their motions, the box index of each point and the time per stage.
     """
 
     # Refinement constants (m): a box motion below _small counts as "barely

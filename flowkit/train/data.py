@@ -20,12 +20,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from flowkit.fileutil import atomic_write_fileobj
 from flowkit.runtime import preprocess as pp
 from flowkit.runtime.geometry import finite_rows
 
@@ -265,21 +265,12 @@ def samples_from_frames(frames, labels, grid: pp.Grid, name: str = "seq") -> lis
 
 def save_samples(path, samples: list[Sample], key: str) -> None:
     """All samples of one sequence in one .npz (written atomically), tagged with ``key``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"key": np.str_(key), "names": np.array([s.name for s in samples]),
               "rates": np.array([s.frame_rate_hz for s in samples]),
               "n_t": np.array([len(s.pc_t) for s in samples]), "n_t1": np.array([len(s.pc_t1) for s in samples]),
               "pc_t": np.concatenate([s.pc_t for s in samples]), "pc_t1": np.concatenate([s.pc_t1 for s in samples]),
               "target": np.concatenate([s.target for s in samples])}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write_fileobj(path, lambda fh: np.savez(fh, **arrays))  # a file: np.savez would add .npz to a path
 
 
 def load_samples(path, key: str | None = None) -> list[Sample] | None:

@@ -8,19 +8,31 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
+import re
 from pathlib import Path
 
 from flowkit.eval.evaluation import comparison_table
+from flowkit.fileutil import atomic_write
 
 
 def _write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes private files; a model card is meant to be read
-    os.replace(tmp, path)
+    atomic_write(path, text.encode())  # readable like a plain open() file: a model card is meant to be read
+
+
+# An absolute path: "/" at the start of a word (not inside "m/s", "1/2", "../x" or a URL), then
+# at least one path component.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~/:\\-])/(?:[\w.@+=-]+/)*[\w.@+=-]+/?")
+
+
+def no_machine_paths(text: str) -> str:
+    """``text`` with every absolute path replaced by its last component (``/mnt/logs/a.onnx`` ->
+    ``a.onnx``).
+
+    The pipeline's summary already names the work directory ``WORK`` and gives paths inside the
+    checkout relative to it; a path outside both (``--data /mnt/logs``, a teacher model under
+    ``/tmp``) would otherwise reach the card with this machine's folders in it.
+    """
+    return _ABSOLUTE_PATH.sub(lambda m: m.group(0).rstrip("/").rsplit("/", 1)[-1], text)
 
 
 def _f(x, digits=3) -> str:
@@ -193,5 +205,5 @@ def write_card(cfg, summary: dict, results: dict) -> tuple[Path, Path]:
           "sim test seed 2000000 and on the real pair a (docs/teachers.md), so the TEACHER rows on those data are "
           "not clean held-out numbers. The student was never trained or selected on test data.",
           ""]
-    _write(md_path, "\n".join(L))
+    _write(md_path, no_machine_paths("\n".join(L)))
     return md_path, json_path

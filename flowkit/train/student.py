@@ -30,6 +30,12 @@ Batching: :func:`flowkit.runtime.preprocess.collate` concatenates several pairs 
 indices shifted by ``b * grid.num_cells``); call ``model(**batch,
 batch_size=B)``. The ONNX export always has ``batch_size=1``. BatchNorm sees all
 points / pixels of the batch, so batches of several pairs train best.
+
+The network in two parts: :meth:`FastFlow3D.encode_frame` (one frame's voxels
+-> its feature pyramid: pseudo-image and U-Net encoder stages; no other frame
+involved) and :meth:`FastFlow3D.decode` (both frames' pyramids and frame t's
+points -> flow). ``forward`` is their composition; the streaming export
+(:mod:`flowkit.train.export.stream`) writes one graph of each.
 """
 from __future__ import annotations
 
@@ -106,7 +112,7 @@ CONFIGS = {
     # Larger CPU students on the same grid (so one cache of training samples serves all three):
     # two stride-1 blocks per stage (a wider receptive field, ~1.2x the training step time), and
     # twice the width (~4x the convolution MACs, ~3x the step time). Neither scored better than
-    # "cpu" on held-out sim data at 600 steps (docs/distillation.md, "Held-out sequences").
+    # "cpu" on held-out sim data at 600 steps (docs/results/distillation_log.md, "Held-out sequences").
     "cpu-deep": replace(_CPU, name="cpu-deep", encoder_blocks=(2, 2, 2)),
     "cpu-wide": replace(_CPU, name="cpu-wide", pillar_channels=16, encoder_channels=(32, 64, 128)),
 }
@@ -153,24 +159,42 @@ class UNet(nn.Module):
         self.decoder = nn.ModuleList(steps)
         self.final = nn.Conv2d(joined[0], joined[0], 3, 1, 1)
 
+    def pyramid(self, images):
+        """Yield ``images`` (n, C, H, W), then the output of each encoder stage in turn.
+
+        The encoder weights are shared: ``images`` may be one frame's canvases or
+        both frames' as one batch. A generator, so a caller can work on each level
+        as soon as it exists (``forward`` joins each one before the next stage
+        runs, the op order of the exported graph).
+        """
+        yield images
+        for stage in self.encoder:
+            images = stage(images)
+            yield images
+
+    def decode(self, joined):
+        """The joined pyramid (both frames' channels per scale, fine to coarse) -> the output map at level 0's size."""
+        x = joined[-1]
+        for step, skip in zip(self.decoder, reversed(joined[:-1])):
+            x = step(x, skip)
+        return self.final(x)
+
     def forward(self, frames):
-        """``frames``: (2B, C, H, W), images t and t+1 of pair b at 2b and 2b+1.
+        """``frames``: (2B, C, H, W), images t and t+1 of pair b at 2b and 2b+1 -> (output map, joined level 0).
 
         Running both frames as one batch shares the encoder weights and makes
         the joined (channel-concatenated) maps a free reshape.
         """
-        def join(x):
-            return x.reshape(-1, 2 * x.shape[1], x.shape[2], x.shape[3])
+        joined = [join_pairs(x) for x in self.pyramid(frames)]
+        return self.decode(joined), joined[0]
 
-        joined = [join(frames)]
-        x = frames
-        for stage in self.encoder:
-            x = stage(x)
-            joined.append(join(x))
-        x = joined[-1]
-        for step, skip in zip(self.decoder, reversed(joined[:-1])):
-            x = step(x, skip)
-        return self.final(x), joined[0]
+
+def join_pairs(x):
+    """(2B, C, H, W) with frame t of pair b at 2b and t+1 at 2b+1 -> (B, 2C, H, W), t's channels first.
+
+    The same tensor as ``torch.cat([x[0::2], x[1::2]], dim=1)``, without a copy.
+    """
+    return x.reshape(-1, 2 * x.shape[1], x.shape[2], x.shape[3])
 
 
 class FastFlow3D(nn.Module):
@@ -204,23 +228,41 @@ class FastFlow3D(nn.Module):
         return (sums / counts).float()
 
     def pseudo_images(self, pillars_t, cells_t, pillars_t1, cells_t1, batch_size: int):
-        """Scatter pillar features into the BEV canvases: (2B, C, H, W), frame t of pair b at 2b.
+        """Scatter both frames' pillar features into the BEV canvases: (2B, C, H, W), frame t of pair b at 2b.
 
-        Every (pillar, channel) value goes to its own element of a flat NCHW
-        canvas: a ScatterND of unique indices without a reduction, and no
-        layout transpose afterwards.
+        :meth:`pseudo_image` of each frame, interleaved, in one scatter.
         """
-        g = self.cfg.grid
-        hw = g.num_cells
+        hw = self.cfg.grid.num_cells
         c = pillars_t.shape[1]
         # cell b*hw + k of pair b goes to image 2b (frame t) or 2b + 1 (frame t+1), at channel plane ch.
         image = torch.cat([(cells_t // hw) * 2, (cells_t1 // hw) * 2 + 1])
         cell = torch.cat([cells_t % hw, cells_t1 % hw])
-        index = (image * (c * hw) + cell).unsqueeze(1) + torch.arange(c, dtype=cell.dtype, device=cell.device) * hw
-        values = torch.cat([pillars_t, pillars_t1], dim=0)
-        canvas = values.new_zeros(2 * batch_size * c * hw)
+        return self._canvas(image * (c * hw) + cell, c, (pillars_t, pillars_t1), 2 * batch_size)
+
+    def pseudo_image(self, pillars, cells, batch_size: int = 1):
+        """Scatter one frame's pillar features into its BEV canvases: (B, C, H, W), pair b's at b."""
+        hw = self.cfg.grid.num_cells
+        c = pillars.shape[1]
+        # Cell b*hw + k of pair b goes to image b; with one pair the cell is its own offset (no division in the graph).
+        offsets = cells if batch_size == 1 else (cells // hw) * (c * hw) + cells % hw
+        return self._canvas(offsets, c, (pillars,), batch_size)
+
+    def _canvas(self, offsets, c: int, values, images: int):
+        """Blocks of (P_i, c) pillar features -> (images, c, H, W) canvases.
+
+        Row p of the concatenated ``values`` goes to flat NCHW element
+        ``offsets[p] + ch * H * W`` for each channel ch: a ScatterND of unique
+        indices without a reduction, and no layout transpose afterwards. (The
+        op order here is that of the shipped one-graph models: keep it, so
+        their initializer names stay those ``export_from_onnx`` matches.)
+        """
+        g = self.cfg.grid
+        hw = g.num_cells
+        index = offsets.unsqueeze(1) + torch.arange(c, dtype=offsets.dtype, device=offsets.device) * hw
+        values = torch.cat(values, dim=0) if len(values) > 1 else values[0]
+        canvas = values.new_zeros(images * c * hw)
         canvas = canvas.index_put((index.reshape(-1),), values.reshape(-1))
-        return canvas.reshape(2 * batch_size, c, g.ny, g.nx)
+        return canvas.reshape(images, c, g.ny, g.nx)
 
     @staticmethod
     def gather_cells(image, cells, batch_size: int = 1):
@@ -230,13 +272,31 @@ class FastFlow3D(nn.Module):
         flat = image.reshape(c, -1) if batch_size == 1 else image.transpose(0, 1).reshape(c, -1)
         return flat[:, cells].transpose(0, 1)
 
-    def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_pillars_t,
-                points_t1, pillar_offsets_t1, pillar_cells_t1, batch_size: int = 1):
-        frames = self.pseudo_images(
-            self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t,
-            self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size,
-        )
-        out, joined = self.unet(frames)
+    def encode_frame(self, points, pillar_offsets, pillar_cells, batch_size: int = 1) -> tuple:
+        """One frame's voxels -> its feature pyramid ``(level0, level1, ..., levelK)``.
+
+        ``points``, ``pillar_offsets``, ``pillar_cells``: one frame's inputs (the
+        ``*_t`` or ``*_t1`` tensors of the input contract: a
+        :class:`flowkit.runtime.preprocess.Voxels`'s ``features``,
+        ``pillar_offsets``, ``pillar_cells``). level0 is the
+        pseudo-image (B, C, H, W), level k the output of U-Net encoder stage k.
+        Nothing in it depends on the other frame: in a stream each frame is
+        encoded once (the encoder graph of :mod:`flowkit.train.export.stream`).
+        """
+        images = self.pseudo_image(self.pillar_average(points, pillar_offsets), pillar_cells, batch_size)
+        return tuple(self.unet.pyramid(images))
+
+    def decode(self, levels_t, levels_t1, points_t, pillar_cells_t, point_pillars_t, batch_size: int = 1):
+        """Both frames' pyramids (:meth:`encode_frame`) and frame t's points -> (N, 3) flow of ``points_t``.
+
+        The frames meet here: each level of t and t+1 joined by channel
+        concatenation, then the U-Net decoder and the per-point head.
+        """
+        joined = [torch.cat([a, b], dim=1) for a, b in zip(levels_t, levels_t1)]
+        return self._head(joined[0], self.unet.decode(joined), points_t, pillar_cells_t, point_pillars_t, batch_size)
+
+    def _head(self, joined, out, points_t, pillar_cells_t, point_pillars_t, batch_size: int):
+        """Per-point flow from the joined pseudo-images ``joined`` and the U-Net output ``out`` (both (B, 2C, H, W))."""
         # The head's first Linear acts on [joined feature, U-Net feature, offset]. The
         # map features are the same for all points of a pillar, so their share of
         # the Linear (and its bias) runs once per pillar and is gathered per point:
@@ -250,6 +310,26 @@ class FastFlow3D(nn.Module):
         hidden = torch.addmm(pillar_hidden[point_pillars_t], points_t[:, 6:9], first.weight[:, n_map:].t())
         return last(act(hidden))
 
+    def forward(self, points_t, pillar_offsets_t, pillar_cells_t, point_pillars_t,
+                points_t1, pillar_offsets_t1, pillar_cells_t1, batch_size: int = 1):
+        """``decode(encode_frame(t), encode_frame(t1), points_t, ...)``, with both frames encoded at once.
+
+        The two frames go through the shared encoder as one batch of 2B images
+        (frame t of pair b at 2b, t+1 at 2b+1): in training BatchNorm takes its
+        statistics over both frames, and the one-graph export runs each
+        convolution once. Joining a level's two frames is then a free reshape
+        (:func:`join_pairs`) instead of the concatenation ``decode`` does; the
+        values are the same (``tests/test_student.py`` checks it). The traced op
+        order is that of the shipped models' export: ``export_from_onnx`` finds
+        their weights by the initializer names it gives.
+        """
+        frames = self.pseudo_images(
+            self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t,
+            self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size,
+        )
+        out, joined = self.unet(frames)  # UNet.pyramid, join_pairs per level, UNet.decode
+        return self._head(joined, out, points_t, pillar_cells_t, point_pillars_t, batch_size)
+
 
 class StudentEnsemble(nn.Module):
     """The mean flow of several FastFlow3D students of one config, as one network.
@@ -258,7 +338,7 @@ class StudentEnsemble(nn.Module):
     exported graph has the single-student signature and the runtime needs no
     change; the cost is one U-Net per member. Students trained on different data
     or augmentation make partly independent errors on unseen scenes, and their
-    mean is measured to be better than either (docs/distillation.md, "Held-out
+    mean is measured to be better than either (docs/results/distillation_log.md, "Held-out
     sequences"). Weights averaged across such students do not work: they sit in
     different minima (measured: about zero flow).
     """
@@ -283,6 +363,20 @@ class StudentEnsemble(nn.Module):
 
     def forward(self, *inputs, batch_size: int = 1, **named):
         flows = [m(*inputs, batch_size=batch_size, **named) for m in self.members]
+        return torch.stack(flows).mean(dim=0)
+
+    def encode_frame(self, points, pillar_offsets, pillar_cells, batch_size: int = 1) -> tuple:
+        """Every member's :meth:`FastFlow3D.encode_frame`, joined per level along the channels (member 0 first)."""
+        pyramids = [m.encode_frame(points, pillar_offsets, pillar_cells, batch_size) for m in self.members]
+        return tuple(torch.cat(levels, dim=1) for levels in zip(*pyramids))
+
+    def decode(self, levels_t, levels_t1, points_t, pillar_cells_t, point_pillars_t, batch_size: int = 1):
+        """Splits each level of :meth:`encode_frame` back into its members' channels, decodes each member, averages."""
+        k, n = len(levels_t), len(self.members)
+        chunks = [torch.chunk(level, n, dim=1) for level in (*levels_t, *levels_t1)]
+        flows = [m.decode([c[i] for c in chunks[:k]], [c[i] for c in chunks[k:]],
+                          points_t, pillar_cells_t, point_pillars_t, batch_size)
+                 for i, m in enumerate(self.members)]
         return torch.stack(flows).mean(dim=0)
 
 

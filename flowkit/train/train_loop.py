@@ -29,8 +29,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowkit.fileutil import atomic_write
 from flowkit.runtime import preprocess as pp
 from flowkit.train import data as D
 from flowkit.train.student import FastFlow3D, FastFlow3DConfig, to_tensors
@@ -58,7 +57,7 @@ class TrainConfig:
     static_threshold_mps: float = 0.0
     # Augmentation is off by default: on sim driving data in the sensor frame, where most motion
     # runs along the ego heading, +-180 deg rotations with mirroring made the student's sim test
-    # error 1.7x larger at an equal step budget (docs/distillation.md, "Recipe ablations").
+    # error 1.7x larger at an equal step budget (docs/results/distillation_log.md, "Recipe ablations").
     max_yaw_deg: float = 0.0       # random rotation about z within +-max_yaw_deg; 0: none
     flip_prob: float = 0.0         # probability of mirroring y; 0: never
     # Exponential moving average of the weights, updated after every step (torch's AveragedModel);
@@ -191,15 +190,7 @@ def load_checkpoint(path) -> dict:
 
 
 def _save(path: Path, state: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def bf16_is_faster(repeats: int = 3) -> bool:

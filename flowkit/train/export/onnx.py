@@ -11,6 +11,9 @@ the pillar average is computed from a cumulative sum over pillar-sorted points
 (``verify_with`` when given, else the synthetic pair the graph was traced on)
 and refuses to leave a file behind when they differ by more than ``tolerance``
 metres. The result of that check is stored in the metadata (``export_check``).
+
+The streaming pair of the same network is written by :mod:`flowkit.train.export.stream`;
+random-weight students for benchmarks by :mod:`flowkit.train.export.random`.
 """
 from __future__ import annotations
 
@@ -151,42 +154,18 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
     return meta
 
 
-def export_random(config: str, path, *, stream: bool = False, seed: int = 0) -> Path:
-    """Export a FastFlow3D ``config`` (a name in ``flowkit.train.student.CONFIGS``) with random weights to ``path`` (needs torch).
-
-    For latency and memory the weights do not matter, only the architecture.
-    BatchNorm statistics are randomized too, so the graph is not degenerate.
-    ``stream=True`` also writes the streaming pair next to it.
-    """
-    from flowkit.train.student import FastFlow3D
-
-    torch.manual_seed(seed)
-    model = FastFlow3D(config).eval()
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-                m.running_mean.uniform_(-0.5, 0.5)
-                m.running_var.uniform_(0.5, 2.0)
-    path = Path(path)
-    export(model, path, name=f"{config}-random", training_summary={"trained": False, "note": "random weights, for benchmarks/tests"})
-    if stream:
-        from flowkit.train.export_stream import export_stream
-
-        export_stream(model, path)
-    return path
-
-
 def main(argv=None) -> int:
     """Export a random-weight student of a named config and print its size and export check.
 
-    python -m flowkit.train.export_onnx --config cpu -o /tmp/cpu.onnx --verify-with ../shared/data/real/av2_pair_a.npz
+    python -m flowkit.train.export.onnx --config cpu -o /tmp/cpu.onnx --verify-with ../shared/data/real/av2_pair_a.npz
     """
     import argparse
     import json
 
     from flowkit.train.student import CONFIGS, count_macs, count_parameters
 
-    ap = argparse.ArgumentParser(description="Export an untrained FastFlow3D student (random weights) to ONNX.")
+    ap = argparse.ArgumentParser(prog="python -m flowkit.train.export.onnx",
+                                 description="Export an untrained FastFlow3D student (random weights) to ONNX.")
     ap.add_argument("--config", choices=sorted(CONFIGS), default="cpu")
     ap.add_argument("-o", "--output", required=True)
     ap.add_argument("--verify-with", default=None, help=".npz with pc0/pc1 for the torch/onnxruntime check")

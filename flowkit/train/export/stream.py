@@ -15,17 +15,20 @@ This module cuts the network along that seam, without changing the student:
   ``pillar_cells_t`` and ``point_pillars_t`` of frame t (for the per-point
   head) -> ``flow`` (N, 3).
 
-Both wrappers call the student's own modules (pillar net, encoder stages,
-decoder steps, head), so the composition computes what ``FastFlow3D.forward``
-computes; ``tests/test_stream.py`` checks the outputs against the one-graph
-model. Each file carries the same flowkit metadata as the one-graph export plus
-a ``stream`` entry naming its role and a fingerprint of the weights, so the
-runtime (:class:`flowkit.runtime.stream.FlowStream`) refuses a mismatched pair.
+The two graphs are :meth:`FastFlow3D.encode_frame
+<flowkit.train.student.FastFlow3D.encode_frame>` and :meth:`FastFlow3D.decode
+<flowkit.train.student.FastFlow3D.decode>` (``FastFlow3D.forward`` is their
+composition; a :class:`~flowkit.train.student.StudentEnsemble` has both too), so
+the pair computes what the one-graph model computes; ``tests/test_stream.py``
+checks the outputs against it. Each file carries the same flowkit metadata as
+the one-graph export plus a ``stream`` entry naming its role and a fingerprint
+of the weights, so the runtime (:class:`flowkit.runtime.stream.FlowStream`)
+refuses a mismatched pair.
 
-Usage::
+Usage (the ``flowkit export-stream`` command, :mod:`flowkit.commands.export_stream`)::
 
-    python -m flowkit.train.export_stream models/zeroflow.onnx             # from the exported file
-    python -m flowkit.train.export_stream student.pt -o models/zeroflow.onnx  # from a checkpoint
+    flowkit export-stream models/zeroflow.onnx                 # from the exported file
+    flowkit export-stream student.pt -o models/zeroflow.onnx   # from a checkpoint
 
 Either writes ``models/zeroflow.encoder.onnx`` and ``models/zeroflow.decoder.onnx``
 (the names :class:`~flowkit.runtime.stream.FlowStream` looks for next to a model).
@@ -34,10 +37,8 @@ and the result is checked against the file itself.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import os
 import tempfile
 from pathlib import Path
 
@@ -45,96 +46,45 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime.stream import STREAM_KEY, stream_paths
+from flowkit.train.export.onnx import OPSET, export
 from flowkit.train.student import FastFlow3D, StudentEnsemble, members_of
 
 STREAM_FORMAT = 1
 
 
 class FrameEncoder(nn.Module):
-    """One frame's voxels -> its feature pyramid (pseudo-image, then one map per encoder stage)."""
+    """One frame's voxels -> its feature pyramid (pseudo-image, then one map per encoder stage): ``encode_frame``."""
 
-    def __init__(self, model: FastFlow3D):
+    def __init__(self, model: FastFlow3D | StudentEnsemble):
         super().__init__()
         self.model = model
 
     def forward(self, points, pillar_offsets, pillar_cells):
-        m = self.model
-        g = m.cfg.grid
-        pillars = m.pillar_average(points, pillar_offsets)
-        # One image of FastFlow3D.pseudo_images: each (pillar, channel) value to its own
-        # element of a flat NCHW canvas (unique indices, no reduction, no transpose).
-        c, hw = pillars.shape[1], g.num_cells
-        index = pillar_cells.unsqueeze(1) + torch.arange(c, dtype=pillar_cells.dtype) * hw
-        canvas = pillars.new_zeros(c * hw).index_put((index.reshape(-1),), pillars.reshape(-1))
-        x = canvas.reshape(1, c, g.ny, g.nx)
-        levels = [x]
-        for stage in m.unet.encoder:
-            x = stage(x)
-            levels.append(x)
-        return tuple(levels)
-
-
-class EnsembleFrameEncoder(nn.Module):
-    """An ensemble's pyramid: each level is its members' levels joined along the channels."""
-
-    def __init__(self, model: StudentEnsemble):
-        super().__init__()
-        self.parts = nn.ModuleList(FrameEncoder(m) for m in model.members)
-
-    def forward(self, points, pillar_offsets, pillar_cells):
-        pyramids = [part(points, pillar_offsets, pillar_cells) for part in self.parts]
-        return tuple(torch.cat(levels, dim=1) for levels in zip(*pyramids))
+        return self.model.encode_frame(points, pillar_offsets, pillar_cells)
 
 
 class PairDecoder(nn.Module):
-    """Both frames' pyramids and frame t's points -> flow of frame t's points."""
+    """Both frames' pyramids and frame t's points -> flow of frame t's points: ``model.decode``.
 
-    def __init__(self, model: FastFlow3D):
+    The graph's inputs are flat: the K + 1 levels of t, those of t+1, then
+    ``points_t``, ``pillar_cells_t``, ``point_pillars_t``.
+    """
+
+    def __init__(self, model: FastFlow3D | StudentEnsemble):
         super().__init__()
         self.model = model
-        self.levels = len(model.unet.encoder) + 1
+        self.levels = len(members_of(model)[0].unet.encoder) + 1
 
     def forward(self, *args):
         k = self.levels
-        levels_t, levels_t1 = args[:k], args[k:2 * k]
-        points_t, pillar_cells_t, point_pillars_t = args[2 * k:]
-        m = self.model
-        # Channel concat of t and t+1 per scale: what UNet.forward's reshape of the (2, C, H, W) batch gives.
-        joined = [torch.cat([a, b], dim=1) for a, b in zip(levels_t, levels_t1)]
-        x = joined[-1]
-        for step, skip in zip(m.unet.decoder, reversed(joined[:-1])):
-            x = step(x, skip)
-        out = m.unet.final(x)
-        # Head as in FastFlow3D.forward: the map part of the first Linear once per pillar.
-        first, act, last = m.head
-        n_map = first.in_features - 3
-        per_pillar = torch.cat([m.gather_cells(joined[0], pillar_cells_t), m.gather_cells(out, pillar_cells_t)], dim=1)
-        pillar_hidden = torch.addmm(first.bias, per_pillar, first.weight[:, :n_map].t())
-        hidden = torch.addmm(pillar_hidden[point_pillars_t], points_t[:, 6:9], first.weight[:, n_map:].t())
-        return last(act(hidden))
-
-
-class EnsemblePairDecoder(nn.Module):
-    """Splits each joined level back into its members' channels, decodes each member, averages the flows."""
-
-    def __init__(self, model: StudentEnsemble):
-        super().__init__()
-        self.parts = nn.ModuleList(PairDecoder(m) for m in model.members)
-        self.levels = self.parts[0].levels
-
-    def forward(self, *args):
-        k, n = self.levels, len(self.parts)
-        per_member = [torch.chunk(level, n, dim=1) for level in args[:2 * k]]
-        flows = [part(*(chunks[i] for chunks in per_member), *args[2 * k:]) for i, part in enumerate(self.parts)]
-        return torch.stack(flows).mean(dim=0)
+        return self.model.decode(args[:k], args[k:2 * k], *args[2 * k:])
 
 
 def stream_modules(model) -> tuple[nn.Module, nn.Module]:
     """The encoder and decoder wrappers of a student or of an ensemble (same inputs and outputs either way)."""
-    if isinstance(model, StudentEnsemble):
-        return EnsembleFrameEncoder(model), EnsemblePairDecoder(model)
     return FrameEncoder(model), PairDecoder(model)
 
 
@@ -182,6 +132,7 @@ def _base_metadata(model: FastFlow3D, model_path: Path, training: dict | None) -
 
 
 def _save(onnx_path: Path, meta: model_meta.ModelMeta, role: str, fingerprint: str, levels: int) -> None:
+    """Add the flowkit metadata and the ``stream`` entry to the graph at ``onnx_path`` (in place)."""
     import onnx
 
     proto = onnx.load(str(onnx_path))
@@ -193,13 +144,13 @@ def _save(onnx_path: Path, meta: model_meta.ModelMeta, role: str, fingerprint: s
 
 
 def _export(module: nn.Module, args: tuple, path: Path, input_names, output_names, dynamic_axes):
-    # The TorchScript exporter, as flowkit.train.export_onnx uses: its dynamic_axes handle the point/pillar axes.
+    # The TorchScript exporter, as flowkit.train.export.onnx uses: its dynamic_axes handle the point/pillar axes.
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape ints; shapes are static per config
         torch.onnx.export(module, args, str(path), input_names=list(input_names), output_names=list(output_names),
-                          dynamic_axes=dynamic_axes, opset_version=17, dynamo=False, do_constant_folding=True)
+                          dynamic_axes=dynamic_axes, opset_version=OPSET, dynamo=False, do_constant_folding=True)
 
 
 def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None,
@@ -209,15 +160,15 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     ``model_path`` names the one-graph model; the files written are
     :func:`flowkit.runtime.stream.stream_paths` of it. When it exists its flowkit
     metadata is copied (and must describe the same config); otherwise it is
-    built as :func:`flowkit.train.export_onnx.export` would, with ``training``.
+    built as :func:`flowkit.train.export.onnx.export` would, with ``training``.
     ``verify`` runs both graphs in onnxruntime against the torch wrappers on a
-    small random pair and raises if they differ by more than 1e-4.
-    Files are written to a temporary name first and moved into place.
+    small random pair and raises if they differ by more than 1e-4 (then
+    nothing is written). Each file is written atomically
+    (:func:`flowkit.fileutil.atomic_write`).
     """
     model = model.eval()
     model_path = Path(model_path)
     enc_path, dec_path = stream_paths(model_path)
-    enc_path.parent.mkdir(parents=True, exist_ok=True)
     fingerprint = weights_fingerprint(model)
     base = _base_metadata(model, model_path, training)
     pair = _example_inputs(model)
@@ -233,7 +184,7 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     names = level_names(model)
     names_t, names_t1 = level_names(model, "_t"), level_names(model, "_t1")
     dec_inputs = [*names_t, *names_t1, "points_t", "pillar_cells_t", "point_pillars_t"]
-    with tempfile.TemporaryDirectory(dir=enc_path.parent) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         tmp_enc, tmp_dec = Path(tmp) / "encoder.onnx", Path(tmp) / "decoder.onnx"
         _export(encoder, enc_args, tmp_enc, ["points", "pillar_offsets", "pillar_cells"], names,
                 {"points": {0: "n"}, "pillar_offsets": {0: "p_plus_1"}, "pillar_cells": {0: "p"}})
@@ -244,8 +195,8 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
         _save(tmp_dec, base, "decoder", fingerprint, levels)
         if verify:
             _verify(tmp_enc, tmp_dec, enc_args, dec_args, levels_t, flow)
-        os.replace(tmp_enc, enc_path)
-        os.replace(tmp_dec, dec_path)
+        atomic_write(enc_path, tmp_enc.read_bytes())
+        atomic_write(dec_path, tmp_dec.read_bytes())
     return enc_path, dec_path
 
 
@@ -295,7 +246,7 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
 
     How the weights get across: a reference student of the same config gets
     distinct random values in every parameter, and is exported both ways
-    (one graph with :func:`flowkit.train.export_onnx.export`, and the
+    (one graph with :func:`flowkit.train.export.onnx.export`, and the
     stream pair). Every weight-derived tensor (BatchNorm folded into a conv,
     a split head matrix) then has the same value in the reference one-graph
     file and in the stream files, so matching values tell which one-graph
@@ -308,7 +259,6 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
     import onnx
     from onnx import numpy_helper
 
-    from flowkit.train.export_onnx import export
     from flowkit.train.student import FastFlow3DConfig
 
     model_path = Path(model_path)
@@ -353,8 +303,8 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
         if not diff <= tolerance:
             raise RuntimeError(f"stream pair built from {model_path} differs from it by {diff:.3g} m "
                                f"(tolerance {tolerance:g}); no files written")
-        os.replace(written[0], enc_path)
-        os.replace(written[1], dec_path)
+        atomic_write(enc_path, written[0].read_bytes())
+        atomic_write(dec_path, written[1].read_bytes())
     return enc_path, dec_path
 
 
@@ -380,29 +330,6 @@ def _check_against_one_graph(model_path, enc, dec, verify_pair=None) -> float:
     stream.push(a)
     got = stream.push(b)
     return float(np.nanmax(np.abs(got - want))) if len(got) else 0.0
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m flowkit.train.export_stream",
-        description="Write the streaming pair (X.encoder.onnx, X.decoder.onnx) of a FastFlow3D student, "
-                    "for flowkit.runtime.stream.FlowStream.")
-    parser.add_argument("source", help="an exported model X.onnx (its weights are carried over; writes next to it), "
-                        "a training checkpoint (.pt, flowkit.train.train_loop), or a config name "
-                        "(a name in flowkit.train.student.CONFIGS, e.g. 'cpu') for random weights")
-    parser.add_argument("-o", "--output", help="path of the one-graph model the pair belongs to, e.g. "
-                        "models/zeroflow.onnx (needed unless SOURCE is an .onnx file)")
-    args = parser.parse_args(argv)
-    if args.source.endswith(".onnx"):
-        if args.output and Path(args.output).resolve() != Path(args.source).resolve():
-            parser.error("with an .onnx SOURCE the pair is written next to it; leave out -o")
-        enc, dec = export_from_onnx(args.source)
-    else:
-        if not args.output:
-            parser.error("-o/--output is required for a checkpoint or config name")
-        enc, dec = export_stream(load_student(args.source), args.output)
-    print(f"wrote {enc} and {dec}")
-    return 0
 
 
 def load_student(checkpoint) -> FastFlow3D:
@@ -435,7 +362,3 @@ def student_from_checkpoint(state, source) -> FastFlow3D:
     # Trained with a moving average (--ema): that average is what the one-graph export holds.
     model.load_state_dict(averaged_weights(state) or state["model"])
     return model.eval()
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
