@@ -51,8 +51,8 @@ def methods() -> dict:
 
 def pairs(sequences: int, frames: int) -> list:
     """(name, pc_t, pc_t1, true T) for sim test pairs and the real clips with poses."""
-    from flowkit.eval import real_checks as rc
     from flowkit.data.frame import ego_motion
+    from flowkit.eval import real_checks as rc
     from flowkit.sim import make_sequence, split_seeds
 
     out = []

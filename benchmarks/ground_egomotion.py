@@ -37,13 +37,14 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the ray-cast scene used by the tests
 
+from raycast_scene import scan_pair  # noqa: E402
+
 from flowkit.data.locations import real_data_dir  # noqa: E402
 from flowkit.eval.baselines import icp_transform  # noqa: E402
 from flowkit.runtime.egomotion import estimate  # noqa: E402
 from flowkit.runtime.geometry import invert_rigid, transform, yaw_transform  # noqa: E402
 from flowkit.runtime.ground import GroundConfig, ground_mask  # noqa: E402
 from flowkit.sim import make_sequence  # noqa: E402
-from raycast_scene import scan_pair  # noqa: E402
 
 REAL = real_data_dir()
 

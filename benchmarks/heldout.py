@@ -44,7 +44,6 @@ import numpy as np
 
 from flowkit.eval.metrics import DYNAMIC_META_CLASSES as CLASSES
 
-
 REFINE = "@refine"
 
 
@@ -231,12 +230,12 @@ def main(argv=None) -> int:
         return cache[name]
 
     if args.label_teacher:
-        from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label
+        from flowkit.train.distill import TEACHER_CONFIGS, DistillConfig, label
 
         cfg = DistillConfig(work=args.work, teacher=args.teacher, progress=True, backend=args.backend)
         label(cfg, splits["test"], args.teacher, dict(TEACHER_CONFIGS[args.teacher]), args.work / "eval" / args.teacher)
     if args.label_nsfp:
-        from flowkit.train.distill import DistillConfig, TEACHER_CONFIGS, label, strided_pairs
+        from flowkit.train.distill import TEACHER_CONFIGS, DistillConfig, label, strided_pairs
 
         cfg = DistillConfig(work=args.work, teacher="nsfp", progress=True, backend=args.backend)
         sub = strided_pairs({name: frames_of(name) for name in splits["test"]}, args.nsfp_stride)

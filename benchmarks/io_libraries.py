@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +114,7 @@ def outcome(fn, path, want) -> str:
 
 
 def main(argv=None) -> int:
-    from flowkit.bench import cpu_description
+    from flowkit.bench import cpu_description, time_calls
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=100_000)
@@ -142,13 +141,8 @@ def main(argv=None) -> int:
         for reader, (fn, exts) in R.items():
             if path.suffix not in exts:
                 continue
-            fn(path)  # warm the page cache
-            ts = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                fn(path)
-                ts.append(time.perf_counter() - t0)
-            times[reader] = float(np.median(ts))
+            # The warm-up read fills the page cache.
+            times[reader] = time_calls(lambda: fn(path), repeats=args.repeats, warmup=1)[0].median_ms / 1e3
         base = times["flowkit.data.io"]
         cells = [f"{1e3 * times[r]:.1f} ms ({times[r] / base:.2f}x)" if r in times else "-" for r in R]
         print(f"| {name} | " + " | ".join(cells) + " |")

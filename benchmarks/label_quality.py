@@ -22,8 +22,8 @@ import numpy as np
 
 def sequence_errors(seq_dir: Path, label_dir: Path) -> dict:
     from flowkit.data.frame import ego_motion
-    from flowkit.runtime.geometry import rigid_flow
     from flowkit.data.io import read_sequence
+    from flowkit.runtime.geometry import rigid_flow
     from flowkit.train.pseudolabel import read_labels
 
     frames = read_sequence(seq_dir)

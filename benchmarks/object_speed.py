@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def main(argv=None) -> int:
     from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, pairs_from_real, pairs_from_sim
     from flowkit.eval.real_checks import MOVING_M_PER_FRAME, speed_table

@@ -31,7 +31,7 @@ import numpy as np
 from flowkit.data.locations import labelled_pair, raw_pair
 from flowkit.eval.metrics import AV2_META_CLASSES
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
-from flowkit.sim.sequence import build_world, _render_frame
+from flowkit.sim.sequence import _render_frame, build_world
 
 REAL = labelled_pair()
 REAL_RAW = raw_pair()

@@ -56,8 +56,8 @@ def after_steps(frames, flows):
 def main(argv=None) -> int:
     from teachers import baseline_flows, evaluate
 
-    from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
     from flowkit.bench import cpu_description
+    from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
     from flowkit.eval.metrics import BucketedEPE
     from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
     from flowkit.train.distill import TEACHER_CONFIGS

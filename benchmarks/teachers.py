@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.data.frame import ego_motion
 from flowkit.data.locations import labelled_pair
 from flowkit.eval.baselines import nearest_neighbor_flow, zero_flow
-from flowkit.data.frame import ego_motion
-from flowkit.runtime.geometry import transform
 from flowkit.eval.metrics import BucketedEPE
+from flowkit.runtime.geometry import transform
 from flowkit.sim import CLASS_NAMES, make_sequence, split_seeds
 
 REAL = labelled_pair()

@@ -35,12 +35,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from flowkit.eval import baselines  # noqa: E402
 from flowkit.bench import time_calls  # noqa: E402
-from flowkit.eval.evaluation import (DEFAULT_REAL_PAIR, comparison_table, evaluate, pairs_from_frames,  # noqa: E402
-                                pairs_from_real)
-from flowkit.fileutil import atomic_write  # noqa: E402
 from flowkit.data.io import load_real_pair  # noqa: E402
+from flowkit.eval import baselines  # noqa: E402
+from flowkit.eval.evaluation import DEFAULT_REAL_PAIR, comparison_table, evaluate, pairs_from_frames, pairs_from_real  # noqa: E402
+from flowkit.fileutil import atomic_write  # noqa: E402
 from flowkit.sim import make_split  # noqa: E402
 from flowkit.trackflow import GeometricDetector, PrecomputedDetector, TrackFlow  # noqa: E402
 from flowkit.trackflow.boxes import UNKNOWN  # noqa: E402

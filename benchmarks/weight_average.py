@@ -26,8 +26,7 @@ def main(argv=None) -> int:
     if missing:
         ap.error(f"no such checkpoint file(s): {missing}")
 
-    from flowkit.train.export import export
-    from flowkit.train.export import load_student
+    from flowkit.train.export import export, load_student
 
     students = [load_student(p) for p in args.checkpoints]
     if any(s.cfg != students[0].cfg for s in students[1:]):

@@ -34,8 +34,8 @@ import numpy as np
 
 from flowkit.data import io
 from flowkit.eval.baselines import nearest_neighbor_flow
-from flowkit.runtime.egomotion import estimate
 from flowkit.fileutil import atomic_write
+from flowkit.runtime.egomotion import estimate
 from flowkit.runtime.geometry import invert_rigid, rigid_flow
 from flowkit.runtime.ground import ground_mask
 

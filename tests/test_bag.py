@@ -161,8 +161,8 @@ def test_predict_takes_the_ego_motion_from_tf(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from scipy.spatial.transform import Rotation
 
-    from flowkit.data.bag import tf_poses
     from flowkit.cli import main
+    from flowkit.data.bag import tf_poses
     from flowkit.runtime.geometry import invert_rigid, transform
 
     rng = np.random.default_rng(1)

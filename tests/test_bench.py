@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-
 from random_models import cpu_model
 
 from flowkit import bench

@@ -11,10 +11,11 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
+from model_fixtures import export_tiny  # noqa: E402
+
 import flowkit  # noqa: E402
 from flowkit.cli import main  # noqa: E402
 from flowkit.runtime.geometry import transform, yaw_transform  # noqa: E402
-from model_fixtures import export_tiny  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import pytest
-
 from random_models import cpu_model
 
 from flowkit.cli import main
@@ -48,9 +47,9 @@ def test_demo_real_sweeps_report_phantom_motion_and_draw_each_method(tmp_path, m
     pytest.importorskip("matplotlib")
     pytest.importorskip("scipy")
     import flowkit
-    from flowkit.eval import real_checks as rc
     from flowkit.commands.demo import _real_sweeps
     from flowkit.data.frame import ego_motion
+    from flowkit.eval import real_checks as rc
     from flowkit.sim import make_sequence
 
     f0, f1 = make_sequence(2, frames=2)

@@ -269,8 +269,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, real_pair_a):
     # Another run (another seed) exported together with the first run's student: one graph, their mean flow.
     from dataclasses import replace
 
-    from flowkit.train.export import export
-    from flowkit.train.export import load_student
+    from flowkit.train.export import export, load_student
 
     first_ck = tmp_path / "work" / "checkpoints" / "tiny.pt"
     cfg2 = replace(cfg, out=tmp_path / "tiny2.onnx", train=replace(cfg.train, seed=1), ensemble_with=(first_ck,))

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from raycast_scene import Box, World, ego_pose, scan, scan_pair
 
 from flowkit.runtime.egomotion import estimate
 from flowkit.runtime.geometry import invert_rigid, transform, yaw_transform
-from raycast_scene import Box, World, ego_pose, scan, scan_pair
 
 pytestmark = pytest.mark.runtime
 

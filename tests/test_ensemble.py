@@ -9,12 +9,21 @@ pytest.importorskip("onnx")
 
 import flowkit  # noqa: E402
 from flowkit.runtime import model_meta  # noqa: E402
-from flowkit.sim.pairs import common_frame_sequence  # noqa: E402
 from flowkit.runtime.stream import FlowStream  # noqa: E402
-from flowkit.train.export import export  # noqa: E402
-from flowkit.train.export import export_from_onnx, export_stream  # noqa: E402
+from flowkit.sim.pairs import common_frame_sequence  # noqa: E402
+from flowkit.train.export import (  # noqa: E402
+    export,  # noqa: E402
+    export_from_onnx,
+    export_stream,
+)
 from flowkit.train.student import (  # noqa: E402
-    CONFIGS, FastFlow3D, StudentEnsemble, count_macs, count_parameters, members_of, to_tensors,
+    CONFIGS,
+    FastFlow3D,
+    StudentEnsemble,
+    count_macs,
+    count_parameters,
+    members_of,
+    to_tensors,
 )
 
 

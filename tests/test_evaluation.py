@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
+from flowkit.data.frame import Frame
 from flowkit.eval import baselines as B
 from flowkit.eval import evaluation as E
 from flowkit.eval import metrics as M
-from flowkit.data.frame import Frame
 from flowkit.runtime.geometry import invert_rigid, rigid_flow, transform, yaw_transform
 
 CAR = M.AV2_CATEGORIES.index("REGULAR_VEHICLE")

@@ -4,8 +4,8 @@ from __future__ import annotations
 import re
 
 import pytest
-
 from random_models import cpu_model
+
 from scripts import load_script
 
 

@@ -9,11 +9,12 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
+from model_fixtures import tiny_config  # noqa: E402
+
 from flowkit.runtime import model_meta  # noqa: E402
 from flowkit.runtime import preprocess as pp  # noqa: E402
 from flowkit.train.export import export, parity  # noqa: E402
 from flowkit.train.student import CONFIGS, FastFlow3D  # noqa: E402
-from model_fixtures import tiny_config  # noqa: E402
 
 torch.set_num_threads(1)
 

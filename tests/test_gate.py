@@ -123,8 +123,9 @@ def test_gate_argument_is_checked():
 def test_estimator_gate_is_on_by_default_and_can_be_turned_off(tmp_path):
     """With a network that moves everything, identical clouds come back static only with the gate."""
     pytest.importorskip("torch")
-    import flowkit
     from model_fixtures import export_tiny
+
+    import flowkit
 
     path = tmp_path / "m.onnx"
     export_tiny(path, constant_flow=(0.5, 0.0, 0.0))

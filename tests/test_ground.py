@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from raycast_scene import World, ego_pose, scan, street_world
 
 from flowkit.runtime.ground import GroundConfig, ground_mask
-from raycast_scene import World, scan, ego_pose, street_world
 
 pytestmark = pytest.mark.runtime
 

@@ -5,8 +5,8 @@ import re
 
 import numpy as np
 import pytest
-
 from random_models import cpu_model
+
 from scripts import load_script
 
 
@@ -53,8 +53,8 @@ def test_heldout_rejects_bad_arguments(tmp_path):
 def test_heldout_compares_with_stored_nsfp_fits(tmp_path, capsys):
     import json
 
-    from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.data.io import read_sequence
+    from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.train.pseudolabel import DONE, write_label
 
     heldout = _heldout()

@@ -7,7 +7,6 @@ pytestmark = pytest.mark.runtime
 
 def test_speed_table_reports_ratio_and_cosine_of_moving_points_per_category():
     from flowkit.eval.evaluation import Pair
-
     from flowkit.eval.real_checks import speed_table
 
     rng = np.random.default_rng(0)

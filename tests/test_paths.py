@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.runtime import paths
 from flowkit.cli import main
+from flowkit.runtime import paths
 
 
 def test_default_model_lookup_order(tmp_path, monkeypatch):

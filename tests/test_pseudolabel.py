@@ -9,9 +9,10 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("tqdm")
 
+from test_teachers import ConstantTeacher, ego_frames  # noqa: E402
+
 from flowkit.runtime.ground import GroundConfig  # noqa: E402
 from flowkit.train import pseudolabel as pl  # noqa: E402
-from test_teachers import ConstantTeacher, ego_frames  # noqa: E402
 
 
 class CountingTeacher(ConstantTeacher):

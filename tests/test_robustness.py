@@ -201,7 +201,8 @@ def test_the_evaluation_cache_is_json(tmp_path):
     from flowkit.eval.baselines import zero_flow
     from flowkit.eval.evaluation import evaluate, pairs_from_frames
     from flowkit.sim import make_sequence
-    from flowkit.train.distill import DistillConfig, cached_report as _cached_report
+    from flowkit.train.distill import DistillConfig
+    from flowkit.train.distill import cached_report as _cached_report
 
     frames = make_sequence(3, frames=2)
     cfg = DistillConfig(work=tmp_path)
@@ -227,10 +228,10 @@ def test_checkpoints_are_also_time_based(tmp_path, monkeypatch):
     pytest.importorskip("torch")
     from dataclasses import replace
 
+    from flowkit.runtime.preprocess import Grid
     from flowkit.sim import make_sequence
     from flowkit.train import data as D
     from flowkit.train import train_loop as L
-    from flowkit.runtime.preprocess import Grid
     from flowkit.train.student import FastFlow3DConfig
 
     student = FastFlow3DConfig(name="t", grid=Grid(x_range=(-12.8, 12.8), y_range=(-12.8, 12.8), pillar_size=(0.8, 0.8)),

@@ -6,11 +6,17 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_fixtures import tiny_config  # noqa: E402
+
 from flowkit.runtime import preprocess as pp  # noqa: E402
 from flowkit.train.student import (  # noqa: E402
-    CONFIGS, FastFlow3D, FastFlow3DConfig, count_macs, count_parameters, to_tensors,
+    CONFIGS,
+    FastFlow3D,
+    FastFlow3DConfig,
+    count_macs,
+    count_parameters,
+    to_tensors,
 )
-from model_fixtures import tiny_config  # noqa: E402
 
 torch.set_num_threads(1)
 

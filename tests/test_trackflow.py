@@ -10,8 +10,15 @@ pytest.importorskip("scipy")
 import flowkit  # noqa: E402
 from flowkit.runtime.geometry import rigid_flow, yaw_transform  # noqa: E402
 from flowkit.trackflow import (  # noqa: E402
-    Boxes, GeometricDetector, OnnxDetector, PrecomputedDetector, TrackFlow, Tracker, box_motion,
-    giou_matrix, rigid_point_flow,
+    Boxes,
+    GeometricDetector,
+    OnnxDetector,
+    PrecomputedDetector,
+    Tracker,
+    TrackFlow,
+    box_motion,
+    giou_matrix,
+    rigid_point_flow,
 )
 from flowkit.trackflow.boxes import CAR, PEDESTRIAN  # noqa: E402
 

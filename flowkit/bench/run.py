@@ -148,7 +148,6 @@ def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, s
     """
     from flowkit.runtime.estimator import Estimator
     from flowkit.runtime.stream import FlowStream
-
     from flowkit.sim.pairs import common_frame_sequence
 
     seq = common_frame_sequence(frames, seed=seed)

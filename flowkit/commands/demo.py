@@ -83,8 +83,7 @@ def run(args) -> int:
         step(f"loading the real Argoverse 2 pair {path}")
         pairs = list(E.pairs_from_real(path))
     else:
-        from flowkit.sim import split_seeds
-        from flowkit.sim import make_sequence
+        from flowkit.sim import make_sequence, split_seeds
 
         try:
             seed = split_seeds("test", 1, start=args.seed)[0]

@@ -100,8 +100,8 @@ def _keys(args) -> tuple:
 
 
 def run(args) -> int:
-    from flowkit.runtime.estimator import Estimator
     from flowkit.data.io import read_points
+    from flowkit.runtime.estimator import Estimator
 
     model = Path(args.model) if args.model else default_model()
     if not model.exists():
@@ -165,10 +165,9 @@ def _run_bag(args, model: Path) -> int:
     import json
     import time
 
-    from flowkit.runtime.estimator import Estimator
-    from flowkit.data.io import read_bag
-
     from flowkit.data.bag import cloud_frame_id, tf_poses
+    from flowkit.data.io import read_bag
+    from flowkit.runtime.estimator import Estimator
 
     if args.ego_motion not in (None, "tf", "estimate", "none"):
         raise ValueError(f"with --bag, --ego-motion is 'tf', 'estimate' or 'none' (default: tf when the bag "

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.fileutil import atomic_write_fileobj
 from flowkit.data.frame import INTENSITY_NAMES, LABEL_FIELDS, Frame
+from flowkit.fileutil import atomic_write_fileobj
 from flowkit.runtime.geometry import as_points
 
 FORMAT_NAME = "flowkit-sequence"

@@ -38,8 +38,8 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from flowkit.eval import metrics as M
 from flowkit.data.locations import labelled_pair
+from flowkit.eval import metrics as M
 from flowkit.runtime.geometry import as_points, as_rigid, describe, rigid_flow, transform
 
 # The labelled real pair (flowkit.data.locations; $FLOWKIT_REAL_DATA names another folder).

@@ -22,9 +22,9 @@ from typing import Mapping
 
 import numpy as np
 
+from flowkit.eval.metrics import DYNAMIC_META_CLASSES, DYNAMIC_THRESHOLD_MPS
 from flowkit.fileutil import atomic_write
 from flowkit.runtime.geometry import as_points, describe
-from flowkit.eval.metrics import DYNAMIC_META_CLASSES, DYNAMIC_THRESHOLD_MPS
 
 MOVING_THRESHOLD_M = DYNAMIC_THRESHOLD_MPS / 10.0  # m/frame at 10 Hz: the Threeway EPE split
 DYNAMIC_CLASSES = DYNAMIC_META_CLASSES

@@ -49,8 +49,8 @@ from flowkit.runtime import preprocess as pp
 from flowkit.runtime.gate import gate_config
 from flowkit.runtime.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
-from flowkit.runtime.steps import after_network
 from flowkit.runtime.session import check_graph, check_threads, open_session
+from flowkit.runtime.steps import after_network
 
 
 @dataclass

@@ -39,7 +39,6 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-
 LEAFSIZE = 32  # KD-tree leaves: larger ones answer the many-point queries here faster, with the same answers
 STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
 # The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,

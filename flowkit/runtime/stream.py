@@ -38,11 +38,11 @@ import numpy as np
 
 from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
-from flowkit.runtime.geometry import as_points, describe, finite_rows, xyz32
 from flowkit.runtime.gate import gate_config
+from flowkit.runtime.geometry import as_points, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
-from flowkit.runtime.steps import after_network
 from flowkit.runtime.session import check_graph, check_threads, custom_metadata, open_session
+from flowkit.runtime.steps import after_network
 
 STREAM_KEY = "flowkit.stream"  # the metadata key (a name in the file format, not a module path)
 

@@ -9,7 +9,6 @@ from flowkit.sim.raycast import GROUND, MISS, cast, rotate
 from flowkit.sim.sensor import SENSOR_OPTIONS, SensorConfig, make_sensor
 from flowkit.sim.street import STREET_OPTIONS, StreetConfig, StreetWorld
 
-
 WORLD_SECONDS = 5.0
 RETRO_REFLECT = 0.8  # reflectivity from which a surface returns like a retro-reflector
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from flowkit.runtime.geometry import yaw_transform
-from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
 from flowkit.sim.actors import Actor
+from flowkit.sim.raycast import BOX, CYLINDER, SPHERE, Primitives, make_part
 
 TABLE_TOP = 0.75
 

@@ -14,8 +14,15 @@ except ModuleNotFoundError as _exc:  # name the extra, not only the module
                       "pip install 'flowkit[trackflow]'") from _exc
 
 from .boxes import LABEL_NAMES, Boxes, label_of_class_name  # noqa: E402
-from .detection import (Detector, GeometricConfig, GeometricDetector, OnnxDetector, PrecomputedDetector,
-                        fit_box_bev, size_label)
+from .detection import (
+    Detector,
+    GeometricConfig,
+    GeometricDetector,
+    OnnxDetector,
+    PrecomputedDetector,
+    fit_box_bev,
+    size_label,
+)
 from .pipeline import TrackFlow
 from .rigid import box_motion, rigid_point_flow
 from .tracking import Tracker, TrackerConfig, giou_matrix

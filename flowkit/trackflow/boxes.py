@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.runtime.geometry import as_points, as_rigid, describe
 from flowkit.eval.metrics import AV2_META_CLASSES
+from flowkit.runtime.geometry import as_points, as_rigid, describe
 
 # Size-based labels shared by the geometric detector, the tracker's per-label
 # thresholds and the evaluation. ``label_of_class_name`` maps dataset classes.

@@ -33,7 +33,6 @@ from .detection import GeometricDetector, as_boxes
 from .rigid import alignment_costs, box_motion, refine_motions, rigid_point_flow
 from .tracking import Tracker, TrackerConfig
 
-
 # Fastest plausible motion per label, m/frame at 10 Hz (pedestrians 4 m/s,
 # cyclists 12 m/s, vehicles 30-40 m/s); faster box jumps are association
 # errors. UNKNOWN allows 20 m/s: the visible rear of a car is UNKNOWN-sized.

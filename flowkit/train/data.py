@@ -43,9 +43,8 @@ def gather_sim(split: str, count: int, out_dir, frames: int = SIM_FRAMES, start:
 
     ``indices`` (optional) picks sequences of the split by position instead
     (``count`` and ``start`` are then ignored). ``workers`` > 1 (None: one per
-    CPU core) renders that many sequences at once in separate processes (a
-    10-frame sequence takes about 5 s of one core, so 400 of them are half an
-    hour on one).
+    CPU core) renders that many sequences at once in separate processes (rendering
+    is the slow part of a large split: docs/sim.md gives its cost).
 
     A sequence whose manifest exists is not rendered again (the sim is
     deterministic in the seed, so the files would be identical) unless its
@@ -293,9 +292,9 @@ def load_samples(path, key: str | None = None) -> list[Sample] | None:
 def sample_key(label_key: str, grid: pp.Grid) -> str:
     """Cache key of a sequence's samples: its label key plus the grid (the crop depends on it)."""
     import hashlib
+    from dataclasses import asdict
 
     from flowkit.runtime.ground import GroundConfig
-    from dataclasses import asdict
 
     text = json.dumps({"labels": label_key, "grid": grid.to_dict(), "ground": asdict(GroundConfig()), "v": 1},
                       sort_keys=True)

@@ -47,7 +47,6 @@ from torch.nn import functional as F
 
 from flowkit.runtime.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
 
-
 _ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
 
 

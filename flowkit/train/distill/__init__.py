@@ -34,15 +34,21 @@ and ``cli`` (the command line; ``python -m flowkit.train.distill``, ``flowkit di
 """
 from __future__ import annotations
 
-from flowkit.train.distill.config import QUICK_TEACHER_CONFIGS, TEACHER_CONFIGS, DistillConfig, student_config
-from flowkit.train.distill.labels import gather, label, samples_for, teacher_ground_config
-from flowkit.train.distill.training import ensemble_members, export_model, load_finished, train_student
-from flowkit.train.distill.replay import (StoredFlow, on_stride, stored_method, stored_pair_method, strided_pairs,
-                                          teacher_method)
-from flowkit.train.distill.evaluate import cached_report, evaluate_all, latency
-from flowkit.train.distill.summary import code_version, portable, training_summary
-from flowkit.train.distill.pipeline import run
 from flowkit.train.distill.cli import add_arguments, build_parser, config_from_args, main, run_from_args
+from flowkit.train.distill.config import QUICK_TEACHER_CONFIGS, TEACHER_CONFIGS, DistillConfig, student_config
+from flowkit.train.distill.evaluate import cached_report, evaluate_all, latency
+from flowkit.train.distill.labels import gather, label, samples_for, teacher_ground_config
+from flowkit.train.distill.pipeline import run
+from flowkit.train.distill.replay import (
+                                          StoredFlow,
+                                          on_stride,
+                                          stored_method,
+                                          stored_pair_method,
+                                          strided_pairs,
+                                          teacher_method,
+)
+from flowkit.train.distill.summary import code_version, portable, training_summary
+from flowkit.train.distill.training import ensemble_members, export_model, load_finished, train_student
 
 __all__ = [
     "DistillConfig", "TEACHER_CONFIGS", "QUICK_TEACHER_CONFIGS", "student_config",

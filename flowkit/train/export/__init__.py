@@ -15,7 +15,11 @@ one release, with a DeprecationWarning (:mod:`flowkit._moved`).
 from flowkit.train.export.onnx import DEFAULT_TOLERANCE, OPSET, export, parity
 from flowkit.train.export.random import export_random
 from flowkit.train.export.stream import (
-    export_from_onnx, export_stream, load_student, student_from_checkpoint, weights_fingerprint,
+    export_from_onnx,
+    export_stream,
+    load_student,
+    student_from_checkpoint,
+    weights_fingerprint,
 )
 
 __all__ = [

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
-from flowkit.fileutil import atomic_write
 from flowkit.train.student import FastFlow3D, members_of, to_tensors
 
 OPSET = 17

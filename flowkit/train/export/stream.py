@@ -315,9 +315,9 @@ def _file_fingerprint(path) -> str:
 def _check_against_one_graph(model_path, enc, dec, verify_pair=None) -> float:
     """Max abs difference (m) between Estimator.predict and FlowStream on one pair."""
     from flowkit.data.locations import labelled_pair
-    from flowkit.sim.pairs import street_pair
     from flowkit.runtime.estimator import Estimator
     from flowkit.runtime.stream import FlowStream
+    from flowkit.sim.pairs import street_pair
 
     verify_pair = verify_pair or labelled_pair()
     if Path(verify_pair).exists():

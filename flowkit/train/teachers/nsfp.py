@@ -26,8 +26,17 @@ import torch
 from flowkit.runtime.geometry import as_points, describe, finite_rows
 
 from .chamfer import TRUNCATE, Target, truncated_chamfer
-from .prior import (STEPS_DERIVED, BestKeeper, batched, mlp, progress, runtime_steps, seeded, steps_config_dict,
-                    torch_threads)
+from .prior import (
+    STEPS_DERIVED,
+    BestKeeper,
+    batched,
+    mlp,
+    progress,
+    runtime_steps,
+    seeded,
+    steps_config_dict,
+    torch_threads,
+)
 
 
 @dataclass(frozen=True)
