@@ -52,10 +52,17 @@ def test_run_table_memory_and_plot(tmp_path):
     assert rows[("nn", "sim_5k")]["x_nn"] == pytest.approx(1.0)
     assert rows[("cpu spin", "sim_5k")]["median_ms"] > 0 and "peak_rss_mb" not in rows[("cpu spin", "sim_5k")]
     assert r["x_nn"] == pytest.approx(r["median_ms"] / rows[("nn", "sim_5k")]["median_ms"])
+    gemm = rows[(bench.GEMM_LABEL, "sim_5k")]
+    assert gemm["x_gemm"] == pytest.approx(1.0) and gemm["kind"] == "yardstick"
+    assert r["x_gemm"] == pytest.approx(r["median_ms"] / gemm["median_ms"])
+    assert result["env"]["gemm_gflop"] == pytest.approx(4.0, rel=1e-3) and result["env"]["gemm_gflops_per_s"] > 0
+    for label in ("cpu network", "cpu network, ORT defaults"):
+        net = rows[(label, "sim_20k")]
+        assert net["kind"] == "network" and 0 < net["median_ms"] and net["cpu_ms_1t"] is None
     (s,) = result["stream"]
     assert s["frames"] == 3 and s["max_abs_diff_m"] <= 1e-5 and s["speedup"] > 0 and s["speedup_spin"] > 0
     table = bench.format_table(result)
-    assert "| cpu | sim_20k | 20000 |" in table and "speedup" in table
+    assert "| cpu | sim_20k | 20000 |" in table and "speedup" in table and "x GEMM" in table
     paths = bench.write_outputs(result, tmp_path)
     assert json.loads(paths["bench.json"].read_text())["rows"]
     png = paths["scaling.png"].read_bytes()
@@ -72,3 +79,33 @@ def test_cli_bench_quick_and_bad_arguments(tmp_path, capsys):
     assert main(["bench", "--model", str(model), "--baselines", "magic"]) == 2
     assert main(["bench", "--model", str(tmp_path / "missing.onnx")]) == 2
     assert main(["bench", "--model", str(model), "--sizes", "lots"]) == 2
+
+
+def test_gemm_yardstick_is_a_float32_product_of_the_named_size():
+    pytest.importorskip("onnx")
+    from flowkit.bench.yardstick import gemm_call, gemm_size
+
+    assert gemm_size(4.0) == 1260 and 2 * 1260 ** 3 == pytest.approx(4e9, rel=1e-3)
+    call, flops = gemm_call(1, gflop=0.002)
+    n = gemm_size(0.002)
+    assert flops == 2 * n ** 3
+    rng = np.random.default_rng(0)  # the yardstick's inputs (see gemm_call)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    out = call()
+    assert out.dtype == np.float32 and np.allclose(out, a @ b, rtol=1e-4, atol=1e-3)
+
+
+def test_network_rows_include_a_given_runtime():
+    model = cpu_model()
+    seen = []
+
+    def factory(path):
+        seen.append(path)
+        return lambda arrays: np.zeros((len(arrays["points_t"]), 3), np.float32)
+
+    cfg = bench.BenchConfig(models={"cpu": model}, clouds=[bench.sim_pair(3000)], baselines=(), repeats=1, warmup=0,
+                            memory=False, progress=False, yardstick=False, networks={"fake": factory})
+    rows = {r["method"]: r for r in bench.run(cfg)["rows"]}
+    assert seen == [model] and rows["cpu network, fake"]["median_ms"] > 0
+    assert rows["cpu"]["x_gemm"] is None and bench.GEMM_LABEL not in rows

@@ -174,3 +174,38 @@ def test_old_export_module_paths_forward_with_a_warning(old, new, names):
         module = importlib.import_module(old)
     assert module is importlib.import_module(new)
     assert all(hasattr(module, name) for name in names)
+
+
+def test_student_from_onnx_is_the_exported_student(tiny_export, tmp_path):
+    from flowkit.train.export.weights import student_from_onnx
+    from flowkit.train.student import to_tensors
+
+    model, path, meta = tiny_export
+    back = student_from_onnx(path)
+    assert isinstance(back, FastFlow3D) and not back.training and back.cfg == model.cfg
+    pair = pp.prepare_pair(*_pair(3000, 5), model.cfg.grid, remove_ground=False)
+    assert parity(back, path, pair) <= 1e-4
+    with torch.no_grad():
+        want = model.eval()(**to_tensors(pair.arrays()))
+        got = back(**to_tensors(pair.arrays()))
+    assert float((got - want).abs().max()) <= 1e-5
+    # A file whose metadata names another network than its graph holds is refused, naming the file.
+    proto = onnx.load(str(path))
+    model_meta.write(proto, meta.replace(config=CONFIGS["cpu"].to_dict()))
+    other = tmp_path / "other.onnx"
+    onnx.save(proto, str(other))
+    with pytest.raises(ValueError, match="other.onnx"):
+        student_from_onnx(other)
+
+
+def test_student_from_onnx_of_an_ensemble(tmp_path):
+    from flowkit.train.export.weights import student_from_onnx
+    from flowkit.train.student import StudentEnsemble
+
+    torch.manual_seed(1)
+    ensemble = StudentEnsemble([FastFlow3D(tiny_config()) for _ in range(2)])
+    path = tmp_path / "pair.onnx"
+    export(ensemble, path)
+    back = student_from_onnx(path)
+    assert isinstance(back, StudentEnsemble) and len(back.members) == 2
+    assert parity(back, path, pp.prepare_pair(*_pair(2000, 3), tiny_config().grid, remove_ground=False)) <= 1e-4

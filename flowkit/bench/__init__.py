@@ -2,7 +2,7 @@
 
 The library behind ``flowkit bench`` and ``benchmarks/scaling.py``; a latency
 script only has to build a :class:`BenchConfig` and call :func:`run`. Its modules: ``timing``
-(the one timing loop), ``clouds``, ``memory``, ``run`` and ``report``.
+(the one timing loop), ``clouds``, ``memory``, ``yardstick``, ``run`` and ``report``.
 
 What is measured, and how:
 
@@ -25,6 +25,13 @@ What is measured, and how:
   , NSFP with a fixed small iteration budget (no early stop; needs torch; on the
   real pair a only) and TrackFlow, all from :mod:`flowkit.eval.methods`. Ratios against nearest neighbour are printed,
   because absolute times on a shared machine move with its load.
+- **The GEMM yardstick** (:mod:`flowkit.bench.yardstick`): 4 GFLOP of float32 matrix product
+  through onnxruntime on the same threads, timed in turns with the methods on every cloud. Each
+  row's ``x_gemm`` is its median over the yardstick's: a figure that stays comparable across
+  machines and loads, and says how far a method is from the arithmetic the CPU can do.
+- **The network alone** on the cloud's prepared inputs, in flowkit's session, in an onnxruntime
+  session with default settings, and in any runtime given in ``BenchConfig.networks`` (the
+  command adds the same weights in PyTorch eager, :func:`flowkit.train.export.weights.student_from_onnx`).
 - Optionally the **stream**: :class:`flowkit.runtime.stream.FlowStream` per frame
   against pairwise ``predict`` on the same frames.
 
@@ -36,9 +43,9 @@ from __future__ import annotations
 from flowkit.bench.clouds import Cloud, parse_size, real_clouds, sim_pair
 from flowkit.bench.memory import peak_rss_mb
 from flowkit.bench.report import format_table, plot_scaling, write_outputs
-from flowkit.bench.run import BASELINES, STAGES, BenchConfig, run, time_stream
+from flowkit.bench.run import BASELINES, GEMM_LABEL, STAGES, BenchConfig, run, time_stream
 from flowkit.bench.timing import Timing, cpu_description, environment, round_robin, time_calls
 
-__all__ = ["BASELINES", "STAGES", "BenchConfig", "Cloud", "Timing", "cpu_description", "environment", "format_table",
+__all__ = ["BASELINES", "GEMM_LABEL", "STAGES", "BenchConfig", "Cloud", "Timing", "cpu_description", "environment", "format_table",
            "parse_size", "peak_rss_mb", "plot_scaling", "real_clouds", "round_robin", "run", "sim_pair", "time_calls",
            "time_stream", "write_outputs"]

@@ -17,11 +17,12 @@ def _fmt(x, digits: int = 1) -> str:
 def format_table(result: dict) -> str:
     """Markdown tables: latency per method and cloud, stage breakdown, stream speedup."""
     rows = result["rows"]
-    lines = ["| method | cloud | points | median ms | min ms | x NN | CPU ms, 1 thread | peak RSS MB |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| method | cloud | points | median ms | min ms | x GEMM | x NN | CPU ms, 1 thread | peak RSS MB |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         lines.append(f"| {r['method']} | {r['cloud']} | {r['points']} | {_fmt(r['median_ms'])} | {_fmt(r['min_ms'])} "
-                     f"| {_fmt(r.get('x_nn'), 2)} | {_fmt(r.get('cpu_ms_1t'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
+                     f"| {_fmt(r.get('x_gemm'), 2)} | {_fmt(r.get('x_nn'), 2)} | {_fmt(r.get('cpu_ms_1t'))} "
+                     f"| {_fmt(r.get('peak_rss_mb'), 0)} |")
     models = [r for r in rows if r["kind"] == "model"]
     if models:
         lines += ["", f"Per-stage medians (ms, {result.get('env', {}).get('threads')} threads) from predict_details:", "",
@@ -45,6 +46,11 @@ def format_table(result: dict) -> str:
         lines += ["", f"CPU: {env.get('cpu', '?')}; {env.get('threads')} threads, median of {env.get('repeats')} runs after {env.get('warmup')} "
                   f"warm-up; load average at start {env.get('load_avg')}; NSFP budget {env.get('nsfp_iterations')} "
                   f"iterations; {env.get('time_utc')} - {env.get('time_utc_end', '?')} UTC"]
+        if env.get("gemm_gflop"):
+            lines.append(f"x GEMM: median time over that of {env['gemm_gflop']:.2f} GFLOP of float32 GEMM (onnxruntime "
+                         f"MatMul, same threads, timed in turns with the methods; {env['gemm_gflops_per_s']:.0f} "
+                         "GFLOP/s at its median): stays comparable on a busy machine. "
+                         "\"network\" rows time the network alone on the prepared inputs.")
     return "\n".join(lines)
 
 

@@ -16,6 +16,7 @@ from flowkit.eval.methods import NSFP_ITERATIONS
 
 STAGES = ("validate", "compensate", "ground", "voxelize", "network", "gate", "refine", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")
+GEMM_LABEL = "GEMM 4 GFLOP (yardstick)"
 
 
 @dataclass
@@ -38,6 +39,15 @@ class BenchConfig:
     # Also time each model without the runtime steps after its network: "LABEL no refine" (static gate
     # only) and "LABEL network only" (refine=False, static_gate=False).
     step_variants: bool = False
+    # Time 4 GFLOP of float32 GEMM beside the methods on every cloud (flowkit.bench.yardstick) and
+    # give each row's median as a multiple of it ("x GEMM"). Needs onnx; without it the column is empty.
+    yardstick: bool = True
+    # Also time each model's network alone on the cloud's prepared inputs: in flowkit's session, and
+    # in an onnxruntime session with default settings ("LABEL network", "LABEL network, ORT defaults").
+    network_rows: bool = True
+    # More network-only rows: label -> callable(model label) giving a callable(arrays) -> flow, for
+    # runtimes flowkit does not import itself (the command adds PyTorch eager with the same weights).
+    networks: dict = field(default_factory=dict)
     progress: bool = True
 
 
@@ -77,6 +87,8 @@ def run(cfg: BenchConfig) -> dict:
     options = {"nsfp": {"iterations": cfg.nsfp_iterations}}
     baselines = {name: registry.build(name, threads=cfg.threads, **options.get(name, {})) for name in cfg.baselines}
     baselines_1t = {name: registry.build(name, threads=1, **options.get(name, {})) for name in cfg.baselines}
+    gemm, gemm_flops = _yardstick(cfg)
+    networks = _networks(cfg) if cfg.network_rows or cfg.networks else {}
     rows = []
     for cloud in cfg.clouds:
         args = (cloud.pc_t, cloud.pc_t1)
@@ -87,6 +99,10 @@ def run(cfg: BenchConfig) -> dict:
         methods += [(name, "baseline", fn, baselines_1t[name]) for name, fn in baselines.items()
                     if cloud.points <= cfg.baseline_max_points.get(name, 10 ** 9)
                     and (name != "nsfp" or cloud.name in cfg.nsfp_clouds)]
+        inputs = {label: _network_inputs(estimators[label], cloud) for label in cfg.models} if networks else {}
+        methods += [(label, "network", _feed(fn, inputs[model]), None) for label, (model, fn) in networks.items()]
+        if gemm is not None:
+            methods.append((GEMM_LABEL, "yardstick", gemm, None))
         _log(cfg, f"[bench] {cloud.name} ({cloud.points} points): {', '.join(m[0] for m in methods)}")
         stages = {label: {s: [] for s in STAGES} for label in estimators}
 
@@ -95,19 +111,24 @@ def run(cfg: BenchConfig) -> dict:
                 for s in STAGES:
                     stages[label][s].append(out.timings_ms.get(s, 0.0))
 
-        wall, cpu = round_robin({m[0]: _bind(m[2], args, kw) for m in methods}, repeats=cfg.repeats,
-                                warmup=cfg.warmup, single={m[0]: _bind(m[3], args, kw) for m in methods},
+        calls = {m[0]: m[2] if m[1] in ("network", "yardstick") else _bind(m[2], args, kw) for m in methods}
+        wall, cpu = round_robin(calls, repeats=cfg.repeats, warmup=cfg.warmup,
+                                single={m[0]: _bind(m[3], args, kw) for m in methods if m[3] is not None},
                                 on_result=keep_stages)
         for label, kind, _, _ in methods:
             row = {"method": label, "kind": kind, "cloud": cloud.name, "points": cloud.points,
                    "median_ms": wall[label].median_ms, "min_ms": wall[label].min_ms,
-                   "cpu_ms_1t": cpu[label].median_ms, "runs": cfg.repeats}
+                   "cpu_ms_1t": cpu[label].median_ms if label in cpu else None, "runs": cfg.repeats}
             if kind == "model":
                 row["stages_ms"] = {s: float(statistics.median(v)) for s, v in stages[label].items()}
                 if cfg.memory and label in cfg.models:
                     row.update(peak_rss_mb(cfg.models[label], cloud, threads=cfg.threads))
             rows.append(row)
     _add_ratios(rows)
+    if gemm is not None:
+        env["gemm_gflop"] = gemm_flops / 1e9
+        env["gemm_gflops_per_s"] = float(statistics.median(
+            gemm_flops / 1e6 / r["median_ms"] for r in rows if r["method"] == GEMM_LABEL))
     stream = []
     if cfg.stream_frames:
         for label, path in cfg.models.items():
@@ -126,6 +147,54 @@ def _bind(fn, args, kw):
     return lambda: fn(*args, **kw)
 
 
+def _feed(fn, arrays):
+    return lambda: fn(arrays)
+
+
+def _yardstick(cfg: BenchConfig):
+    """The GEMM call and its flops, or (None, None) when it is off or onnx is missing."""
+    if not cfg.yardstick:
+        return None, None
+    from flowkit.bench.yardstick import gemm_call
+
+    try:
+        return gemm_call(cfg.threads)
+    except ImportError:
+        _log(cfg, "[bench] the GEMM yardstick needs the onnx package (pip install onnx): x GEMM left empty")
+        return None, None
+
+
+def _networks(cfg: BenchConfig) -> dict:
+    """{row label: (model label, callable(arrays) -> flow)} of the network-only rows."""
+    from flowkit.runtime.session import open_session
+
+    out = {}
+    for label, path in cfg.models.items():
+        if cfg.network_rows:
+            own = open_session(path, num_threads=cfg.threads)
+            out[f"{label} network"] = (label, lambda arrays, s=own: s.run(None, arrays)[0])
+            import onnxruntime as ort
+
+            # What a user who loads the file with onnxruntime and no options gets.
+            plain = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+            out[f"{label} network, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0])
+        for name, factory in cfg.networks.items():
+            out[f"{label} network, {name}"] = (label, factory(path))
+    return out
+
+
+def _network_inputs(est, cloud: Cloud) -> dict:
+    """The network's input arrays for ``cloud``, prepared as ``est.predict`` prepares them."""
+    from flowkit.runtime import preprocess as pp
+    from flowkit.runtime.geometry import as_points, as_rigid, xyz32
+
+    pc_t = as_points(cloud.pc_t, "pc_t")
+    T = None if cloud.ego_motion is None else as_rigid(cloud.ego_motion, "ego_motion")
+    pair = pp.prepare_pair(pc_t if T is not None else xyz32(pc_t), xyz32(as_points(cloud.pc_t1, "pc_t1")), est.grid,
+                           ego_motion=T, remove_ground=est.remove_ground)
+    return pair.arrays()
+
+
 def _stream_files(path):
     from flowkit.runtime.stream import stream_paths
     return stream_paths(path)
@@ -133,9 +202,11 @@ def _stream_files(path):
 
 def _add_ratios(rows) -> None:
     nn = {r["cloud"]: r["median_ms"] for r in rows if r["method"] == "nn"}
+    gemm = {r["cloud"]: r["median_ms"] for r in rows if r["method"] == GEMM_LABEL}
     for r in rows:
         base = nn.get(r["cloud"])
         r["x_nn"] = r["median_ms"] / base if base else None
+        r["x_gemm"] = r["median_ms"] / gemm[r["cloud"]] if r["cloud"] in gemm else None
 
 
 def time_stream(model, *, frames: int = 8, threads: int = 2, repeats: int = 7, seed: int = 0) -> dict:

@@ -16,9 +16,14 @@ examples:
 
 Figures are medians of --repeats runs after --warmup runs, on --threads
 onnxruntime threads; on each cloud all methods are timed round-robin.
-On a busy machine compare methods by the "x NN" column (the nearest
-neighbour baseline is timed in the same run) and by "CPU ms, 1 thread"
-(process CPU time with one thread: close to what an idle core takes).
+On a busy machine compare methods by the "x GEMM" column (median time
+over that of 4 GFLOP of float32 GEMM on the same threads, timed in turns
+with the methods), by "x NN" (the nearest neighbour baseline, timed in
+the same run) and by "CPU ms, 1 thread" (process CPU time with one
+thread: close to what an idle core takes). "MODEL network" rows time the
+network alone on the prepared inputs: in flowkit's onnxruntime session,
+in one with onnxruntime's default settings, and (with torch installed)
+the same weights in PyTorch eager.
 Peak RSS is measured in a fresh process per model and cloud.
 Writes bench.md, bench.json and scaling.png into --out.
 """
@@ -46,10 +51,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=7, help="timed runs per figure (default: %(default)s)")
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first (default: %(default)s)")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS subprocesses")
+    p.add_argument("--no-networks", action="store_true",
+                   help="skip the network-only rows (flowkit session, onnxruntime defaults, PyTorch eager)")
+    p.add_argument("--no-yardstick", action="store_true", help="skip the 4-GFLOP GEMM yardstick (x GEMM column)")
     p.add_argument("--stream-frames", type=int, default=8, metavar="N",
                    help="time FlowStream against pairwise predict on N sim frames, for models with a "
                         "streaming pair (default: %(default)s; 0 to skip)")
     p.add_argument("--out", default="bench_out", metavar="DIR", help="output folder (default: %(default)s)")
+
+
+def _torch_network(threads: int) -> dict:
+    """{"PyTorch eager": factory(model path) -> callable(arrays)}, or {} without torch and onnx."""
+    try:
+        import onnx  # noqa: F401  (student_from_onnx reads the file with it)
+        import torch
+    except ImportError:
+        print("note: torch or onnx is not installed: no PyTorch eager row")
+        return {}
+    from flowkit.train.export.weights import student_from_onnx
+    from flowkit.train.student import to_tensors
+
+    torch.set_num_threads(threads)
+
+    def factory(path):
+        model = student_from_onnx(path)
+
+        def call(arrays):
+            with torch.inference_mode():
+                return model(**to_tensors(arrays)).numpy()
+        return call
+    return {"PyTorch eager": factory}
 
 
 def run(args) -> int:
@@ -83,7 +114,9 @@ def run(args) -> int:
             models["paper"] = export_random("paper", Path(tmp) / "paper.onnx")
         cfg = bench.BenchConfig(models=models, clouds=clouds, baselines=baselines, threads=args.threads,
                                 repeats=args.repeats, warmup=args.warmup, memory=not args.no_memory,
-                                nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames)
+                                nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames,
+                                yardstick=not args.no_yardstick, network_rows=not args.no_networks,
+                                networks={} if args.no_networks else _torch_network(args.threads))
         result = bench.run(cfg)
     print(bench.format_table(result))
     written = bench.write_outputs(result, args.out)

@@ -1,0 +1,153 @@
+"""A torch student back from an exported flowkit ONNX file: the same weights, in PyTorch.
+
+The export folds each BatchNorm into the convolution before it, splits the decoder's fuse
+convolution and the head's first Linear into halves, and stores some matrices transposed, under
+generated initializer names. To find which initializer holds what, a reference student of the
+same config gets distinct random values everywhere and is exported with the same code; each torch
+tensor of the reference (or its fold, half or transpose) then matches exactly one of its
+initializers by value, and the file's initializer in the same node input of the same graph goes
+into the same place of the returned student. A folded BatchNorm comes back as the folded convolution followed by an identity
+BatchNorm. The result is checked against onnxruntime on a pair before it is returned.
+
+What it is for: running the shipped weights in PyTorch eager (``flowkit bench`` times that
+beside onnxruntime), or fine-tuning a shipped model without its training checkpoint.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowkit.runtime import model_meta
+from flowkit.runtime import preprocess as pp
+from flowkit.train.student import FastFlow3D, FastFlow3DConfig, StudentEnsemble, UpStep, members_of
+
+
+def student_from_onnx(path, *, tolerance: float = 1e-4):
+    """The FastFlow3D (or StudentEnsemble) whose export is ``path``, in eval mode.
+
+    Raises ValueError when the file was not written by this flowkit's export (another graph
+    than its metadata's config gives, or a weight no torch tensor explains), and RuntimeError when the rebuilt
+    student and onnxruntime differ by more than ``tolerance`` metres on a synthetic pair.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    from flowkit.train.export.onnx import _synthetic_pair, export, parity
+    from flowkit.train.export.stream import _randomize
+
+    path = Path(path)
+    meta = model_meta.read(path)
+    cfg = FastFlow3DConfig.from_dict(meta.config)
+
+    def build():
+        return FastFlow3D(cfg) if meta.members == 1 else StudentEnsemble([FastFlow3D(cfg) for _ in range(meta.members)])
+
+    ref = _randomize(build())
+    with tempfile.TemporaryDirectory() as tmp:
+        export(ref, Path(tmp) / "ref.onnx", tolerance=1e-2)  # only its initializer values matter here
+        ref_proto = onnx.load(str(Path(tmp) / "ref.onnx"))
+    ref_init = {i.name: numpy_helper.to_array(i) for i in ref_proto.graph.initializer}
+    proto = onnx.load(str(path))
+    file_init = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
+    shipped = _same_slots(ref_proto, proto, ref_init, file_init, path)
+
+    out = build().eval()
+    used: set = set()
+
+    def hits(v: np.ndarray) -> list:
+        return [n for n, a in ref_init.items() if a.shape == v.shape and np.allclose(a, v, rtol=1e-5, atol=1e-6)]
+
+    def take(value: torch.Tensor) -> torch.Tensor:
+        """The file's tensor in the place that holds ``value`` in the reference (stored as is or transposed)."""
+        v = value.detach().numpy()
+        found, flip = hits(v), False
+        if not found and v.ndim == 2:
+            found, flip = hits(v.T), True  # a Linear weight used as x @ W.T is stored transposed
+        if len(found) != 1:
+            raise ValueError(f"{path}: {len(found)} initializers match a {tuple(v.shape)} tensor of the reference "
+                             "student (expected one); the file does not come from this flowkit's export")
+        used.add(found[0])
+        a = np.array(shipped[found[0]])
+        return torch.from_numpy(a.T.copy() if flip else a)
+
+    with torch.no_grad():
+        for src, dst in zip(members_of(ref), members_of(out)):
+            _copy_member(src, dst, take)
+    unused = set(ref_init) - used
+    # Shape and index constants of the graph are initializers too; every float weight must be used.
+    left = sorted(n for n in unused if ref_init[n].dtype.kind == "f" and ref_init[n].size > 1)
+    if left:
+        raise ValueError(f"{path}: initializers {', '.join(left[:5])} match no weight of the reference student")
+    pair = pp.prepare_pair(*_synthetic_pair(cfg.grid), cfg.grid, remove_ground=False)
+    diff = parity(out, path, pair)
+    if not diff <= tolerance:
+        raise RuntimeError(f"{path}: the rebuilt torch student differs from onnxruntime by {diff:.3g} m "
+                           f"(tolerance {tolerance:g})")
+    return out
+
+
+def _same_slots(ref_proto, proto, ref_init: dict, file_init: dict, path) -> dict:
+    """{reference initializer name: the file's array in the same node input}.
+
+    The two graphs come from the same export code, so their nodes match one to one; names do not
+    always (the exporter shares one initializer between equal constants, through Identity nodes,
+    which depends on the values); those Identity nodes are read through.
+    """
+    def nodes_of(graph, init):
+        alias = {n.output[0]: n.input[0] for n in graph.node if n.op_type == "Identity" and n.input[0] in init}
+        kept = [n for n in graph.node if n.output[0] not in alias]
+        return kept, alias
+
+    (ref_nodes, ref_alias), (nodes, alias) = nodes_of(ref_proto.graph, ref_init), nodes_of(proto.graph, file_init)
+    if [n.op_type for n in ref_nodes] != [n.op_type for n in nodes]:
+        raise ValueError(f"{path} was not written by this flowkit's export (its graph differs from that of a "
+                         "student of the config its metadata names)")
+    out = {}
+    for a, b in zip(ref_nodes, nodes):
+        for x, y in zip(a.input, b.input):
+            x, y = ref_alias.get(x, x), alias.get(y, y)
+            if x in ref_init:
+                if y not in file_init or file_init[y].shape != ref_init[x].shape:
+                    raise ValueError(f"{path}: node {b.name or b.op_type} holds no {ref_init[x].shape} weight where "
+                                     "this flowkit's export puts one")
+                out[x] = file_init[y]
+    return out
+
+
+def _copy_member(src: FastFlow3D, dst: FastFlow3D, take) -> None:
+    """Fill ``dst`` from the file, finding each tensor by the value it has in ``src``."""
+    done = set()
+    targets = dict(dst.named_modules())
+    for name, m in src.named_modules():
+        if isinstance(m, nn.Sequential) and len(m) >= 2 and isinstance(m[0], nn.Conv2d) and isinstance(m[1], nn.BatchNorm2d):
+            conv, bn = m[0], m[1]
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            tconv, tbn = targets[name][0], targets[name][1]
+            tconv.weight.copy_(take(conv.weight * scale[:, None, None, None]))
+            tconv.bias.copy_(take((conv.bias - bn.running_mean) * scale + bn.bias))
+            # An identity BatchNorm: the file holds the fold, so the conv above already carries it.
+            tbn.weight.fill_(1.0)
+            tbn.bias.zero_()
+            tbn.running_mean.zero_()
+            tbn.running_var.fill_(1.0 - tbn.eps)
+            done.update({f"{name}.0.weight", f"{name}.0.bias", *(f"{name}.1.{k}" for k in
+                                                                  ("weight", "bias", "running_mean", "running_var"))})
+        elif isinstance(m, UpStep):
+            w = m.fuse[0].weight
+            k = m.coarse.out_channels  # the upsampled coarse map's channels come first (UpStep.forward)
+            targets[name].fuse[0].weight.copy_(torch.cat([take(w[:, :k]), take(w[:, k:])], dim=1))
+            done.add(f"{name}.fuse.0.weight")
+    first = src.head[0]
+    n_map = first.in_features - 3
+    # The head's first Linear is split into its per-pillar and its per-point part (FastFlow3D._head).
+    dst.head[0].weight.copy_(torch.cat([take(first.weight[:, :n_map]), take(first.weight[:, n_map:])], 1))
+    done.add("head.0.weight")
+    for key, value in list(src.state_dict().items()):
+        if key in done or value.dtype not in (torch.float32, torch.float64):
+            continue
+        holder, attr = key.rsplit(".", 1) if "." in key else ("", key)
+        getattr(targets[holder], attr).copy_(take(value))
