@@ -106,3 +106,12 @@ def test_rigid_flow_of_invalid_rows_is_non_finite_without_warnings():
     assert np.allclose(f64[0], transform(T, xyz[:1])[0] - xyz[0])
     assert not np.isfinite(f64[1:4]).all(axis=1).any() and not np.isfinite(f64[5]).all()
     assert not np.isfinite(f32[1:]).all(axis=1).any()  # 1e39 * (R - I) is beyond float32 too
+
+
+def test_finite64_keeps_the_finite_rows_as_float64():
+    from flowkit.runtime.geometry import finite64
+
+    xyz = np.array([[1, 2, 3], [np.nan, 0, 0], [0, np.inf, 0], [4, 5, 6]], np.float32)
+    out = finite64(xyz)
+    assert out.dtype == np.float64 and np.array_equal(out, [[1, 2, 3], [4, 5, 6]])
+    assert np.array_equal(finite64(xyz[[0, 3]]), out) and finite64(np.zeros((0, 3))).shape == (0, 3)

@@ -409,3 +409,18 @@ def test_non_finite_rows_never_join_a_cluster():
     car = np.linalg.norm(true, axis=1) > 0
     car[:2] = False
     assert np.median(np.linalg.norm(out[car] - [1.0, 0, 0], axis=1)) < 0.03
+
+
+def test_group_median_and_bounds_equal_the_per_group_numpy_answers():
+    from flowkit.runtime.refine import group_bounds, group_median
+
+    rng = np.random.default_rng(4)
+    k = 40
+    group = np.repeat(np.arange(k), rng.integers(1, 9, k))  # odd and even counts, ones included
+    rng.shuffle(group)
+    values = rng.normal(size=(len(group), 3)).round(1)  # ties inside groups too
+    want = np.stack([np.median(values[group == i], axis=0) for i in range(k)])
+    assert np.array_equal(group_median(values, group, k), want)
+    lo, hi = group_bounds(values[:, :2], group, k)
+    assert np.array_equal(lo, np.stack([values[group == i, :2].min(axis=0) for i in range(k)]))
+    assert np.array_equal(hi, np.stack([values[group == i, :2].max(axis=0) for i in range(k)]))

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowkit.runtime.geometry import finite64, finite_rows
+
 
 @dataclass(frozen=True)
 class GateConfig:
@@ -91,7 +93,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     """
     from scipy.spatial import cKDTree
 
-    from flowkit.runtime.refine import clusters, even_stride
+    from flowkit.runtime.refine import LEAFSIZE, clusters, even_stride
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
     candidates = np.asarray(candidates, bool)
@@ -100,10 +102,9 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     out[candidates & (speed <= cfg.min_motion_m)] = 0.0  # NaN rows stay NaN (NaN <= x is False)
     idx = np.flatnonzero(candidates & (speed > cfg.min_motion_m))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    finite = np.isfinite(p).all(axis=1) & np.isfinite(out[idx]).all(axis=1)
+    finite = finite_rows(p) & finite_rows(out[idx])
     idx, p = idx[finite], p[finite]
-    q = np.asarray(xyz_t1, dtype=np.float64)
-    q = q[np.isfinite(q).all(axis=1)]
+    q = finite64(xyz_t1)
     if len(idx) == 0 or len(q) == 0:  # nothing to test, or nothing to test against (left as predicted)
         return out, 0
     flow = out[idx].astype(np.float64)
@@ -112,7 +113,8 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     test = even_stride(label, len(count), cfg.max_test_points)
     pt, ft, lt = p[test], flow[test], label[test]
     r = cfg.match_radius_m
-    tree = cKDTree(q, balanced_tree=False, compact_nodes=False)  # faster to build, as fast to query here
+    # Unbalanced, uncompacted, with large leaves: faster to build, and as fast to query for these few points.
+    tree = cKDTree(q, leafsize=LEAFSIZE, balanced_tree=False, compact_nodes=False)
     d0 = np.minimum(tree.query(pt, distance_upper_bound=r, workers=-1)[0], r)
     d1 = np.minimum(tree.query(pt + ft, distance_upper_bound=r, workers=-1)[0], r)
     n = np.bincount(lt, minlength=len(count))

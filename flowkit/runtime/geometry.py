@@ -53,6 +53,13 @@ def finite_rows(xyz: np.ndarray) -> np.ndarray:
     return np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
 
 
+def finite64(xyz) -> np.ndarray:
+    """The rows of ``xyz`` whose x, y and z are finite, as float64 (filtered before the copy)."""
+    xyz = np.asarray(xyz)
+    ok = finite_rows(xyz)
+    return np.asarray(xyz if ok.all() else xyz[ok], dtype=np.float64)
+
+
 def as_rigid(T, name: str = "ego_motion", *, tol: float = 1e-4) -> np.ndarray:
     """Validate a 4x4 rigid transform and return it as float64.
 

@@ -39,6 +39,8 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from flowkit.runtime.geometry import finite64, finite_rows
+
 LEAFSIZE = 32  # KD-tree leaves: larger ones answer the many-point queries here faster, with the same answers
 STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
 # The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,
@@ -186,6 +188,35 @@ def even_stride(group: np.ndarray, k: int, limit: int) -> np.ndarray:
     rank = np.empty(len(group), dtype=np.int64)
     rank[order] = np.arange(len(group)) - np.concatenate([[0], np.cumsum(count)[:-1]])[group[order]]
     return rank % np.maximum(1, -(-count // limit))[group] == 0
+
+
+def group_median(values: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
+    """Median of each of the ``k`` groups' rows of ``values`` (n, d), (k, d): the numbers ``np.median``
+    gives per group (the mean of the two middle values for an even count), in one sort per column
+    instead of a call per group. Every group must have a row."""
+    n = np.bincount(group, minlength=k)
+    first = np.concatenate([[0], np.cumsum(n)[:-1]])
+    lo, hi = first + (n - 1) // 2, first + n // 2
+    out = np.empty((k, values.shape[1]))
+    for c in range(values.shape[1]):
+        s = values[np.lexsort((values[:, c], group)), c]
+        out[:, c] = (s[lo] + s[hi]) / 2
+    return out
+
+
+def group_bounds(values: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group minimum and maximum of each column of ``values`` (n, d): two (k, d) arrays."""
+    lo = np.full((k, values.shape[1]), np.inf)
+    hi = np.full((k, values.shape[1]), -np.inf)
+    # One column at a time: ufunc.at on 1-D arrays takes a fast path that 2-D rows do not.
+    for c in range(values.shape[1]):
+        col = np.full(k, np.inf)
+        np.minimum.at(col, group, values[:, c])
+        lo[:, c] = col
+        col = np.full(k, -np.inf)
+        np.maximum.at(col, group, values[:, c])
+        hi[:, c] = col
+    return lo, hi
 
 
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
@@ -363,10 +394,9 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    finite = np.isfinite(p).all(axis=1) & np.isfinite(out[idx]).all(axis=1)
+    finite = finite_rows(p) & finite_rows(out[idx])
     idx, p = idx[finite], p[finite]
-    q = np.asarray(xyz_t1, dtype=np.float64)
-    q = q[np.isfinite(q).all(axis=1)]
+    q = finite64(xyz_t1)
     if len(idx) < cfg.min_points or len(q) < 3:
         return out, 0
     flow = out[idx].astype(np.float64)
@@ -378,13 +408,11 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     group_of = np.full(len(counts), -1)
     group_of[big] = np.arange(len(big))
     g = group_of[label]
-    # The clusters' rows sorted by cluster: each cluster is one contiguous slice of ``order``.
+    # The clusters' rows sorted by cluster (each cluster one contiguous run of ``order``, in row order).
     order = np.flatnonzero(g >= 0)
     order = order[np.argsort(g[order], kind="stable")]
-    size = counts[big]
-    bounds = np.concatenate([[0], np.cumsum(size)])
-    slices = [slice(bounds[i], bounds[i + 1]) for i in range(len(big))]
-    start = np.stack([np.median(flow[order[sl]], axis=0) for sl in slices])
+    gs = g[order]
+    start = group_median(flow[order], gs, len(big))
     # One tree over the part of pc_t1 that a cluster can reach from any of its starts.
     scales = sorted({0.0, 1.0, 2.0, *cfg.start_scales})
     anchors = np.concatenate([p[order] + s * flow[order] for s in scales])
@@ -392,11 +420,10 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     if len(q) < 3:
         return out, 0
     tree = cKDTree(q, leafsize=LEAFSIZE)
-    gs = g[order]
     fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
     moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
-    median_moved = np.stack([np.median(moved[sl], axis=0) for sl in slices])
+    median_moved = group_median(moved, gs, len(big))
     # The network's speed error is proportional to the speed (about 0.55x on real cars), so the fit
     # may move a cluster by up to its own predicted motion, and by max_change_m at least.
     allowed = np.maximum(cfg.max_change_m, np.linalg.norm(start, axis=1))
@@ -443,17 +470,14 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) <= STATIC_M))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    idx, p = idx[np.isfinite(p).all(axis=1)], p[np.isfinite(p).all(axis=1)]
-    q = np.asarray(xyz_t1, dtype=np.float64)
-    q = q[np.isfinite(q).all(axis=1)]
+    finite = finite_rows(p)
+    idx, p = idx[finite], p[finite]
+    q = finite64(xyz_t1)
     if len(idx) < cfg.search_min_points or len(q) < 3:
         return out, 0
     label = clusters(p, cfg.search_radius_m)
     count = np.bincount(label)
-    lo = np.full((len(count), 2), np.inf)
-    hi = np.full((len(count), 2), -np.inf)
-    np.minimum.at(lo, label, p[:, :2])
-    np.maximum.at(hi, label, p[:, :2])
+    lo, hi = group_bounds(p[:, :2], label, len(count))
     small = (count >= cfg.search_min_points) & ((hi - lo).max(axis=1) <= cfg.search_max_extent_m)
     rows = np.flatnonzero(small[label])  # rows of p in small clusters, and their cluster 0..k-1
     if len(rows) == 0:
@@ -490,9 +514,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     best, pick = cost.reshape(m, k).argmin(axis=0), np.arange(k)
     r, t, cost = r.reshape(m, k, 3, 3)[best, pick], t.reshape(m, k, 3)[best, pick], cost.reshape(m, k)[best, pick]
     moved = np.einsum("pij,pj->pi", r[g], p[rows]) + t[g] - p[rows]
-    order = np.argsort(g, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=k))])
-    median = np.stack([np.median(moved[order[bounds[i]:bounds[i + 1]]], axis=0) for i in range(k)])
+    median = group_median(moved, g, k)
     take = (~_along_a_line(p[rows, :2], g, k, median[:, :2])
             & (cost < cfg.search_ratio * cost0) & (cost0 - cost >= cfg.search_min_gain_m)
             & (np.linalg.norm(median[:, :2], axis=1) >= STATIC_M)
