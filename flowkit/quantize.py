@@ -1,4 +1,11 @@
-"""int8 quantization of a flowkit model: onnxruntime static QDQ (S8S8), calibrated on sim frames.
+"""int8 quantization of a flowkit model: onnxruntime static QDQ, calibrated on sim frames.
+
+Two schemes (``scheme``):
+
+- ``"s8s8"`` (the default): int8 activations and weights, both symmetric. onnxruntime's fast
+  int8 kernels for it need VNNI (AVX-512 VNNI or AVX-VNNI);
+- ``"u8s8"``: uint8 activations (asymmetric, a zero point per tensor) and int8 weights: the form
+  onnxruntime's AVX2 kernels multiply directly, for CPUs without VNNI.
 
 Only the convolutions of the U-Net are quantized; they hold nearly all the
 multiply-accumulates. The rest stays float32 on purpose:
@@ -30,6 +37,7 @@ from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
 
 DEFAULT_OP_TYPES = ("Conv",)
+SCHEMES = ("s8s8", "u8s8")
 
 
 def calibration_inputs(meta, *, sequences: int = 4, frames: int = 3, split: str = "val",
@@ -74,13 +82,14 @@ def _reader(inputs):
 
 def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
              op_types=DEFAULT_OP_TYPES, exclude_nodes=(), per_channel: bool = True,
-             calibrate_method: str = "minmax", progress: bool = False) -> dict:
+             calibrate_method: str = "minmax", scheme: str = "s8s8", progress: bool = False) -> dict:
     """Write an int8 QDQ copy of ``model_path`` to ``output_path``; return its flowkit metadata.
 
     ``sequences`` x (``frames`` - 1) sim pairs calibrate the activation ranges.
     ``op_types``: node types to quantize (default: Conv only, see the module
     docstring); ``exclude_nodes``: node names to keep in float.
     ``calibrate_method``: "minmax" or "percentile" (onnxruntime's calibrators).
+    ``scheme``: "s8s8" or "u8s8" (see the module docstring).
     The output is written to a temporary file and moved into place.
     """
     import onnx
@@ -94,6 +103,9 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
     methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}
     if calibrate_method not in methods:
         raise ValueError(f"calibrate_method must be one of {sorted(methods)}, got {calibrate_method!r}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}, got {scheme!r}")
+    unsigned = scheme == "u8s8"
     output_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=output_path.parent) as tmp:
         pre = Path(tmp) / "pre.onnx"
@@ -109,14 +121,15 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
             raise RuntimeError("no calibration pairs could be built from the sim split")
         quantize_static(
             str(pre), str(quantized), _reader(inputs),
-            quant_format=QuantFormat.QDQ, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-            per_channel=per_channel, op_types_to_quantize=list(op_types), nodes_to_exclude=list(exclude_nodes),
-            calibrate_method=methods[calibrate_method],
-            extra_options={"ActivationSymmetric": True, "WeightSymmetric": True},
+            quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8 if unsigned else QuantType.QInt8,
+            weight_type=QuantType.QInt8, per_channel=per_channel, op_types_to_quantize=list(op_types),
+            nodes_to_exclude=list(exclude_nodes), calibrate_method=methods[calibrate_method],
+            # uint8 activations take a zero point (ReLU outputs are all >= 0, so all 256 levels are used).
+            extra_options={"ActivationSymmetric": not unsigned, "WeightSymmetric": True},
         )
         proto = onnx.load(str(quantized))
         meta = meta.replace(quantization={
-            "scheme": "static QDQ S8S8", "op_types": list(op_types), "per_channel": per_channel,
+            "scheme": f"static QDQ {scheme.upper()}", "op_types": list(op_types), "per_channel": per_channel,
             "calibration": {"split": "val", "sequences": sequences, "pairs": len(inputs),
                             "method": calibrate_method},
             "source": model_path.name,

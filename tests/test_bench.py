@@ -109,3 +109,12 @@ def test_network_rows_include_a_given_runtime():
     rows = {r["method"]: r for r in bench.run(cfg)["rows"]}
     assert seen == [model] and rows["cpu network, fake"]["median_ms"] > 0
     assert rows["cpu"]["x_gemm"] is None and bench.GEMM_LABEL not in rows
+
+
+def test_round_robin_pauses_untimed_after_spinning_calls(monkeypatch):
+    from flowkit.bench import timing
+
+    slept = []
+    monkeypatch.setattr(timing.time, "sleep", lambda s: slept.append(s))
+    wall, _ = timing.round_robin({"a": lambda: None, "b": lambda: None}, repeats=3, warmup=1, pause_after={"b": 0.2})
+    assert slept.count(0.2) == 4 and len(wall["b"].runs_ms) == 3  # after each warm-up and timed call of b only

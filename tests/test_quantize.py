@@ -75,3 +75,27 @@ def test_quality_check_scores_both_models(quantized, real_pair_a):
     assert result["real"][1].scored_points > 1000
     table = quality_table(result)
     assert "sim test split" in table and "| int8 |" in table and "real Argoverse 2 pair a" in table
+
+
+def test_u8s8_scheme_has_uint8_activations_and_stays_close(quantized, tmp_path, real_pair_a):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto
+
+    src, _ = quantized
+    out = tmp_path / "model.u8s8.onnx"
+    assert main(["quantize", str(src), "-o", str(out), "--sequences", "1", "--frames", "2", "--no-check",
+                 "--scheme", "u8s8"]) == 0
+    est_f, est_q = flowkit.Estimator(src, num_threads=2), flowkit.Estimator(out, num_threads=2)
+    assert est_q.meta.quantization["scheme"] == "static QDQ U8S8"
+    g = onnx.load(str(out)).graph
+    init = {i.name: i for i in g.initializer}
+    zero_points = [init[n.input[2]].data_type for n in g.node if n.op_type == "QuantizeLinear" and len(n.input) > 2
+                   and n.input[2] in init]
+    assert zero_points and set(zero_points) == {TensorProto.UINT8}
+    pc0, pc1 = real_pair_a["pc0"], real_pair_a["pc1"]
+    f, q = est_f.predict(pc0, pc1), est_q.predict(pc0, pc1)
+    assert np.isfinite(q).all() and np.abs(q - f).mean() < 0.02 * np.abs(f).max()
+    with pytest.raises(ValueError, match="scheme"):
+        from flowkit.quantize import quantize
+
+        quantize(src, tmp_path / "x.onnx", scheme="u4")

@@ -30,24 +30,29 @@ class Timing:
 
 
 def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict | None = None,
-                on_result=None) -> tuple[dict, dict]:
+                on_result=None, pause_after: dict | None = None) -> tuple[dict, dict]:
     """Time every ``calls[name]()`` ``repeats`` times in turns, after ``warmup`` untimed turns.
 
     ``single[name]``, when given, is the one-thread variant of the call: it runs right after each
     timed call and its process CPU time is recorded. ``on_result(name, result)`` sees each timed
-    call's result. Returns ``({name: Timing of wall ms}, {name: Timing of CPU ms})``, the second
-    empty without ``single``.
+    call's result. ``pause_after[name]``: seconds to wait, untimed, after that call (and its
+    one-thread variant), for a runtime whose idle threads keep spinning after it returns
+    (onnxruntime's default session, OpenMP): they would take the cores from the next call.
+    Returns ``({name: Timing of wall ms}, {name: Timing of CPU ms})``, the second empty without
+    ``single``.
     """
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
         raise ValueError(f"warmup must be an integer >= 0, got {warmup!r}")
     single = single or {}
+    pause_after = pause_after or {}
     for _ in range(warmup):
         for name, fn in calls.items():
             fn()
             if name in single:
                 single[name]()
+            time.sleep(pause_after.get(name, 0))
     wall = {name: [] for name in calls}
     cpu = {name: [] for name in single}
     for _ in range(repeats):
@@ -61,6 +66,7 @@ def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict 
                 c0 = time.process_time()
                 single[name]()
                 cpu[name].append(1e3 * (time.process_time() - c0))
+            time.sleep(pause_after.get(name, 0))
     return {k: Timing(v) for k, v in wall.items()}, {k: Timing(v) for k, v in cpu.items()}
 
 

@@ -74,6 +74,10 @@ def _torch_network(threads: int) -> dict:
     torch.set_num_threads(threads)
 
     def factory(path):
+        from flowkit.runtime import model_meta
+
+        if model_meta.read(path).quantization is not None:
+            raise ValueError(f"{path} is quantized; PyTorch eager runs float weights only")
         model = student_from_onnx(path)
 
         def call(arrays):

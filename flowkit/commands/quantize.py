@@ -7,7 +7,7 @@ from pathlib import Path
 from flowkit.fileutil import check_output_path
 
 NAME = "quantize"
-HELP = "Write an int8 (static QDQ S8S8) copy of a flowkit model, calibrated on synthetic frames."
+HELP = "Write an int8 (static QDQ, S8S8 or U8S8) copy of a flowkit model, calibrated on synthetic frames."
 
 EPILOG = """\
 examples:
@@ -19,7 +19,8 @@ float32). The output keeps the flowkit metadata, so flowkit.Estimator and
 `flowkit predict --model` load it unchanged. After writing, the command
 scores both models (Bucket Normalized EPE) on the sim test split and on the
 real pair a, and prints the two tables; calibration uses the val split.
-Speed gains need int8 instructions (AVX-512 VNNI / AMX) on the CPU.
+--scheme u8s8 (uint8 activations, int8 weights) is the form onnxruntime's
+AVX2 int8 kernels take; s8s8 needs VNNI for its fast kernels.
 Needs the onnx package: pip install "flowkit[train]".
 """
 
@@ -35,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames per calibration sequence (default: %(default)s)")
     p.add_argument("--method", choices=("minmax", "percentile"), default="minmax",
                    help="activation range calibration (default: %(default)s)")
+    p.add_argument("--scheme", choices=("s8s8", "u8s8"), default="s8s8",
+                   help="int8 activations (s8s8) or uint8 activations (u8s8, for AVX2 without VNNI); "
+                        "weights are int8 either way (default: %(default)s)")
     p.add_argument("--check-sequences", type=int, default=2, metavar="N",
                    help="sim test sequences for the float vs int8 quality check (default: %(default)s)")
     p.add_argument("--no-check", action="store_true", help="skip the float vs int8 comparison")
@@ -59,7 +63,7 @@ def run(args) -> int:
         return 1
     print(f"calibrating on {args.sequences} sim sequences x {args.frames - 1} pairs ...", flush=True)
     meta = q.quantize(src, dst, sequences=args.sequences, frames=args.frames, calibrate_method=args.method,
-                      progress=True)
+                      scheme=args.scheme, progress=True)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB, from {src.stat().st_size / 1e6:.2f} MB); "
           f"scheme {meta.quantization['scheme']}, ops {meta.quantization['op_types']}")
     if not args.no_check:
