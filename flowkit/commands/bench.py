@@ -23,7 +23,9 @@ the same run) and by "CPU ms, 1 thread" (process CPU time with one
 thread: close to what an idle core takes). "MODEL network" rows time the
 network alone on the prepared inputs: in flowkit's onnxruntime session,
 in one with onnxruntime's default settings, and (with torch installed)
-the same weights in PyTorch eager.
+the same weights in PyTorch eager. "MODEL no refine" and "MODEL network
+only" are predict without the refinement, and without it and the static
+gate: the cost of each step end to end.
 Peak RSS is measured in a fresh process per model and cloud.
 Writes bench.md, bench.json and scaling.png into --out.
 """
@@ -53,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS subprocesses")
     p.add_argument("--no-networks", action="store_true",
                    help="skip the network-only rows (flowkit session, onnxruntime defaults, PyTorch eager)")
+    p.add_argument("--no-steps", action="store_true",
+                   help='skip the rows without the steps after the network ("MODEL no refine": static gate only; '
+                        '"MODEL network only": refine=False, static_gate=False)')
     p.add_argument("--no-yardstick", action="store_true", help="skip the 4-GFLOP GEMM yardstick (x GEMM column)")
     p.add_argument("--stream-frames", type=int, default=8, metavar="N",
                    help="time FlowStream against pairwise predict on N sim frames, for models with a "
@@ -120,6 +125,7 @@ def run(args) -> int:
                                 repeats=args.repeats, warmup=args.warmup, memory=not args.no_memory,
                                 nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames,
                                 yardstick=not args.no_yardstick, network_rows=not args.no_networks,
+                                step_variants=not args.no_steps,
                                 networks={} if args.no_networks else _torch_network(args.threads))
         result = bench.run(cfg)
     print(bench.format_table(result))
