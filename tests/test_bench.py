@@ -42,7 +42,7 @@ def test_run_table_memory_and_plot(tmp_path):
     model = cpu_model()
     cfg = bench.BenchConfig(models={"cpu": model}, clouds=[bench.sim_pair(5000), bench.sim_pair(20_000)],
                             baselines=("nn",), repeats=2, warmup=1, memory=True, stream_frames=3, progress=False,
-                            spin_variants=True)
+                            spin_variants=True, settle_s=0.0)
     result = bench.run(cfg)
     rows = {(r["method"], r["cloud"]): r for r in result["rows"]}
     r = rows[("cpu", "sim_5k")]
@@ -105,7 +105,8 @@ def test_network_rows_include_a_given_runtime():
         return lambda arrays: np.zeros((len(arrays["points_t"]), 3), np.float32)
 
     cfg = bench.BenchConfig(models={"cpu": model}, clouds=[bench.sim_pair(3000)], baselines=(), repeats=1, warmup=0,
-                            memory=False, progress=False, yardstick=False, networks={"fake": factory})
+                            memory=False, progress=False, yardstick=False, networks={"fake": factory},
+                            settle_s=0.0)
     rows = {r["method"]: r for r in bench.run(cfg)["rows"]}
     assert seen == [model] and rows["cpu network, fake"]["median_ms"] > 0
     assert rows["cpu"]["x_gemm"] is None and bench.GEMM_LABEL not in rows

@@ -17,9 +17,6 @@ from flowkit.eval.methods import NSFP_ITERATIONS
 STAGES = ("validate", "compensate", "ground", "voxelize", "network", "gate", "refine", "assemble")
 BASELINES = ("nn", "nsfp", "trackflow")
 GEMM_LABEL = "GEMM 4 GFLOP (yardstick)"
-# Untimed wait after a call whose idle threads spin on (onnxruntime's default session, the "spin"
-# variants, PyTorch's OpenMP pool): long enough for them to go to sleep before the next call.
-SPIN_PAUSE_S = 0.2
 
 
 @dataclass
@@ -51,6 +48,10 @@ class BenchConfig:
     # More network-only rows: label -> callable(model label) giving a callable(arrays) -> flow, for
     # runtimes flowkit does not import itself (the command adds PyTorch eager with the same weights).
     networks: dict = field(default_factory=dict)
+    # Untimed wait after every call, so that the next starts on idle cores: the threads some calls
+    # leave behind keep spinning for a while after they return (onnxruntime's default session, the
+    # "spin" variants, OpenMP and OpenBLAS pools) and would slow whatever runs next.
+    settle_s: float = 0.3
     progress: bool = True
 
 
@@ -92,8 +93,6 @@ def run(cfg: BenchConfig) -> dict:
     baselines_1t = {name: registry.build(name, threads=1, **options.get(name, {})) for name in cfg.baselines}
     gemm, gemm_flops = _yardstick(cfg)
     networks = _networks(cfg) if cfg.network_rows or cfg.networks else {}
-    spinning = {label for label in estimators if label.endswith(" spin")}
-    spinning |= {label for label, (_, _, spins) in networks.items() if spins}
     rows = []
     for cloud in cfg.clouds:
         args = (cloud.pc_t, cloud.pc_t1)
@@ -105,7 +104,7 @@ def run(cfg: BenchConfig) -> dict:
                     if cloud.points <= cfg.baseline_max_points.get(name, 10 ** 9)
                     and (name != "nsfp" or cloud.name in cfg.nsfp_clouds)]
         inputs = {label: _network_inputs(estimators[label], cloud) for label in cfg.models} if networks else {}
-        methods += [(label, "network", _feed(fn, inputs[model]), None) for label, (model, fn, _) in networks.items()]
+        methods += [(label, "network", _feed(fn, inputs[model]), None) for label, (model, fn) in networks.items()]
         if gemm is not None:
             methods.append((GEMM_LABEL, "yardstick", gemm, None))
         _log(cfg, f"[bench] {cloud.name} ({cloud.points} points): {', '.join(m[0] for m in methods)}")
@@ -119,7 +118,7 @@ def run(cfg: BenchConfig) -> dict:
         calls = {m[0]: m[2] if m[1] in ("network", "yardstick") else _bind(m[2], args, kw) for m in methods}
         wall, cpu = round_robin(calls, repeats=cfg.repeats, warmup=cfg.warmup,
                                 single={m[0]: _bind(m[3], args, kw) for m in methods if m[3] is not None},
-                                on_result=keep_stages, pause_after={m[0]: SPIN_PAUSE_S for m in methods if m[0] in spinning})
+                                on_result=keep_stages, pause_after={m[0]: cfg.settle_s for m in methods})
         for label, kind, _, _ in methods:
             row = {"method": label, "kind": kind, "cloud": cloud.name, "points": cloud.points,
                    "median_ms": wall[label].median_ms, "min_ms": wall[label].min_ms,
@@ -170,23 +169,22 @@ def _yardstick(cfg: BenchConfig):
 
 
 def _networks(cfg: BenchConfig) -> dict:
-    """{row label: (model label, callable(arrays) -> flow, whether its idle threads spin)} of the
-    network-only rows (every runtime but flowkit's own session spins by default)."""
+    """{row label: (model label, callable(arrays) -> flow)} of the network-only rows."""
     from flowkit.runtime.session import open_session
 
     out = {}
     for label, path in cfg.models.items():
         if cfg.network_rows:
             own = open_session(path, num_threads=cfg.threads)
-            out[f"{label} network"] = (label, lambda arrays, s=own: s.run(None, arrays)[0], False)
+            out[f"{label} network"] = (label, lambda arrays, s=own: s.run(None, arrays)[0])
             import onnxruntime as ort
 
             # What a user who loads the file with onnxruntime and no options gets.
             plain = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-            out[f"{label} network, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0], True)
+            out[f"{label} network, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0])
         for name, factory in cfg.networks.items():
             try:
-                out[f"{label} network, {name}"] = (label, factory(path), True)
+                out[f"{label} network, {name}"] = (label, factory(path))
             except ValueError as exc:  # a file that runtime cannot take, e.g. an int8 copy for PyTorch
                 _log(cfg, f"[bench] no \"{label} network, {name}\" row: {exc}")
     return out

@@ -36,8 +36,8 @@ def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict 
     ``single[name]``, when given, is the one-thread variant of the call: it runs right after each
     timed call and its process CPU time is recorded. ``on_result(name, result)`` sees each timed
     call's result. ``pause_after[name]``: seconds to wait, untimed, after that call (and its
-    one-thread variant), for a runtime whose idle threads keep spinning after it returns
-    (onnxruntime's default session, OpenMP): they would take the cores from the next call.
+    one-thread variant): threads that a call leaves spinning after it returns (onnxruntime's
+    default session, OpenMP, OpenBLAS) would otherwise take the cores from the next call.
     Returns ``({name: Timing of wall ms}, {name: Timing of CPU ms})``, the second empty without
     ``single``.
     """

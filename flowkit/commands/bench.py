@@ -58,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-steps", action="store_true",
                    help='skip the rows without the steps after the network ("MODEL no refine": static gate only; '
                         '"MODEL network only": refine=False, static_gate=False)')
+    p.add_argument("--settle", type=float, default=0.3, metavar="S",
+                   help="untimed seconds between calls, so that threads a call leaves spinning do not slow "
+                        "the next (default: %(default)s)")
     p.add_argument("--no-yardstick", action="store_true", help="skip the 4-GFLOP GEMM yardstick (x GEMM column)")
     p.add_argument("--stream-frames", type=int, default=8, metavar="N",
                    help="time FlowStream against pairwise predict on N sim frames, for models with a "
@@ -97,8 +100,8 @@ def run(args) -> int:
     from flowkit.data.locations import real_data_dir
     from flowkit.runtime.paths import default_model
 
-    if args.repeats < 1 or args.threads < 1 or args.warmup < 0:
-        raise ValueError("--repeats and --threads must be >= 1 and --warmup >= 0")
+    if args.repeats < 1 or args.threads < 1 or args.warmup < 0 or not 0 <= args.settle < 60:
+        raise ValueError("--repeats and --threads must be >= 1, --warmup >= 0 and --settle from 0 to 60 s")
     baselines = tuple(b for b in args.baselines.split(",") if b)
     for b in baselines:
         if b not in bench.BASELINES:
@@ -125,7 +128,7 @@ def run(args) -> int:
                                 repeats=args.repeats, warmup=args.warmup, memory=not args.no_memory,
                                 nsfp_iterations=args.nsfp_iterations, stream_frames=args.stream_frames,
                                 yardstick=not args.no_yardstick, network_rows=not args.no_networks,
-                                step_variants=not args.no_steps,
+                                step_variants=not args.no_steps, settle_s=args.settle,
                                 networks={} if args.no_networks else _torch_network(args.threads))
         result = bench.run(cfg)
     print(bench.format_table(result))
