@@ -4,6 +4,9 @@ Every graph flowkit runs (the one-graph model, the streaming encoder and decoder
 detector, the export checks) is opened here, so they all get the same CPU settings:
 
 - full graph optimization, sequential execution, one inter-op thread;
+- no memory pattern: onnxruntime's plan of one run's allocations, reused when the next run has
+  the same input shapes, which point clouds never have; without it the peak memory of a
+  ``predict`` is lower and it runs no slower;
 - ``num_threads`` intra-op threads (None: onnxruntime's default, the physical cores);
 - idle workers do not spin unless asked: ``predict`` runs numpy stages (ground, voxelize, the
   steps after the network) between network runs on the same cores, and a spinning worker takes
@@ -45,6 +48,7 @@ def session_options(num_threads: int | None = None, *, allow_spinning: bool = Fa
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.intra_op_num_threads = int(check_threads(num_threads) or 0)  # 0: onnxruntime's default
     so.inter_op_num_threads = 1
+    so.enable_mem_pattern = False  # see the module docstring
     so.log_severity_level = 4
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
     return so
