@@ -178,6 +178,13 @@ def test_sessions_do_not_spin_unless_asked():
     assert session_options(2, allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning") == "1"
 
 
+def test_sessions_plan_no_memory_pattern():
+    from flowkit.runtime.session import session_options
+
+    # Clouds never repeat a shape, so a pattern would only hold memory.
+    assert session_options(2).enable_mem_pattern is False
+
+
 def test_num_threads_accepts_none_and_integers():
     for n in (None, 1, np.int64(2)):
         assert FlowStream(MODEL, num_threads=n).frames == 0
