@@ -124,7 +124,8 @@ def quantize(model_path, output_path, *, sequences: int = 4, frames: int = 3,
             quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8 if unsigned else QuantType.QInt8,
             weight_type=QuantType.QInt8, per_channel=per_channel, op_types_to_quantize=list(op_types),
             nodes_to_exclude=list(exclude_nodes), calibrate_method=methods[calibrate_method],
-            # uint8 activations take a zero point (ReLU outputs are all >= 0, so all 256 levels are used).
+            # uint8 activations are asymmetric (a zero point per tensor): some quantized inputs are
+            # not ReLU outputs and take negative values (the pillar features, the decoder's fuse).
             extra_options={"ActivationSymmetric": not unsigned, "WeightSymmetric": True},
         )
         proto = onnx.load(str(quantized))

@@ -56,7 +56,7 @@ def test_run_table_memory_and_plot(tmp_path):
     assert gemm["x_gemm"] == pytest.approx(1.0) and gemm["kind"] == "yardstick"
     assert r["x_gemm"] == pytest.approx(r["median_ms"] / gemm["median_ms"])
     assert result["env"]["gemm_gflop"] == pytest.approx(4.0, rel=1e-3) and result["env"]["gemm_gflops_per_s"] > 0
-    for label in ("cpu network", "cpu network, ORT defaults"):
+    for label in ("cpu network alone", "cpu network alone, ORT defaults"):
         net = rows[(label, "sim_20k")]
         assert net["kind"] == "network" and 0 < net["median_ms"] and net["cpu_ms_1t"] is None
     (s,) = result["stream"]
@@ -108,7 +108,7 @@ def test_network_rows_include_a_given_runtime():
                             memory=False, progress=False, yardstick=False, networks={"fake": factory},
                             settle_s=0.0)
     rows = {r["method"]: r for r in bench.run(cfg)["rows"]}
-    assert seen == [model] and rows["cpu network, fake"]["median_ms"] > 0
+    assert seen == [model] and rows["cpu network alone, fake"]["median_ms"] > 0
     assert rows["cpu"]["x_gemm"] is None and bench.GEMM_LABEL not in rows
 
 
@@ -117,5 +117,7 @@ def test_round_robin_pauses_untimed_after_spinning_calls(monkeypatch):
 
     slept = []
     monkeypatch.setattr(timing.time, "sleep", lambda s: slept.append(s))
-    wall, _ = timing.round_robin({"a": lambda: None, "b": lambda: None}, repeats=3, warmup=1, pause_after={"b": 0.2})
-    assert slept.count(0.2) == 4 and len(wall["b"].runs_ms) == 3  # after each warm-up and timed call of b only
+    wall, cpu = timing.round_robin({"a": lambda: None, "b": lambda: None}, repeats=3, warmup=1,
+                                   single={"b": lambda: None}, pause_after={"b": 0.2})
+    # After each warm-up and timed call of b, and after each of its one-thread runs: 2 x (1 + 3).
+    assert slept.count(0.2) == 8 and len(wall["b"].runs_ms) == 3 and len(cpu["b"].runs_ms) == 3

@@ -28,7 +28,7 @@ from flowkit.train.student import (  # noqa: E402
 
 
 def _student(seed: int, name: str = "cpu") -> FastFlow3D:
-    from flowkit.train.export.stream import _randomize
+    from flowkit.train.export.weights import _randomize
 
     torch.manual_seed(seed)
     # BatchNorm varied like a trained student's: fresh ones/zeros would be equal across members

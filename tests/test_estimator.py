@@ -90,6 +90,18 @@ def test_ego_motion_equals_compensating_first(est):
     assert np.abs(raw - ((comp - pc_t) + common)).max() < 1e-4
 
 
+def test_network_inputs_are_what_predict_feeds_the_network(models):
+    plain = flowkit.Estimator(models / "random.onnx", num_threads=1, refine=False, static_gate=False)
+    pc_t, pc_t1 = _scene(seed=3), _scene(seed=4)
+    pair = plain.network_inputs(pc_t, pc_t1, ego_motion=T)
+    details = plain.predict_details(pc_t, pc_t1, ego_motion=T)
+    out = plain.session.run(None, pair.arrays())[0]
+    assert np.array_equal(details.object_flow[pair.t.point_index], out)
+    assert np.array_equal(details.ground, pair.ground_t) and pair.t.num_points == details.predicted.sum()
+    with pytest.raises(ValueError, match="pc_t1"):
+        plain.network_inputs(pc_t, np.zeros((4, 2)))
+
+
 def test_row_order_and_dtypes(est):
     pc_t, pc_t1 = _scene(seed=3), _scene(seed=4)
     ref = est.predict(pc_t, pc_t1)

@@ -163,7 +163,7 @@ def test_exported_file_gets_umask_permissions(tiny_export):
 @pytest.mark.parametrize("old, new, names", [
     ("flowkit.train.export_onnx", "flowkit.train.export", ("export", "parity", "export_random", "OPSET")),
     ("flowkit.train.export_stream", "flowkit.train.export.stream",
-     ("export_stream", "export_from_onnx", "load_student", "student_from_checkpoint", "_randomize")),
+     ("export_stream", "export_from_onnx", "load_student", "student_from_checkpoint")),
 ])
 def test_old_export_module_paths_forward_with_a_warning(old, new, names):
     import importlib

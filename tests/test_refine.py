@@ -418,9 +418,15 @@ def test_group_median_and_bounds_equal_the_per_group_numpy_answers():
     k = 40
     group = np.repeat(np.arange(k), rng.integers(1, 9, k))  # odd and even counts, ones included
     rng.shuffle(group)
-    values = rng.normal(size=(len(group), 3)).round(1)  # ties inside groups too
+    values = rng.normal(size=(len(group), 3)).round(1)  # ties inside groups too, and -0.0
+    values[rng.random(values.shape) < 0.1] *= -0.0
+    values[3, 2] = np.nan  # NaN in a group makes its median NaN, as np.median
+    values[7, 0] = 1e308  # a huge middle value must not overflow
     want = np.stack([np.median(values[group == i], axis=0) for i in range(k)])
-    assert np.array_equal(group_median(values, group, k), want)
+    got = group_median(values, group, k)
+    assert np.isnan(got).sum() == 1 and np.array_equal(got.view(np.int64), want.view(np.int64))  # bit for bit
+    with pytest.raises(ValueError, match="every one"):
+        group_median(values, group, k + 1)  # group k has no row
     lo, hi = group_bounds(values[:, :2], group, k)
     assert np.array_equal(lo, np.stack([values[group == i, :2].min(axis=0) for i in range(k)]))
     assert np.array_equal(hi, np.stack([values[group == i, :2].max(axis=0) for i in range(k)]))

@@ -50,7 +50,7 @@ def format_table(result: dict) -> str:
             lines.append(f"x GEMM: median time over that of {env['gemm_gflop']:.2f} GFLOP of float32 GEMM (onnxruntime "
                          f"MatMul, same threads, timed in turns with the methods; {env['gemm_gflops_per_s']:.0f} "
                          "GFLOP/s at its median): stays comparable on a busy machine. "
-                         "\"network\" rows time the network alone on the prepared inputs.")
+                         "\"network alone\" rows time the network on the prepared inputs; \"ORT defaults\" uses every core.")
     return "\n".join(lines)
 
 

@@ -37,13 +37,14 @@ class BenchConfig:
     stream_repeats: int | None = None  # repeats of the stream timing (None: ``repeats``)
     spin_variants: bool = False       # also time each model with onnxruntime's thread spinning on (the runtime default is off)
     # Also time each model without the runtime steps after its network: "LABEL no refine" (static gate
-    # only) and "LABEL network only" (refine=False, static_gate=False).
+    # only) and "LABEL no gate or refine" (refine=False, static_gate=False).
     step_variants: bool = False
     # Time 4 GFLOP of float32 GEMM beside the methods on every cloud (flowkit.bench.yardstick) and
     # give each row's median as a multiple of it ("x GEMM"). Needs onnx; without it the column is empty.
     yardstick: bool = True
     # Also time each model's network alone on the cloud's prepared inputs: in flowkit's session, and
-    # in an onnxruntime session with default settings ("LABEL network", "LABEL network, ORT defaults").
+    # in an onnxruntime session with default settings, on every core ("LABEL network alone",
+    # "LABEL network alone, ORT defaults").
     network_rows: bool = True
     # More network-only rows: label -> callable(model label) giving a callable(arrays) -> flow, for
     # runtimes flowkit does not import itself (the command adds PyTorch eager with the same weights).
@@ -53,6 +54,10 @@ class BenchConfig:
     # "spin" variants, OpenMP and OpenBLAS pools) and would slow whatever runs next.
     settle_s: float = 0.3
     progress: bool = True
+
+    def __post_init__(self):
+        if not (isinstance(self.settle_s, (int, float)) and 0 <= self.settle_s < 60):
+            raise ValueError(f"BenchConfig.settle_s must be a number of seconds from 0 to 60, got {self.settle_s!r}")
 
 
 def _log(cfg: BenchConfig, text: str) -> None:
@@ -82,7 +87,7 @@ def run(cfg: BenchConfig) -> dict:
             single[f"{label} spin"] = Estimator(path, num_threads=1, allow_spinning=True)
     if cfg.step_variants:
         for label, path in list(cfg.models.items()):
-            for suffix, kw in ((" no refine", dict(refine=False)), (" network only", dict(refine=False, static_gate=False))):
+            for suffix, kw in ((" no refine", dict(refine=False)), (" no gate or refine", dict(refine=False, static_gate=False))):
                 estimators[label + suffix] = Estimator(path, num_threads=cfg.threads, **kw)
                 single[label + suffix] = Estimator(path, num_threads=1, **kw)
     for name in cfg.baselines:
@@ -103,7 +108,8 @@ def run(cfg: BenchConfig) -> dict:
         methods += [(name, "baseline", fn, baselines_1t[name]) for name, fn in baselines.items()
                     if cloud.points <= cfg.baseline_max_points.get(name, 10 ** 9)
                     and (name != "nsfp" or cloud.name in cfg.nsfp_clouds)]
-        inputs = {label: _network_inputs(estimators[label], cloud) for label in cfg.models} if networks else {}
+        inputs = ({label: estimators[label].network_inputs(*args, **kw).arrays() for label in cfg.models}
+                  if networks else {})
         methods += [(label, "network", _feed(fn, inputs[model]), None) for label, (model, fn) in networks.items()]
         if gemm is not None:
             methods.append((GEMM_LABEL, "yardstick", gemm, None))
@@ -176,30 +182,19 @@ def _networks(cfg: BenchConfig) -> dict:
     for label, path in cfg.models.items():
         if cfg.network_rows:
             own = open_session(path, num_threads=cfg.threads)
-            out[f"{label} network"] = (label, lambda arrays, s=own: s.run(None, arrays)[0])
+            out[f"{label} network alone"] = (label, lambda arrays, s=own: s.run(None, arrays)[0])
             import onnxruntime as ort
 
             # What a user who loads the file with onnxruntime and no options gets.
             plain = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-            out[f"{label} network, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0])
+            out[f"{label} network alone, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0])
         for name, factory in cfg.networks.items():
             try:
-                out[f"{label} network, {name}"] = (label, factory(path))
-            except ValueError as exc:  # a file that runtime cannot take, e.g. an int8 copy for PyTorch
-                _log(cfg, f"[bench] no \"{label} network, {name}\" row: {exc}")
+                out[f"{label} network alone, {name}"] = (label, factory(path))
+            except Exception as exc:  # a file that runtime cannot take (an int8 copy for PyTorch): one row less
+                _log(cfg, f"[bench] no \"{label} network alone, {name}\" row: {type(exc).__name__}: {exc}")
     return out
 
-
-def _network_inputs(est, cloud: Cloud) -> dict:
-    """The network's input arrays for ``cloud``, prepared as ``est.predict`` prepares them."""
-    from flowkit.runtime import preprocess as pp
-    from flowkit.runtime.geometry import as_points, as_rigid, xyz32
-
-    pc_t = as_points(cloud.pc_t, "pc_t")
-    T = None if cloud.ego_motion is None else as_rigid(cloud.ego_motion, "ego_motion")
-    pair = pp.prepare_pair(pc_t if T is not None else xyz32(pc_t), xyz32(as_points(cloud.pc_t1, "pc_t1")), est.grid,
-                           ego_motion=T, remove_ground=est.remove_ground)
-    return pair.arrays()
 
 
 def _stream_files(path):

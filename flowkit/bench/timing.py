@@ -35,8 +35,8 @@ def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict 
 
     ``single[name]``, when given, is the one-thread variant of the call: it runs right after each
     timed call and its process CPU time is recorded. ``on_result(name, result)`` sees each timed
-    call's result. ``pause_after[name]``: seconds to wait, untimed, after that call (and its
-    one-thread variant): threads that a call leaves spinning after it returns (onnxruntime's
+    call's result. ``pause_after[name]``: seconds to wait, untimed, after that call and after its
+    one-thread variant: threads that a call leaves spinning after it returns (onnxruntime's
     default session, OpenMP, OpenBLAS) would otherwise take the cores from the next call.
     Returns ``({name: Timing of wall ms}, {name: Timing of CPU ms})``, the second empty without
     ``single``.
@@ -50,9 +50,10 @@ def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict 
     for _ in range(warmup):
         for name, fn in calls.items():
             fn()
+            time.sleep(pause_after.get(name, 0))
             if name in single:
                 single[name]()
-            time.sleep(pause_after.get(name, 0))
+                time.sleep(pause_after.get(name, 0))
     wall = {name: [] for name in calls}
     cpu = {name: [] for name in single}
     for _ in range(repeats):
@@ -62,11 +63,12 @@ def round_robin(calls: dict, *, repeats: int = 7, warmup: int = 1, single: dict 
             wall[name].append(1e3 * (time.perf_counter() - t0))
             if on_result is not None:
                 on_result(name, result)
+            time.sleep(pause_after.get(name, 0))
             if name in single:
                 c0 = time.process_time()
                 single[name]()
                 cpu[name].append(1e3 * (time.process_time() - c0))
-            time.sleep(pause_after.get(name, 0))
+                time.sleep(pause_after.get(name, 0))
     return {k: Timing(v) for k, v in wall.items()}, {k: Timing(v) for k, v in cpu.items()}
 
 

@@ -20,12 +20,13 @@ On a busy machine compare methods by the "x GEMM" column (median time
 over that of 4 GFLOP of float32 GEMM on the same threads, timed in turns
 with the methods), by "x NN" (the nearest neighbour baseline, timed in
 the same run) and by "CPU ms, 1 thread" (process CPU time with one
-thread: close to what an idle core takes). "MODEL network" rows time the
-network alone on the prepared inputs: in flowkit's onnxruntime session,
-in one with onnxruntime's default settings, and (with torch installed)
-the same weights in PyTorch eager. "MODEL no refine" and "MODEL network
-only" are predict without the refinement, and without it and the static
-gate: the cost of each step end to end.
+thread: close to what an idle core takes). "MODEL network alone" rows
+time the network on the prepared inputs: in flowkit's onnxruntime session,
+in one with onnxruntime's default settings (on every core, whatever
+--threads says), and (with torch installed) the same weights in PyTorch
+eager. "MODEL no refine" and "MODEL no gate or refine" are predict without
+the refinement, and without it and the static gate: the cost of each step
+end to end.
 Peak RSS is measured in a fresh process per model and cloud.
 Writes bench.md, bench.json and scaling.png into --out.
 """
@@ -54,10 +55,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first (default: %(default)s)")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS subprocesses")
     p.add_argument("--no-networks", action="store_true",
-                   help="skip the network-only rows (flowkit session, onnxruntime defaults, PyTorch eager)")
+                   help='skip the "network alone" rows (flowkit session, onnxruntime defaults, PyTorch eager)')
     p.add_argument("--no-steps", action="store_true",
                    help='skip the rows without the steps after the network ("MODEL no refine": static gate only; '
-                        '"MODEL network only": refine=False, static_gate=False)')
+                        '"MODEL no gate or refine": refine=False, static_gate=False)')
     p.add_argument("--settle", type=float, default=0.3, metavar="S",
                    help="untimed seconds between calls, so that threads a call leaves spinning do not slow "
                         "the next (default: %(default)s)")

@@ -206,9 +206,7 @@ class Estimator:
             T, ego_info = self._ego_motion(ego_motion, xyz_t, xyz_t1)
             timings["validate"] = 1e3 * (time.perf_counter() - t_start)
 
-        # The original pc_t (not its float32 copy): the ego flow is computed in float64 from it.
-        pair = pp.prepare_pair(pts_t if T is not None else xyz_t, xyz_t1, self.grid, ego_motion=T,
-                               remove_ground=self.remove_ground, timings=timings)
+        pair = self._prepare(pts_t, xyz_t, xyz_t1, T, timings)
         if T is None and not pair.in_range_t.any() and valid.any():
             warnings.warn(
                 f"none of the {int(valid.sum())} finite points of pc_t is inside the model's grid "
@@ -253,6 +251,21 @@ class Estimator:
         timings["total"] = 1e3 * (time.perf_counter() - t_start)
         return Prediction(flow, ego_flow, object_flow, valid, pair.ground_t, pair.in_range_t, predicted, T, timings,
                           refined, gated, ego_info)
+
+    def network_inputs(self, pc_t, pc_t1, *, ego_motion=None) -> pp.PairInputs:
+        """The pair as :meth:`predict` prepares it for the network: validated, moved into ``pc_t1``'s
+        frame, ground removed as the model says, cropped and voxelized. ``.arrays()`` are the network's
+        inputs by name (for timing the graph alone, or running it in another runtime)."""
+        pts_t, pts_t1 = as_points(pc_t, "pc_t"), as_points(pc_t1, "pc_t1")
+        xyz_t, xyz_t1 = xyz32(pts_t), xyz32(pts_t1)
+        T, _ = self._ego_motion(ego_motion, xyz_t, xyz_t1)
+        return self._prepare(pts_t, xyz_t, xyz_t1, T, None)
+
+    def _prepare(self, pts_t, xyz_t, xyz_t1, T, timings):
+        # The original pc_t (not its float32 copy) with an ego motion: the ego flow is computed in
+        # float64 from it.
+        return pp.prepare_pair(pts_t if T is not None else xyz_t, xyz_t1, self.grid, ego_motion=T,
+                               remove_ground=self.remove_ground, timings=timings)
 
     @staticmethod
     def _ego_motion(ego_motion, xyz_t, xyz_t1):

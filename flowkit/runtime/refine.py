@@ -191,16 +191,25 @@ def even_stride(group: np.ndarray, k: int, limit: int) -> np.ndarray:
 
 
 def group_median(values: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
-    """Median of each of the ``k`` groups' rows of ``values`` (n, d), (k, d): the numbers ``np.median``
-    gives per group (the mean of the two middle values for an even count), in one sort per column
-    instead of a call per group. Every group must have a row."""
+    """Median of each of the ``k`` groups' rows of ``values`` (n, d), (k, d): bit for bit what
+    ``np.median`` gives per group (the middle value, or the mean of the two middle values; +0.0 for
+    a zero; NaN for a group with a NaN), in one sort per column instead of a call per group.
+    Raises ValueError when a group has no row."""
     n = np.bincount(group, minlength=k)
+    if len(n) > k or not n.all():
+        raise ValueError(f"group_median needs every one of the {k} groups to have a row")
     first = np.concatenate([[0], np.cumsum(n)[:-1]])
     lo, hi = first + (n - 1) // 2, first + n // 2
     out = np.empty((k, values.shape[1]))
     for c in range(values.shape[1]):
-        s = values[np.lexsort((values[:, c], group)), c]
-        out[:, c] = (s[lo] + s[hi]) / 2
+        col = values[:, c]
+        s = col[np.lexsort((col, group))]
+        # One middle value is taken as is (halving a doubled value could overflow); + 0.0 turns -0.0
+        # into 0.0 as np.median's mean does.
+        with np.errstate(over="ignore"):  # the mean is not used where lo == hi
+            out[:, c] = np.where(lo == hi, s[lo], (s[lo] + s[hi]) / 2) + 0.0
+        nan = np.bincount(group, weights=np.isnan(col), minlength=k) > 0
+        out[nan, c] = np.nan
     return out
 
 

@@ -49,7 +49,8 @@ from torch import nn
 from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime.stream import STREAM_KEY, stream_paths
-from flowkit.train.export.onnx import OPSET, export
+from flowkit.train.export.onnx import OPSET
+from flowkit.train.export.weights import reference_export
 from flowkit.train.student import FastFlow3D, StudentEnsemble, members_of
 
 STREAM_FORMAT = 1
@@ -213,23 +214,6 @@ def _verify(enc_path, dec_path, enc_args, dec_args, levels_t, flow, tol: float =
                            f"decoder {diff_dec:.3g} (tolerance {tol})")
 
 
-def _randomize(model: FastFlow3D, seed: int = 0) -> FastFlow3D:
-    """Make every weight-derived tensor distinct (see export_from_onnx).
-
-    Convolution and Linear weights and biases are already random from their
-    initializers; BatchNorm starts at ones and zeros, which would collide, so
-    its affine parameters and statistics get mild random values near them.
-    """
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
-                for t, lo, hi in ((m.weight, 0.8, 1.2), (m.bias, -0.1, 0.1),
-                                  (m.running_mean, -0.1, 0.1), (m.running_var, 0.8, 1.2)):
-                    t.copy_(lo + (hi - lo) * torch.rand(t.shape, generator=g))
-    return model.eval()
-
-
 def _by_value(proto) -> dict:
     """{(dtype, dims, bytes digest): initializer name} for an onnx graph."""
     from onnx import numpy_helper
@@ -269,11 +253,7 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
     shipped_init = {i.name: i for i in shipped.graph.initializer}
     enc_path, dec_path = stream_paths(model_path)
     with tempfile.TemporaryDirectory() as tmp:
-        # One randomization over all members: every member's values differ from every other's.
-        ref = _randomize(FastFlow3D(cfg) if members == 1 else StudentEnsemble([FastFlow3D(cfg) for _ in range(members)]))
-        ref_path = Path(tmp) / "ref.onnx"
-        export(ref, ref_path, tolerance=1e-2)  # only its values matter here; the real check is below
-        ref_proto = onnx.load(str(ref_path))
+        ref, ref_proto = reference_export(cfg, members)  # the real check is below
         ref_shapes = {i.name: tuple(i.dims) for i in ref_proto.graph.initializer}
         if ref_shapes != {n: tuple(i.dims) for n, i in shipped_init.items()}:
             raise ValueError(f"{model_path} was exported by other export code than this flowkit's "

@@ -36,26 +36,18 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
     import onnx
     from onnx import numpy_helper
 
-    from flowkit.train.export.onnx import _synthetic_pair, export, parity
-    from flowkit.train.export.stream import _randomize
+    from flowkit.train.export.onnx import _synthetic_pair, parity
 
     path = Path(path)
     meta = model_meta.read(path)
     cfg = FastFlow3DConfig.from_dict(meta.config)
-
-    def build():
-        return FastFlow3D(cfg) if meta.members == 1 else StudentEnsemble([FastFlow3D(cfg) for _ in range(meta.members)])
-
-    ref = _randomize(build())
-    with tempfile.TemporaryDirectory() as tmp:
-        export(ref, Path(tmp) / "ref.onnx", tolerance=1e-2)  # only its initializer values matter here
-        ref_proto = onnx.load(str(Path(tmp) / "ref.onnx"))
+    ref, ref_proto = reference_export(cfg, meta.members)
     ref_init = {i.name: numpy_helper.to_array(i) for i in ref_proto.graph.initializer}
     proto = onnx.load(str(path))
     file_init = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
     shipped = _same_slots(ref_proto, proto, ref_init, file_init, path)
 
-    out = build().eval()
+    out = _student(cfg, meta.members).eval()
     used: set = set()
 
     def hits(v: np.ndarray) -> list:
@@ -88,6 +80,47 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
         raise RuntimeError(f"{path}: the rebuilt torch student differs from onnxruntime by {diff:.3g} m "
                            f"(tolerance {tolerance:g})")
     return out
+
+
+def _student(cfg, members: int):
+    return FastFlow3D(cfg) if members == 1 else StudentEnsemble([FastFlow3D(cfg) for _ in range(members)])
+
+
+def _randomize(model: FastFlow3D, seed: int = 0) -> FastFlow3D:
+    """Make every weight-derived tensor distinct (see :func:`reference_export`).
+
+    Convolution and Linear weights and biases are already random from their
+    initializers; BatchNorm starts at ones and zeros, which would collide, so
+    its affine parameters and statistics get mild random values near them.
+    """
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
+                for t, lo, hi in ((m.weight, 0.8, 1.2), (m.bias, -0.1, 0.1),
+                                  (m.running_mean, -0.1, 0.1), (m.running_var, 0.8, 1.2)):
+                    t.copy_(lo + (hi - lo) * torch.rand(t.shape, generator=g))
+    return model.eval()
+
+
+def reference_export(cfg: FastFlow3DConfig, members: int = 1):
+    """``(student, onnx.ModelProto)``: a student of ``cfg`` (an ensemble of ``members``) with distinct
+    random values in every tensor, and its one-graph export by this flowkit.
+
+    Every weight-derived tensor of the export (a folded BatchNorm, a split or transposed matrix)
+    then has a value no other has, so matching values tell which initializer of another file of
+    the same export code holds what: :func:`student_from_onnx` and
+    :func:`flowkit.train.export.stream.export_from_onnx` work that way.
+    """
+    import onnx
+
+    from flowkit.train.export.onnx import export
+
+    # One randomization over all members: every member's values differ from every other's.
+    ref = _randomize(_student(cfg, members))
+    with tempfile.TemporaryDirectory() as tmp:
+        export(ref, Path(tmp) / "ref.onnx", tolerance=1e-2)  # only its values matter
+        return ref, onnx.load(str(Path(tmp) / "ref.onnx"))
 
 
 def _same_slots(ref_proto, proto, ref_init: dict, file_init: dict, path) -> dict:
