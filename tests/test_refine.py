@@ -198,7 +198,8 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
                                 dict(start_margin=1.0), dict(start_margin=-0.1), dict(search=1),
                                 dict(search_radius_m=0), dict(search_min_points=0), dict(search_ratio=0),
                                 dict(search_ratio=1.5), dict(search_min_gain_m=-0.01), dict(search_max_motion_m=np.inf),
-                                dict(search_min_cost_spacing=-1), dict(search_rotation=0)])
+                                dict(search_min_cost_spacing=-1), dict(search_rotation=0), dict(search_runs=0),
+                                dict(search_runs=10), dict(search_runs=2.0)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)

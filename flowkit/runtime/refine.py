@@ -44,9 +44,8 @@ from flowkit.runtime.geometry import finite64, finite_rows
 LEAFSIZE = 32  # KD-tree leaves: larger ones answer the many-point queries here faster, with the same answers
 STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
 # The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,
-# and farther matches are clutter), it runs ICP a few times per cluster, on at most so many of its rows.
+# and farther matches are clutter), and it fits at most so many rows of a cluster.
 SEARCH_MATCH_M = 0.5
-SEARCH_RUNS = 3
 SEARCH_FIT_POINTS = 150
 # A searched cluster is a line when its horizontal spread across is below this fraction (variance) of
 # its spread along; motions within acos(LINE_COS) of that direction are refused.
@@ -102,7 +101,10 @@ class RefineConfig:
     search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
     search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted,
     search_min_cost_spacing: float = 0.0  # and worse than this multiple of their own mean point spacing (0: off)
-    search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions
+    search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions,
+    # from rest and from the search_runs - 1 of those offsets that match best: a third run costs
+    # time and gained nothing measurable (docs/runtime.md, "After the network").
+    search_runs: int = 2
     search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
     search_min_gain_m: float = 0.01  # and at least this much better
     search_max_motion_m: float = 0.6  # per frame; faster fits are refused (a small mover is slow)
@@ -118,6 +120,9 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.search_runs, (int, np.integer)) and 1 <= self.search_runs <= 9):
+            raise ValueError(f"RefineConfig.search_runs must be an integer from 1 to 9 (rest and 8 offsets), "
+                             f"got {self.search_runs!r}")
         for name in ("min_points", "max_fit_points", "iterations", "search_min_points"):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
@@ -466,8 +471,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
     ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
     where it stands (trimmed mean distance) is registered by ICP (translations only unless
-    ``search_rotation``) from rest and from
-    ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
+    ``search_rotation``) from rest and from the ``search_runs`` - 1 best-matching of the
+    offsets ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
     does not run along a line-shaped cluster (:func:`_along_a_line`). Arguments as for :func:`refine`.
@@ -514,9 +519,9 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     src, gf = p[rows[fit]], g[fit]
     angle = np.arange(8) * (np.pi / 4)
     offsets = cfg.search_step_m * np.stack([np.cos(angle), np.sin(angle), np.zeros(8)], axis=1)
-    # ICP runs from rest and from the best-matching SEARCH_RUNS - 1 of the offsets, all clusters at once.
+    # ICP runs from rest and from the best-matching search_runs - 1 of the offsets, all clusters at once.
     ranked = np.argsort(np.stack([_trimmed_cost(tree, src + o, gf, k, cfg)[0] for o in offsets]), axis=0)
-    m = SEARCH_RUNS
+    m = cfg.search_runs
     starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
     r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg,
                          rotate=cfg.search_rotation)
