@@ -93,6 +93,25 @@ def test_nothing_to_match_against_leaves_the_flow_as_predicted():
     assert gated == 0
 
 
+def test_a_next_cloud_out_of_reach_supports_no_motion_and_far_points_do_not_change_the_answer():
+    rng = np.random.default_rng(4)
+    motion = np.array([1.0, 0.0, 0.0])
+    xyz_t, xyz_t1, is_car = scene(rng, motion)
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    net[is_car] = motion
+    candidates = np.ones(len(xyz_t), bool)
+    # All of pc_t1 beyond the match radius of every test point: nothing is supported.
+    out, gated = static_gate(xyz_t, xyz_t1 + [0.0, 0.0, 50.0], net, candidates)
+    assert gated >= 1
+    np.testing.assert_array_equal(out, 0.0)
+    # Points of pc_t1 far from every test point change nothing (the gate only searches near them).
+    far = rng.uniform(200, 300, (5000, 3))
+    want, _ = static_gate(xyz_t, xyz_t1, net, candidates)
+    got, _ = static_gate(xyz_t, np.vstack([xyz_t1, far]), net, candidates)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(want[is_car], net[is_car])
+
+
 def test_the_result_does_not_depend_on_the_run_and_large_clusters_are_subsampled():
     rng = np.random.default_rng(4)
     xyz_t, xyz_t1, is_car = scene(rng, np.array([1.0, 0.0, 0.0]))
