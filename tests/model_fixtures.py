@@ -2,8 +2,6 @@
 tests/fixtures/ (see tests/fixtures/make_fixtures.py), and of the odd model a torch test needs."""
 from __future__ import annotations
 
-import importlib
-
 from flowkit.runtime.preprocess import Grid
 
 
@@ -15,22 +13,6 @@ def tiny_config(pillar: float = 1.6):
                             encoder_channels=(8, 8, 8), encoder_blocks=(1, 1, 1), head_hidden=8)
 
 
-def export_module(name: str):
-    """``flowkit.train.export.<name>`` (``onnx``, ``stream``), else the old ``flowkit.train.export_<name>``.
-
-    The exporters are moving into the ``flowkit.train.export`` package; the old modules forward
-    with a DeprecationWarning. Only a missing new module falls back: any other import error
-    (no torch, a broken module) is raised as it is.
-    """
-    new = f"flowkit.train.export.{name}"
-    try:
-        return importlib.import_module(new)
-    except ModuleNotFoundError as err:
-        if err.name not in (new, "flowkit.train.export"):
-            raise
-    return importlib.import_module(f"flowkit.train.export_{name}")
-
-
 def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool = True,
                 ego_compensated: bool = True, stream: bool = False):
     """Export a tiny random model; with ``constant_flow`` (3 numbers) the network outputs exactly that.
@@ -39,6 +21,7 @@ def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool
     """
     import torch
 
+    from flowkit.train.export import export, export_stream
     from flowkit.train.student import FastFlow3D
 
     torch.set_num_threads(1)
@@ -49,7 +32,7 @@ def export_tiny(path, *, seed: int = 0, constant_flow=None, ground_removed: bool
         with torch.no_grad():
             last.weight.zero_()
             last.bias.copy_(torch.tensor(constant_flow, dtype=torch.float32))
-    export_module("onnx").export(model, path, ground_removed=ground_removed, ego_compensated=ego_compensated)
+    export(model, path, ground_removed=ground_removed, ego_compensated=ego_compensated)
     if stream:
-        export_module("stream").export_stream(model, path)
+        export_stream(model, path)
     return model
