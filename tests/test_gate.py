@@ -53,12 +53,18 @@ def test_identical_clouds_have_no_motion_left():
     np.testing.assert_array_equal(out, 0.0)  # slow rows are noise (zeroed), fast ones are not supported
 
 
-def test_slow_rows_are_set_to_zero_and_fast_supported_rows_kept():
-    rng = np.random.default_rng(8)
+def moving_car(seed):
+    """A scene whose car moves 1 m along x, and a network that predicts exactly that motion on it."""
+    rng = np.random.default_rng(seed)
     motion = np.array([1.0, 0.0, 0.0])
     xyz_t, xyz_t1, is_car = scene(rng, motion)
     net = np.zeros_like(xyz_t, dtype=np.float32)
     net[is_car] = motion
+    return rng, xyz_t, xyz_t1, is_car, net
+
+
+def test_slow_rows_are_set_to_zero_and_fast_supported_rows_kept():
+    _, xyz_t, xyz_t1, is_car, net = moving_car(8)
     net[~is_car] = [0.03, 0.0, 0.02]  # the network's noise on the wall, below min_motion_m
     out, gated = static_gate(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
     assert gated == 0
@@ -94,11 +100,7 @@ def test_nothing_to_match_against_leaves_the_flow_as_predicted():
 
 
 def test_a_next_cloud_out_of_reach_supports_no_motion_and_far_points_do_not_change_the_answer():
-    rng = np.random.default_rng(4)
-    motion = np.array([1.0, 0.0, 0.0])
-    xyz_t, xyz_t1, is_car = scene(rng, motion)
-    net = np.zeros_like(xyz_t, dtype=np.float32)
-    net[is_car] = motion
+    rng, xyz_t, xyz_t1, is_car, net = moving_car(4)
     candidates = np.ones(len(xyz_t), bool)
     # All of pc_t1 beyond the match radius of every test point: nothing is supported.
     out, gated = static_gate(xyz_t, xyz_t1 + [0.0, 0.0, 50.0], net, candidates)

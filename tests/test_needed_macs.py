@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from scripts import load_script
 
 torch = pytest.importorskip("torch")

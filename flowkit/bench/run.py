@@ -9,7 +9,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowkit.bench.clouds import Cloud
 from flowkit.bench.memory import peak_rss_mb
 from flowkit.bench.timing import environment, round_robin
 from flowkit.eval.methods import NSFP_ITERATIONS
@@ -46,8 +45,8 @@ class BenchConfig:
     # in an onnxruntime session with default settings, on every core ("LABEL network alone",
     # "LABEL network alone, ORT defaults").
     network_rows: bool = True
-    # More network-only rows: label -> callable(model label) giving a callable(arrays) -> flow, for
-    # runtimes flowkit does not import itself (the command adds PyTorch eager with the same weights).
+    # More "network alone" rows: runtime name -> factory(model path) giving a callable(arrays) -> flow,
+    # for runtimes flowkit does not import itself (the command adds PyTorch eager with the same weights).
     networks: dict = field(default_factory=dict)
     # Untimed wait after every call, so that the next starts on idle cores: the threads some calls
     # leave behind keep spinning for a while after they return (onnxruntime's default session, the
@@ -97,7 +96,7 @@ def run(cfg: BenchConfig) -> dict:
     baselines = {name: registry.build(name, threads=cfg.threads, **options.get(name, {})) for name in cfg.baselines}
     baselines_1t = {name: registry.build(name, threads=1, **options.get(name, {})) for name in cfg.baselines}
     gemm, gemm_flops = _yardstick(cfg)
-    networks = _networks(cfg) if cfg.network_rows or cfg.networks else {}
+    networks = _networks(cfg, estimators) if cfg.network_rows or cfg.networks else {}
     rows = []
     for cloud in cfg.clouds:
         args = (cloud.pc_t, cloud.pc_t1)
@@ -174,17 +173,15 @@ def _yardstick(cfg: BenchConfig):
         return None, None
 
 
-def _networks(cfg: BenchConfig) -> dict:
-    """{row label: (model label, callable(arrays) -> flow)} of the network-only rows."""
-    from flowkit.runtime.session import open_session
+def _networks(cfg: BenchConfig, estimators: dict) -> dict:
+    """{row label: (model label, callable(arrays) -> flow)} of the "network alone" rows."""
+    import onnxruntime as ort
 
     out = {}
     for label, path in cfg.models.items():
         if cfg.network_rows:
-            own = open_session(path, num_threads=cfg.threads)
+            own = estimators[label].session  # the session predict runs
             out[f"{label} network alone"] = (label, lambda arrays, s=own: s.run(None, arrays)[0])
-            import onnxruntime as ort
-
             # What a user who loads the file with onnxruntime and no options gets.
             plain = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
             out[f"{label} network alone, ORT defaults"] = (label, lambda arrays, s=plain: s.run(None, arrays)[0])
@@ -194,7 +191,6 @@ def _networks(cfg: BenchConfig) -> dict:
             except Exception as exc:  # a file that runtime cannot take (an int8 copy for PyTorch): one row less
                 _log(cfg, f"[bench] no \"{label} network alone, {name}\" row: {type(exc).__name__}: {exc}")
     return out
-
 
 
 def _stream_files(path):

@@ -5,7 +5,7 @@ by the time this machine takes for a fixed amount of dense float32 arithmetic, m
 same run on the same threads, does not move much. The product runs through onnxruntime (its MatMul
 is the MLAS kernel that also runs the network's convolutions), in a session opened like the
 model's, so the ratio says how far predict is from the arithmetic peak the runtime can reach.
-Building the one-node graph needs the ``onnx`` package (the ``train`` or ``bench`` extra).
+Building the one-node graph needs the ``onnx`` package (the ``train`` extra).
 """
 from __future__ import annotations
 

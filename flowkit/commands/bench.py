@@ -101,8 +101,8 @@ def run(args) -> int:
     from flowkit.data.locations import real_data_dir
     from flowkit.runtime.paths import default_model
 
-    if args.repeats < 1 or args.threads < 1 or args.warmup < 0 or not 0 <= args.settle < 60:
-        raise ValueError("--repeats and --threads must be >= 1, --warmup >= 0 and --settle from 0 to 60 s")
+    if args.repeats < 1 or args.threads < 1 or args.warmup < 0:
+        raise ValueError("--repeats and --threads must be >= 1 and --warmup >= 0")
     baselines = tuple(b for b in args.baselines.split(",") if b)
     for b in baselines:
         if b not in bench.BASELINES:

@@ -101,9 +101,9 @@ class RefineConfig:
     search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
     search_min_cost_m: float = 0.02  # only clusters matching pc_t1 worse than this where they stand are fitted,
     search_min_cost_spacing: float = 0.0  # and worse than this multiple of their own mean point spacing (0: off)
-    search_step_m: float = 0.15      # ICP starts at rest and this far out in 8 horizontal directions,
-    # from rest and from the search_runs - 1 of those offsets that match best: a third run costs
-    # time and gained nothing measurable (docs/runtime.md, "After the network").
+    search_step_m: float = 0.15      # the 8 horizontal start offsets of the search lie this far out
+    # ICP runs from rest and from the search_runs - 1 offsets that match best; a third run costs time
+    # and gained nothing measurable (docs/runtime.md, "After the network").
     search_runs: int = 2
     search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
     search_min_gain_m: float = 0.01  # and at least this much better
@@ -220,8 +220,8 @@ def group_median(values: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
 
 def group_bounds(values: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-group minimum and maximum of each column of ``values`` (n, d): two (k, d) arrays."""
-    lo = np.full((k, values.shape[1]), np.inf)
-    hi = np.full((k, values.shape[1]), -np.inf)
+    lo = np.empty((k, values.shape[1]))
+    hi = np.empty((k, values.shape[1]))
     # One column at a time: ufunc.at on 1-D arrays takes a fast path that 2-D rows do not.
     for c in range(values.shape[1]):
         col = np.full(k, np.inf)

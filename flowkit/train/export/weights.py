@@ -45,7 +45,7 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
     ref_init = {i.name: numpy_helper.to_array(i) for i in ref_proto.graph.initializer}
     proto = onnx.load(str(path))
     file_init = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
-    shipped = _same_slots(ref_proto, proto, ref_init, file_init, path)
+    in_file = _same_slots(ref_proto, proto, ref_init, file_init, path)
 
     out = _student(cfg, meta.members).eval()
     used: set = set()
@@ -63,7 +63,7 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
             raise ValueError(f"{path}: {len(found)} initializers match a {tuple(v.shape)} tensor of the reference "
                              "student (expected one); the file does not come from this flowkit's export")
         used.add(found[0])
-        a = np.array(shipped[found[0]])
+        a = np.array(in_file[found[0]])
         return torch.from_numpy(a.T.copy() if flip else a)
 
     with torch.no_grad():
