@@ -206,3 +206,25 @@ def test_real_clips_road_is_found():
     assert r["road_recall"] >= 0.97, r
     assert r["vertical_flagged"] <= 0.05, r
     assert ground_check(lambda x: ground_mask(x, GroundConfig(pit_depth=0.0)), p)["road_recall"] < 0.9
+
+
+def test_fill_pits_matches_a_nanmedian_reference():
+    from flowkit.runtime.ground import _fill_pits
+
+    rng = np.random.default_rng(3)
+    low = rng.normal(0, 0.2, (60, 70))
+    low[rng.random(low.shape) < 0.4] = np.inf  # unseen cells
+    pits = rng.random(low.shape) < 0.05
+    low[pits] -= rng.uniform(0.3, 2.0, pits.sum())
+    out = _fill_pits(low, 0.5)
+    ref = low.copy()
+    pad = np.pad(low, 1, constant_values=np.inf)
+    for r, c in zip(*np.nonzero(np.isfinite(low))):
+        nb = np.delete(pad[r:r + 3, c:c + 3].reshape(-1), 4)
+        seen = nb[np.isfinite(nb)]
+        if len(seen) >= 3:
+            med = np.median(seen)
+            if low[r, c] < med - 0.5:
+                ref[r, c] = med
+    assert (out != low).sum() > 10  # pits were raised
+    assert np.array_equal(out, ref)

@@ -175,3 +175,13 @@ def test_predict_with_ego_motion_and_invalid_rows_raises_no_numpy_warning():
         assert np.isnan(flow[-1]).all() and not det.valid[-1]
         # The other rows are what the cloud without the invalid row gives.
         assert np.array_equal(det.flow[:-1], clean.flow) and np.array_equal(flow[:-1], clean.flow), row
+
+
+@pytest.mark.parametrize("num_cells", [1000, 1 << 16, 262144, 5_000_000])
+def test_cell_order_is_a_stable_sort(num_cells):
+    from flowkit.runtime.preprocess import _cell_order
+
+    rng = np.random.default_rng(num_cells)
+    cells = rng.integers(0, num_cells, 20000).astype(np.int32)
+    cells[:50] = cells[0]  # one crowded pillar: its rows must stay in input order
+    assert np.array_equal(_cell_order(cells, num_cells), np.argsort(cells, kind="stable"))

@@ -20,7 +20,7 @@ Steps, in the common frame:
    better: ``c1 < (1 - margin) * c0`` and ``c0 - c1 >= min_gain_m``. Other
    clusters get zero object motion.
 
-Needs scipy (the nearest-neighbour search).
+Needs scipy and pykdtree (the clustering and the nearest-neighbour search).
 """
 from __future__ import annotations
 
@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.runtime.geometry import finite64, finite_rows
+from flowkit.runtime.geometry import finite64, finite_rows, row_norm
+from flowkit.runtime.neighbours import PointTree
 
 
 @dataclass(frozen=True)
@@ -91,14 +92,12 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     ``pc_t1`` to match against (ground removed); ``object_flow`` (N, 3): the network's
     motion; ``candidates`` (N,) bool: rows that may be gated (the network saw them).
     """
-    from scipy.spatial import cKDTree
-
-    from flowkit.runtime.refine import LEAFSIZE, clusters, even_stride
+    from flowkit.runtime.refine import clusters, even_stride
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
     candidates = np.asarray(candidates, bool)
     with np.errstate(invalid="ignore"):
-        speed = np.linalg.norm(out, axis=1)
+        speed = row_norm(out)
     out[candidates & (speed <= cfg.min_motion_m)] = 0.0  # NaN rows stay NaN (NaN <= x is False)
     idx = np.flatnonzero(candidates & (speed > cfg.min_motion_m))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
@@ -113,10 +112,10 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     test = even_stride(label, len(count), cfg.max_test_points)
     pt, ft, lt = p[test], flow[test], label[test]
     r = cfg.match_radius_m
-    # Unbalanced, uncompacted, with large leaves: faster to build, and as fast to query for these few points.
-    tree = cKDTree(q, leafsize=LEAFSIZE, balanced_tree=False, compact_nodes=False)
-    d0 = np.minimum(tree.query(pt, distance_upper_bound=r, workers=-1)[0], r)
-    d1 = np.minimum(tree.query(pt + ft, distance_upper_bound=r, workers=-1)[0], r)
+    # On the whole of pc_t1: the tested points (every mover, phantoms included) cover most of it.
+    tree = PointTree(q)
+    d0 = np.minimum(tree.query(pt, r)[0], r)
+    d1 = np.minimum(tree.query(pt + ft, r)[0], r)
     n = np.bincount(lt, minlength=len(count))
     c0 = np.bincount(lt, weights=d0, minlength=len(count)) / n
     c1 = np.bincount(lt, weights=d1, minlength=len(count)) / n

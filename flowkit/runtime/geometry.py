@@ -53,6 +53,18 @@ def finite_rows(xyz: np.ndarray) -> np.ndarray:
     return np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
 
 
+def row_norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean length of each row of ``v`` (N, 3), in ``v``'s float dtype.
+
+    The same values as ``np.linalg.norm(v, axis=1)`` (which sums each row's squares in
+    order, as here), per column instead of by a slow reduction over 3-element rows.
+    """
+    out = v[:, 0] * v[:, 0]
+    out += v[:, 1] * v[:, 1]
+    out += v[:, 2] * v[:, 2]
+    return np.sqrt(out, out=out)
+
+
 def finite64(xyz) -> np.ndarray:
     """The rows of ``xyz`` whose x, y and z are finite, as float64 (filtered before the copy)."""
     xyz = np.asarray(xyz)

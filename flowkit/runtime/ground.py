@@ -124,7 +124,13 @@ def _fill_pits(low: np.ndarray, depth: float) -> np.ndarray:
     maybe = np.flatnonzero((here < top - depth) & (seen.sum(axis=1) >= 3))
     out = low.copy()
     if len(maybe):
-        med = np.nanmedian(np.where(seen[maybe], nb[maybe], np.nan), axis=1)
+        # np.nanmedian along rows of 8 is slow (a Python-level path per row); sorting puts the
+        # unseen (+inf) neighbours last, so the median of the n seen ones is the mean of the
+        # middle pair of the first n, exactly as np.nanmedian computes it.
+        s = np.sort(nb[maybe], axis=1)
+        n = seen[maybe].sum(axis=1)
+        at = np.arange(len(maybe))
+        med = (s[at, (n - 1) // 2] + s[at, n // 2]) / 2
         pit = here[maybe] < med - depth
         out[rows[maybe[pit]], cols[maybe[pit]]] = med[pit]
     return out

@@ -213,9 +213,7 @@ def _voxelize_rows(xyz: np.ndarray, grid: Grid, idx: np.ndarray) -> Voxels:
     np.minimum(ix, grid.nx - 1, out=ix)
     np.minimum(iy, grid.ny - 1, out=iy)
     cells = iy * np.int32(grid.nx) + ix
-    # int32 quicksort is ~5x faster than a stable int64 sort; the order inside a
-    # pillar does not matter (the network only averages over it).
-    order = np.argsort(cells)
+    order = _cell_order(cells, grid.num_cells)
     cells = np.take(cells, order)
     point_index = np.take(idx, order)
     pts = np.take(sel, order, axis=0)
@@ -239,6 +237,20 @@ def _voxelize_rows(xyz: np.ndarray, grid: Grid, idx: np.ndarray) -> Voxels:
     np.subtract(pts, np.repeat(centers, counts, axis=0), out=features[:, 6:9])
     point_pillar = np.repeat(np.arange(len(starts), dtype=np.int64), counts)
     return Voxels(features, offsets, pillar_cells, point_pillar, point_index)
+
+
+def _cell_order(cells: np.ndarray, num_cells: int) -> np.ndarray:
+    """Stable argsort of non-negative int32 ``cells`` below ``num_cells``.
+
+    numpy sorts 16-bit keys stably by radix (linear time) and wider ones by comparison,
+    so the cells are sorted as two 16-bit digits, low digit first; that is about twice as
+    fast as one int32 quicksort. Stable: points keep their input order inside a pillar.
+    """
+    order = np.argsort(cells.astype(np.uint16), kind="stable")
+    if num_cells > 1 << 16:
+        high = (cells >> 16).astype(np.uint16)
+        order = np.take(order, np.argsort(np.take(high, order), kind="stable"))
+    return order
 
 
 def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: bool = True,

@@ -14,7 +14,7 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    predicted motions differ by more than ``max_flow_diff_m`` do not link, so a
    cyclist beside a car stays apart);
 2. each cluster of at least ``min_points`` is registered onto the non-ground
-   points of ``pc_t1`` by trimmed point-to-point ICP (``scipy.spatial.cKDTree``
+   points of ``pc_t1`` by trimmed point-to-point ICP (:class:`flowkit.runtime.neighbours.PointTree`
    for the matches, a Kabsch fit per iteration, all clusters in one query per
    iteration), once from its median predicted motion and once from each multiple
    of it in ``start_scales``: from the network's own start, ICP slides into the
@@ -31,7 +31,7 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    clearly better, moves horizontally, not too fast and not along the length of
    a line-shaped cluster is taken. This is where pedestrians get their motion.
 
-Other points keep the network's flow. Needs scipy (a dependency of the runtime).
+Other points keep the network's flow. Needs scipy and pykdtree (dependencies of the runtime).
 """
 from __future__ import annotations
 
@@ -39,9 +39,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from flowkit.runtime.geometry import finite64, finite_rows
+from flowkit.runtime.geometry import finite64, finite_rows, row_norm
+from flowkit.runtime.neighbours import PointTree
 
-LEAFSIZE = 32  # KD-tree leaves: larger ones answer the many-point queries here faster, with the same answers
 STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
 # The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,
 # and farther matches are clutter), and it fits at most so many rows of a cluster.
@@ -162,10 +162,11 @@ def runtime_option(value, cls, arg: str):
     if not (value is True or isinstance(value, cls)):
         raise TypeError(f"{arg} must be False, True or a flowkit.{cls.__name__}, got {value!r}")
     try:
-        import scipy.spatial  # noqa: F401  (the nearest-neighbour search)
+        import pykdtree.kdtree  # noqa: F401  (the nearest-neighbour search)
+        import scipy.spatial  # noqa: F401  (the clustering)
     except ModuleNotFoundError as exc:
-        raise RuntimeError(f"{arg} needs scipy, which is missing ({exc.name}); "
-                           f"pip install scipy, or use {arg}=False") from None
+        raise RuntimeError(f"{arg} needs scipy and pykdtree; {exc.name} is missing: "
+                           f"pip install scipy pykdtree, or use {arg}=False") from None
     return cls() if value is True else value
 
 
@@ -256,7 +257,7 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     if flow is not None and len(edges):
         per_cell = np.stack([np.bincount(point_cell.reshape(-1), weights=flow[:, k], minlength=len(cells))
                              for k in range(3)], axis=1) / np.bincount(point_cell.reshape(-1), minlength=len(cells))[:, None]
-        edges = edges[np.linalg.norm(per_cell[edges[:, 0]] - per_cell[edges[:, 1]], axis=1) <= max_flow_diff]
+        edges = edges[row_norm(per_cell[edges[:, 0]] - per_cell[edges[:, 1]]) <= max_flow_diff]
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(cells), len(cells)))
     _, cell_label = connected_components(graph, directed=False)
     return cell_label[point_cell.reshape(-1)]
@@ -283,7 +284,7 @@ def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True):
 
 def _trimmed_cost(tree, pts, group, k, cfg):
     """Per-group trimmed mean match distance (misses count as the match radius) and the matches kept."""
-    d, j = tree.query(pts, distance_upper_bound=cfg.match_radius_m)
+    d, j = tree.query(pts, cfg.match_radius_m)
     d = np.minimum(d, cfg.match_radius_m)
     # Rank each point's distance within its group: sort by (group, distance).
     order = np.lexsort((d, group))
@@ -313,7 +314,7 @@ def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True):
     active = np.ones(k, dtype=bool)
     for _ in range(cfg.iterations):
         rows = active[group]
-        r_new, t_new, n = _batched_kabsch(src[rows], tree.data[j[rows]], group[rows], keep[rows].astype(np.float64), k,
+        r_new, t_new, n = _batched_kabsch(src[rows], tree.points[j[rows]], group[rows], keep[rows].astype(np.float64), k,
                                           rotate)
         moved = active & (n >= 3)  # groups with too few matches keep their transform and stop
         step = np.abs(t_new - t).max(axis=1)
@@ -371,13 +372,19 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
     a = np.floor(anchors / size).astype(np.int64)
     lo, hi = a.min(axis=0) - 1, a.max(axis=0) + 1
     span = hi - lo + 1
-    cq = np.floor(q / size)
-    inside = np.all((cq >= lo) & (cq <= hi), axis=1)
-    cq = cq[inside].astype(np.int64) - lo
+    scaled = q / size
+    # floor(v) >= lo exactly when v >= lo, and floor(v) <= hi when v < hi + 1 (integer bounds), so
+    # the box test runs per column on the scaled values and only the rows inside it are floored.
+    inside = np.ones(len(q), dtype=bool)
+    for c in range(3):
+        v = scaled[:, c]
+        inside &= (v >= lo[c]) & (v < hi[c] + 1)
+    rows = np.flatnonzero(inside)
+    cq = np.floor(np.take(scaled, rows, axis=0)).astype(np.int64) - lo
     offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     cells = _unpack(np.unique(_pack(a - lo, span)), span)
     dilated = np.unique(_pack(np.clip((cells[:, None, :] + offsets[None]).reshape(-1, 3), 0, span - 1), span))
-    return q[inside][np.isin(_pack(cq, span), dilated)]
+    return np.take(q, rows[np.isin(_pack(cq, span), dilated)], axis=0)
 
 
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
@@ -401,12 +408,10 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     network's motion; ``candidates`` (N,) bool: rows that may be refined (the
     network saw them). Rows outside the taken clusters are returned unchanged.
     """
-    from scipy.spatial import cKDTree
-
     out = np.array(object_flow, dtype=np.float32, copy=True)
     # Non-finite rows never join a cluster (one inf flow would poison its voxel's mean motion).
     with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) > cfg.min_motion_m))
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) > cfg.min_motion_m))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
     finite = finite_rows(p) & finite_rows(out[idx])
     idx, p = idx[finite], p[finite]
@@ -433,7 +438,7 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     q = _near_any(q, anchors, cfg.max_change_m + cfg.match_radius_m)
     if len(q) < 3:
         return out, 0
-    tree = cKDTree(q, leafsize=LEAFSIZE)
+    tree = PointTree(q)
     fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
     moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
@@ -482,7 +487,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     cfg = replace(cfg, match_radius_m=SEARCH_MATCH_M)
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero(np.asarray(candidates, bool) & (np.linalg.norm(out, axis=1) <= STATIC_M))
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) <= STATIC_M))
     p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
     finite = finite_rows(p)
     idx, p = idx[finite], p[finite]
@@ -500,7 +505,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     q = _near_any(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m)
     if len(q) < 3:
         return out, 0
-    tree = cKDTree(q, leafsize=LEAFSIZE)
+    tree = PointTree(q)
     # Each cluster is fitted on at most SEARCH_FIT_POINTS of its rows; the fit then moves all of them.
     fit = even_stride(g, k, SEARCH_FIT_POINTS)
     cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]
