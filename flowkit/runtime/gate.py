@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowkit.runtime.geometry import finite64, finite_rows, row_norm
+from flowkit.runtime.geometry import finite64, row_norm
 from flowkit.runtime.neighbours import PointTree
 
 
@@ -92,7 +92,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     ``pc_t1`` to match against (ground removed); ``object_flow`` (N, 3): the network's
     motion; ``candidates`` (N,) bool: rows that may be gated (the network saw them).
     """
-    from flowkit.runtime.refine import clusters, even_stride
+    from flowkit.runtime.refine import clusters, even_stride, finite_points
 
     out = np.array(object_flow, dtype=np.float32, copy=True)
     candidates = np.asarray(candidates, bool)
@@ -100,9 +100,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
         speed = row_norm(out)
     out[candidates & (speed <= cfg.min_motion_m)] = 0.0  # NaN rows stay NaN (NaN <= x is False)
     idx = np.flatnonzero(candidates & (speed > cfg.min_motion_m))
-    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    finite = finite_rows(p) & finite_rows(out[idx])
-    idx, p = idx[finite], p[finite]
+    idx, p = finite_points(xyz_t, idx, out)
     q = finite64(xyz_t1)
     if len(idx) == 0 or len(q) == 0:  # nothing to test, or nothing to test against (left as predicted)
         return out, 0

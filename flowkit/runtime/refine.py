@@ -44,9 +44,12 @@ from flowkit.runtime.neighbours import PointTree
 
 STATIC_M = 0.05  # object motion per frame below which a row counts as static (the evaluation's threshold)
 # The search's fixed settings: its matches reach less far than the movers' (a small mover moves little,
-# and farther matches are clutter), and it fits at most so many rows of a cluster.
+# and farther matches are clutter), it fits at most so many rows of a cluster, and it ranks its start
+# offsets on fewer (the ranking only picks ICP's starts; on all the fitted rows it measured the same,
+# docs/runtime.md).
 SEARCH_MATCH_M = 0.5
 SEARCH_FIT_POINTS = 150
+SEARCH_SCAN_POINTS = 30
 # A searched cluster is a line when its horizontal spread across is below this fraction (variance) of
 # its spread along; motions within acos(LINE_COS) of that direction are refused.
 LINE_RATIO = 0.1
@@ -234,6 +237,16 @@ def group_bounds(values: np.ndarray, group: np.ndarray, k: int) -> tuple[np.ndar
     return lo, hi
 
 
+def finite_points(xyz_t, idx: np.ndarray, flow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(idx, points)``: rows ``idx`` of ``xyz_t`` as float64 (n, 3), less the rows whose point (or,
+    with ``flow``, whose row of ``flow``) is not finite."""
+    p = np.take(np.asarray(xyz_t)[:, :3], idx, axis=0).astype(np.float64)
+    finite = finite_rows(p)
+    if flow is not None:
+        finite &= finite_rows(np.take(flow, idx, axis=0))
+    return (idx, p) if finite.all() else (idx[finite], p[finite])
+
+
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
     """Cluster label per point: connected components of occupied voxels (size radius / 2) within ``radius``.
 
@@ -246,11 +259,13 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
 
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    ijk = np.floor(points / (0.5 * radius)).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    span = ijk.max(axis=0) + 1
-    # One integer key per cell: np.unique on it is much faster than on rows.
-    keys, point_cell = np.unique(_pack(ijk, span), return_inverse=True)
+    # Cell indices per column: reductions over the rows of an (N, 3) array are slow.
+    ijk = [col.astype(np.int64) for col in np.floor(points / (0.5 * radius)).T]
+    for col in ijk:
+        col -= col.min()
+    span = np.array([col.max() + 1 for col in ijk])
+    # One integer key per cell (as _pack makes it): np.unique on it is much faster than on rows.
+    keys, point_cell = np.unique((ijk[0] * span[1] + ijk[1]) * span[2] + ijk[2], return_inverse=True)
     cells = _unpack(keys, span)
     centres = (cells + 0.5) * (0.5 * radius)
     edges = cKDTree(centres).query_pairs(radius, output_type="ndarray")
@@ -412,9 +427,7 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     # Non-finite rows never join a cluster (one inf flow would poison its voxel's mean motion).
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) > cfg.min_motion_m))
-    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    finite = finite_rows(p) & finite_rows(out[idx])
-    idx, p = idx[finite], p[finite]
+    idx, p = finite_points(xyz_t, idx, out)
     q = finite64(xyz_t1)
     if len(idx) < cfg.min_points or len(q) < 3:
         return out, 0
@@ -476,8 +489,9 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
     ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
     where it stands (trimmed mean distance) is registered by ICP (translations only unless
-    ``search_rotation``) from rest and from the ``search_runs`` - 1 best-matching of the
-    offsets ``search_step_m`` out in 8 horizontal directions. The best end is taken when it matches
+    ``search_rotation``) from rest and from the ``search_runs`` - 1 best-matching (on
+    ``SEARCH_SCAN_POINTS`` of its rows) of the offsets ``search_step_m`` out in 8 horizontal
+    directions. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
     does not run along a line-shaped cluster (:func:`_along_a_line`). Arguments as for :func:`refine`.
@@ -488,9 +502,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) <= STATIC_M))
-    p = np.asarray(xyz_t)[idx, :3].astype(np.float64)
-    finite = finite_rows(p)
-    idx, p = idx[finite], p[finite]
+    idx, p = finite_points(xyz_t, idx)
     q = finite64(xyz_t1)
     if len(idx) < cfg.search_min_points or len(q) < 3:
         return out, 0
@@ -525,7 +537,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     angle = np.arange(8) * (np.pi / 4)
     offsets = cfg.search_step_m * np.stack([np.cos(angle), np.sin(angle), np.zeros(8)], axis=1)
     # ICP runs from rest and from the best-matching search_runs - 1 of the offsets, all clusters at once.
-    ranked = np.argsort(np.stack([_trimmed_cost(tree, src + o, gf, k, cfg)[0] for o in offsets]), axis=0)
+    scan = even_stride(gf, k, SEARCH_SCAN_POINTS)
+    ranked = np.argsort(np.stack([_trimmed_cost(tree, src[scan] + o, gf[scan], k, cfg)[0] for o in offsets]), axis=0)
     m = cfg.search_runs
     starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
     r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg,
