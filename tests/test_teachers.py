@@ -370,7 +370,11 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     # The steps' settings are part of the label config when they run (not otherwise: older stores stay valid).
     from dataclasses import asdict
 
-    assert teacher.config_dict()["refine_settings"] == asdict(flowkit.RefineConfig())
+    from flowkit.runtime.refine import SEARCH_SCAN_POINTS
+
+    settings = teacher.config_dict()["refine_settings"]
+    assert {k: v for k, v in settings.items() if k != "fixed"} == asdict(flowkit.RefineConfig())
+    assert settings["fixed"]["search_scan_points"] == SEARCH_SCAN_POINTS  # fixed settings count too
     assert "refine_settings" not in ModelTeacher(path=str(model)).config_dict()
     assert "gate_settings" not in teacher.config_dict()
     assert ModelTeacher(path=str(model), static_gate=True).config_dict()["gate_settings"] == asdict(flowkit.GateConfig())

@@ -156,6 +156,15 @@ class RefineConfig:
         return asdict(self)
 
 
+def label_settings() -> dict:
+    """Every setting that shapes the default refinement's output: the :class:`RefineConfig` fields
+    and the module's fixed search settings. Label stores of teachers that run the refinement key
+    their labels on it, so a label made by another version of these steps is made again."""
+    return {**asdict(RefineConfig()), "fixed": {
+        "static_m": STATIC_M, "search_match_m": SEARCH_MATCH_M, "search_fit_points": SEARCH_FIT_POINTS,
+        "search_scan_points": SEARCH_SCAN_POINTS, "line_ratio": LINE_RATIO, "line_cos": LINE_COS}}
+
+
 def runtime_option(value, cls, arg: str):
     """None (off) or the config to use, from a runtime argument such as ``refine`` or
     ``static_gate``: False/None, True (``cls()``, the defaults) or an instance of ``cls``.

@@ -67,11 +67,11 @@ class ModelTeacher:
         """The label config. With the refinement or the gate on, their settings are part of it, so
         labels made by an earlier version of those steps are not reused as if they were current."""
         from flowkit.runtime.gate import GateConfig
-        from flowkit.runtime.refine import RefineConfig
+        from flowkit.runtime.refine import label_settings
 
         out = asdict(self.config)
         if self.config.refine:
-            out["refine_settings"] = asdict(RefineConfig())
+            out["refine_settings"] = label_settings()
         if self.config.static_gate:
             out["gate_settings"] = asdict(GateConfig())
         return out

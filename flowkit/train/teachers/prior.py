@@ -45,9 +45,9 @@ def steps_config_dict(config) -> dict:
     if not out.pop("steps"):
         return out
     from flowkit.runtime.gate import GateConfig
-    from flowkit.runtime.refine import RefineConfig
+    from flowkit.runtime.refine import label_settings
 
-    return {**out, "steps": True, "refine_settings": asdict(RefineConfig()), "gate_settings": asdict(GateConfig()),
+    return {**out, "steps": True, "refine_settings": label_settings(), "gate_settings": asdict(GateConfig()),
             "steps_min_motion_m": STEPS_MIN_MOTION_M}
 
 
