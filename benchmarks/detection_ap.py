@@ -1,0 +1,134 @@
+"""Detection quality of TrackFlow's detector: BEV average precision on the real AV2 detection
+frame and on sim TEST frames, and its time per frame beside nearest neighbour's per pair.
+
+    python benchmarks/detection_ap.py [--sequences 12] [--frames 3] [--range 50] [--min-points 5]
+                                      [--repeats 7]
+
+AP is by centre distance (``flowkit.eval.detection``: thresholds 0.5, 1, 2, 4 m, 101-point
+interpolation, the mean over the thresholds). Ground truth:
+
+- real: ``$FLOWKIT_REAL_CLIPS/av2_detection_frame.npz``, one AV2 sweep with its human-labelled
+  boxes (ego frame). AV2 categories map to TrackFlow labels by meta-class
+  (``flowkit.trackflow.boxes.label_of_class_name``); boxes of categories in no meta-class
+  (signs, bollards, cones) and boxes with fewer than ``--min-points`` points inside are ignored
+  (a detection on them counts neither way);
+- sim: the first ``--frames`` frames of ``--sequences`` sim TEST sequences (seeds nobody tuned
+  on), with the simulator's exact boxes; boxes with fewer than ``--min-points`` points of the
+  frame inside are ignored.
+
+Only boxes and detections whose centre lies within ``--range`` m (x, y) of the sensor count.
+Rows: each TrackFlow label (CAR is AV2's REGULAR_VEHICLE, LARGE_VEHICLE its other vehicles,
+CYCLIST its wheeled VRUs), ``vehicle`` (CAR and LARGE_VEHICLE as one class on both sides) and
+``any object`` (every detection, whatever its label, against every box of the four classes).
+Time: the detector on real pair a's first sweep against nearest neighbour (scipy cKDTree,
+2 workers) on pair a, timed in turns, medians of ``--repeats``.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from flowkit.eval.detection import THRESHOLDS_M, Frame, class_ap
+from flowkit.trackflow.boxes import CAR, CYCLIST, LABEL_NAMES, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes
+
+ROWS = [(LABEL_NAMES[c], [c], [c]) for c in (CAR, LARGE_VEHICLE, PEDESTRIAN, CYCLIST)] + [
+    ("vehicle", [CAR, LARGE_VEHICLE], [CAR, LARGE_VEHICLE]),
+    ("any object", [CAR, LARGE_VEHICLE, PEDESTRIAN, CYCLIST], [CAR, LARGE_VEHICLE, PEDESTRIAN, CYCLIST, UNKNOWN]),
+]
+
+
+def within(boxes: Boxes, max_range: float) -> Boxes:
+    return boxes[np.flatnonzero(np.abs(boxes.params[:, :2]).max(axis=1) <= max_range)] if len(boxes) else boxes
+
+
+def real_frames(detector, max_range: float, min_points: int) -> list[Frame]:
+    from flowkit.data.locations import real_clips_dir
+    from flowkit.trackflow.boxes import label_of_class_name
+
+    path = real_clips_dir() / "av2_detection_frame.npz"
+    if not path.exists():
+        return []
+    d = np.load(path)
+    labels = np.array([label_of_class_name(c) for c in d["box_category"]], np.int64)
+    gt = Boxes.from_params(d["boxes"].astype(np.float64), label=labels)
+    keep = np.abs(gt.params[:, :2]).max(axis=1) <= max_range
+    gt = gt[np.flatnonzero(keep)]
+    ignore = (gt.label == UNKNOWN) | (d["num_interior_pts"][keep] < min_points)
+    return [Frame(within(detector(d["points"][:, :3]), max_range), gt, ignore)]
+
+
+def sim_frames(detector, sequences: int, frames: int, max_range: float, min_points: int) -> list[Frame]:
+    from flowkit.sim import make_sequence, split_seeds
+
+    out = []
+    for seed in split_seeds("test", sequences):
+        for f in make_sequence(seed, frames=frames):
+            gt = within(Boxes.from_sim(f.boxes, f.class_names), max_range)
+            inside = gt.point_box_index(f.points[:, :3]) if len(gt) else np.zeros(0, np.int64)
+            count = np.bincount(inside[inside >= 0], minlength=len(gt))
+            ignore = (gt.label == UNKNOWN) | (count < min_points)
+            out.append(Frame(within(detector(f.points[:, :3]), max_range), gt, ignore))
+    return out
+
+
+def _fmt(x: float) -> str:
+    return "-" if np.isnan(x) else f"{x:.3f}"  # no box of the class to find
+
+
+def table(frames: list[Frame]) -> list[str]:
+    lines = [f"| class | AP | {' | '.join(f'AP@{t:g} m' for t in THRESHOLDS_M)} | boxes | detections |",
+             "| --- | ---: |" + " ---: |" * len(THRESHOLDS_M) + " ---: | ---: |"]
+    for name, labels, pred_labels in ROWS:
+        r = class_ap(frames, name, labels, pred_labels=pred_labels)
+        per = " | ".join(_fmt(r.per_threshold[t]) for t in THRESHOLDS_M)
+        lines.append(f"| {name} | {_fmt(r.ap)} | {per} | {r.num_gt} | {r.num_pred} |")
+    return lines
+
+
+def timing(detector, repeats: int) -> str:
+    from flowkit.bench.timing import round_robin
+    from flowkit.data.locations import labelled_pair
+    from flowkit.eval.methods import build
+
+    if not labelled_pair().exists():
+        return "timing skipped: no real pair a"
+    d = np.load(labelled_pair())
+    nn = build("nn")
+    wall, _ = round_robin({"detector": lambda: detector(d["pc0"]), "nn": lambda: nn(d["pc0"], d["pc1"])},
+                          repeats=repeats)
+    det, ref = wall["detector"].median_ms, wall["nn"].median_ms
+    return (f"time on real pair a ({len(d['pc0'])} points): detector {det:.1f} ms per frame, nearest neighbour "
+            f"{ref:.1f} ms per pair, ratio {det / ref:.2f} (TrackFlow detects both frames of a pair)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sequences", type=int, default=12)
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--range", type=float, default=50.0, dest="max_range")
+    ap.add_argument("--min-points", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args()
+
+    from flowkit.bench.timing import cpu_description
+    from flowkit.trackflow import GeometricDetector
+
+    print(f"CPU: {cpu_description()}")
+    # The real frame is a raw sweep and the sim frames keep their ground: the detector removes it.
+    detector = GeometricDetector()
+    real = real_frames(detector, args.max_range, args.min_points)
+    if real:
+        print(f"\nReal AV2 detection frame (1 sweep, {len(real[0].gt)} boxes within {args.max_range:g} m, "
+              f"{int(real[0].ignore().sum())} ignored): GeometricDetector\n")
+        print("\n".join(table(real)))
+    else:
+        print("\nreal detection frame missing: set FLOWKIT_REAL_CLIPS")
+    sim = sim_frames(detector, args.sequences, args.frames, args.max_range, args.min_points)
+    print(f"\nSim TEST: {len(sim)} frames of {args.sequences} sequences: GeometricDetector\n")
+    print("\n".join(table(sim)))
+    print("\n" + timing(detector, args.repeats))
+
+
+if __name__ == "__main__":
+    main()
