@@ -1,8 +1,11 @@
 """Detection quality of TrackFlow's detector: BEV average precision on the real AV2 detection
 frame and on sim TEST frames, and its time per frame beside nearest neighbour's per pair.
 
-    python benchmarks/detection_ap.py [--sequences 12] [--frames 3] [--range 50] [--min-points 5]
-                                      [--repeats 7]
+    python benchmarks/detection_ap.py [--detector models/detector.onnx ...] [--sequences 12] [--frames 3]
+                                      [--range 50] [--min-points 5] [--repeats 7]
+
+Detectors: the geometric one (``GeometricDetector``, always) and each ``--detector`` ONNX file, a
+learned detector (``flowkit.trackflow.learned.LearnedDetector``, its default ``min_score``).
 
 AP is by centre distance (``flowkit.eval.detection``: thresholds 0.5, 1, 2, 4 m, 101-point
 interpolation, the mean over the thresholds). Ground truth:
@@ -20,12 +23,13 @@ Only boxes and detections whose centre lies within ``--range`` m (x, y) of the s
 Rows: each TrackFlow label (CAR is AV2's REGULAR_VEHICLE, LARGE_VEHICLE its other vehicles,
 CYCLIST its wheeled VRUs), ``vehicle`` (CAR and LARGE_VEHICLE as one class on both sides) and
 ``any object`` (every detection, whatever its label, against every box of the four classes).
-Time: the detector on real pair a's first sweep against nearest neighbour (scipy cKDTree,
-2 workers) on pair a, timed in turns, medians of ``--repeats``.
+Time: each detector on real pair a's first sweep against nearest neighbour (scipy cKDTree,
+2 workers) on pair a, all timed in turns, medians of ``--repeats``.
 """
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
@@ -86,24 +90,28 @@ def table(frames: list[Frame]) -> list[str]:
     return lines
 
 
-def timing(detector, repeats: int) -> str:
+def timing(detectors: dict, repeats: int) -> list[str]:
     from flowkit.bench.timing import round_robin
     from flowkit.data.locations import labelled_pair
     from flowkit.eval.methods import build
 
     if not labelled_pair().exists():
-        return "timing skipped: no real pair a"
+        return ["timing skipped: no real pair a"]
     d = np.load(labelled_pair())
     nn = build("nn")
-    wall, _ = round_robin({"detector": lambda: detector(d["pc0"]), "nn": lambda: nn(d["pc0"], d["pc1"])},
-                          repeats=repeats)
-    det, ref = wall["detector"].median_ms, wall["nn"].median_ms
-    return (f"time on real pair a ({len(d['pc0'])} points): detector {det:.1f} ms per frame, nearest neighbour "
-            f"{ref:.1f} ms per pair, ratio {det / ref:.2f} (TrackFlow detects both frames of a pair)")
+    calls = {name: (lambda det=det: det(d["pc0"])) for name, det in detectors.items()}
+    wall, _ = round_robin({**calls, "nearest neighbour": lambda: nn(d["pc0"], d["pc1"])}, repeats=repeats)
+    ref = wall["nearest neighbour"].median_ms
+    lines = [f"Time on real pair a ({len(d['pc0'])} points; TrackFlow detects both frames of a pair):", "",
+             "| detector | ms per frame | x nearest neighbour per pair |", "| --- | ---: | ---: |"]
+    lines += [f"| {name} | {wall[name].median_ms:.1f} | {wall[name].median_ms / ref:.2f} |" for name in detectors]
+    lines.append(f"| (nearest neighbour, per pair) | {ref:.1f} | 1.00 |")
+    return lines
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--detector", action="append", default=[], help="a learned detector's ONNX file (repeatable)")
     ap.add_argument("--sequences", type=int, default=12)
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--range", type=float, default=50.0, dest="max_range")
@@ -113,21 +121,24 @@ def main() -> None:
 
     from flowkit.bench.timing import cpu_description
     from flowkit.trackflow import GeometricDetector
+    from flowkit.trackflow.learned import LearnedDetector
 
     print(f"CPU: {cpu_description()}")
-    # The real frame is a raw sweep and the sim frames keep their ground: the detector removes it.
-    detector = GeometricDetector()
-    real = real_frames(detector, args.max_range, args.min_points)
-    if real:
-        print(f"\nReal AV2 detection frame (1 sweep, {len(real[0].gt)} boxes within {args.max_range:g} m, "
-              f"{int(real[0].ignore().sum())} ignored): GeometricDetector\n")
-        print("\n".join(table(real)))
-    else:
-        print("\nreal detection frame missing: set FLOWKIT_REAL_CLIPS")
-    sim = sim_frames(detector, args.sequences, args.frames, args.max_range, args.min_points)
-    print(f"\nSim TEST: {len(sim)} frames of {args.sequences} sequences: GeometricDetector\n")
-    print("\n".join(table(sim)))
-    print("\n" + timing(detector, args.repeats))
+    # The real frame is a raw sweep and the sim frames keep their ground: each detector removes it.
+    detectors = {"GeometricDetector": GeometricDetector()}
+    detectors.update({Path(p).name: LearnedDetector(p, num_threads=2) for p in args.detector})
+    for name, detector in detectors.items():
+        real = real_frames(detector, args.max_range, args.min_points)
+        if real:
+            print(f"\nReal AV2 detection frame (1 sweep, {len(real[0].gt)} boxes within {args.max_range:g} m, "
+                  f"{int(real[0].ignore().sum())} ignored): {name}\n")
+            print("\n".join(table(real)))
+        else:
+            print("\nreal detection frame missing: set FLOWKIT_REAL_CLIPS")
+        sim = sim_frames(detector, args.sequences, args.frames, args.max_range, args.min_points)
+        print(f"\nSim TEST: {len(sim)} frames of {args.sequences} sequences: {name}\n")
+        print("\n".join(table(sim)))
+    print("\n" + "\n".join(timing(detectors, args.repeats)))
 
 
 if __name__ == "__main__":

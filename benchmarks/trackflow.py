@@ -1,6 +1,7 @@
 """TrackFlow quality and latency.
 
     python benchmarks/trackflow.py quality [--split test] [--sequences 4 --frames 10 --out results.json]
+                                           [--detector models/detector.onnx]
     python benchmarks/trackflow.py quality --split val --variants --sim-only
     python benchmarks/trackflow.py latency [--runs 7]
 
@@ -99,6 +100,8 @@ def quality(args) -> dict:
         "TrackFlow GT boxes, pairwise": TrackFlow(oracle_boxes).predict,
         "TrackFlow GT boxes, stream": StreamFlows(_oracle, sequences),
     }
+    for path in args.detector:
+        methods.update(_learned_rows(path))
     if args.variants:
         methods.update({
             "TrackFlow geometric, pairwise, metric=giou": TrackFlow(metric="giou").predict,
@@ -125,6 +128,17 @@ def quality(args) -> dict:
     return out if args.sim_only else {**out, **_real_quality(args)}
 
 
+def _learned_rows(path) -> dict:
+    """TrackFlow with a learned detector's ONNX file, with and without the ICP refinement of box
+    motions (off by default for detectors other than the geometric one)."""
+    from flowkit.trackflow.learned import LearnedDetector
+
+    det = LearnedDetector(path, num_threads=2)
+    name = Path(path).name
+    return {f"TrackFlow {name}, pairwise": TrackFlow(det).predict,
+            f"TrackFlow {name}, pairwise, refine=True": TrackFlow(det, refine=True).predict}
+
+
 def _real_quality(args) -> dict:
     out = {}
     real = Path(args.real)
@@ -142,6 +156,8 @@ def _real_quality(args) -> dict:
                 GeometricDetector(remove_ground=False, far_gap=0)).predict,
             "TrackFlow geometric (default)": TrackFlow().predict,
         }
+        for path in args.detector:
+            methods.update(_learned_rows(path))
         reports = [evaluate(fn, pairs, name=name) for name, fn in methods.items()]
         print(f"\n## real pair {real.name}: per-class Dynamic Normalized EPE\n")
         print(comparison_table(reports))
@@ -208,6 +224,8 @@ def main(argv=None) -> int:
     ap.add_argument("--real", default=str(DEFAULT_REAL_PAIR), help="labelled real pair (.npz)")
     ap.add_argument("--out", help="write the numbers as JSON here (atomically)")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--detector", action="append", default=[],
+                    help="quality: add TrackFlow rows with this learned detector's ONNX file (repeatable)")
     ap.add_argument("--real-only", action="store_true", help="quality: only the real pair")
     args = ap.parse_args(argv)
     if args.out and Path(args.out).is_dir():

@@ -53,7 +53,7 @@ def average_precision(frames: list[Frame], labels, threshold: float, *, pred_lab
     AP is NaN when there is no ground truth to find."""
     labels = np.atleast_1d(labels)
     pred_labels = labels if pred_labels is None else np.atleast_1d(pred_labels)
-    scores, hits, frame_of, rows = [], [], [], []
+    scores, frame_of, rows = [], [], []
     num_gt = 0
     for f, fr in enumerate(frames):
         keep = np.isin(fr.pred.label, pred_labels)

@@ -308,9 +308,13 @@ def ground_mask(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> np.ndarr
     xyz = as_points(xyz, "xyz")
     if len(xyz) == 0:
         return np.zeros(0, dtype=bool)
-    height, own = ground_height(xyz, cfg)
+    return mask_from_height(xyz[:, 2], *ground_height(xyz, cfg), cfg)
+
+
+def mask_from_height(z: np.ndarray, height: np.ndarray, own: np.ndarray, cfg: GroundConfig = GroundConfig()) -> np.ndarray:
+    """:func:`ground_mask` from :func:`ground_height`'s ``(height, own)`` of the points with heights ``z``."""
     # Borrowing columns hold an object standing on the road (that is why they
     # were rejected), so only points very close to the road height are ground.
     limit = np.where(own, cfg.max_height, cfg.max_height_borrowed)
     with np.errstate(invalid="ignore"):
-        return np.asarray(xyz[:, 2], dtype=np.float64) - height <= limit
+        return np.asarray(z, dtype=np.float64) - height <= limit

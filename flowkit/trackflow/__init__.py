@@ -23,12 +23,13 @@ from .detection import (
     fit_box_bev,
     size_label,
 )
+from .learned import LearnedDetector
 from .pipeline import TrackFlow
 from .rigid import box_motion, rigid_point_flow
 from .tracking import Tracker, TrackerConfig, giou_matrix
 
 __all__ = [
-    "TrackFlow", "Boxes", "Detector", "GeometricDetector", "GeometricConfig", "OnnxDetector",
+    "TrackFlow", "Boxes", "Detector", "GeometricDetector", "GeometricConfig", "OnnxDetector", "LearnedDetector",
     "PrecomputedDetector", "Tracker", "TrackerConfig", "LABEL_NAMES", "label_of_class_name",
     "box_motion", "rigid_point_flow", "giou_matrix", "fit_box_bev", "size_label",
 ]

@@ -1,0 +1,87 @@
+"""The learned detector's pre- and post-processing (flowkit.trackflow.learned) and its export."""
+import numpy as np
+import pytest
+
+from flowkit.trackflow.boxes import CAR, PEDESTRIAN, Boxes
+from flowkit.trackflow.learned import NUM_FEATURES, BevConfig, bev_input, decode
+
+CFG = BevConfig()
+
+
+def street(seed=0):
+    """A flat road at z = -1.7 m (a roof sensor's frame) with a car-sized block and a person."""
+    rng = np.random.default_rng(seed)
+    road = np.column_stack([rng.uniform(-30, 30, 40000), rng.uniform(-30, 30, 40000), np.full(40000, -1.7)])
+    car = np.column_stack([rng.uniform(8, 12.5, 3000), rng.uniform(2, 4, 3000), rng.uniform(-1.5, -0.2, 3000)])
+    person = np.column_stack([rng.uniform(-5.3, -4.8, 400), rng.uniform(6, 6.5, 400), rng.uniform(-1.6, 0.0, 400)])
+    return np.concatenate([road, car, person])
+
+
+def test_bev_input_uses_heights_above_the_ground_whatever_the_sensor_height():
+    pts = street()
+    x, ground = bev_input(pts, CFG)
+    assert x.shape == (1, NUM_FEATURES, CFG.size, CFG.size) and x.dtype == np.float32
+    assert ground.shape == (CFG.out_size, CFG.out_size)
+    i, j = int((10 + CFG.half_range_m) / CFG.cell_m), int((3 + CFG.half_range_m) / CFG.cell_m)
+    assert x[0, 0, i, j] == 1.0  # the car's cells are occupied
+    assert x[0, 2, i, j] * CFG.max_height_m == pytest.approx(1.5, abs=0.1)  # its top, 1.5 m above the road
+    road_cell = int((-20 + CFG.half_range_m) / CFG.cell_m)
+    assert x[0, 0, road_cell, road_cell] == 0.0  # the road itself is removed
+    raised = pts + [0, 0, 3.0]  # the same street seen from 3 m higher up
+    assert np.array_equal(bev_input(raised, CFG)[0], x)
+    assert np.allclose(ground[i // 2, j // 2], -1.7, atol=0.05)
+
+
+def test_bev_input_of_an_empty_or_all_nan_cloud_is_empty():
+    for pts in (np.zeros((0, 3)), np.full((5, 3), np.nan)):
+        x, _ = bev_input(pts, CFG)
+        assert not x.any()
+
+
+def test_decode_reads_back_the_training_targets():
+    pytest.importorskip("torch")
+    from flowkit.train.detector import targets
+
+    pts = street()
+    _, ground = bev_input(pts, CFG)
+    truth = Boxes.from_params(np.array([[10.25, 3.0, -0.85, 4.5, 2.0, 1.3, 0.3],
+                                        [-5.05, 6.25, -0.8, 0.5, 0.5, 1.6, -1.0]]),
+                              label=np.array([CAR, PEDESTRIAN]))
+    heat, reg, mask = targets(truth, np.array([3000, 400]), ground, CFG)
+    assert mask.sum() == 2 and heat.max() == 1.0
+    peaks = np.where(heat == 1.0, heat, 0.0)  # what the graph's non-maximum suppression leaves
+    out = decode(peaks, reg, ground, CFG, min_score=0.5)
+    order = np.argsort(out.label)[::-1]
+    assert out.label[order].tolist() == [CAR, PEDESTRIAN]
+    assert np.allclose(out.params[order], truth.params, atol=1e-4)
+
+
+def test_targets_skip_boxes_with_too_few_points():
+    pytest.importorskip("torch")
+    from flowkit.train.detector import MIN_POINTS, targets
+
+    truth = Boxes.from_params(np.array([[10.0, 3.0, -0.8, 4.5, 2.0, 1.3, 0.0]]), label=np.array([CAR]))
+    _, _, mask = targets(truth, np.array([MIN_POINTS - 1]), np.zeros((CFG.out_size, CFG.out_size)), CFG)
+    assert mask.sum() == 0
+
+
+def test_an_exported_detector_runs_through_onnx_and_needs_its_metadata(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import onnx
+
+    from flowkit.trackflow.learned import LearnedDetector
+    from flowkit.train.detector import BevDetector, export
+
+    path = tmp_path / "det.onnx"
+    export(BevDetector(width=8), CFG, path, training={"steps": 0})
+    det = LearnedDetector(path, min_score=0.0)
+    assert det.config == CFG
+    boxes = det(street())
+    assert isinstance(boxes, Boxes) and len(boxes) > 0 and np.isfinite(boxes.params).all()
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    bare = tmp_path / "bare.onnx"
+    onnx.save(proto, str(bare))
+    with pytest.raises(ValueError, match="not a flowkit learned detector"):
+        LearnedDetector(bare)
