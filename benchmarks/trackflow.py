@@ -129,14 +129,14 @@ def quality(args) -> dict:
 
 
 def _learned_rows(path) -> dict:
-    """TrackFlow with a learned detector's ONNX file, with and without the ICP refinement of box
-    motions (off by default for detectors other than the geometric one)."""
+    """TrackFlow with a learned detector's ONNX file, with the ICP refinement of box motions (its
+    default for the learned detector) and without."""
     from flowkit.trackflow.learned import LearnedDetector
 
     det = LearnedDetector(path, num_threads=2)
     name = Path(path).name
     return {f"TrackFlow {name}, pairwise": TrackFlow(det).predict,
-            f"TrackFlow {name}, pairwise, refine=True": TrackFlow(det, refine=True).predict}
+            f"TrackFlow {name}, pairwise, refine=False": TrackFlow(det, refine=False).predict}
 
 
 def _real_quality(args) -> dict:

@@ -85,3 +85,32 @@ def test_an_exported_detector_runs_through_onnx_and_needs_its_metadata(tmp_path)
     onnx.save(proto, str(bare))
     with pytest.raises(ValueError, match="not a flowkit learned detector"):
         LearnedDetector(bare)
+
+
+def test_circle_nms_keeps_the_stronger_of_two_close_peaks_of_one_class():
+    from flowkit.trackflow.learned import NMS_RADIUS_M, circle_nms
+
+    r = NMS_RADIUS_M[CAR]
+    xy = np.array([[0.0, 0.0], [0.5 * r, 0.0], [2.0 * r, 0.0], [0.1, 0.0]])
+    score = np.array([0.5, 0.9, 0.8, 0.7])
+    label = np.array([CAR, CAR, CAR, PEDESTRIAN])
+    # The weaker car beside the strongest goes; the far car and the pedestrian (another class) stay.
+    assert circle_nms(xy, score, label).tolist() == [False, True, True, True]
+
+
+def test_the_shipped_detector_finds_the_cars_of_a_sim_test_frame():
+    from flowkit.sim import make_sequence, split_seeds
+    from flowkit.trackflow.learned import LearnedDetector, shipped_detector
+
+    if not shipped_detector().exists():
+        pytest.skip("models/detector.onnx is not in this checkout")
+    frame = make_sequence(split_seeds("test", 1)[0], frames=1)[0]
+    gt = Boxes.from_sim(frame.boxes, frame.class_names)
+    inside = gt.point_box_index(frame.points[:, :3])
+    seen = (gt.label == CAR) & (np.bincount(inside[inside >= 0], minlength=len(gt)) >= 20)
+    seen &= np.abs(gt.params[:, :2]).max(axis=1) <= 40
+    found = LearnedDetector(num_threads=1)(frame.points)
+    cars = found.params[found.label == CAR, :2]
+    assert seen.sum() >= 3 and len(cars)
+    hit = np.linalg.norm(gt.params[seen, None, :2] - cars[None], axis=2).min(axis=1) <= 1.0
+    assert hit.mean() >= 0.7, f"found {hit.sum()} of {seen.sum()} cars"

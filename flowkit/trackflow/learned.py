@@ -11,7 +11,8 @@ inference:
   not raw z, so the sensor's mounting height does not matter (the simulator's and a car's
   lidar differ by a metre);
 - :func:`decode`: peaks of the heat maps (the graph already keeps only local maxima) above
-  ``min_score``, each with its regressed offset, height above the ground, size and heading.
+  ``min_score``, each with its regressed offset, height above the ground, size and heading, less
+  the weaker of two peaks of a class closer than ``NMS_RADIUS_M`` (:func:`circle_nms`).
 
 :class:`LearnedDetector` runs the ONNX file through :class:`OnnxDetector`. The file's metadata
 (``flowkit_detector``, JSON) holds the :class:`BevConfig` it was trained with.
@@ -21,6 +22,7 @@ from __future__ import annotations
 import json
 import threading
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +37,9 @@ NUM_FEATURES = 5
 # and sin/cos of the angle itself would average to nothing between the two.
 NUM_REGRESSION = 8
 METADATA_KEY = "flowkit_detector"
+# Circle suppression (CenterPoint's): a peak closer than this (m) to a stronger one of its class is
+# the same object seen twice; the graph's 3 x 3 maximum only removes neighbouring cells.
+NMS_RADIUS_M = {CAR: 2.0, LARGE_VEHICLE: 3.0, PEDESTRIAN: 0.4, CYCLIST: 0.8}
 
 
 @dataclass(frozen=True)
@@ -142,17 +147,45 @@ def decode(heat: np.ndarray, reg: np.ndarray, ground_map: np.ndarray, cfg: BevCo
     yaw = 0.5 * np.arctan2(r[6], r[7])
     params = np.column_stack([x, y, z, size.T, yaw])
     label = np.asarray(CLASSES, np.int64)[c]
-    return Boxes.from_params(params.reshape(-1, 7), score.astype(np.float32), label)
+    keep = circle_nms(params[:, :2], score, label)
+    return Boxes.from_params(params[keep].reshape(-1, 7), score[keep].astype(np.float32), label[keep])
+
+
+def circle_nms(xy: np.ndarray, score: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Rows to keep: greedily by falling score, each dropping the weaker peaks of its class within
+    ``NMS_RADIUS_M``."""
+    keep = np.zeros(len(score), bool)
+    for lab, radius in NMS_RADIUS_M.items():
+        rows = np.flatnonzero(label == lab)
+        rows = rows[np.argsort(-score[rows], kind="stable")]
+        alive = np.ones(len(rows), bool)
+        for k in range(len(rows)):
+            if not alive[k]:
+                continue
+            keep[rows[k]] = True
+            alive[k + 1:] &= np.linalg.norm(xy[rows[k + 1:]] - xy[rows[k]], axis=1) >= radius
+    return keep
+
+
+def shipped_detector() -> Path:
+    """The shipped detector, ``models/detector.onnx``: the checkout's, else the installed package's."""
+    from flowkit.runtime.paths import CHECKOUT_MODEL, PACKAGED_MODEL
+
+    if CHECKOUT_MODEL is not None and CHECKOUT_MODEL.with_name("detector.onnx").exists():
+        return CHECKOUT_MODEL.with_name("detector.onnx")
+    return PACKAGED_MODEL.with_name("detector.onnx")
 
 
 class LearnedDetector:
-    """TrackFlow's learned detector: ``LearnedDetector("models/detector.onnx")(points) -> Boxes``.
+    """TrackFlow's learned detector: ``LearnedDetector()(points) -> Boxes``.
 
-    ``min_score`` drops weak boxes (TrackFlow prefers recall); ``num_threads`` as for
-    :class:`flowkit.Estimator`.
+    ``path``: an ONNX file made by ``flowkit.train.detector`` (None: :func:`shipped_detector`,
+    whose card is models/detector.md). ``min_score`` drops weak boxes (TrackFlow prefers
+    recall); ``num_threads`` as for :class:`flowkit.Estimator`.
     """
 
-    def __init__(self, path, *, min_score: float = 0.2, num_threads: int | None = None):
+    def __init__(self, path=None, *, min_score: float = 0.2, num_threads: int | None = None):
+        path = shipped_detector() if path is None else path
         from flowkit.runtime.session import custom_metadata
         from flowkit.trackflow.detection import OnnxDetector
 

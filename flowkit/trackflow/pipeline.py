@@ -59,8 +59,9 @@ class TrackFlow:
     refine : bool, optional
         ICP-refine each box motion on the box's points, choosing between the box motion and
         "static" by how well each aligns the points. None: on for the geometric detector, whose
-        boxes follow the visible part of an object; off for other detectors (with exact boxes ICP
-        only adds the sampling noise of two sweeps).
+        boxes follow the visible part of an object, and for the learned one, whose box centres
+        are off by tens of centimetres, differently in each sweep (docs/trackflow.md); off for other detectors
+        (with exact boxes ICP only adds the sampling noise of two sweeps).
     static_margin : float
         Metres of mean alignment gain a motion needs to beat "static" in the refinement.
     static_speed : float
@@ -96,7 +97,9 @@ class TrackFlow:
         if detector is None:
             detector = GeometricDetector()
         if refine is None:
-            refine = isinstance(detector, GeometricDetector)
+            from flowkit.trackflow.learned import LearnedDetector
+
+            refine = isinstance(detector, (GeometricDetector, LearnedDetector))
         if not callable(detector):
             raise TypeError(f"detector must be callable as detector(points) -> Boxes, got {type(detector).__name__}")
         if box_margin < 0 or static_speed < 0:
