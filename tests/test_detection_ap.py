@@ -2,8 +2,10 @@
 import numpy as np
 import pytest
 
-from flowkit.eval.detection import Frame, average_precision, class_ap
-from flowkit.trackflow.boxes import CAR, PEDESTRIAN, Boxes
+pytest.importorskip("filterpy")  # flowkit.trackflow needs the trackflow extra
+
+from flowkit.eval.detection import Frame, average_precision, class_ap  # noqa: E402
+from flowkit.trackflow.boxes import CAR, PEDESTRIAN, Boxes  # noqa: E402
 
 
 def boxes(xy, label, score=None):

@@ -2,8 +2,10 @@
 import numpy as np
 import pytest
 
-from flowkit.trackflow.boxes import CAR, PEDESTRIAN, Boxes
-from flowkit.trackflow.learned import NUM_FEATURES, BevConfig, bev_input, decode
+pytest.importorskip("filterpy")  # flowkit.trackflow needs the trackflow extra
+
+from flowkit.trackflow.boxes import CAR, PEDESTRIAN, Boxes  # noqa: E402
+from flowkit.trackflow.learned import NUM_FEATURES, BevConfig, bev_input, decode  # noqa: E402
 
 CFG = BevConfig()
 
