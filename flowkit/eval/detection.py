@@ -54,13 +54,14 @@ def average_precision(frames: list[Frame], labels, threshold: float, *, pred_lab
     labels = np.atleast_1d(labels)
     pred_labels = labels if pred_labels is None else np.atleast_1d(pred_labels)
     scores, frame_of, rows = [], [], []
-    num_gt = 0
+    ignore = [fr.ignore() for fr in frames]
+    wanted = [np.isin(fr.gt.label, labels) & ~ig for fr, ig in zip(frames, ignore)]
     for f, fr in enumerate(frames):
         keep = np.isin(fr.pred.label, pred_labels)
         rows.append(np.flatnonzero(keep))
         scores.append(np.asarray(fr.pred.score)[keep])
         frame_of.append(np.full(int(keep.sum()), f))
-        num_gt += int((np.isin(fr.gt.label, labels) & ~fr.ignore()).sum())
+    num_gt = int(sum(w.sum() for w in wanted))
     score = np.concatenate(scores) if scores else np.zeros(0)
     frame_of = np.concatenate(frame_of) if frame_of else np.zeros(0, np.int64)
     row = np.concatenate(rows) if rows else np.zeros(0, np.int64)
@@ -69,16 +70,14 @@ def average_precision(frames: list[Frame], labels, threshold: float, *, pred_lab
     counted = np.ones(len(order), bool)
     taken = [np.zeros(len(fr.gt), bool) for fr in frames]
     for rank, i in enumerate(order):
-        fr = frames[frame_of[i]]
-        xy = fr.pred.params[row[i], :2]
-        d = np.linalg.norm(fr.gt.params[:, :2] - xy, axis=1) if len(fr.gt) else np.zeros(0)
-        wanted = np.isin(fr.gt.label, labels) & ~fr.ignore()
-        free = wanted & ~taken[frame_of[i]] & (d <= threshold)
+        f = frame_of[i]
+        fr = frames[f]
+        d = np.linalg.norm(fr.gt.params[:, :2] - fr.pred.params[row[i], :2], axis=1)
+        free = wanted[f] & ~taken[f] & (d <= threshold)
         if free.any():
-            j = np.flatnonzero(free)[np.argmin(d[free])]
-            taken[frame_of[i]][j] = True
+            taken[f][np.flatnonzero(free)[np.argmin(d[free])]] = True
             tp[rank] = True
-        elif (fr.ignore() & (d <= threshold)).any():
+        elif (ignore[f] & (d <= threshold)).any():
             counted[rank] = False
     if num_gt == 0:
         return float("nan"), 0, int(counted.sum())

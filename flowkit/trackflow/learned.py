@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flowkit.runtime.geometry import finite_rows
 from flowkit.runtime.ground import ground_height, mask_from_height
 from flowkit.trackflow.boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, Boxes
 
@@ -96,7 +97,7 @@ def bev_input(points, cfg: BevConfig = BevConfig()) -> tuple[np.ndarray, np.ndar
     median ground height where a cell has none); :func:`decode` adds it to the regressed heights.
     """
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    xyz = xyz[finite_rows(xyz)]
     s, so = cfg.size, cfg.out_size
     feats = np.zeros((NUM_FEATURES, s * s), np.float32)
     ground_map = np.zeros(so * so)
