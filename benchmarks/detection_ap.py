@@ -23,6 +23,10 @@ Only boxes and detections whose centre lies within ``--range`` m (x, y) of the s
 Rows: each TrackFlow label (CAR is AV2's REGULAR_VEHICLE, LARGE_VEHICLE its other vehicles,
 CYCLIST its wheeled VRUs), ``vehicle`` (CAR and LARGE_VEHICLE as one class on both sides) and
 ``any object`` (every detection, whatever its label, against every box of the four classes).
+Coverage: per box that counts, the share of the points inside it that lie inside some detection
+grown as TrackFlow grows its boxes for membership (0.2 m in length and width, 0.1 m in height),
+averaged per class. AP by centre distance forgives a box that is off by half a metre or too
+short; TrackFlow does not, because only the points inside a box move with it.
 Time: each detector on real pair a's first sweep against nearest neighbour (scipy cKDTree,
 2 workers) on pair a, all timed in turns, medians of ``--repeats``.
 """
@@ -46,34 +50,48 @@ def within(boxes: Boxes, max_range: float) -> Boxes:
     return boxes[np.flatnonzero(np.abs(boxes.params[:, :2]).max(axis=1) <= max_range)] if len(boxes) else boxes
 
 
-def real_frames(detector, max_range: float, min_points: int) -> list[Frame]:
+def coverage(dets: Boxes, points: np.ndarray, gt: Boxes, ignore: np.ndarray) -> list[tuple[int, float]]:
+    """``(label, share)`` per counted ground-truth box: the share of its points inside a detection
+    (grown as TrackFlow's membership test grows it)."""
+    xyz = np.asarray(points, np.float64)[:, :3]
+    owner = gt.point_box_index(xyz) if len(gt) else np.full(len(xyz), -1)
+    hit = dets.point_box_index(xyz, margin=0.2, margin_z=0.1) >= 0 if len(dets) else np.zeros(len(xyz), bool)
+    n = np.bincount(owner[owner >= 0], minlength=len(gt))
+    k = np.bincount(owner[(owner >= 0) & hit], minlength=len(gt))
+    return [(int(gt.label[b]), k[b] / n[b]) for b in range(len(gt)) if not ignore[b] and n[b] > 0]
+
+
+def real_frames(detector, max_range: float, min_points: int):
     from flowkit.data.locations import real_clips_dir
     from flowkit.trackflow.boxes import label_of_class_name
 
     path = real_clips_dir() / "av2_detection_frame.npz"
     if not path.exists():
-        return []
+        return [], []
     d = np.load(path)
     labels = np.array([label_of_class_name(c) for c in d["box_category"]], np.int64)
     gt = Boxes.from_params(d["boxes"].astype(np.float64), label=labels)
     keep = np.abs(gt.params[:, :2]).max(axis=1) <= max_range
     gt = gt[np.flatnonzero(keep)]
     ignore = (gt.label == UNKNOWN) | (d["num_interior_pts"][keep] < min_points)
-    return [Frame(within(detector(d["points"][:, :3]), max_range), gt, ignore)]
+    dets = within(detector(d["points"][:, :3]), max_range)
+    return [Frame(dets, gt, ignore)], coverage(dets, d["points"], gt, ignore)
 
 
-def sim_frames(detector, sequences: int, frames: int, max_range: float, min_points: int) -> list[Frame]:
+def sim_frames(detector, sequences: int, frames: int, max_range: float, min_points: int):
     from flowkit.sim import make_sequence, split_seeds
 
-    out = []
+    out, covered = [], []
     for seed in split_seeds("test", sequences):
         for f in make_sequence(seed, frames=frames):
             gt = within(Boxes.from_sim(f.boxes, f.class_names), max_range)
             inside = gt.point_box_index(f.points[:, :3]) if len(gt) else np.zeros(0, np.int64)
             count = np.bincount(inside[inside >= 0], minlength=len(gt))
             ignore = (gt.label == UNKNOWN) | (count < min_points)
-            out.append(Frame(within(detector(f.points[:, :3]), max_range), gt, ignore))
-    return out
+            dets = within(detector(f.points[:, :3]), max_range)
+            out.append(Frame(dets, gt, ignore))
+            covered += coverage(dets, f.points, gt, ignore)
+    return out, covered
 
 
 def _fmt(x: float) -> str:
@@ -88,6 +106,14 @@ def table(frames: list[Frame]) -> list[str]:
         per = " | ".join(_fmt(r.per_threshold[t]) for t in THRESHOLDS_M)
         lines.append(f"| {name} | {_fmt(r.ap)} | {per} | {r.num_gt} | {r.num_pred} |")
     return lines
+
+
+def coverage_line(covered: list[tuple[int, float]]) -> str:
+    parts = []
+    for name, labels, _ in ROWS[:5]:
+        v = [share for lab, share in covered if lab in labels]
+        parts.append(f"{name} {np.mean(v):.2f} ({len(v)})" if v else f"{name} -")
+    return "Coverage, mean share of a box's points inside a detection (boxes): " + ", ".join(parts)
 
 
 def timing(detectors: dict, repeats: int) -> list[str]:
@@ -128,16 +154,18 @@ def main() -> None:
     detectors = {"GeometricDetector": GeometricDetector()}
     detectors.update({Path(p).name: LearnedDetector(p, num_threads=2) for p in args.detector})
     for name, detector in detectors.items():
-        real = real_frames(detector, args.max_range, args.min_points)
+        real, real_cover = real_frames(detector, args.max_range, args.min_points)
         if real:
             print(f"\nReal AV2 detection frame (1 sweep, {len(real[0].gt)} boxes within {args.max_range:g} m, "
                   f"{int(real[0].ignore().sum())} ignored): {name}\n")
             print("\n".join(table(real)))
+            print("\n" + coverage_line(real_cover))
         else:
             print("\nreal detection frame missing: set FLOWKIT_REAL_CLIPS")
-        sim = sim_frames(detector, args.sequences, args.frames, args.max_range, args.min_points)
+        sim, sim_cover = sim_frames(detector, args.sequences, args.frames, args.max_range, args.min_points)
         print(f"\nSim TEST: {len(sim)} frames of {args.sequences} sequences: {name}\n")
         print("\n".join(table(sim)))
+        print("\n" + coverage_line(sim_cover))
     print("\n" + "\n".join(timing(detectors, args.repeats)))
 
 

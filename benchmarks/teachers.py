@@ -286,13 +286,23 @@ def real(args, out):
         t0 = time.perf_counter()
         flow = m.fit(data["pc0"], data["pc1"])
         times.append(time.perf_counter() - t0)
-        rows.append(row(f"NSFP seed {rep}", score(flow), times[-1]))
-        out.setdefault("real_nsfp_stats", []).append(m.stats_)
+        st = m.stats_
+        # The iteration it stopped at, and the one whose weights it kept: a fit stopped by
+        # patience long before its budget ran out had not fitted the movers yet.
+        rows.append(row(f"NSFP seed {rep} ({st['iterations']} iterations, best {st['best_iteration']})",
+                        score(flow), times[-1]))
+        out.setdefault("real_nsfp_stats", []).append(st)
     t0 = time.perf_counter()
     nn = nearest_neighbor_flow(data["pc0"], data["pc1"], remove_ground=False)
     rows.append(row("nearest neighbour", score(nn), time.perf_counter() - t0))
     rows.append(row("zero flow", score(np.zeros_like(data["pc0"]))))
     cpu = [st["cpu_s"] for st in out["real_nsfp_stats"]]
+    if args.real_runs > 1:  # one fit says little: the seed moves the car's score by a factor of ten
+        fits = rows[:args.real_runs]
+        for name, get in (("mean", lambda r: r["mean_dynamic_norm_epe"]),
+                          ("CAR", lambda r: (tuple(r["per_class"]["CAR"]) or (0, float("nan")))[1])):
+            v = np.array([get(r) for r in fits])
+            print(f"NSFP over {len(v)} seeds, {name}: median {np.median(v):.3f}, min {v.min():.3f}, max {v.max():.3f}")
     print_rows(f"Real AV2 pair a ({len(data['pc0'])} + {len(data['pc1'])} points); NSFP median "
                f"{np.median(times):.1f} s wall, {np.median(cpu):.1f} s process CPU over {len(times)} run(s), "
                f"{np.median(times) / rows[-2]['seconds']:.0f}x the nearest-neighbour time", rows)
