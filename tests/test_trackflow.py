@@ -207,6 +207,60 @@ def test_geometric_detector_finds_boxes():
     assert not (np.abs(boxes.center[:, 1] - 20.0) < 1.0).any()
 
 
+def _closeness_fit(xy, angles=45):
+    """The L-shape closeness fit of one cluster, written out plainly (the reference)."""
+    th = np.linspace(0.0, np.pi / 2, angles, endpoint=False)
+    best = None
+    for k, t in enumerate(th):
+        e1, e2 = np.array([np.cos(t), np.sin(t)]), np.array([-np.sin(t), np.cos(t)])
+        c1, c2 = xy @ e1, xy @ e2
+        d1 = np.minimum(c1.max() - c1, c1 - c1.min())
+        d2 = np.minimum(c2.max() - c2, c2 - c2.min())
+        score = (1.0 / np.maximum(np.minimum(d1, d2), 0.01)).sum()
+        if best is None or score > best[0] + 1e-9 * abs(best[0]):
+            l, w = np.ptp(c1), np.ptp(c2)
+            centre = 0.5 * (c1.max() + c1.min()) * e1 + 0.5 * (c2.max() + c2.min()) * e2
+            best = (score, centre, l, w, t)
+    _, centre, l, w, yaw = best
+    if w > l:
+        l, w, yaw = w, l, yaw + np.pi / 2
+    return np.array([centre[0], centre[1], l, w, yaw])
+
+
+def test_batched_box_fits_match_one_cluster_at_a_time():
+    from flowkit.trackflow.detection import fit_box_bev, fit_boxes_bev
+
+    rng = np.random.default_rng(5)
+    clusters = []
+    for n in rng.integers(1, 300, 60):
+        car = box_surface([0, 0, 0, rng.uniform(0.5, 6), rng.uniform(0.5, 2.5), 1.5, rng.uniform(-3, 3)], n, rng)
+        clusters.append(np.round(car[:, :2], 2))  # on a 1 cm grid: ties between headings are common
+    batched = np.stack(fit_boxes_bev(np.concatenate(clusters), [len(c) for c in clusters]), axis=1)
+    one_by_one = np.array([fit_box_bev(c) for c in clusters])
+    np.testing.assert_array_equal(batched, one_by_one)  # bit for bit: the detector's boxes must not change
+    reference = np.array([_closeness_fit(c) for c in clusters])
+    np.testing.assert_allclose(one_by_one, reference, atol=1e-9)
+
+
+def test_3d_split_of_many_clusters_matches_one_at_a_time():
+    rng = np.random.default_rng(6)
+    det = GeometricDetector()
+    # Tall clutter: a tree over a car, two poles, and a scatter that falls apart into many voxel pieces.
+    tree = np.vstack([box_surface([0, 0, 0.8, 4.5, 1.9, 1.6, 0.3], 400, rng),
+                      rng.normal([0, 0, 5.0], [1.5, 1.5, 0.8], (300, 3))])
+    poles = np.vstack([rng.normal([x, 12.0, 3.0], [0.05, 0.05, 1.5], (80, 3)) for x in (-6.0, -5.4)])
+    scatter = rng.uniform([20, -10, 0], [40, 10, 6], (500, 3))
+    pts = np.vstack([tree, poles, scatter])
+    sizes = [len(tree), len(poles), len(scatter)]
+    groups = [np.sort(rng.permutation(np.arange(a, a + n))) for a, n in zip(np.cumsum([0] + sizes[:-1]), sizes)]
+    got = det._split_3d(pts, groups)
+    want = [[idx[sub] for sub in det._groups(pts[idx], True)] for idx in groups]
+    assert [len(g) for g in got] == [len(g) for g in want] and len(want[2]) > 10
+    for g, w in zip(got, want):
+        for a, b in zip(g, w):
+            np.testing.assert_array_equal(a, b)
+
+
 def _tiny_onnx_detector():
     """ONNX graph: points (N, 3) -> per-axis minimum and maximum (1, 3) each."""
     onnx = pytest.importorskip("onnx")

@@ -85,22 +85,52 @@ def fit_box_bev(xy: np.ndarray, angles: int = 45) -> tuple[float, float, float, 
     rectangle edges. Candidate headings span 90 deg (a rectangle repeats
     every 90 deg); the winner's extents give the box, with l >= w.
     """
+    xy = np.asarray(xy, dtype=np.float64)
+    cx, cy, l, w, yaw = fit_boxes_bev(xy, [len(xy)], angles)
+    return float(cx[0]), float(cy[0]), float(l[0]), float(w[0]), float(yaw[0])
+
+
+def fit_boxes_bev(xy: np.ndarray, sizes, angles: int = 45) -> tuple[np.ndarray, ...]:
+    """:func:`fit_box_bev` of many clusters at once: ``xy`` (n, 2) holds them one after another,
+    ``sizes`` their row counts (each >= 1). Returns arrays ``(cx, cy, l, w, yaw)``, one entry per
+    cluster: the same numbers bit for bit (maxima and minima are exact, and each cluster's sum runs
+    over its rows in order either way)."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    ends = np.cumsum(sizes)
+    # Clusters go in chunks of about FIT_CHUNK_ROWS rows: each (rows, angles) temporary then stays
+    # in the CPU's cache, where one pass over every row at once would stream them through memory.
+    cut = np.searchsorted(ends, np.arange(FIT_CHUNK_ROWS, ends[-1] if len(ends) else 0, FIT_CHUNK_ROWS), side="right")
+    bounds = np.unique(np.concatenate([[0], cut, [len(sizes)]]))
     th = np.linspace(0.0, np.pi / 2, angles, endpoint=False)
     e1 = np.stack([np.cos(th), np.sin(th)])           # (2, K)
     e2 = np.stack([-np.sin(th), np.cos(th)])
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        first = ends[a - 1] if a else 0
+        out.append(_fit_chunk(xy[first:ends[b - 1]], sizes[a:b], th, e1, e2))
+    return tuple(np.concatenate(v) for v in zip(*out))
+
+
+FIT_CHUNK_ROWS = 2048
+
+
+def _fit_chunk(xy, sizes, th, e1, e2):
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    group = np.repeat(np.arange(len(sizes)), sizes)
     c1, c2 = xy @ e1, xy @ e2                         # (n, K)
-    d1 = np.minimum(c1.max(0) - c1, c1 - c1.min(0))
-    d2 = np.minimum(c2.max(0) - c2, c2 - c2.min(0))
+    hi1, lo1 = np.maximum.reduceat(c1, starts, axis=0), np.minimum.reduceat(c1, starts, axis=0)
+    hi2, lo2 = np.maximum.reduceat(c2, starts, axis=0), np.minimum.reduceat(c2, starts, axis=0)
+    d1 = np.minimum(hi1[group] - c1, c1 - lo1[group])
+    d2 = np.minimum(hi2[group] - c2, c2 - lo2[group])
     d = np.maximum(np.minimum(d1, d2), 0.01)          # floor: points on an edge do not explode
-    k = int(np.argmax((1.0 / d).sum(axis=0)))
-    a, b = c1[:, k], c2[:, k]
-    l, w = a.max() - a.min(), b.max() - b.min()
-    ca, cb = 0.5 * (a.max() + a.min()), 0.5 * (b.max() + b.min())
-    cx, cy = ca * e1[:, k] + cb * e2[:, k]
+    k = np.argmax(np.add.reduceat(1.0 / d, starts, axis=0), axis=1)
+    rows = np.arange(len(sizes))
+    l, w = hi1[rows, k] - lo1[rows, k], hi2[rows, k] - lo2[rows, k]
+    ca, cb = 0.5 * (hi1[rows, k] + lo1[rows, k]), 0.5 * (hi2[rows, k] + lo2[rows, k])
+    cx, cy = ca * e1[0, k] + cb * e2[0, k], ca * e1[1, k] + cb * e2[1, k]
     yaw = th[k]
-    if w > l:
-        l, w, yaw = w, l, yaw + np.pi / 2
-    return float(cx), float(cy), float(l), float(w), float(yaw)
+    swap = w > l
+    return cx, cy, np.where(swap, w, l), np.where(swap, l, w), np.where(swap, yaw + np.pi / 2, yaw)
 
 
 def size_label(l: float, w: float, h: float) -> int:
@@ -163,6 +193,51 @@ class GeometricDetector:
         bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
         return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
 
+    def _split_3d(self, pts: np.ndarray, groups: list) -> list:
+        """``self._groups(pts[idx], True)`` for every ``idx`` of ``groups`` (as rows of ``pts``), all in
+        one pass: the occupied voxels of every group, their 26-neighbour links within a group, and
+        connected components. The components of a group come in the order ``ndimage.label`` numbers
+        them (by their first voxel in x, y, z order), each with its rows in row order."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        cfg = self.config
+        rows = np.concatenate(groups)
+        owner = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+        ijk = np.floor(pts[rows] / [cfg.cell, cfg.cell, cfg.cell_z]).astype(np.int64)
+        ijk -= ijk.min(axis=0) - 1  # a free cell on each side: a neighbour's key never wraps
+        span = ijk.max(axis=0) + 2
+        # One key per voxel, ordered by group, then x, y, z: a group's voxels in ndimage's scan order.
+        key = ((owner * span[0] + ijk[:, 0]) * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
+        voxels, voxel_of = np.unique(key, return_inverse=True)
+        voxel_of = voxel_of.reshape(-1)
+        steps = [(a * span[1] + b) * span[2] + c for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+        src, dst = [], []
+        for step in steps:
+            if step <= 0:
+                continue  # each pair of neighbours once
+            at = np.minimum(np.searchsorted(voxels, voxels + step), len(voxels) - 1)
+            hit = voxels[at] == voxels + step
+            src.append(np.flatnonzero(hit))
+            dst.append(at[hit])
+        src, dst = np.concatenate(src), np.concatenate(dst)
+        graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(len(voxels), len(voxels)))
+        _, comp = connected_components(graph, directed=False)
+        # Renumber components by their first voxel (voxels are sorted, so by first occurrence).
+        first = np.full(comp.max() + 1, len(voxels))
+        np.minimum.at(first, comp, np.arange(len(voxels)))
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first)] = np.arange(len(first))
+        point_comp = rank[comp[voxel_of]]
+        # Rows sorted by component (components are numbered group by group), row order kept within.
+        order = np.argsort(point_comp, kind="stable")
+        bounds = np.searchsorted(point_comp[order], np.arange(len(first) + 1))
+        comp_owner = owner[order[bounds[:-1]]]
+        out = [[] for _ in groups]
+        for c in range(len(first)):
+            out[comp_owner[c]].append(rows[order[bounds[c]:bounds[c + 1]]])
+        return out
+
     def _join_fragments(self, pts: np.ndarray, groups: list) -> list:
         """Join far clusters separated by small gaps when the union is vehicle-sized.
 
@@ -177,13 +252,19 @@ class GeometricDetector:
         by_label: dict = {}
         for g in groups:
             by_label.setdefault(int(bridged[g[0]]), []).append(g)
+        joined = [np.concatenate(parts) for parts in by_label.values() if len(parts) > 1]
+        small = iter(())
+        if joined:
+            xy = [pts[idx[:: max(1, len(idx) // self.config.max_fit_points)], :2] for idx in joined]
+            _, _, l, w, _ = fit_boxes_bev(np.concatenate([c - c.mean(axis=0) for c in xy]), [len(c) for c in xy],
+                                          self.config.fit_angles)
+            small = iter((l <= 6.5) & (w <= 2.8))
+        unions = iter(joined)
         out = []
         for parts in by_label.values():
             if len(parts) > 1:
-                idx = np.concatenate(parts)
-                xy = pts[idx[:: max(1, len(idx) // self.config.max_fit_points)], :2]
-                _, _, l, w, _ = fit_box_bev(xy - xy.mean(axis=0), self.config.fit_angles)
-                if l <= 6.5 and w <= 2.8:
+                idx = next(unions)
+                if next(small):
                     out.append(idx)
                     continue
             out += parts
@@ -202,39 +283,60 @@ class GeometricDetector:
         pts = xyz[keep]
         if len(pts) < cfg.min_points:
             return Boxes.empty()
-        rows, labs, scores = [], [], []
+        kept, fit_xy = [], []  # per cluster that passes the height rules: (z0, z1, h, points), its fit rows
         rng = np.random.default_rng(0)  # deterministic subsampling
         groups = self._groups(pts, False)
         if cfg.far_gap > 0:
             groups = self._join_fragments(pts, groups)
-        todo = [(idx, False) for idx in groups]
+        # Each cluster's height and extent, all at once (exact: minima and maxima).
+        sizes = np.array([len(g) for g in groups])
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        rows = pts[np.concatenate(groups)]
+        lo, hi = np.minimum.reduceat(rows, starts, axis=0), np.maximum.reduceat(rows, starts, axis=0)
+        # Too big for an object: in BEV a car under a tree or an awning merges with it. Voxel components
+        # split them apart.
+        big = (sizes >= cfg.min_points) & (((hi[:, 2] - lo[:, 2]) > cfg.max_height)
+                                           | ((hi[:, :2] - lo[:, :2]).max(axis=1) > cfg.max_length))
+        parts = iter(self._split_3d(pts, [groups[i] for i in np.flatnonzero(big)]) if big.any() else ())
+        split_of = {int(i): next(parts) for i in np.flatnonzero(big)}
+        todo = [(i, False) for i in range(len(groups))]
         while todo:
             idx, split = todo.pop()
+            if not split:
+                i, idx = idx, groups[idx]
+                if i in split_of:
+                    todo += [(sub, True) for sub in split_of[i]]
+                    continue
             if len(idx) < cfg.min_points:
                 continue
             c = pts[idx]
-            z0, z1 = c[:, 2].min(), c[:, 2].max()
+            if split:
+                z0, z1 = c[:, 2].min(), c[:, 2].max()
+            else:
+                z0, z1 = lo[i, 2], hi[i, 2]
             h = z1 - z0
-            ext = np.ptp(c[:, :2], axis=0)
-            if (h > cfg.max_height or ext.max() > cfg.max_length) and not split:
-                # Too big for an object: in BEV a car under a tree or an
-                # awning merges with it. Voxel components split them apart.
-                todo += [(idx[sub], True) for sub in self._groups(c, True)]
-                continue
             if h < cfg.min_height or h > cfg.max_height:
                 continue
             xy = c[:, :2]
             if len(xy) > cfg.max_fit_points:
                 xy = xy[rng.choice(len(xy), cfg.max_fit_points, replace=False)]
-            mean = xy.mean(axis=0)
-            cx, cy, l, w, yaw = fit_box_bev(xy - mean, cfg.fit_angles)
+            kept.append((z0, z1, h, len(idx)))
+            fit_xy.append(xy)
+        if not kept:
+            return Boxes.empty()
+        # All box fits in one pass; each cluster is centred on its own mean first.
+        means = [xy.mean(axis=0) for xy in fit_xy]
+        fits = fit_boxes_bev(np.concatenate([xy - m for xy, m in zip(fit_xy, means)]), [len(xy) for xy in fit_xy],
+                             cfg.fit_angles)
+        rows, labs, scores = [], [], []
+        for (z0, z1, h, n), mean, cx, cy, l, w, yaw in zip(kept, means, *(v.tolist() for v in fits)):
             if l > cfg.max_length:
                 continue
             # The fit is on a subsample; a small pad keeps every point inside.
             l, w = max(l, 0.1) + 0.02, max(w, 0.1) + 0.02
             rows.append([cx + mean[0], cy + mean[1], 0.5 * (z0 + z1), l, w, h + 0.02, yaw])
             labs.append(size_label(l, w, h))
-            scores.append(min(1.0, len(idx) / 50.0))
+            scores.append(min(1.0, n / 50.0))
         return Boxes.from_params(np.array(rows).reshape(-1, 7), scores, labs)
 
 
