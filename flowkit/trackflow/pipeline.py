@@ -24,9 +24,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, invert_rigid, xyz32
+from flowkit.runtime.neighbours import PointTree
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
@@ -293,7 +293,7 @@ class TrackFlow:
         dst = p1[near >= 0]
         if len(dst) < 8:
             return M
-        tree = cKDTree(dst)
+        tree = PointTree(dst)
         # Each box's points at t (at most 120: plenty for a 4-DoF fit).
         rng = np.random.default_rng(0)
         order = np.argsort(which0, kind="stable")

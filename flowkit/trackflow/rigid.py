@@ -8,9 +8,9 @@ gets ego-only flow.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from flowkit.runtime.geometry import finite_rows, invert_rigid
+from flowkit.runtime.neighbours import PointTree
 
 from .boxes import Boxes
 
@@ -67,19 +67,19 @@ def _move(src: np.ndarray, seg: np.ndarray, M: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", M[seg, :3, :3], src) + M[seg, :3, 3]
 
 
-def alignment_costs(src: np.ndarray, seg: np.ndarray, tree: cKDTree, M: np.ndarray, cap: float = 0.5) -> np.ndarray:
+def alignment_costs(src: np.ndarray, seg: np.ndarray, tree: PointTree, M: np.ndarray, cap: float = 0.5) -> np.ndarray:
     """Per box: mean nearest-neighbour distance of its moved points, each capped at ``cap``.
 
     ``src`` (K, 3) are the points of all boxes, ``seg`` (K,) their box index,
     ``M`` (B, 4, 4) one motion per box.
     """
-    d, _ = tree.query(_move(src, seg, M), distance_upper_bound=cap)
+    d, _ = tree.query(_move(src, seg, M), cap)
     n = len(M)
     count = np.maximum(np.bincount(seg, minlength=n), 1)
     return np.bincount(seg, np.minimum(d, cap), minlength=n) / count
 
 
-def refine_motions(src: np.ndarray, seg: np.ndarray, tree: cKDTree, dst: np.ndarray, M0: np.ndarray, *,
+def refine_motions(src: np.ndarray, seg: np.ndarray, tree: PointTree, dst: np.ndarray, M0: np.ndarray, *,
                    rotate=True, iterations: int = 6, max_dist: float = 0.5, min_points: int = 8):
     """ICP of every box's points at t onto the cloud at t+1, all boxes at once.
 
@@ -102,7 +102,7 @@ def refine_motions(src: np.ndarray, seg: np.ndarray, tree: cKDTree, dst: np.ndar
     radius = max_dist
     for _ in range(iterations):
         moved = _move(src, seg, M)
-        d, j = tree.query(moved, distance_upper_bound=radius)
+        d, j = tree.query(moved, radius)
         hit = np.isfinite(d)
         sg, a, b = seg[hit], moved[hit], dst[j[hit]]
         cnt = np.bincount(sg, minlength=n)
