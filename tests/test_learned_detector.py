@@ -116,3 +116,30 @@ def test_the_shipped_detector_finds_the_cars_of_a_sim_test_frame():
     assert seen.sum() >= 3 and len(cars)
     hit = np.linalg.norm(gt.params[seen, None, :2] - cars[None], axis=2).min(axis=1) <= 1.0
     assert hit.mean() >= 0.7, f"found {hit.sum()} of {seen.sum()} cars"
+
+
+def test_train_detector_command_trains_exports_and_resumes(tmp_path, capsys):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from flowkit.cli import main
+    from flowkit.trackflow.learned import LearnedDetector
+
+    out, model = tmp_path / "work", tmp_path / "det.onnx"
+    argv = ["train-detector", "--out", str(out), "--frames", "2", "--steps", "2", "--batch", "1",
+            "--save-every", "1", "--threads", "1", "--export", str(model)]
+    assert main(argv) == 0
+    assert (out / "frames.npz").exists() and (out / "checkpoint.pt").exists()
+    boxes = LearnedDetector(model, min_score=0.0)(street())
+    assert isinstance(boxes, Boxes) and np.isfinite(boxes.params).all()
+    assert main(argv) == 0  # the same command again resumes from the checkpoint: no step left to run
+    assert "resumed at step 2" in (out / "log.txt").read_text()
+
+
+@pytest.mark.parametrize("bad, message", [(["--steps", "0"], "--steps"), (["--batch", "5", "--frames", "4"], "--batch"),
+                                          (["--lr", "0"], "--lr")])
+def test_train_detector_command_rejects_bad_options_before_any_work(tmp_path, capsys, bad, message):
+    from flowkit.cli import main
+
+    assert main(["train-detector", "--out", str(tmp_path / "w"), *bad]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()

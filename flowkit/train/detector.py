@@ -1,7 +1,6 @@
 """Train TrackFlow's learned BEV detector on the simulator's exact boxes, and export it to ONNX.
 
-    python -m flowkit.train.detector --out work/detector [--frames 800] [--steps 2000]
-                                     [--export models/detector.onnx]
+    flowkit train-detector --out work/detector [--frames 800] [--steps 2000] [--export models/detector.onnx]
 
 Data: street frames of sim TRAIN sequences, both worlds (boxes and procedural meshes), four
 lidar presets and 2-5 trucks or buses per street, each cloud turned by a random heading and, half
@@ -18,7 +17,6 @@ folder resumes from the checkpoint. The pre- and post-processing are
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -229,18 +227,8 @@ def export(net: BevDetector, cfg: BevConfig, path: Path, *, training: dict) -> N
     atomic_write(path, write)
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, type=Path, help="work folder (resumes when it holds a checkpoint)")
-    ap.add_argument("--frames", type=int, default=800)
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--lr", type=float, default=2e-3)
-    ap.add_argument("--save-every", type=int, default=100)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--export", type=Path, help="write the trained detector to this ONNX file")
-    args = ap.parse_args(argv)
-
+def train_from_args(args) -> None:
+    """Train (and export) as ``flowkit train-detector`` asks (its options: :mod:`flowkit.commands.train_detector`)."""
     def log(text):
         print(text, flush=True)
         with open(args.out / "log.txt", "a") as f:
@@ -254,7 +242,3 @@ def main(argv=None) -> None:
                                                 "lr": args.lr, "sensors": list(SENSORS), "styles": ["boxes", "mesh"],
                                                 "min_points": MIN_POINTS, "split": "train"})
         log(f"wrote {args.export}")
-
-
-if __name__ == "__main__":
-    main()
