@@ -133,10 +133,17 @@ def test_train_detector_command_trains_exports_and_resumes(tmp_path, capsys):
     assert isinstance(boxes, Boxes) and np.isfinite(boxes.params).all()
     assert main(argv) == 0  # the same command again resumes from the checkpoint: no step left to run
     assert "resumed at step 2" in (out / "log.txt").read_text()
+    capsys.readouterr()
+    # The folder keeps its 2 frames and its 2-step schedule: other values are refused by name.
+    assert main(["train-detector", "--out", str(out), "--batch", "3", "--steps", "2"]) == 2
+    assert "--batch 3" in capsys.readouterr().err
+    assert main(["train-detector", "--out", str(out), "--frames", "2", "--batch", "1", "--steps", "3"]) == 2
+    assert "--steps 2" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("bad, message", [(["--steps", "0"], "--steps"), (["--batch", "5", "--frames", "4"], "--batch"),
-                                          (["--lr", "0"], "--lr")])
+                                          (["--lr", "0"], "--lr"), (["--lr", "inf"], "--lr"),
+                                          (["--export", "."], "--export")])
 def test_train_detector_command_rejects_bad_options_before_any_work(tmp_path, capsys, bad, message):
     from flowkit.cli import main
 

@@ -252,7 +252,8 @@ def test_3d_split_of_many_clusters_matches_one_at_a_time():
     scatter = rng.uniform([20, -10, 0], [40, 10, 6], (500, 3))
     pts = np.vstack([tree, poles, scatter])
     sizes = [len(tree), len(poles), len(scatter)]
-    groups = [np.sort(rng.permutation(np.arange(a, a + n))) for a, n in zip(np.cumsum([0] + sizes[:-1]), sizes)]
+    # Rows out of order, as the far-fragment join hands them over (a union of several clusters).
+    groups = [rng.permutation(np.arange(a, a + n)) for a, n in zip(np.cumsum([0] + sizes[:-1]), sizes)]
     got = det._split_3d(pts, groups)
     want = [[idx[sub] for sub in det._groups(pts[idx], True)] for idx in groups]
     assert [len(g) for g in got] == [len(g) for g in want] and len(want[2]) > 10

@@ -6,7 +6,10 @@ Needs ``pip install "flowkit[train]"`` (torch).
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
+
+from flowkit.fileutil import check_output_path
 
 NAME = "train-detector"
 HELP = ("Train TrackFlow's learned BEV detector on simulated frames with their exact boxes, "
@@ -45,8 +48,10 @@ def check(args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.batch > args.frames:
         raise ValueError(f"--batch ({args.batch}) must be at most --frames ({args.frames})")
-    if not args.lr > 0:
-        raise ValueError(f"--lr must be > 0, got {args.lr}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
+    check_output_path("--out", str(args.out), directory=True)
+    check_output_path("--export", None if args.export is None else str(args.export), directory=False)
 
 
 def run(args) -> int:

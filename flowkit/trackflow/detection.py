@@ -96,6 +96,9 @@ def fit_boxes_bev(xy: np.ndarray, sizes, angles: int = 45) -> tuple[np.ndarray, 
     cluster: the same numbers bit for bit (maxima and minima are exact, and each cluster's sum runs
     over its rows in order either way)."""
     sizes = np.asarray(sizes, dtype=np.int64)
+    if sizes.ndim != 1 or (sizes < 1).any() or sizes.sum() != len(xy):
+        raise ValueError(f"fit_boxes_bev needs a count >= 1 per cluster that add up to the {len(xy)} rows of xy, "
+                         f"got sizes with shape={sizes.shape} and sum {int(sizes.sum())}")
     ends = np.cumsum(sizes)
     # Clusters go in chunks of about FIT_CHUNK_ROWS rows: each (rows, angles) temporary then stays
     # in the CPU's cache, where one pass over every row at once would stream them through memory.
@@ -207,6 +210,9 @@ class GeometricDetector:
         ijk = np.floor(pts[rows] / [cfg.cell, cfg.cell, cfg.cell_z]).astype(np.int64)
         ijk -= ijk.min(axis=0) - 1  # a free cell on each side: a neighbour's key never wraps
         span = ijk.max(axis=0) + 2
+        if float(len(groups)) * float(np.prod(span.astype(np.float64))) >= 2.0 ** 62:
+            # Keys would not fit in int64 (coordinates far apart in z, say): one group at a time.
+            return [[idx[sub] for sub in self._groups(pts[idx], True)] for idx in groups]
         # One key per voxel, ordered by group, then x, y, z: a group's voxels in ndimage's scan order.
         key = ((owner * span[0] + ijk[:, 0]) * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
         voxels, voxel_of = np.unique(key, return_inverse=True)

@@ -162,6 +162,8 @@ def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_ev
     else:
         data = render_frames(frames, cfg, log=log)
         atomic_write_fileobj(data_path, lambda f: np.savez(f, **data))
+    if len(data["x"]) < batch:  # a resumed folder keeps the frames it was started with
+        raise ValueError(f"--batch {batch} is more than the {len(data['x'])} frames rendered in {work}")
     net = BevDetector()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -169,6 +171,10 @@ def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_ev
     ckpt = work / "checkpoint.pt"
     if ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
+        # The learning-rate schedule spans the run's steps; a checkpoint resumes only the same schedule.
+        if state["sched"].get("total_steps") != steps:
+            raise ValueError(f"{work} holds a run of --steps {state['sched'].get('total_steps')}, not {steps}: "
+                             "resume it with that value, or start a new work folder")
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
