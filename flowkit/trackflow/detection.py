@@ -77,6 +77,10 @@ class GeometricConfig:
     max_fit_points: int = 400    # the fit subsamples bigger clusters (speed)
 
 
+# Box fits run over clusters in chunks of about this many rows (see fit_boxes_bev).
+FIT_CHUNK_ROWS = 2048
+
+
 def fit_box_bev(xy: np.ndarray, angles: int = 45) -> tuple[float, float, float, float, float]:
     """Oriented rectangle around 2D points: (cx, cy, l, w, yaw).
 
@@ -113,8 +117,6 @@ def fit_boxes_bev(xy: np.ndarray, sizes, angles: int = 45) -> tuple[np.ndarray, 
         out.append(_fit_chunk(xy[first:ends[b - 1]], sizes[a:b], th, e1, e2))
     return tuple(np.concatenate(v) for v in zip(*out))
 
-
-FIT_CHUNK_ROWS = 2048
 
 
 def _fit_chunk(xy, sizes, th, e1, e2):
