@@ -431,3 +431,43 @@ def test_group_median_and_bounds_equal_the_per_group_numpy_answers():
     lo, hi = group_bounds(values[:, :2], group, k)
     assert np.array_equal(lo, np.stack([values[group == i, :2].min(axis=0) for i in range(k)]))
     assert np.array_equal(hi, np.stack([values[group == i, :2].max(axis=0) for i in range(k)]))
+
+
+@pytest.mark.parametrize("radius", [0.5, 1.0, 0.3])
+def test_clusters_are_the_components_of_voxels_whose_centres_lie_within_the_radius(radius):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(14)
+    # Clumps and loose points, negative coordinates included: many components of many sizes.
+    centres = rng.uniform(-20, 20, (60, 3))
+    pts = np.concatenate([centres[rng.integers(0, 60, 3000)] + rng.normal(0, 0.4, (3000, 3)),
+                          rng.uniform(-25, 25, (500, 3))])
+    got = clusters(pts, radius)
+    # The same components from a brute-force pair search on the voxel centres (integer voxel units,
+    # so the boundary case of centres exactly two voxels apart is decided without rounding).
+    cell = np.floor(pts / (0.5 * radius)).astype(np.int64)
+    uniq, inv = np.unique(cell, axis=0, return_inverse=True)
+    pairs = cKDTree(uniq.astype(float)).query_pairs(2.0, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(uniq), len(uniq)))
+    want = connected_components(graph, directed=False)[1][inv.reshape(-1)]
+    # Same partition (labels may be numbered differently).
+    assert len(set(got)) == len(set(want)) > 50
+    assert len(set(zip(got, want))) == len(set(got))
+
+
+def test_a_shared_tree_over_the_whole_next_cloud_gives_the_same_refinement():
+    from flowkit.runtime.neighbours import PointTree
+
+    rng = np.random.default_rng(15)
+    xyz_t, xyz_t1, true = scene(rng, np.array([0.9, 0.3, 0.0]))
+    person_t = person(rng, centre=(-6.0, 4.0))
+    xyz_t = np.concatenate([xyz_t, person_t])
+    xyz_t1 = np.concatenate([xyz_t1, person_t + [0.3, 0.0, 0.0]])
+    net = np.concatenate([0.7 * true, np.zeros_like(person_t)]).astype(np.float32)
+    cand = np.ones(len(xyz_t), bool)
+    want, n_want = refine(xyz_t, xyz_t1, net, cand)
+    got, n_got = refine(xyz_t, xyz_t1, net, cand, tree=PointTree(xyz_t1))
+    assert n_got == n_want == 2
+    np.testing.assert_array_equal(got, want)

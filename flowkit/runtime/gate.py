@@ -85,12 +85,14 @@ def gate_config(gate) -> GateConfig | None:
     return runtime_option(gate, GateConfig, "static_gate")
 
 
-def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateConfig()):
+def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateConfig(), *, tree=None):
     """Object motion ``(N, 3)`` float32 with unsupported clusters set to zero, and how many were.
 
     ``xyz_t`` (N, 3): ``pc_t`` in the common frame; ``xyz_t1`` (M, 3): the points of
     ``pc_t1`` to match against (ground removed); ``object_flow`` (N, 3): the network's
-    motion; ``candidates`` (N,) bool: rows that may be gated (the network saw them).
+    motion; ``candidates`` (N,) bool: rows that may be gated (the network saw them); ``tree``: an
+    optional :class:`flowkit.runtime.neighbours.PointTree` over the finite rows of ``xyz_t1``, shared
+    with the refinement.
     """
     from flowkit.runtime.refine import clusters, even_stride, finite_points
 
@@ -101,7 +103,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     out[candidates & (speed <= cfg.min_motion_m)] = 0.0  # NaN rows stay NaN (NaN <= x is False)
     idx = np.flatnonzero(candidates & (speed > cfg.min_motion_m))
     idx, p = finite_points(xyz_t, idx, out)
-    q = finite64(xyz_t1)
+    q = finite64(xyz_t1) if tree is None else tree.points
     if len(idx) == 0 or len(q) == 0:  # nothing to test, or nothing to test against (left as predicted)
         return out, 0
     flow = out[idx].astype(np.float64)
@@ -111,7 +113,7 @@ def static_gate(xyz_t, xyz_t1, object_flow, candidates, cfg: GateConfig = GateCo
     pt, ft, lt = p[test], flow[test], label[test]
     r = cfg.match_radius_m
     # On the whole of pc_t1: the tested points (every mover, phantoms included) cover most of it.
-    tree = PointTree(q)
+    tree = PointTree(q) if tree is None else tree
     d0 = np.minimum(tree.query(pt, r)[0], r)
     d1 = np.minimum(tree.query(pt + ft, r)[0], r)
     n = np.bincount(lt, minlength=len(count))

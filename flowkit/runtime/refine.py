@@ -256,6 +256,12 @@ def finite_points(xyz_t, idx: np.ndarray, flow: np.ndarray | None = None) -> tup
     return (idx, p) if finite.all() else (idx[finite], p[finite])
 
 
+# Voxels of half the radius link when their centres are at most the radius apart: integer offsets with
+# a squared length of at most 4. One half of that stencil (the other half is the same pairs reversed).
+_STENCIL = np.array([o for o in np.ndindex(5, 5, 5) if sum((v - 2) ** 2 for v in o) <= 4
+                     and tuple(v - 2 for v in o) > (0, 0, 0)], dtype=np.int64) - 2
+
+
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
     """Cluster label per point: connected components of occupied voxels (size radius / 2) within ``radius``.
 
@@ -264,27 +270,32 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
 
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    # Cell indices per column: reductions over the rows of an (N, 3) array are slow.
+    # Cell indices per column (reductions over the rows of an (N, 3) array are slow), two cells in
+    # from the edge of their box so that no stencil offset leaves it.
     ijk = [col.astype(np.int64) for col in np.floor(points / (0.5 * radius)).T]
     for col in ijk:
-        col -= col.min()
-    span = np.array([col.max() + 1 for col in ijk])
-    # One integer key per cell (as _pack makes it): np.unique on it is much faster than on rows.
+        col -= col.min() - 2
+    span = np.array([col.max() + 3 for col in ijk])
+    # One integer key per cell (as _pack makes it): np.unique on it is much faster than on rows, and its
+    # sorted keys let each stencil offset find its neighbours by one search of sorted values.
     keys, point_cell = np.unique((ijk[0] * span[1] + ijk[1]) * span[2] + ijk[2], return_inverse=True)
-    cells = _unpack(keys, span)
-    centres = (cells + 0.5) * (0.5 * radius)
-    edges = cKDTree(centres).query_pairs(radius, output_type="ndarray")
+    point_cell = point_cell.reshape(-1)
+    pairs = []
+    for shift in _pack(_STENCIL, span):  # inside the box a shift of the key is a shift of the cell
+        pos = np.searchsorted(keys, keys + shift)
+        hit = np.flatnonzero(keys[np.minimum(pos, len(keys) - 1)] == keys + shift)
+        pairs.append(np.stack([hit, pos[hit]], axis=1))
+    edges = np.concatenate(pairs)
     if flow is not None and len(edges):
-        per_cell = np.stack([np.bincount(point_cell.reshape(-1), weights=flow[:, k], minlength=len(cells))
-                             for k in range(3)], axis=1) / np.bincount(point_cell.reshape(-1), minlength=len(cells))[:, None]
+        count = np.bincount(point_cell, minlength=len(keys))[:, None]
+        per_cell = np.stack([np.bincount(point_cell, weights=flow[:, k], minlength=len(keys)) for k in range(3)], axis=1) / count
         edges = edges[row_norm(per_cell[edges[:, 0]] - per_cell[edges[:, 1]]) <= max_flow_diff]
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(cells), len(cells)))
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(keys), len(keys)))
     _, cell_label = connected_components(graph, directed=False)
-    return cell_label[point_cell.reshape(-1)]
+    return cell_label[point_cell]
 
 
 def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True):
@@ -310,8 +321,9 @@ def _trimmed_cost(tree, pts, group, k, cfg):
     """Per-group trimmed mean match distance (misses count as the match radius) and the matches kept."""
     d, j = tree.query(pts, cfg.match_radius_m)
     d = np.minimum(d, cfg.match_radius_m)
-    # Rank each point's distance within its group: sort by (group, distance).
-    order = np.lexsort((d, group))
+    # Rank each point's distance within its group: sort by (group, distance), as one float key (the
+    # scaled distance lies in [0, 0.5], below the next group's key); several times faster than a lexsort.
+    order = np.argsort(group + d * (0.5 / cfg.match_radius_m))
     size = np.bincount(group, minlength=k)
     first = np.concatenate([[0], np.cumsum(size)[:-1]])
     rank = np.empty(len(d), dtype=np.int64)
@@ -411,33 +423,46 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
     return np.take(q, rows[np.isin(_pack(cq, span), dilated)], axis=0)
 
 
-def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+def _reach_tree(q: np.ndarray, anchors: np.ndarray, size: float, tree: PointTree | None) -> PointTree | None:
+    """The tree to register onto: the caller's ``tree`` over all of ``q`` when it has one (the runtime
+    builds one for all its steps), else a tree over the rows of ``q`` within ``size`` of an anchor
+    (:func:`_near_any`); None when fewer than 3 rows are left."""
+    if tree is None:
+        q = _near_any(q, anchors, size)
+        tree = PointTree(q) if len(q) >= 3 else None
+    return tree
+
+
+def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig(), *, tree: PointTree | None = None):
     """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
 
     The clusters the network moves are fitted first; then, with ``cfg.search``, small clusters
     that it leaves static are searched for motion (:func:`search_static`).
     """
-    out, taken = refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg)
+    out, taken = refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg, tree=tree)
     if cfg.search:
-        out, found = search_static(xyz_t, xyz_t1, out, candidates, cfg)
+        out, found = search_static(xyz_t, xyz_t1, out, candidates, cfg, tree=tree)
         taken += found
     return out, taken
 
 
-def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig(), *,
+                  tree: PointTree | None = None):
     """Object motion ``(N, 3)`` float32 with the network's movers fitted, and how many fits were taken.
 
     ``xyz_t`` (N, 3): ``pc_t`` in the common frame; ``xyz_t1`` (M, 3): the points
     of ``pc_t1`` to register onto (ground removed); ``object_flow`` (N, 3): the
     network's motion; ``candidates`` (N,) bool: rows that may be refined (the
-    network saw them). Rows outside the taken clusters are returned unchanged.
+    network saw them). Rows outside the taken clusters are returned unchanged. ``tree``: a
+    :class:`PointTree` over the finite rows of ``xyz_t1`` (as float64) to match against, when the
+    caller shares one between steps; the matches are then searched in it instead of a tree built here.
     """
     out = np.array(object_flow, dtype=np.float32, copy=True)
     # Non-finite rows never join a cluster (one inf flow would poison its voxel's mean motion).
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) > cfg.min_motion_m))
     idx, p = finite_points(xyz_t, idx, out)
-    q = finite64(xyz_t1)
+    q = finite64(xyz_t1) if tree is None else tree.points
     if len(idx) < cfg.min_points or len(q) < 3:
         return out, 0
     flow = out[idx].astype(np.float64)
@@ -454,13 +479,12 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     order = order[np.argsort(g[order], kind="stable")]
     gs = g[order]
     start = group_median(flow[order], gs, len(big))
-    # One tree over the part of pc_t1 that a cluster can reach from any of its starts.
+    # The caller's tree, or one over the part of pc_t1 that a cluster can reach from any of its starts.
     scales = sorted({0.0, 1.0, 2.0, *cfg.start_scales})
     anchors = np.concatenate([p[order] + s * flow[order] for s in scales])
-    q = _near_any(q, anchors, cfg.max_change_m + cfg.match_radius_m)
-    if len(q) < 3:
+    tree = _reach_tree(q, anchors, cfg.max_change_m + cfg.match_radius_m, tree)
+    if tree is None:
         return out, 0
-    tree = PointTree(q)
     fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
     moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
@@ -491,7 +515,8 @@ def _along_a_line(xy: np.ndarray, group: np.ndarray, k: int, motion_xy: np.ndarr
     return (w[:, 0] < LINE_RATIO * w[:, 1]) & along
 
 
-def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig()):
+def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig(), *,
+                  tree: PointTree | None = None):
     """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
 
     The rows of ``candidates`` whose motion is below ``STATIC_M`` are clustered at
@@ -512,7 +537,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     with np.errstate(invalid="ignore"):
         idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) <= STATIC_M))
     idx, p = finite_points(xyz_t, idx)
-    q = finite64(xyz_t1)
+    q = finite64(xyz_t1) if tree is None else tree.points
     if len(idx) < cfg.search_min_points or len(q) < 3:
         return out, 0
     label = clusters(p, cfg.search_radius_m)
@@ -523,10 +548,9 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     if len(rows) == 0:
         return out, 0
     g, k = (np.cumsum(small) - 1)[label[rows]], int(small.sum())
-    q = _near_any(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m)
-    if len(q) < 3:
+    tree = _reach_tree(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m, tree)
+    if tree is None:
         return out, 0
-    tree = PointTree(q)
     # Each cluster is fitted on at most SEARCH_FIT_POINTS of its rows; the fit then moves all of them.
     fit = even_stride(g, k, SEARCH_FIT_POINTS)
     cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]

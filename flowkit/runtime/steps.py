@@ -8,6 +8,8 @@ from __future__ import annotations
 import time
 
 from flowkit.runtime.gate import static_gate
+from flowkit.runtime.geometry import finite64
+from flowkit.runtime.neighbours import PointTree
 from flowkit.runtime.refine import refine
 
 
@@ -17,12 +19,15 @@ def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timi
     a :class:`RefineConfig` or None). Arguments as for :func:`flowkit.runtime.refine.refine`; each step that runs adds its
     milliseconds to ``timings`` ("gate", "refine"). Returns ``(object_flow, gated, refined)``."""
     gated = refined = 0
+    # One tree over pc_t1 serves every step's matches: building it once is cheaper than cutting out
+    # and indexing the part each step can reach.
+    tree = PointTree(finite64(xyz_t1)) if gate is not None or refine_cfg is not None else None
     if gate is not None:
         t0 = time.perf_counter()
-        object_flow, gated = static_gate(xyz_t, xyz_t1, object_flow, candidates, gate)
+        object_flow, gated = static_gate(xyz_t, xyz_t1, object_flow, candidates, gate, tree=tree)
         timings["gate"] = 1e3 * (time.perf_counter() - t0)
     if refine_cfg is not None:
         t0 = time.perf_counter()
-        object_flow, refined = refine(xyz_t, xyz_t1, object_flow, candidates, refine_cfg)
+        object_flow, refined = refine(xyz_t, xyz_t1, object_flow, candidates, refine_cfg, tree=tree)
         timings["refine"] = 1e3 * (time.perf_counter() - t0)
     return object_flow, gated, refined
