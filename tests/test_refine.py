@@ -169,6 +169,54 @@ def test_search_fits_a_walker_whose_legs_swing():
         np.linalg.norm(out[torso] - walk, axis=1))
 
 
+def ringed_person(rng, centre, rings=np.arange(0.1, 1.8, 0.22), per_ring=40):
+    """A person (0.25 m radius cylinder) as a lidar sees it: points on a few scan rings at fixed
+    heights, at fresh angles in every sweep."""
+    z = np.repeat(rings, per_ring)
+    a = rng.uniform(0, 2 * np.pi, len(z))
+    return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z + rng.normal(0, 0.01, len(z))], 1)
+
+
+def test_search_fits_move_a_cluster_horizontally_only_by_default():
+    """A walker seen on four scan rings whose heights on it drop by 5 cm between the sweeps (its
+    range changed): a free fit follows the rings down, the default fit moves it horizontally."""
+    rng = np.random.default_rng(16)
+    walk = np.array([0.12, 0.0, 0.0])
+    rings = np.array([0.3, 0.75, 1.2, 1.65])
+
+    def near_half(centre, heights):  # the half of the person that faces a sensor at -x
+        p = ringed_person(rng, centre, rings=heights, per_ring=25)
+        return p[p[:, 0] - centre[0] < 0.05]
+
+    ped_t, ped_t1 = near_half((3.0, 4.0), rings), near_half((3.12, 4.0), rings - 0.05)
+    xyz_t, xyz_t1 = np.vstack([ped_t, wall(rng)]), np.vstack([ped_t1, wall(rng)])
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    ped = np.arange(len(ped_t))
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    np.testing.assert_array_equal(out[ped, 2], 0.0)
+    assert np.linalg.norm(np.median(out[ped], axis=0) - walk) < 0.02
+    free, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search_vertical=True))
+    assert taken == 1 and np.median(free[ped, 2]) < -0.03
+
+
+def test_batched_kabsch_without_vertical_motion_keeps_each_centroid_height():
+    rng = np.random.default_rng(17)
+    src = rng.normal(size=(60, 3))
+    group = np.repeat([0, 1], 30)
+    c, s_ = np.cos(0.2), np.sin(0.2)
+    tilt = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])  # a turn about x moves the centroid in z
+    dst = src @ tilt.T + [0.3, 0.1, 0.5]
+    for rotate in (True, False):
+        r, t, _ = _batched_kabsch(src, dst, group, np.ones(60), 2, rotate=rotate, vertical=False)
+        for k in range(2):
+            cs = src[group == k].mean(axis=0)
+            assert abs((r[k] @ cs + t[k])[2] - cs[2]) < 1e-12
+        full = _batched_kabsch(src, dst, group, np.ones(60), 2, rotate=rotate)
+        np.testing.assert_allclose(t[:, :2], full[1][:, :2], atol=1e-12)  # the horizontal part is the free fit's
+        np.testing.assert_allclose(r, full[0], atol=1e-12)
+
+
 def test_search_refuses_a_slide_along_a_line():
     """A rail sampled afresh matches itself shifted along its length: that motion is not observable."""
     rng = np.random.default_rng(8)
@@ -195,7 +243,7 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
 @pytest.mark.parametrize("kw", [dict(min_motion_m=0), dict(cluster_radius_m=float("nan")), dict(trim=0),
                                 dict(trim=1.5), dict(min_points=0), dict(iterations=2.5), dict(max_rotation_deg=-1),
                                 dict(start_scales=()), dict(start_scales=(1.0, -1.0)), dict(start_scales=1.0),
-                                dict(start_margin=1.0), dict(start_margin=-0.1), dict(search=1),
+                                dict(start_margin=1.0), dict(start_margin=-0.1), dict(search=1), dict(search_vertical=1),
                                 dict(search_radius_m=0), dict(search_min_points=0), dict(search_ratio=0),
                                 dict(search_ratio=1.5), dict(search_min_gain_m=-0.01), dict(search_max_motion_m=np.inf),
                                 dict(search_min_cost_spacing=-1), dict(search_rotation=0), dict(search_runs=0),

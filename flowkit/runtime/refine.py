@@ -115,6 +115,10 @@ class RefineConfig:
     # False: the search fits translations only. A walker's swinging legs pull a rigid fit into
     # turning, past max_rotation_deg, and the fit is refused; over one frame a walker barely turns.
     search_rotation: bool = False
+    # False: the search's fits move a cluster horizontally only. Between two sweeps a small cluster's
+    # points lie on the same few scan rings, and a free fit slides up or down between them by a
+    # sizeable part of a walker's motion; over one frame a walker on the ground does not climb.
+    search_vertical: bool = False
 
     def __post_init__(self):
         for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg",
@@ -135,7 +139,7 @@ class RefineConfig:
                 or not all(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0 for v in scales)):
             raise ValueError(f"RefineConfig.start_scales must be a non-empty tuple of finite numbers >= 0, got {scales!r}")
         object.__setattr__(self, "start_scales", tuple(float(v) for v in scales))
-        for name in ("search", "search_rotation"):
+        for name in ("search", "search_rotation", "search_vertical"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"RefineConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.search_min_gain_m, (int, float)) and 0 <= self.search_min_gain_m < np.inf):
@@ -298,15 +302,19 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     return cell_label[point_cell]
 
 
-def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True):
+def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True, vertical: bool = True):
     """Per-group rigid fits ``(R (k, 3, 3), t (k, 3), n (k,))`` of weighted point pairs, in one pass
-    (``rotate=False``: translations only, R = I)."""
+    (``rotate=False``: translations only, R = I; ``vertical=False``: each group's weighted centroid
+    keeps its height, so the fit moves it horizontally only)."""
     n = np.bincount(group, weights=weight, minlength=k)
     safe = np.maximum(n, 1e-12)[:, None]
     cs = np.stack([np.bincount(group, weights=weight * src[:, i], minlength=k) for i in range(3)], 1) / safe
     cd = np.stack([np.bincount(group, weights=weight * dst[:, i], minlength=k) for i in range(3)], 1) / safe
     if not rotate:
-        return np.repeat(np.eye(3)[None], k, axis=0), cd - cs, n
+        t = cd - cs
+        if not vertical:
+            t[:, 2] = 0.0
+        return np.repeat(np.eye(3)[None], k, axis=0), t, n
     a, b = src - cs[group], dst - cd[group]
     h = np.stack([np.bincount(group, weights=weight * a[:, i] * b[:, j], minlength=k)
                   for i in range(3) for j in range(3)], 1).reshape(k, 3, 3)
@@ -314,7 +322,10 @@ def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True):
     d = np.ones((k, 3))
     d[:, 2] = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
     r = np.swapaxes(vt, 1, 2) @ (d[:, :, None] * np.swapaxes(u, 1, 2))
-    return r, cd - np.einsum("kij,kj->ki", r, cs), n
+    t = cd - np.einsum("kij,kj->ki", r, cs)
+    if not vertical:  # the centroid's height after the fit, r cs + t, is set back to cs's
+        t[:, 2] = cs[:, 2] - np.einsum("kj,kj->k", r[:, 2], cs)
+    return r, t, n
 
 
 def _trimmed_cost(tree, pts, group, k, cfg):
@@ -335,7 +346,7 @@ def _trimmed_cost(tree, pts, group, k, cfg):
     return cost, keep, np.minimum(j, tree.n - 1)
 
 
-def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True):
+def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True, vertical: bool = True):
     """Trimmed point-to-point ICP of every group of ``src`` onto ``tree``'s points at once.
 
     ``start`` (k, 3): each group's initial translation. Returns ``(R, t, cost_start, cost_end)``
@@ -351,7 +362,7 @@ def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True):
     for _ in range(cfg.iterations):
         rows = active[group]
         r_new, t_new, n = _batched_kabsch(src[rows], tree.points[j[rows]], group[rows], keep[rows].astype(np.float64), k,
-                                          rotate)
+                                          rotate, vertical)
         moved = active & (n >= 3)  # groups with too few matches keep their transform and stop
         step = np.abs(t_new - t).max(axis=1)
         r[moved], t[moved] = r_new[moved], t_new[moved]
@@ -575,7 +586,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     m = cfg.search_runs
     starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
     r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg,
-                         rotate=cfg.search_rotation)
+                         rotate=cfg.search_rotation, vertical=cfg.search_vertical)
     best, pick = cost.reshape(m, k).argmin(axis=0), np.arange(k)
     r, t, cost = r.reshape(m, k, 3, 3)[best, pick], t.reshape(m, k, 3)[best, pick], cost.reshape(m, k)[best, pick]
     moved = np.einsum("pij,pj->pi", r[g], p[rows]) + t[g] - p[rows]
