@@ -590,3 +590,26 @@ def test_quality_benchmark_runs_on_the_val_split(tmp_path, capsys):
     assert "## sim val split" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         bench.main(["quality", "--out", str(tmp_path)])  # a directory: refused before any work
+
+
+def test_box_refinement_without_vertical_motion_keeps_dz_at_zero():
+    from flowkit.runtime.neighbours import PointTree
+    from flowkit.trackflow.rigid import refine_motions
+
+    rng = np.random.default_rng(3)
+
+    def rings(centre, heights):  # a 0.25 m person on a few scan rings, fresh angles each sweep
+        z = np.repeat(heights, 30)
+        a = rng.uniform(0, 2 * np.pi, len(z))
+        return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z], axis=1)
+
+    heights = np.array([0.3, 0.75, 1.2, 1.65])
+    src = rings((5.0, 2.0), heights)
+    dst = rings((5.12, 2.0), heights - 0.05)  # the rings sit 5 cm lower on it in the next sweep
+    seg = np.zeros(len(src), int)
+    start = np.eye(4)[None]
+    free, ok = refine_motions(src, seg, PointTree(dst), dst, start, rotate=False)
+    flat, ok_flat = refine_motions(src, seg, PointTree(dst), dst, start, rotate=False, vertical=False)
+    assert ok[0] and ok_flat[0]
+    assert free[0, 2, 3] < -0.03  # a free fit follows the rings down
+    assert flat[0, 2, 3] == 0.0 and abs(flat[0, 0, 3] - 0.12) < 0.03

@@ -328,7 +328,10 @@ class TrackFlow:
         def icp(start):
             R, ok = start.copy(), np.zeros(n, bool)
             if need.any():
-                R[need], ok[need] = refine_motions(src[on], sub_seg, tree, dst, start[need], rotate=rotate[need])
+                # The translate-only objects (pedestrians) also move horizontally only, as the
+                # runtime's search fits them (flowkit.runtime.refine, search_vertical).
+                R[need], ok[need] = refine_motions(src[on], sub_seg, tree, dst, start[need], rotate=rotate[need],
+                                                   vertical=rotate[need])
             return R, ok
 
         cands = [(M, ~small)]

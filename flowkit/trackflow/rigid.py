@@ -80,7 +80,7 @@ def alignment_costs(src: np.ndarray, seg: np.ndarray, tree: PointTree, M: np.nda
 
 
 def refine_motions(src: np.ndarray, seg: np.ndarray, tree: PointTree, dst: np.ndarray, M0: np.ndarray, *,
-                   rotate=True, iterations: int = 6, max_dist: float = 0.5, min_points: int = 8):
+                   rotate=True, vertical=True, iterations: int = 6, max_dist: float = 0.5, min_points: int = 8):
     """ICP of every box's points at t onto the cloud at t+1, all boxes at once.
 
     Why: a box fitted to a partial view moves with the visible part of the
@@ -92,6 +92,8 @@ def refine_motions(src: np.ndarray, seg: np.ndarray, tree: PointTree, dst: np.nd
     in closed form (a 2D Kabsch over per-box sums, so one KD-tree query
     serves all boxes). ``rotate`` (bool or (B,) bool): False fits translation
     only, for objects too small for a heading change to be observable.
+    ``vertical`` (bool or (B,) bool): False keeps dz at 0, for small objects whose
+    few scan rings shift in height between sweeps and would pull the fit up or down.
     Returns ``(M, ok)``; ``ok`` is False for boxes that ever had fewer than
     ``min_points`` matches (keep their old motion).
     """
@@ -99,6 +101,7 @@ def refine_motions(src: np.ndarray, seg: np.ndarray, tree: PointTree, dst: np.nd
     M = M0.copy()
     ok_box = np.ones(n, bool)
     rot = np.broadcast_to(np.asarray(rotate, bool), (n,))
+    vert = np.broadcast_to(np.asarray(vertical, bool), (n,))
     radius = max_dist
     for _ in range(iterations):
         moved = _move(src, seg, M)
@@ -117,7 +120,7 @@ def refine_motions(src: np.ndarray, seg: np.ndarray, tree: PointTree, dst: np.nd
         step = np.tile(np.eye(4), (n, 1, 1))
         step[:, 0, 0], step[:, 0, 1], step[:, 1, 0], step[:, 1, 1] = co, -si, si, co
         step[:, :2, 3] = md[:, :2] - np.einsum("nij,nj->ni", step[:, :2, :2], ms[:, :2])
-        step[:, 2, 3] = md[:, 2] - ms[:, 2]
+        step[:, 2, 3] = np.where(vert, md[:, 2] - ms[:, 2], 0.0)
         step[~ok_box] = np.eye(4)
         M = step @ M
         radius = max(0.15, 0.6 * radius)
