@@ -534,7 +534,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
     ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
     where it stands (trimmed mean distance) is registered by ICP (translations only unless
-    ``search_rotation``) from rest and from the ``search_runs`` - 1 best-matching (on
+    ``search_rotation``, horizontal only unless ``search_vertical``) from rest and from the ``search_runs`` - 1 best-matching (on
     ``SEARCH_SCAN_POINTS`` of its rows) of the offsets ``search_step_m`` out in 8 horizontal
     directions. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
