@@ -1,4 +1,5 @@
-"""Small synthetic scenes for the runtime's steps after the network (tests of flowkit.runtime.gate and flowkit.runtime.refine)."""
+"""Small synthetic scenes for the steps after the network (tests of flowkit.runtime.gate and flowkit.runtime.refine)
+and TrackFlow's box refinement."""
 from __future__ import annotations
 
 import numpy as np
@@ -21,3 +22,13 @@ def moved(rng, make_object, motion, make_wall):
     the number of object rows, which come first."""
     o_t, o_t1 = make_object(rng), make_object(rng) + motion
     return np.vstack([o_t, make_wall(rng)]), np.vstack([o_t1, make_wall(rng)]), len(o_t)
+
+
+def ringed_person(rng, centre, rings=np.arange(0.1, 1.8, 0.22), per_ring=40, z_noise=0.01):
+    """A person (0.25 m radius cylinder) as a lidar sees it: points on a few scan rings at fixed
+    heights, at fresh angles in every sweep."""
+    z = np.repeat(rings, per_ring)
+    a = rng.uniform(0, 2 * np.pi, len(z))
+    if z_noise:
+        z = z + rng.normal(0, z_noise, len(z))
+    return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z], 1)

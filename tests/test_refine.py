@@ -4,7 +4,7 @@ import pytest
 
 pytest.importorskip("scipy")
 
-from scenes import box_faces, flat_wall, moved  # noqa: E402
+from scenes import box_faces, flat_wall, moved, ringed_person  # noqa: E402
 
 from flowkit.runtime.refine import RefineConfig, _batched_kabsch, clusters, refine  # noqa: E402
 
@@ -167,14 +167,6 @@ def test_search_fits_a_walker_whose_legs_swing():
     rigid, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search_rotation=True))
     assert taken == 0 or np.median(np.linalg.norm(rigid[torso] - walk, axis=1)) > np.median(
         np.linalg.norm(out[torso] - walk, axis=1))
-
-
-def ringed_person(rng, centre, rings=np.arange(0.1, 1.8, 0.22), per_ring=40):
-    """A person (0.25 m radius cylinder) as a lidar sees it: points on a few scan rings at fixed
-    heights, at fresh angles in every sweep."""
-    z = np.repeat(rings, per_ring)
-    a = rng.uniform(0, 2 * np.pi, len(z))
-    return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z + rng.normal(0, 0.01, len(z))], 1)
 
 
 def test_search_fits_move_a_cluster_horizontally_only_by_default():

@@ -596,16 +596,12 @@ def test_box_refinement_without_vertical_motion_keeps_dz_at_zero():
     from flowkit.runtime.neighbours import PointTree
     from flowkit.trackflow.rigid import refine_motions
 
+    from scenes import ringed_person
+
     rng = np.random.default_rng(3)
-
-    def rings(centre, heights):  # a 0.25 m person on a few scan rings, fresh angles each sweep
-        z = np.repeat(heights, 30)
-        a = rng.uniform(0, 2 * np.pi, len(z))
-        return np.stack([centre[0] + 0.25 * np.cos(a), centre[1] + 0.25 * np.sin(a), z], axis=1)
-
     heights = np.array([0.3, 0.75, 1.2, 1.65])
-    src = rings((5.0, 2.0), heights)
-    dst = rings((5.12, 2.0), heights - 0.05)  # the rings sit 5 cm lower on it in the next sweep
+    src = ringed_person(rng, (5.0, 2.0), heights, per_ring=30, z_noise=0.0)
+    dst = ringed_person(rng, (5.12, 2.0), heights - 0.05, per_ring=30, z_noise=0.0)  # rings 5 cm lower on it
     seg = np.zeros(len(src), int)
     start = np.eye(4)[None]
     free, ok = refine_motions(src, seg, PointTree(dst), dst, start, rotate=False)

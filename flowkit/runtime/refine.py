@@ -434,14 +434,11 @@ def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
     return np.take(q, rows[np.isin(_pack(cq, span), dilated)], axis=0)
 
 
-def _reach_tree(q: np.ndarray, anchors: np.ndarray, size: float, tree: PointTree | None) -> PointTree | None:
-    """The tree to register onto: the caller's ``tree`` over all of ``q`` when it has one (the runtime
-    builds one for all its steps), else a tree over the rows of ``q`` within ``size`` of an anchor
-    (:func:`_near_any`); None when fewer than 3 rows are left."""
-    if tree is None:
-        q = _near_any(q, anchors, size)
-        tree = PointTree(q) if len(q) >= 3 else None
-    return tree
+def _reach_tree(q: np.ndarray, anchors: np.ndarray, size: float) -> PointTree | None:
+    """A tree over the rows of ``q`` within ``size`` of an anchor (:func:`_near_any`), for a caller
+    without a shared tree; None when fewer than 3 rows are left."""
+    q = _near_any(q, anchors, size)
+    return PointTree(q) if len(q) >= 3 else None
 
 
 def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig(), *, tree: PointTree | None = None):
@@ -490,12 +487,12 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     order = order[np.argsort(g[order], kind="stable")]
     gs = g[order]
     start = group_median(flow[order], gs, len(big))
-    # The caller's tree, or one over the part of pc_t1 that a cluster can reach from any of its starts.
-    scales = sorted({0.0, 1.0, 2.0, *cfg.start_scales})
-    anchors = np.concatenate([p[order] + s * flow[order] for s in scales])
-    tree = _reach_tree(q, anchors, cfg.max_change_m + cfg.match_radius_m, tree)
-    if tree is None:
-        return out, 0
+    if tree is None:  # no shared tree: one over the part of pc_t1 a cluster can reach from any of its starts
+        scales = sorted({0.0, 1.0, 2.0, *cfg.start_scales})
+        anchors = np.concatenate([p[order] + s * flow[order] for s in scales])
+        tree = _reach_tree(q, anchors, cfg.max_change_m + cfg.match_radius_m)
+        if tree is None:
+            return out, 0
     fit = order[even_stride(gs, len(big), cfg.max_fit_points)]
     r, t, cost0, cost = fit_clusters(p[fit], g[fit], start, tree, cfg)
     moved = np.einsum("pij,pj->pi", r[gs], p[order]) + t[gs] - p[order]
@@ -559,9 +556,10 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     if len(rows) == 0:
         return out, 0
     g, k = (np.cumsum(small) - 1)[label[rows]], int(small.sum())
-    tree = _reach_tree(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m, tree)
-    if tree is None:
-        return out, 0
+    if tree is None:  # no shared tree: one over the part of pc_t1 these clusters can reach
+        tree = _reach_tree(q, p[rows], cfg.search_max_motion_m + cfg.match_radius_m)
+        if tree is None:
+            return out, 0
     # Each cluster is fitted on at most SEARCH_FIT_POINTS of its rows; the fit then moves all of them.
     fit = even_stride(g, k, SEARCH_FIT_POINTS)
     cost0 = _trimmed_cost(tree, p[rows[fit]], g[fit], k, cfg)[0]
