@@ -357,3 +357,18 @@ def test_committed_fixtures_match_the_exporter(tmp_path):
         outs.append([stream.push(f) for f in frames][1:])
     for want, got in zip(*outs):
         assert np.abs(got - want).max() <= 1e-6
+
+
+def test_two_threads_give_the_flow_of_one(models):
+    # With two threads predict voxelizes the clouds at the same time and builds the steps' tree
+    # while the network runs; the flow must not change, and the stages are still timed.
+    one = flowkit.Estimator(models / "random.onnx", num_threads=1)
+    two = flowkit.Estimator(models / "random.onnx", num_threads=2)
+    assert not one._parallel
+    two._parallel = True  # the overlap even on a one-core machine
+    for seed in (3, 4):
+        pc_t, pc_t1 = _scene(seed=seed), _scene(seed=seed + 1)
+        want, got = one.predict_details(pc_t, pc_t1, ego_motion=T), two.predict_details(pc_t, pc_t1, ego_motion=T)
+        assert np.array_equal(got.flow, want.flow, equal_nan=True)
+        assert (got.gated_clusters, got.refined_clusters) == (want.gated_clusters, want.refined_clusters)
+        assert {"ground", "voxelize", "network", "gate", "refine"} <= set(got.timings_ms)

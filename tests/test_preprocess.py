@@ -185,3 +185,19 @@ def test_cell_order_is_a_stable_sort(num_cells):
     cells = rng.integers(0, num_cells, 20000).astype(np.int32)
     cells[:50] = cells[0]  # one crowded pillar: its rows must stay in input order
     assert np.array_equal(_cell_order(cells, num_cells), np.argsort(cells, kind="stable"))
+
+
+def test_parallel_prepare_pair_gives_the_same_inputs():
+    # The two clouds voxelized on two threads must give exactly the serial arrays.
+    rng = np.random.default_rng(5)
+    ground = np.c_[rng.uniform(-40, 40, (3000, 2)), rng.normal(-1.8, 0.02, 3000)].astype(np.float32)
+    xyz_t = np.concatenate([ground, _cloud(3000, seed=6)])
+    xyz_t1 = np.concatenate([ground[::-1], _cloud(2500, seed=7)])
+    T = yaw_transform(0.05, 1.0, 0.2, 0.0)
+    serial = pp.prepare_pair(xyz_t, xyz_t1, GRID, ego_motion=T, remove_ground=True)
+    parallel = pp.prepare_pair(xyz_t, xyz_t1, GRID, ego_motion=T, remove_ground=True, parallel=True)
+    for name, want in serial.arrays().items():
+        assert np.array_equal(parallel.arrays()[name], want), name
+    for field in ("ground_t", "ground_t1", "in_range_t", "xyz_t", "ego_flow_t"):
+        assert np.array_equal(getattr(parallel, field), getattr(serial, field)), field
+    assert np.array_equal(parallel.t.point_index, serial.t.point_index)

@@ -17,8 +17,9 @@ What ``predict`` does, in order (every stage is a plain function in
 3. remove ground from both clouds (:func:`flowkit.runtime.ground.ground_mask`, on the
    points inside the grid's x, y footprint) when the model metadata says the
    model was trained without ground;
-4. crop to the model's grid and voxelize (vectorized numpy);
-5. run the network on the kept points;
+4. crop to the model's grid and voxelize (vectorized numpy; with two threads, both clouds at once);
+5. run the network on the kept points (with two threads, the next steps' nearest-neighbour tree
+   over ``pc_t1`` is built meanwhile);
 6. zero the motion of every cluster of movers that the next cloud does not
    support (``static_gate``, on by default: :mod:`flowkit.runtime.gate`; needs scipy and pykdtree);
 7. fit each cluster of moving points rigidly onto ``pc_t1`` by ICP, and search
@@ -50,7 +51,8 @@ from flowkit.runtime.gate import gate_config
 from flowkit.runtime.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
 from flowkit.runtime.session import check_graph, check_threads, open_session
-from flowkit.runtime.steps import after_network
+from flowkit.runtime.steps import after_network, tree_over
+from flowkit.runtime.threads import both, two_threads
 
 
 @dataclass
@@ -97,7 +99,9 @@ class Estimator:
         The ONNX file. None (the default) is ``$FLOWKIT_MODEL`` when set, else the shipped model
         (:func:`flowkit.runtime.paths.default_model`).
     num_threads : int, optional
-        onnxruntime intra-op threads, 1 to 1024; None is one per physical core.
+        onnxruntime intra-op threads, 1 to 1024; None is one per physical core. Unless it is 1
+        (or the machine has one core), ``predict`` also overlaps some of its own work on two
+        threads (:mod:`flowkit.runtime.threads`).
     remove_ground : bool, optional
         None follows the model's metadata; True or False overrides it.
     allow_spinning : bool
@@ -155,6 +159,7 @@ class Estimator:
             )
         self.remove_ground = self.meta.ground_removed if remove_ground is None else bool(remove_ground)
         self.num_threads = num_threads
+        self._parallel = two_threads(num_threads)  # overlap work on two cores (flowkit.runtime.threads)
         check_graph(lambda xyz: self.session.run(None, pp.prepare_pair(xyz, xyz, self.grid, remove_ground=False)
                                                  .arrays())[0], self.grid, self.path)
 
@@ -217,9 +222,17 @@ class Estimator:
             )
         object_flow = np.zeros_like(xyz_t)
 
+        # The steps after the network test against and register onto what the network saw of pc_t1
+        # (they drop non-finite rows themselves).
+        seen_t1 = xyz_t1[~pair.ground_t1]
+        steps = bool(pair.t.num_points) and (self.gate is not None or self.refine is not None)
+        # On two cores the steps' tree is built while the network runs; otherwise the steps build it.
+        prebuild = steps and self._parallel
+        tree = None
         t0 = time.perf_counter()
         if pair.t.num_points:
-            out = self.session.run(None, pair.arrays())[0]
+            tree, out = both(lambda: tree_over(seen_t1) if prebuild else None,
+                             lambda: self.session.run(None, pair.arrays())[0], prebuild)
             # Row scatter through a 12-byte void view: one 1-D copy instead of a strided 2-D one (~2x faster).
             object_flow.view("V12").reshape(-1)[pair.t.point_index] = out.view("V12").reshape(-1)
         timings["network"] = 1e3 * (time.perf_counter() - t0)
@@ -227,11 +240,9 @@ class Estimator:
         predicted = np.zeros(n, bool)
         predicted[pair.t.point_index] = True
         refined = gated = 0
-        if pair.t.num_points:
-            # Both steps test against and register onto what the network saw of pc_t1 (they drop
-            # non-finite rows themselves).
-            object_flow, gated, refined = after_network(pair.xyz_t, xyz_t1[~pair.ground_t1], object_flow, predicted,
-                                                        self.gate, self.refine, timings)
+        if steps:
+            object_flow, gated, refined = after_network(pair.xyz_t, seen_t1, object_flow, predicted,
+                                                        self.gate, self.refine, timings, tree=tree)
 
         t0 = time.perf_counter()
         if T is not None:
@@ -265,7 +276,7 @@ class Estimator:
         # The original pc_t (not its float32 copy) with an ego motion: the ego flow is computed in
         # float64 from it.
         return pp.prepare_pair(pts_t if T is not None else xyz_t, xyz_t1, self.grid, ego_motion=T,
-                               remove_ground=self.remove_ground, timings=timings)
+                               remove_ground=self.remove_ground, timings=timings, parallel=self._parallel)
 
     @staticmethod
     def _ego_motion(ego_motion, xyz_t, xyz_t1):

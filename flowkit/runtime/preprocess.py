@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from flowkit.runtime.geometry import rigid_flow, xyz32
+from flowkit.runtime.threads import both
 
 # Order of the 9 per-point feature columns (recorded in the model metadata).
 FEATURE_LAYOUT = (
@@ -254,7 +255,7 @@ def _cell_order(cells: np.ndarray, num_cells: int) -> np.ndarray:
 
 
 def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: bool = True,
-                 timings: dict | None = None) -> PairInputs:
+                 timings: dict | None = None, parallel: bool = False) -> PairInputs:
     """Network inputs for one pair of clouds.
 
     ``xyz_t`` / ``xyz_t1``: (N, >=3) / (M, >=3) numeric arrays (validated by
@@ -264,7 +265,9 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     ``ego_motion`` the ego flow is computed in float64 from it. Network output
     row i belongs to input row ``result.t.point_index[i]`` of ``xyz_t``; rows
     that are ground, out of range or non-finite get no prediction.
-    ``timings``, when given, receives milliseconds per stage.
+    ``timings``, when given, receives milliseconds per stage. ``parallel``: voxelize the
+    two clouds at the same time, ``pc_t`` on a helper thread
+    (:mod:`flowkit.runtime.threads`); the result is the same either way.
     """
     from flowkit.runtime.ground import ground_mask  # local: ground.py is replaced independently
 
@@ -277,14 +280,18 @@ def prepare_pair(xyz_t, xyz_t1, grid: Grid, *, ego_motion=None, remove_ground: b
     xyz_t1 = xyz32(np.asarray(xyz_t1))
     clock.lap("compensate")
     if remove_ground:
+        # Serial even with ``parallel``: the ground filter's scatter steps hold the GIL, and two
+        # threads of it were no faster than one.
         ground_t = ground_in_footprint(xyz_t, grid, ground_mask)
         ground_t1 = ground_in_footprint(xyz_t1, grid, ground_mask)
     else:
         ground_t, ground_t1 = np.zeros(len(xyz_t), bool), np.zeros(len(xyz_t1), bool)
     clock.lap("ground")
     in_range_t = in_range(xyz_t, grid)
-    vox_t = _voxelize_rows(xyz_t, grid, np.flatnonzero(in_range_t & ~ground_t))
-    vox_t1 = voxelize(xyz_t1, grid, ~ground_t1)
+    rows_t = np.flatnonzero(in_range_t & ~ground_t)
+    rows_t1 = np.flatnonzero(in_range(xyz_t1, grid) & ~ground_t1)
+    vox_t, vox_t1 = both(lambda: _voxelize_rows(xyz_t, grid, rows_t),
+                         lambda: _voxelize_rows(xyz_t1, grid, rows_t1), parallel)
     clock.lap("voxelize")
     return PairInputs(vox_t, vox_t1, grid, xyz_t, ground_t, ground_t1, in_range_t, ego_flow_t)
 

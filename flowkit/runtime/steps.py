@@ -13,19 +13,26 @@ from flowkit.runtime.neighbours import PointTree
 from flowkit.runtime.refine import refine
 
 
-def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timings: dict):
+def tree_over(xyz_t1) -> PointTree:
+    """The nearest-neighbour tree every step matches against: ``xyz_t1``'s finite rows."""
+    return PointTree(finite64(xyz_t1))
+
+
+def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timings: dict, *, tree=None):
     """The runtime's steps after the network, in order: the static gate (``gate``, a
     :class:`flowkit.runtime.gate.GateConfig` or None: off), then the refinement and search (``refine_cfg``,
     a :class:`RefineConfig` or None). Arguments as for :func:`flowkit.runtime.refine.refine`; each step that runs adds its
-    milliseconds to ``timings`` ("gate", "refine"; the first step that runs also counts the building of
-    the nearest-neighbour tree both share). Returns ``(object_flow, gated, refined)``."""
+    milliseconds to ``timings`` ("gate", "refine"). ``tree``: :func:`tree_over` of ``xyz_t1``, when the caller
+    built it already (the estimator does, while the network runs); otherwise it is built here and the
+    first step that runs counts its time. Returns ``(object_flow, gated, refined)``."""
     gated = refined = 0
     if gate is None and refine_cfg is None:
         return object_flow, gated, refined
     t0 = time.perf_counter()
     # One tree over pc_t1 serves every step's matches: building it once is cheaper than cutting out
     # and indexing the part each step can reach.
-    tree = PointTree(finite64(xyz_t1))
+    if tree is None:
+        tree = tree_over(xyz_t1)
     if gate is not None:
         object_flow, gated = static_gate(xyz_t, xyz_t1, object_flow, candidates, gate, tree=tree)
         timings["gate"] = 1e3 * (time.perf_counter() - t0)

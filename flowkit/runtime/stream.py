@@ -42,7 +42,8 @@ from flowkit.runtime.gate import gate_config
 from flowkit.runtime.geometry import as_points, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
 from flowkit.runtime.session import check_graph, check_threads, custom_metadata, open_session
-from flowkit.runtime.steps import after_network
+from flowkit.runtime.steps import after_network, tree_over
+from flowkit.runtime.threads import both, two_threads
 
 STREAM_KEY = "flowkit.stream"  # the metadata key (a name in the file format, not a module path)
 
@@ -131,7 +132,9 @@ class FlowStream:
     encoder, decoder : str or Path, optional
         The two streaming graphs, named directly (instead of, or to override, ``model``'s).
     num_threads : int, optional
-        onnxruntime intra-op threads per session, 1 to 1024; None is onnxruntime's default.
+        onnxruntime intra-op threads per session, 1 to 1024; None is onnxruntime's default. Unless
+        it is 1 (or the machine has one core), the steps' nearest-neighbour tree is built on a
+        second thread while the decoder runs (:mod:`flowkit.runtime.threads`).
     remove_ground : bool, optional
         None follows the model's metadata.
     allow_spinning : bool
@@ -178,6 +181,7 @@ class FlowStream:
         self._enc_inputs = [i.name for i in self._enc.get_inputs()]
         self._dec_inputs = [i.name for i in self._dec.get_inputs()]
         self._lock = threading.Lock()
+        self._parallel = two_threads(num_threads)  # the steps' tree is built while the decoder runs
         self._prev: _Frame | None = None
         self.frames = 0
         check_graph(self._network_only, self.grid, self.encoder_path)
@@ -242,18 +246,25 @@ class FlowStream:
         n = len(prev.xyz)
         flow = np.zeros((n, 3), np.float32)
         vox = prev.voxels
+        # As in Estimator.predict_details: the steps match against what the network saw of the new frame,
+        # and on two cores their tree is built while the decoder runs.
+        seen = cur.xyz[cur.valid & ~cur.ground]
+        steps = bool(vox.num_points) and (self.gate is not None or self.refine is not None)
+        prebuild = steps and self._parallel
+        tree = None
         if vox.num_points:
             feed = dict(zip(self._dec_inputs, (*prev.levels, *cur.levels, vox.features, vox.pillar_cells,
                                                vox.point_pillars)))
-            flow[vox.point_index] = self._dec.run(None, feed)[0]
+            tree, out = both(lambda: tree_over(seen) if prebuild else None, lambda: self._dec.run(None, feed)[0],
+                             prebuild)
+            flow[vox.point_index] = out
         t = _lap(timings, "decoder", t)
         predicted = np.zeros(n, bool)
         predicted[vox.point_index] = True
         refined = gated = 0
-        if vox.num_points:
-            # As in Estimator.predict_details: against what the network saw of the new frame.
-            flow, gated, refined = after_network(prev.xyz, cur.xyz[cur.valid & ~cur.ground], flow, predicted,
-                                                 self.gate, self.refine, timings)
+        if steps:
+            flow, gated, refined = after_network(prev.xyz, seen, flow, predicted, self.gate, self.refine, timings,
+                                                 tree=tree)
             t = time.perf_counter()
         flow[~prev.valid] = np.nan
         in_range = pp.in_range(prev.xyz, self.grid)
