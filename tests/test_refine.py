@@ -140,6 +140,27 @@ def test_search_finds_a_small_mover_the_network_left_static():
     np.testing.assert_array_equal(out, net)
 
 
+def test_search_fits_a_small_mover_the_network_moves_too_slowly():
+    """A walker the network moves at half its speed, below the movers' min_motion_m: the movers'
+    fit leaves it alone, and the search (``search_below_m``) fits it; below that it keeps the
+    network's motion."""
+    rng = np.random.default_rng(7)
+    walk = np.array([0.14, 0.06, 0.0])
+    ped_t, ped_t1 = person(rng, centre=(3.0, 4.0)), person(rng, centre=(3.0, 4.0)) + walk
+    xyz_t, xyz_t1 = np.vstack([ped_t, wall(rng)]), np.vstack([ped_t1, wall(rng)])
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    ped = np.arange(len(ped_t))
+    net[ped] = 0.5 * walk  # 0.076 m: above STATIC_M, below min_motion_m
+    out, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    assert taken == 1
+    assert np.median(np.linalg.norm(out[ped] - walk, axis=1)) < 0.03
+    np.testing.assert_array_equal(out[len(ped_t):], 0.0)
+    # Searching the rows at rest only (the earlier rule) keeps the under-predicted motion.
+    rest_only, taken = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search_below_m=0.05))
+    assert taken == 0
+    np.testing.assert_array_equal(rest_only, net)
+
+
 def walker(rng, leg_angle, n=500, centre=(0.0, 0.0)):
     """A torso (0.9-1.7 m) over two legs that swing about the hip by +-``leg_angle`` rad."""
     body = person(rng, n, centre)
@@ -281,14 +302,10 @@ def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim
     assert err[1] < 0.8 * err[0], err
     assert b.refined_clusters >= 1 and a.refined_clusters == 0
     assert "refine" in b.timings_ms and "refine" not in a.timings_ms
-    # Only rows the network saw change: its movers, and small clusters it left static (the search);
-    # the ego part is untouched.
-    from flowkit.runtime.refine import STATIC_M
-
+    # Only rows the network saw change (its movers, and the small slow or static clusters the search
+    # fits); the ego part is untouched.
     changed = np.any(a.flow != b.flow, axis=1)
-    assert not changed[~b.predicted].any()
-    speed = np.linalg.norm(a.object_flow[changed], axis=1)
-    assert ((speed > RefineConfig().min_motion_m) | (speed <= STATIC_M)).all()
+    assert changed.any() and not changed[~b.predicted].any()
     np.testing.assert_array_equal(a.ego_flow, b.ego_flow)
 
 

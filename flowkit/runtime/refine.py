@@ -25,7 +25,8 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    ``max_change_m`` (or its own predicted motion) from it and turns it by at most
    ``max_rotation_deg``;
 4. search (:func:`search_static`, ``search=True``): the rest of the points the
-   network saw, now static, are clustered at ``search_radius_m``. A small cluster
+   network saw, now static or slow (``search_below_m``: the movers' fit leaves
+   slow rows alone), are clustered at ``search_radius_m``. A small cluster
    (``search_max_extent_m``) that matches ``pc_t1`` badly where it stands is
    registered from rest and from short horizontal offsets; a fit that matches
    clearly better, moves horizontally, not too fast and not along the length of
@@ -99,6 +100,10 @@ class RefineConfig:
     # The search for movers the network left static (pedestrians, mostly: the teachers barely move
     # them, so neither does the student). See search_static.
     search: bool = True
+    # Per frame: the rows slower than this after the movers' fit are searched. The movers' fit leaves
+    # rows below min_motion_m alone, and a walker the network moves at 0.05-0.15 m would keep that
+    # under-predicted motion if only the rows at rest were searched.
+    search_below_m: float = 0.15
     search_radius_m: float = 0.5     # the rest of the points cluster at this radius (a person beside a wall stays apart)
     search_min_points: int = 8
     search_max_extent_m: float = 2.5  # wider clusters are not searched (walls, vegetation, parked rows)
@@ -122,7 +127,7 @@ class RefineConfig:
 
     def __post_init__(self):
         for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg",
-                     "search_radius_m", "search_max_extent_m", "search_min_cost_m", "search_step_m", "search_max_motion_m",
+                     "search_below_m", "search_radius_m", "search_max_extent_m", "search_min_cost_m", "search_step_m", "search_max_motion_m",
                      "search_max_vertical_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
@@ -527,7 +532,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
                   tree: PointTree | None = None):
     """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
 
-    The rows of ``candidates`` whose motion is below ``STATIC_M`` are clustered at
+    The rows of ``candidates`` whose motion is at most ``search_below_m`` are clustered at
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least
     ``search_min_points`` points, that matches ``xyz_t1`` worse than ``search_min_cost_m``
     where it stands (trimmed mean distance) is registered by ICP (translations only unless
@@ -543,7 +548,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     cfg = replace(cfg, match_radius_m=SEARCH_MATCH_M)
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
-        idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) <= STATIC_M))
+        idx = np.flatnonzero(np.asarray(candidates, bool) & (row_norm(out) <= cfg.search_below_m))
     idx, p = finite_points(xyz_t, idx)
     q = finite64(xyz_t1) if tree is None else tree.points
     if len(idx) < cfg.search_min_points or len(q) < 3:
