@@ -218,7 +218,12 @@ def test_model_keeps_ground_when_metadata_says_so(models):
     assert flowkit.Estimator(models / "random.onnx", remove_ground=False).remove_ground is False
 
 
-def test_predict_from_several_threads(est):
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_predict_from_several_threads(est, models, num_threads):
+    # With num_threads=2 every call also runs its own helper thread (flowkit.runtime.threads).
+    if num_threads == 2:
+        est = flowkit.Estimator(models / "random.onnx", num_threads=2, static_gate=False)
+        est._parallel = True
     pairs = [(_scene(seed=20 + i), _scene(seed=40 + i)) for i in range(4)]
     expected = [est.predict(a, b) for a, b in pairs]
     results, errors = {}, []
