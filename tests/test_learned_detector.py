@@ -150,3 +150,21 @@ def test_train_detector_command_rejects_bad_options_before_any_work(tmp_path, ca
     assert main(["train-detector", "--out", str(tmp_path / "w"), *bad]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
+
+
+def test_trackflow_gathers_the_learned_boxes_points_from_farther_out(tmp_path):
+    # The learned detector's boxes hold part of each object, so TrackFlow's default box margin is
+    # wider with it; any other detector keeps AV2's 0.2 m, and an explicit margin always wins.
+    from flowkit.trackflow import TrackFlow
+    from flowkit.trackflow.learned import LearnedDetector, shipped_detector
+    from flowkit.trackflow.pipeline import LEARNED_BOX_MARGIN
+
+    if not shipped_detector().exists():
+        pytest.skip("models/detector.onnx is not in this checkout")
+    learned = LearnedDetector(num_threads=1)
+    assert TrackFlow(learned).box_margin == LEARNED_BOX_MARGIN > 0.2
+    assert TrackFlow().box_margin == 0.2
+    assert TrackFlow(lambda points: Boxes.empty()).box_margin == 0.2
+    assert TrackFlow(learned, box_margin=0.3).box_margin == 0.3
+    with pytest.raises(ValueError, match="box_margin"):
+        TrackFlow(learned, box_margin=-1.0)

@@ -30,6 +30,7 @@ from flowkit.runtime.neighbours import PointTree
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
+from .learned import LearnedDetector
 from .rigid import alignment_costs, box_motion, refine_motions, rigid_point_flow
 from .tracking import Tracker, TrackerConfig
 
@@ -37,6 +38,9 @@ from .tracking import Tracker, TrackerConfig
 # cyclists 12 m/s, vehicles 30-40 m/s); faster box jumps are association
 # errors. UNKNOWN allows 20 m/s: the visible rear of a car is UNKNOWN-sized.
 MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOWN: 2.0}
+# The learned detector's boxes are smaller than the objects they find (its centres are off, and a
+# large vehicle's box holds about a third of its points), so its points are gathered from farther out.
+LEARNED_BOX_MARGIN = 1.0
 
 
 @dataclass
@@ -53,9 +57,10 @@ class TrackFlow:
     ----------
     detector : callable, optional
         Any ``callable(points) -> Boxes``; None is the geometric detector.
-    box_margin : float
-        Metres added to each box's length and width for the point-membership test (Argoverse 2
-        grows its label boxes by 0.2 m).
+    box_margin : float, optional
+        Metres added to each box's length and width for the point-membership test. None: 0.2 (as
+        Argoverse 2 grows its label boxes), and 1.0 for the learned detector, whose boxes hold
+        only part of each object's points (docs/trackflow.md).
     refine : bool, optional
         ICP-refine each box motion on the box's points, choosing between the box motion and
         "static" by how well each aligns the points. None: on for the geometric detector, whose
@@ -91,15 +96,15 @@ class TrackFlow:
     _steady_tol, _steady_shift = (0.05, 0.1), 0.3
     _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: the ICP yaw of its few points is noise
 
-    def __init__(self, detector=None, *, box_margin: float = 0.2, refine: bool | None = None,
+    def __init__(self, detector=None, *, box_margin: float | None = None, refine: bool | None = None,
                  static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
                  max_yaw_rate: float = 0.2, max_climb: float = 0.1, **tracker_options):
         if detector is None:
             detector = GeometricDetector()
         if refine is None:
-            from flowkit.trackflow.learned import LearnedDetector
-
             refine = isinstance(detector, (GeometricDetector, LearnedDetector))
+        if box_margin is None:
+            box_margin = LEARNED_BOX_MARGIN if isinstance(detector, LearnedDetector) else 0.2
         if not callable(detector):
             raise TypeError(f"detector must be callable as detector(points) -> Boxes, got {type(detector).__name__}")
         if box_margin < 0 or static_speed < 0:
