@@ -260,7 +260,9 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
                                 dict(search_radius_m=0), dict(search_min_points=0), dict(search_ratio=0),
                                 dict(search_ratio=1.5), dict(search_min_gain_m=-0.01), dict(search_max_motion_m=np.inf),
                                 dict(search_min_cost_spacing=-1), dict(search_rotation=0), dict(search_runs=0),
-                                dict(search_runs=10), dict(search_runs=2.0)])
+                                dict(search_runs=10), dict(search_runs=2.0), dict(search_below_m=0),
+                                dict(search_below_m=float("nan")), dict(search_below_m=np.inf),
+                                dict(search_below_m=0.7)])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
@@ -307,6 +309,15 @@ def test_estimator_refine_is_closer_to_the_truth_on_moving_vehicles(shipped, sim
     changed = np.any(a.flow != b.flow, axis=1)
     assert changed.any() and not changed[~b.predicted].any()
     np.testing.assert_array_equal(a.ego_flow, b.ego_flow)
+    # With only the rows at rest searched, the rows between the two thresholds keep their motion.
+    import flowkit
+    from flowkit.runtime.refine import STATIC_M
+
+    rest_only = flowkit.Estimator(SHIPPED, num_threads=1, refine=RefineConfig(search_below_m=STATIC_M))
+    c = rest_only.predict_details(*args, ego_motion=sim_pair.ego_motion)
+    changed = np.any(a.flow != c.flow, axis=1)
+    speed = np.linalg.norm(a.object_flow[changed], axis=1)
+    assert ((speed > RefineConfig().min_motion_m) | (speed <= STATIC_M)).all()
 
 
 def test_estimator_refine_keeps_nan_rows_nan_and_leaves_the_inputs_alone(shipped, sim_pair):
@@ -360,6 +371,46 @@ def test_stream_with_refine_matches_predict_with_refine(sim_pair):
     assert got.refined_clusters == want.refined_clusters >= 1
     assert "refine" in got.timings_ms
     np.testing.assert_allclose(got.flow, want.flow, atol=1e-4)
+
+
+def test_two_threads_give_the_flow_of_one_with_refined_clusters(sim_pair, monkeypatch):
+    """On two threads the steps' tree is built while the network (or the stream's decoder) runs;
+    the flow, with clusters refined and searched, is the one-thread flow, and the steps get that
+    tree rather than building their own."""
+    import flowkit
+    import flowkit.runtime.estimator as estimator_module
+    import flowkit.runtime.stream as stream_module
+    from flowkit.runtime.geometry import transform
+    from flowkit.runtime.steps import after_network
+
+    if not all(p.exists() for p in (SHIPPED, SHIPPED.with_name("zeroflow.encoder.onnx"))):
+        pytest.skip("shipped model or its streaming pair not found")
+    trees = []
+
+    def spy(*args, tree=None, **kwargs):
+        trees.append(tree)
+        return after_network(*args, tree=tree, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "after_network", spy)
+    monkeypatch.setattr(stream_module, "after_network", spy)
+    one, two = flowkit.Estimator(SHIPPED, num_threads=1), flowkit.Estimator(SHIPPED, num_threads=2)
+    two._parallel = True  # the overlap even on a one-core machine
+    args = (sim_pair.pc_t, sim_pair.pc_t1)
+    want = one.predict_details(*args, ego_motion=sim_pair.ego_motion)
+    got = two.predict_details(*args, ego_motion=sim_pair.ego_motion)
+    assert trees[0] is None and trees[1] is not None
+    assert got.refined_clusters == want.refined_clusters >= 1
+    np.testing.assert_array_equal(got.flow, want.flow)
+    pc_t = transform(sim_pair.ego_motion, sim_pair.pc_t[:, :3].astype(np.float64)).astype(np.float32)
+    flows = []
+    for est in (one, two):
+        stream = est.stream()
+        stream._parallel = est._parallel
+        stream.push(pc_t)
+        flows.append(stream.push_details(sim_pair.pc_t1))
+    assert trees[2] is None and trees[3] is not None
+    assert flows[1].refined_clusters == flows[0].refined_clusters >= 1
+    np.testing.assert_array_equal(flows[1].flow, flows[0].flow)
 
 
 def test_a_vehicle_predicted_at_half_its_speed_is_recovered():

@@ -23,7 +23,7 @@ What ``predict`` does, in order (every stage is a plain function in
 6. zero the motion of every cluster of movers that the next cloud does not
    support (``static_gate``, on by default: :mod:`flowkit.runtime.gate`; needs scipy and pykdtree);
 7. fit each cluster of moving points rigidly onto ``pc_t1`` by ICP, and search
-   the small clusters the network left static for motion (``refine``, on by
+   the small clusters the network left static or slow for motion (``refine``, on by
    default: :mod:`flowkit.runtime.refine`; needs scipy and pykdtree);
 8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
@@ -69,7 +69,9 @@ class Prediction:
     - ``ego_motion`` (4, 4) float64 or None: the transform used (estimated or given)
     - ``timings_ms``: milliseconds per stage (validate, compensate, ground, voxelize, network,
       assemble, total; plus ego_estimate with ``ego_motion="estimate"``, gate with ``static_gate`` and
-      refine with ``refine``)
+      refine with ``refine``). The steps' nearest-neighbour tree counts in the first step after the
+      network on one thread; on two it is built while the network runs, and network includes any
+      wait for it
     - ``refined_clusters``: clusters whose rigid fit replaced the network's motion (0 without ``refine``)
     - ``gated_clusters``: clusters whose motion the static gate set to zero (0 without ``static_gate``)
     - ``ego_info``: the :class:`flowkit.runtime.egomotion.EgoMotionInfo` of ``ego_motion="estimate"`` (else None);
@@ -109,7 +111,7 @@ class Estimator:
         between network runs need those cores (:mod:`flowkit.runtime.session`).
     refine : bool or RefineConfig
         After the network, fit each cluster of moving points rigidly onto ``pc_t1``, and search
-        the small clusters it left static (pedestrians) for motion. On by default: the network
+        the small clusters it left static or slow (pedestrians) for motion. On by default: the network
         alone under-predicts real vehicles' speed. ``refine=False, static_gate=False`` is the
         network alone, the fastest and least accurate setting.
     static_gate : bool or GateConfig

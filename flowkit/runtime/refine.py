@@ -1,4 +1,4 @@
-"""Rigid refinement of object motion: fit the network's movers by ICP, and search what it left static.
+"""Rigid refinement of object motion: fit the network's movers by ICP, and search what it left static or slow.
 
 A network's flow is smooth but not exact. The shipped student gets a vehicle's
 heading right and under-predicts its speed (real cars at about half their
@@ -77,7 +77,8 @@ class RefineConfig:
     max_change_m, max_rotation_deg : float
         Fits that move a cluster farther from the network's motion, or turn it more, are refused.
     search : bool
-        Also search the small clusters the network left static (pedestrians) for motion; the
+        Also search the small clusters left static or slow (at most ``search_below_m`` after the
+        movers' fit; pedestrians, mostly) for motion; the
         ``search_*`` fields set that search's clustering, thresholds and limits.
     """
 
@@ -97,10 +98,10 @@ class RefineConfig:
     max_change_m: float = 1.0        # refuse fits that move the cluster farther than this, or than its own
                                      # predicted motion when that is longer, from the network's motion
     max_rotation_deg: float = 15.0   # refuse fits that turn the cluster more than this per frame
-    # The search for movers the network left static (pedestrians, mostly: the teachers barely move
-    # them, so neither does the student). See search_static.
+    # The search for movers the network left static or moves too slowly (pedestrians, mostly: the
+    # teachers barely move them, so neither does the student). See search_static.
     search: bool = True
-    # Per frame: the rows slower than this after the movers' fit are searched. The movers' fit leaves
+    # Per frame: the rows at most this fast after the movers' fit are searched. The movers' fit leaves
     # rows below min_motion_m alone, and a walker the network moves at 0.05-0.15 m would keep that
     # under-predicted motion if only the rows at rest were searched.
     search_below_m: float = 0.15
@@ -127,11 +128,15 @@ class RefineConfig:
 
     def __post_init__(self):
         for name in ("min_motion_m", "cluster_radius_m", "max_flow_diff_m", "match_radius_m", "max_change_m", "max_rotation_deg",
-                     "search_below_m", "search_radius_m", "search_max_extent_m", "search_min_cost_m", "search_step_m", "search_max_motion_m",
-                     "search_max_vertical_m"):
+                     "search_below_m", "search_radius_m", "search_max_extent_m", "search_min_cost_m", "search_step_m",
+                     "search_max_motion_m", "search_max_vertical_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name} must be a finite number > 0, got {v!r}")
+        if self.search_below_m > self.search_max_motion_m:
+            # Rows faster than any fit the search may take would only be slowed down by it.
+            raise ValueError(f"RefineConfig.search_below_m ({self.search_below_m!r}) must be at most "
+                             f"search_max_motion_m ({self.search_max_motion_m!r})")
         if not (isinstance(self.search_runs, (int, np.integer)) and 1 <= self.search_runs <= 9):
             raise ValueError(f"RefineConfig.search_runs must be an integer from 1 to 9 (rest and 8 offsets), "
                              f"got {self.search_runs!r}")
@@ -450,7 +455,7 @@ def refine(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineCon
     """Refined object motion ``(N, 3)`` float32 and the number of clusters whose fit was taken.
 
     The clusters the network moves are fitted first; then, with ``cfg.search``, small clusters
-    that it leaves static are searched for motion (:func:`search_static`).
+    that are left static or slow (``search_below_m``) are searched for motion (:func:`search_static`).
     """
     out, taken = refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg, tree=tree)
     if cfg.search:
@@ -530,7 +535,7 @@ def _along_a_line(xy: np.ndarray, group: np.ndarray, k: int, motion_xy: np.ndarr
 
 def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = RefineConfig(), *,
                   tree: PointTree | None = None):
-    """Object motion ``(N, 3)`` float32 with small movers that the network left static fitted, and their count.
+    """Object motion ``(N, 3)`` float32 with small movers that the network left static or too slow fitted, and their count.
 
     The rows of ``candidates`` whose motion is at most ``search_below_m`` are clustered at
     ``search_radius_m``. A cluster at most ``search_max_extent_m`` wide, of at least

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import os
 
 import numpy as np
 import torch
 from torch import nn
+
+from flowkit.runtime.threads import available_cpus
 
 
 def mlp(in_dim: int, width: int = 128, depth: int = 8, out_dim: int = 3) -> nn.Sequential:
@@ -26,8 +27,9 @@ STEPS_DERIVED = ("refine_settings", "gate_settings", "steps_min_motion_m")
 
 # A teacher's motion slower than this (m per frame) is set to zero before the steps. A field fitted
 # by Chamfer cannot resolve motion below the lidar's point spacing, and a slow wrong motion escapes
-# both the refinement (which refits only faster clusters) and the search (which tries only the
-# clusters left at rest); at rest, the search and the gate decide. Chosen on sim VAL (docs/teachers.md).
+# the refinement (which refits only faster clusters), and it was below what the search tried then
+# (the clusters left at rest; it now also takes rows up to RefineConfig.search_below_m); at rest,
+# the search and the gate decide. Chosen on sim VAL (docs/teachers.md).
 STEPS_MIN_MOTION_M = 0.15
 
 
@@ -65,13 +67,6 @@ def runtime_steps(xyz_t: np.ndarray, xyz_t1: np.ndarray, motion: np.ndarray) -> 
     out, _, _ = after_network(xyz_t, xyz_t1, motion, np.ones(len(xyz_t), bool),
                               GateConfig(), RefineConfig(), {})
     return out
-
-
-def available_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 @contextlib.contextmanager
