@@ -327,29 +327,42 @@ class TrackFlow:
         # with too few points to fit.
         settled = small & (static < self._settled)
         need = ~settled & (np.bincount(seg, minlength=n) >= 8)
-        on = need[seg]
-        sub_seg = (np.cumsum(need) - 1)[seg[on]]
 
-        def icp(start):
+        # Each box's fit and cost depend on its own points only, so both run on just the boxes whose
+        # result can be used (a candidate's ``use``); the others keep the start, or cost inf.
+        def subset(boxes):
+            on = boxes[seg]
+            return on, (np.cumsum(boxes) - 1)[seg[on]]
+
+        def icp(start, use):
             R, ok = start.copy(), np.zeros(n, bool)
-            if need.any():
+            run = need & use
+            if run.any():
+                on, sub = subset(run)
                 # The translate-only objects (pedestrians) also move horizontally only, as the
                 # runtime's search fits them (flowkit.runtime.refine, search_vertical).
-                R[need], ok[need] = refine_motions(src[on], sub_seg, tree, dst, start[need], rotate=rotate[need],
-                                                   vertical=rotate[need])
+                R[run], ok[run] = refine_motions(src[on], sub, tree, dst, start[run], rotate=rotate[run],
+                                                 vertical=rotate[run])
             return R, ok
+
+        def costs(R, use):
+            cost = np.full(n, np.inf)
+            if use.any():
+                on, sub = subset(use)
+                cost[use] = alignment_costs(src[on], sub, tree, R[use])
+            return cost
 
         cands = [(M, ~small)]
         centre = boxes_t.center
         for start, use in ((eye, np.ones(n, bool)), (M, ~small), (anchor, ~small)):
-            R, ok = icp(start)
+            R, ok = icp(start, use)
             # A result that moves the box centre far from where the box
             # motion takes it wandered onto another object.
             gap = np.einsum("nij,nj->ni", R[:, :3, :3] - M[:, :3, :3], centre) + R[:, :3, 3] - M[:, :3, 3]
             cands.append((R, use & ok & (np.linalg.norm(gap, axis=1) < 1.5)))
         best, best_cost = eye.copy(), static.copy()
-        for R, use in cands:
-            cost = np.where(use, alignment_costs(src, seg, tree, R), np.inf)
+        cand_costs = [costs(R, use) for R, use in cands]
+        for (R, _), cost in zip(cands, cand_costs):
             better = cost < best_cost
             best[better], best_cost[better] = R[better], cost[better]
         # A motion must align the points clearly better than standing still
@@ -367,9 +380,8 @@ class TrackFlow:
         steady = (np.abs(d1 - d0) <= self._steady_tol[0] * d0 + self._steady_tol[1]).all(axis=1)
         steady &= shift > self._steady_shift
         if steady.any():
-            own, own_cost = M.copy(), np.where(cands[0][1], alignment_costs(src, seg, tree, M), np.inf)
-            R, use = cands[2]
-            cost = np.where(use, alignment_costs(src, seg, tree, R), np.inf)
+            own, own_cost = M.copy(), cand_costs[0].copy()
+            R, cost = cands[2][0], cand_costs[2]  # ICP started from the box motion
             better = cost < own_cost
             own[better], own_cost[better] = R[better], cost[better]
             keep = steady & (own_cost <= static + self.static_margin)
