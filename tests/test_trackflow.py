@@ -527,6 +527,28 @@ def test_geometric_detector_on_ray_cast_frame(sim_pair):
 
 
 # ------------------------------ box checks, AV2 label mapping, GIoU, quality benchmark
+@pytest.mark.parametrize("spread", [20.0, 5000.0])  # a small grid of cells, and boxes far apart
+def test_point_box_index_is_the_nearest_containing_box_and_inside_any_agrees(spread):
+    rng = np.random.default_rng(int(spread))
+    m, n = 30, 4000
+    params = np.c_[rng.uniform(-spread, spread, (m, 2)), rng.uniform(-1, 1, m), rng.uniform(0.5, 8, (m, 3)),
+                   rng.uniform(-4, 4, m)]
+    b = Boxes.from_params(params)
+    pts = np.c_[rng.uniform(-spread, spread, (n, 2)), rng.uniform(-2, 2, n)]
+    pts[:m, :2] = params[:, :2] + rng.normal(0, 0.5, (m, 2))  # some points in every box
+    pts[m:m + 5] = np.nan
+    for margin in (0.0, 1.4):
+        exact = b.enlarged(margin, margin, 0.2).contains(pts)
+        d2 = ((pts[:, None, :2] - b.center[None, :, :2]) ** 2).sum(axis=2)
+        want = np.where(exact.any(axis=1), np.where(exact, d2, np.inf).argmin(axis=1), -1)
+        want[m:m + 5] = -1
+        got = b.point_box_index(pts, margin=margin, margin_z=0.2)
+        assert (want >= 0).sum() >= m // 2
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(b.inside_any(pts, margin=margin, margin_z=0.2), want >= 0)
+    assert not Boxes.empty().inside_any(pts).any() and not b.inside_any(np.zeros((0, 3))).any()
+
+
 def test_oversized_or_broken_boxes_are_rejected():
     pts = np.random.default_rng(0).uniform(-10, 10, (1000, 3))
     huge = np.array([[0, 0, 0, 1e6, 1e6, 2, 0, 1, 2]])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowkit.eval.metrics import AV2_META_CLASSES
-from flowkit.runtime.geometry import as_points, as_rigid, describe
+from flowkit.runtime.geometry import as_points, as_rigid, describe, finite_rows
 
 # Size-based labels shared by the geometric detector, the tracker's per-label
 # thresholds and the evaluation. ``label_of_class_name`` maps dataset classes.
@@ -229,13 +229,39 @@ class Boxes:
         and only those pairs get the exact test.
         """
         xyz = as_points(points, name)[:, :3].astype(np.float64, copy=False)
-        n = len(xyz)
-        out = np.full(n, -1, np.int64)
-        if n == 0 or len(self) == 0:
+        out = np.full(len(xyz), -1, np.int64)
+        found = self._inside_pairs(xyz, margin, margin_z)
+        if found is None:
             return out
+        rows, pt, bx, rel = found
+        d2 = rel[:, 0] ** 2 + rel[:, 1] ** 2
+        pick = np.lexsort((d2, pt))  # by point, nearest centre first
+        pt, bx = pt[pick], bx[pick]
+        nearest = np.ones(len(pt), bool)  # the first pair of each point holds its nearest box
+        nearest[1:] = pt[1:] != pt[:-1]
+        out[rows[pt[nearest]]] = bx[nearest]
+        return out
+
+    def inside_any(self, points, *, margin: float = 0.0, margin_z: float = 0.0, name: str = "points") -> np.ndarray:
+        """(N,) bool: the point lies in at least one box (grown as in :meth:`point_box_index`)."""
+        xyz = as_points(points, name)[:, :3].astype(np.float64, copy=False)
+        out = np.zeros(len(xyz), bool)
+        found = self._inside_pairs(xyz, margin, margin_z)
+        if found is not None:
+            rows, pt = found[:2]
+            out[rows[pt]] = True
+        return out
+
+    def _inside_pairs(self, xyz, margin, margin_z):
+        """The (point, box) pairs with the point inside the grown box: ``(rows, pt, bx, rel)``, where
+        ``rows[pt]`` is the point's row, ``bx`` the box and ``rel`` the point minus the box centre;
+        pairs are ordered by point. None when there are none."""
+        n = len(xyz)
+        if n == 0 or len(self) == 0:
+            return None
         cell = 1.0
         check_box_params(self.params, "boxes")
-        rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
+        rows = np.flatnonzero(finite_rows(xyz))
         half = (self.size + [margin, margin, margin_z]) * 0.5
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         ext = np.stack([np.abs(c) * half[:, 0] + np.abs(s) * half[:, 1],
@@ -244,14 +270,17 @@ class Boxes:
         hi = np.floor((self.center[:, :2] + ext) / cell).astype(np.int64)
         # Rows whose cell floor(v) lies in the boxes' span of cells, tested before the integer cast
         # (a finite 3e38 has no int64 cell): floor(v) >= lo is v >= lo, floor(v) <= hi is v < hi + 1.
-        v = xyz[rows, :2] / cell
-        inside_any = ((v >= lo.min(axis=0)) & (v < hi.max(axis=0) + 1)).all(axis=1)
-        rows, pc = rows[inside_any], np.floor(v[inside_any]).astype(np.int64)
-        if len(rows) == 0:
-            return out
-        base = lo.min(axis=0)
+        # Per column: a reduction over 2-element rows is slow.
+        vx, vy = xyz[rows, 0] / cell, xyz[rows, 1] / cell
+        base, top = lo.min(axis=0), hi.max(axis=0) + 1
+        keep = np.flatnonzero((vx >= base[0]) & (vx < top[0]) & (vy >= base[1]) & (vy < top[1]))
+        if len(keep) == 0:
+            return None
+        rows = rows[keep]
         width = int(hi[:, 1].max() - base[1] + 1)
-        # (cell key, box) pairs covering every box's rectangle of cells.
+        pkey = (np.floor(vx[keep]).astype(np.int64) - base[0]) * width + (np.floor(vy[keep]).astype(np.int64) - base[1])
+        # (cell key, box) pairs covering every box's rectangle of cells, sorted by key; where a
+        # point's cell's pairs start is one lookup in a table of every cell when the grid is small.
         nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
         box_of = np.repeat(np.arange(len(self)), nx * ny)
         k = np.arange(len(box_of)) - np.repeat(np.cumsum(nx * ny) - nx * ny, nx * ny)
@@ -260,25 +289,25 @@ class Boxes:
         keys = gx * width + gy
         order = np.argsort(keys, kind="stable")
         keys, box_of = keys[order], box_of[order]
-        pkey = (pc[:, 0] - base[0]) * width + (pc[:, 1] - base[1])
-        first = np.searchsorted(keys, pkey, "left")
-        count = np.searchsorted(keys, pkey, "right") - first
+        cells = int(top[0] - base[0]) * width
+        if cells <= 4 * len(rows) + 4096:
+            start = np.searchsorted(keys, np.arange(cells + 1))
+            first, count = start[pkey], start[pkey + 1] - start[pkey]
+        else:  # boxes spread far apart: a table of every cell would outweigh the points
+            first = np.searchsorted(keys, pkey, "left")
+            count = np.searchsorted(keys, pkey, "right") - first
         pt = np.repeat(np.arange(len(rows)), count)
         if len(pt) == 0:
-            return out
+            return None
         offs = np.arange(len(pt)) - np.repeat(np.cumsum(count) - count, count)
         bx = box_of[first[pt] + offs]
         rel = xyz[rows[pt]] - self.center[bx]
         lx = c[bx] * rel[:, 0] + s[bx] * rel[:, 1]
         ly = -s[bx] * rel[:, 0] + c[bx] * rel[:, 1]
         ok = (np.abs(lx) <= half[bx, 0]) & (np.abs(ly) <= half[bx, 1]) & (np.abs(rel[:, 2]) <= half[bx, 2])
-        pt, bx, d2 = pt[ok], bx[ok], (rel[ok, :2] ** 2).sum(axis=1)
-        pick = np.lexsort((d2, pt))  # by point, nearest centre first
-        pt, bx = pt[pick], bx[pick]
-        nearest = np.ones(len(pt), bool)  # the first pair of each point holds its nearest box
-        nearest[1:] = pt[1:] != pt[:-1]
-        out[rows[pt[nearest]]] = bx[nearest]
-        return out
+        if not ok.any():
+            return None
+        return rows, pt[ok], bx[ok], rel[ok]
 
     def contains(self, points, *, margin: float = 0.0) -> np.ndarray:
         """(N, M) bool: point n lies inside box m (exact, no nearest-box rule)."""

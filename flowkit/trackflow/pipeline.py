@@ -294,8 +294,7 @@ class TrackFlow:
         p1 = xyz1[finite1]
         p1 = (p1 - E[:3, 3]) @ E[:3, :3]  # into the ego frame of t: E^-1 p
         grow = 2 * self.box_margin + 1.0
-        near = Boxes.concatenate([boxes_t1, boxes_t]).enlarged(grow, grow, 0.2).point_box_index(p1)
-        dst = p1[near >= 0]
+        dst = p1[Boxes.concatenate([boxes_t1, boxes_t]).enlarged(grow, grow, 0.2).inside_any(p1)]
         if len(dst) < 8:
             return M
         tree = PointTree(dst)
