@@ -171,29 +171,38 @@ class GeometricDetector:
         self.config = config if config is not None else GeometricConfig(**options)
         self.last_mask: np.ndarray | None = None
 
-    def _components(self, pts: np.ndarray, three_d: bool, bridge: bool = False):
-        """Connected components (labels 1..n per point, n) of occupied BEV cells or voxels."""
+    def _cells(self, pts: np.ndarray, three_d: bool):
+        """Each point's cell (one index array per axis, counted from 0) and the occupancy grid."""
         cfg = self.config
-        if three_d:
-            ij = np.floor(pts / [cfg.cell, cfg.cell, cfg.cell_z]).astype(np.int64)
-            structure = ndimage.generate_binary_structure(3, 3)
-        else:
-            ij = np.floor(pts[:, :2] / cfg.cell).astype(np.int64)
-            structure = ndimage.generate_binary_structure(2, cfg.connectivity)
-        ij -= ij.min(axis=0)
-        grid = np.zeros(tuple(ij.max(axis=0) + 1), bool)
-        grid[tuple(ij.T)] = True
+        size = (cfg.cell, cfg.cell, cfg.cell_z) if three_d else (cfg.cell, cfg.cell)
+        # Per axis: reductions over the rows of an (N, 2) or (N, 3) array are slow.
+        idx = []
+        for axis, step in enumerate(size):
+            col = np.floor(pts[:, axis] / step).astype(np.int64)
+            col -= col.min()
+            idx.append(col)
+        grid = np.zeros(tuple(int(col.max()) + 1 for col in idx), bool)
+        grid[tuple(idx)] = True
+        return tuple(idx), grid
+
+    def _components(self, pts: np.ndarray, three_d: bool, bridge: bool = False, cells=None):
+        """Connected components (labels 1..n per point, n) of occupied BEV cells or voxels.
+        ``cells``: :meth:`_cells` of the same points, when the caller has them."""
+        cfg = self.config
+        idx, grid = cells if cells is not None else self._cells(pts, three_d)
+        structure = ndimage.generate_binary_structure(3, 3) if three_d else \
+            ndimage.generate_binary_structure(2, cfg.connectivity)
         if bridge:
-            far = np.linalg.norm(pts[:, :2], axis=1) > cfg.far_range
+            far = np.sqrt(pts[:, 0] * pts[:, 0] + pts[:, 1] * pts[:, 1]) > cfg.far_range
             if far.any():
                 g_far = np.zeros_like(grid)
-                g_far[tuple(ij[far].T)] = True
-                grid |= ndimage.binary_dilation(g_far, structure, iterations=cfg.far_gap)
+                g_far[tuple(col[far] for col in idx)] = True
+                grid = grid | ndimage.binary_dilation(g_far, structure, iterations=cfg.far_gap)  # not in place: shared
         labels, n = ndimage.label(grid, structure=structure)
-        return labels[tuple(ij.T)], n
+        return labels[idx], n
 
-    def _groups(self, pts: np.ndarray, three_d: bool):
-        comp, n = self._components(pts, three_d)
+    def _groups(self, pts: np.ndarray, three_d: bool, cells=None):
+        comp, n = self._components(pts, three_d, cells=cells)
         order = np.argsort(comp, kind="stable")
         bounds = np.searchsorted(comp[order], np.arange(1, n + 2))
         return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
@@ -246,7 +255,7 @@ class GeometricDetector:
             out[comp_owner[c]].append(rows[order[bounds[c]:bounds[c + 1]]])
         return out
 
-    def _join_fragments(self, pts: np.ndarray, groups: list) -> list:
+    def _join_fragments(self, pts: np.ndarray, groups: list, cells=None) -> list:
         """Join far clusters separated by small gaps when the union is vehicle-sized.
 
         Far away, a side seen at a grazing angle is hit by the scan rings in
@@ -256,7 +265,7 @@ class GeometricDetector:
         box is at most car-sized (6.5 x 2.8 m): two parked cars in a row or a
         car and a wall stay apart.
         """
-        bridged, _ = self._components(pts, False, bridge=True)
+        bridged, _ = self._components(pts, False, bridge=True, cells=cells)
         by_label: dict = {}
         for g in groups:
             by_label.setdefault(int(bridged[g[0]]), []).append(g)
@@ -293,9 +302,10 @@ class GeometricDetector:
             return Boxes.empty()
         kept, fit_xy = [], []  # per cluster that passes the height rules: (z0, z1, h, points), its fit rows
         rng = np.random.default_rng(0)  # deterministic subsampling
-        groups = self._groups(pts, False)
+        cells = self._cells(pts, False)  # the BEV cells both clusterings start from
+        groups = self._groups(pts, False, cells)
         if cfg.far_gap > 0:
-            groups = self._join_fragments(pts, groups)
+            groups = self._join_fragments(pts, groups, cells)
         # Each cluster's height and extent, all at once (exact: minima and maxima).
         sizes = np.array([len(g) for g in groups])
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
