@@ -549,6 +549,71 @@ def test_point_box_index_is_the_nearest_containing_box_and_inside_any_agrees(spr
     assert not Boxes.empty().inside_any(pts).any() and not b.inside_any(np.zeros((0, 3))).any()
 
 
+def test_point_box_index_on_cell_and_box_edges_far_offsets_and_empty_cases():
+    # Axis-aligned boxes on whole metres, with points exactly on box faces and 1 m cell edges.
+    for offset in (0.0, 1e6, 1e12):
+        b = Boxes.from_params([[offset + 2.0, 3.0, 0.0, 2.0, 2.0, 2.0, 0.0], [offset + 5.0, 3.0, 0.0, 2.0, 4.0, 2.0, 0.0]])
+        xs = offset + np.array([0.0, 1.0, 1.5, 2.0, 3.0, 3.5, 4.0, 5.0, 6.0, 7.0])
+        pts = np.array([[x, y, z] for x in xs for y in (1.0, 2.0, 3.0, 4.0, 5.0) for z in (-1.0, 0.0, 1.0)])
+        want = b.contains(pts)
+        got = b.point_box_index(pts)
+        np.testing.assert_array_equal(got >= 0, want.any(axis=1))
+        assert want[np.flatnonzero(got >= 0), got[got >= 0]].all()
+        np.testing.assert_array_equal(b.inside_any(pts), got >= 0)
+    b = Boxes.from_params([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.3]])
+    for pts in (np.full((4, 3), np.nan), np.array([[50.0, 50.0, 0.0], [-50.0, 3.0, 0.0]]),
+                np.array([[np.inf, 0.0, 0.0], [3e38, 0.0, 0.0]])):
+        assert (b.point_box_index(pts) == -1).all() and not b.inside_any(pts).any()
+
+
+def test_box_refinement_pieces_give_each_box_the_same_result_on_a_subset():
+    """TrackFlow's refinement fits and scores only some boxes; that is exact only while a box's
+    fit and cost depend on its own points alone."""
+    from flowkit.runtime.neighbours import PointTree
+    from flowkit.trackflow.rigid import alignment_costs, refine_motions
+
+    rng = np.random.default_rng(3)
+    k = 12
+    centres = rng.uniform(-20, 20, (k, 3))
+    sizes = rng.integers(3, 60, k)
+    seg = np.repeat(np.arange(k), sizes)
+    src = centres[seg] + rng.normal(0, 0.6, (len(seg), 3))
+    dst = np.vstack([src + [0.3, -0.1, 0.02], rng.uniform(-25, 25, (500, 3))])
+    tree = PointTree(dst)
+    M0 = np.tile(np.eye(4), (k, 1, 1))
+    M0[:, :3, 3] = rng.normal(0, 0.1, (k, 3))
+    rotate = rng.random(k) < 0.5
+    full_M, full_ok = refine_motions(src, seg, tree, dst, M0, rotate=rotate, vertical=rotate)
+    full_cost = alignment_costs(src, seg, tree, full_M)
+    pick = rng.random(k) < 0.5
+    on = pick[seg]
+    sub = (np.cumsum(pick) - 1)[seg[on]]
+    M, ok = refine_motions(src[on], sub, tree, dst, M0[pick], rotate=rotate[pick], vertical=rotate[pick])
+    np.testing.assert_array_equal(M, full_M[pick])
+    np.testing.assert_array_equal(ok, full_ok[pick])
+    np.testing.assert_array_equal(alignment_costs(src[on], sub, tree, full_M[pick]), full_cost[pick])
+
+
+def test_the_detector_shares_its_bev_cells_between_both_clusterings_without_changing_them():
+    from flowkit.trackflow.detection import GeometricDetector
+
+    rng = np.random.default_rng(4)
+    det = GeometricDetector()
+    # Far strips of one car (gaps under 2 x far_gap cells) and a near block.
+    strips = [np.c_[rng.uniform(40.0 + 1.6 * i, 40.9 + 1.6 * i, 200), rng.uniform(5, 6.8, 200),
+                    rng.uniform(-1.2, 0.2, 200)] for i in range(3)]
+    pts = np.vstack(strips + [np.c_[rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800), rng.uniform(-1.5, 0, 800)]])
+    cells = det._cells(pts, False)
+    grid = cells[1].copy()
+    plain, n_plain = det._components(pts, False, cells=cells)
+    bridged, n_bridged = det._components(pts, False, bridge=True, cells=cells)
+    np.testing.assert_array_equal(cells[1], grid)  # the bridged clustering did not grow the shared grid
+    np.testing.assert_array_equal(plain, det._components(pts, False)[0])
+    np.testing.assert_array_equal(bridged, det._components(pts, False, bridge=True)[0])
+    assert n_bridged < n_plain  # the far strips joined
+    assert len({int(v) for v in bridged[:600]}) == 1
+
+
 def test_oversized_or_broken_boxes_are_rejected():
     pts = np.random.default_rng(0).uniform(-10, 10, (1000, 3))
     huge = np.array([[0, 0, 0, 1e6, 1e6, 2, 0, 1, 2]])

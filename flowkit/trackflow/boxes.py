@@ -290,7 +290,7 @@ class Boxes:
         order = np.argsort(keys, kind="stable")
         keys, box_of = keys[order], box_of[order]
         cells = int(top[0] - base[0]) * width
-        if cells <= 4 * len(rows) + 4096:
+        if 0 < cells <= 4 * len(rows) + 4096:  # (cells wraps negative only for centres near 1e19 m)
             start = np.searchsorted(keys, np.arange(cells + 1))
             first, count = start[pkey], start[pkey + 1] - start[pkey]
         else:  # boxes spread far apart: a table of every cell would outweigh the points

@@ -286,9 +286,11 @@ class TrackFlow:
     def _refine(self, xyz0, which0, xyz1, boxes_t, boxes_t1, M, E):
         """ICP-refine each motion (all in the ego frame of t).
 
-        Two starts per box: the box motion and "static". The static start
-        wins unless the moving one aligns the points clearly better: a
-        jittering box on a parked car or a wall must not make it move.
+        Candidates per box: "static", the box motion, and ICP started from
+        "static", from the box motion and from the motion of the box corner
+        nearest to the sensor. "Static" wins unless a moving candidate aligns
+        the points clearly better: a jittering box on a parked car or a wall
+        must not make it move.
         """
         finite1 = np.isfinite(xyz1).all(axis=1)
         p1 = xyz1[finite1]
@@ -313,8 +315,8 @@ class TrackFlow:
         static = alignment_costs(src, seg, tree, eye)
         small = np.abs(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center)).max(axis=1) < self._small
         rotate = ~np.isin(boxes_t.label, list(self._translate_only))
-        # Candidates: the box motion itself, and ICP from "static" and from it.
-        # The nearest corner to the sensor is the same part of the object in
+        # Candidates: the box motion itself, and ICP from "static", from it and from the
+        # nearest corner's motion. The nearest corner to the sensor is the same part of the object in
         # both sweeps even when the rest of the box grows as more comes into
         # view (a car driving away shows its rear first, then its side).
         anchor = np.tile(np.eye(4), (n, 1, 1))
