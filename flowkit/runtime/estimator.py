@@ -51,8 +51,8 @@ from flowkit.runtime.gate import gate_config
 from flowkit.runtime.geometry import as_points, as_rigid, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
 from flowkit.runtime.session import check_graph, check_threads, open_session
-from flowkit.runtime.steps import after_network, tree_over
-from flowkit.runtime.threads import both, two_threads
+from flowkit.runtime.steps import after_network, network_beside_tree
+from flowkit.runtime.threads import two_threads
 
 
 @dataclass
@@ -102,7 +102,7 @@ class Estimator:
         (:func:`flowkit.runtime.paths.default_model`).
     num_threads : int, optional
         onnxruntime intra-op threads, 1 to 1024; None is one per physical core. Unless it is 1
-        (or the machine has one core), ``predict`` also overlaps some of its own work on two
+        (or this process may use one CPU only), ``predict`` also overlaps some of its own work on two
         threads (:mod:`flowkit.runtime.threads`).
     remove_ground : bool, optional
         None follows the model's metadata; True or False overrides it.
@@ -226,15 +226,12 @@ class Estimator:
 
         # The steps after the network test against and register onto what the network saw of pc_t1
         # (they drop non-finite rows themselves).
-        seen_t1 = xyz_t1[~pair.ground_t1]
         steps = bool(pair.t.num_points) and (self.gate is not None or self.refine is not None)
-        # On two cores the steps' tree is built while the network runs; otherwise the steps build it.
-        prebuild = steps and self._parallel
+        seen_t1 = xyz_t1[~pair.ground_t1] if steps else None
         tree = None
         t0 = time.perf_counter()
         if pair.t.num_points:
-            tree, out = both(lambda: tree_over(seen_t1) if prebuild else None,
-                             lambda: self.session.run(None, pair.arrays())[0], prebuild)
+            out, tree = network_beside_tree(lambda: self.session.run(None, pair.arrays())[0], seen_t1, self._parallel)
             # Row scatter through a 12-byte void view: one 1-D copy instead of a strided 2-D one (~2x faster).
             object_flow.view("V12").reshape(-1)[pair.t.point_index] = out.view("V12").reshape(-1)
         timings["network"] = 1e3 * (time.perf_counter() - t0)

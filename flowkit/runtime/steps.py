@@ -11,11 +11,21 @@ from flowkit.runtime.gate import static_gate
 from flowkit.runtime.geometry import finite64
 from flowkit.runtime.neighbours import PointTree
 from flowkit.runtime.refine import refine
+from flowkit.runtime.threads import both
 
 
 def tree_over(xyz_t1) -> PointTree:
     """The nearest-neighbour tree every step matches against: ``xyz_t1``'s finite rows."""
     return PointTree(finite64(xyz_t1))
+
+
+def network_beside_tree(run, xyz_t1, parallel: bool):
+    """``(run(), tree)``: the network's output, and with ``parallel`` the steps' :func:`tree_over`
+    ``xyz_t1``, built on a second thread while ``run`` runs. The tree is None without ``parallel``,
+    or when ``xyz_t1`` is None (no steps to run): :func:`after_network` then builds its own."""
+    prebuild = parallel and xyz_t1 is not None
+    tree, out = both(lambda: tree_over(xyz_t1) if prebuild else None, run, prebuild)
+    return out, tree
 
 
 def after_network(xyz_t, xyz_t1, object_flow, candidates, gate, refine_cfg, timings: dict, *, tree=None):

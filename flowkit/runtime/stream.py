@@ -42,8 +42,8 @@ from flowkit.runtime.gate import gate_config
 from flowkit.runtime.geometry import as_points, describe, finite_rows, xyz32
 from flowkit.runtime.refine import refine_config
 from flowkit.runtime.session import check_graph, check_threads, custom_metadata, open_session
-from flowkit.runtime.steps import after_network, tree_over
-from flowkit.runtime.threads import both, two_threads
+from flowkit.runtime.steps import after_network, network_beside_tree
+from flowkit.runtime.threads import two_threads
 
 STREAM_KEY = "flowkit.stream"  # the metadata key (a name in the file format, not a module path)
 
@@ -133,7 +133,7 @@ class FlowStream:
         The two streaming graphs, named directly (instead of, or to override, ``model``'s).
     num_threads : int, optional
         onnxruntime intra-op threads per session, 1 to 1024; None is onnxruntime's default. Unless
-        it is 1 (or the machine has one core), the steps' nearest-neighbour tree is built on a
+        it is 1 (or this process may use one CPU only), the steps' nearest-neighbour tree is built on a
         second thread while the decoder runs (:mod:`flowkit.runtime.threads`).
     remove_ground : bool, optional
         None follows the model's metadata.
@@ -248,15 +248,13 @@ class FlowStream:
         vox = prev.voxels
         # As in Estimator.predict_details: the steps match against what the network saw of the new frame,
         # and on two cores their tree is built while the decoder runs.
-        seen = cur.xyz[cur.valid & ~cur.ground]
         steps = bool(vox.num_points) and (self.gate is not None or self.refine is not None)
-        prebuild = steps and self._parallel
+        seen = cur.xyz[cur.valid & ~cur.ground] if steps else None
         tree = None
         if vox.num_points:
             feed = dict(zip(self._dec_inputs, (*prev.levels, *cur.levels, vox.features, vox.pillar_cells,
                                                vox.point_pillars)))
-            tree, out = both(lambda: tree_over(seen) if prebuild else None, lambda: self._dec.run(None, feed)[0],
-                             prebuild)
+            out, tree = network_beside_tree(lambda: self._dec.run(None, feed)[0], seen, self._parallel)
             flow[vox.point_index] = out
         t = _lap(timings, "decoder", t)
         predicted = np.zeros(n, bool)

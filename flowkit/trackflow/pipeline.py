@@ -327,7 +327,8 @@ class TrackFlow:
         # and already overlap (most of them: static clutter), nor for boxes
         # with too few points to fit.
         settled = small & (static < self._settled)
-        need = ~settled & (np.bincount(seg, minlength=n) >= 8)
+        few = np.bincount(seg, minlength=n) < 8  # too few points to fit or to judge
+        need = ~settled & ~few
 
         # Each box's fit and cost depend on its own points only, so both run on just the boxes whose
         # result can be used (a candidate's ``use``); the others keep the start, or cost inf.
@@ -387,7 +388,6 @@ class TrackFlow:
             own[better], own_cost[better] = R[better], cost[better]
             keep = steady & (own_cost <= static + self.static_margin)
             out[keep] = own[keep]
-        few = np.bincount(seg, minlength=n) < 8
         out[few] = M[few]  # too few points to judge: keep the box motion
         return out
 
