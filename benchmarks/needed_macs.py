@@ -12,6 +12,10 @@ retraining), at the multiply-accumulates printed here. A planning figure for rep
 graph: it counts the convolutions only and assumes nothing about how well a runtime executes
 irregular regions.
 
+The last columns count what an export with the sparse finest level (:mod:`flowkit.train.sparse_decode`)
+executes: the dense coarse levels, and the finest decoder step and final convolution at the cells
+within three of a pillar of ``pc_t`` only.
+
 Clouds: the real pairs and the first pair of every real clip that is present (ego motion not
 applied: the occupancy, not the flow, matters here), ground removed as the model's metadata says.
 """
@@ -106,13 +110,21 @@ def main(argv=None) -> int:
     if not clouds:
         print("no real data found ($FLOWKIT_REAL_DATA, $FLOWKIT_REAL_CLIPS)", file=sys.stderr)
         return 1
-    print("| cloud | pillars of pc_t | share of cells | GMAC at needed cells | dense GMAC | share |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    from flowkit.train.student import FastFlow3DConfig, count_macs
+
+    cfg = FastFlow3DConfig.from_dict(meta.config)
+    print("| cloud | pillars of pc_t | share of cells | GMAC at needed cells | dense GMAC | share "
+          "| GMAC of a sparse export (finest level) | of the dense pass |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name, a, b in clouds:
         pair = pp.prepare_pair(xyz32(a), xyz32(b), meta.grid, remove_ground=meta.ground_removed)
         got, dense = needed_macs(pair.t.pillar_cells, meta.config)
+        # What flowkit.train.sparse_decode executes: convolutions and matrix products of the whole pass.
+        sparse = count_macs(cfg, pair.arrays(), sparse=True)["total"] * meta.members
+        whole = count_macs(cfg, pair.arrays())["total"] * meta.members  # the dense pass, head included
         print(f"| {name} | {pair.t.num_pillars} | {100 * pair.t.num_pillars / meta.grid.num_cells:.1f} % | "
-              f"{got / 1e9:.3f} | {dense / 1e9:.3f} | {100 * got / dense:.0f} % |")
+              f"{got / 1e9:.3f} | {dense / 1e9:.3f} | {100 * got / dense:.0f} % | {sparse / 1e9:.3f} | "
+              f"{100 * sparse / whole:.0f} % |")
     return 0
 
 

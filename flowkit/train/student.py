@@ -39,6 +39,7 @@ points -> flow). ``forward`` is their composition; the streaming export
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
@@ -46,6 +47,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from flowkit.runtime.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
+from flowkit.train.sparse_decode import decode_at
 
 _ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
 
@@ -200,6 +202,9 @@ class FastFlow3D(nn.Module):
     """FastFlow3D student; see the module docstring for the input contract."""
 
     input_names = INPUT_NAMES
+    # True: with a batch of one, the finest decoder level runs at the cells the head reads only
+    # (flowkit.train.sparse_decode; the same values). The exports set it; training leaves it off.
+    sparse_decode = False
 
     def __init__(self, cfg: FastFlow3DConfig | str = "paper"):
         super().__init__()
@@ -292,10 +297,17 @@ class FastFlow3D(nn.Module):
         concatenation, then the U-Net decoder and the per-point head.
         """
         joined = [torch.cat([a, b], dim=1) for a, b in zip(levels_t, levels_t1)]
+        if self._sparse(batch_size):
+            return self._head(joined[0], decode_at(self.unet, joined, pillar_cells_t), points_t, pillar_cells_t,
+                              point_pillars_t, batch_size)
         return self._head(joined[0], self.unet.decode(joined), points_t, pillar_cells_t, point_pillars_t, batch_size)
 
+    def _sparse(self, batch_size: int) -> bool:
+        return self.sparse_decode and batch_size == 1
+
     def _head(self, joined, out, points_t, pillar_cells_t, point_pillars_t, batch_size: int):
-        """Per-point flow from the joined pseudo-images ``joined`` and the U-Net output ``out`` (both (B, 2C, H, W))."""
+        """Per-point flow from the joined pseudo-images ``joined`` (B, 2C, H, W) and the U-Net output ``out``:
+        its map (B, 2C, H, W), or its rows at ``pillar_cells_t`` already (:func:`decode_at`)."""
         # The head's first Linear acts on [joined feature, U-Net feature, offset]. The
         # map features are the same for all points of a pillar, so their share of
         # the Linear (and its bias) runs once per pillar and is gathered per point:
@@ -304,7 +316,7 @@ class FastFlow3D(nn.Module):
         first, act, last = self.head
         n_map = first.in_features - 3
         per_pillar = torch.cat([self.gather_cells(joined, pillar_cells_t, batch_size),
-                                self.gather_cells(out, pillar_cells_t, batch_size)], dim=1)
+                                out if out.dim() == 2 else self.gather_cells(out, pillar_cells_t, batch_size)], dim=1)
         pillar_hidden = torch.addmm(first.bias, per_pillar, first.weight[:, :n_map].t())
         hidden = torch.addmm(pillar_hidden[point_pillars_t], points_t[:, 6:9], first.weight[:, n_map:].t())
         return last(act(hidden))
@@ -326,6 +338,10 @@ class FastFlow3D(nn.Module):
             self.pillar_average(points_t, pillar_offsets_t), pillar_cells_t,
             self.pillar_average(points_t1, pillar_offsets_t1), pillar_cells_t1, batch_size,
         )
+        if self._sparse(batch_size):
+            levels = [join_pairs(x) for x in self.unet.pyramid(frames)]
+            return self._head(levels[0], decode_at(self.unet, levels, pillar_cells_t), points_t, pillar_cells_t,
+                              point_pillars_t, batch_size)
         out, joined = self.unet(frames)  # UNet.pyramid, join_pairs per level, UNet.decode
         return self._head(joined, out, points_t, pillar_cells_t, point_pillars_t, batch_size)
 
@@ -384,6 +400,14 @@ def members_of(model: nn.Module) -> list:
     return list(model.members) if isinstance(model, StudentEnsemble) else [model]
 
 
+def with_sparse_decode(model: nn.Module, on: bool = True) -> nn.Module:
+    """A copy of ``model`` (a student or an ensemble) whose members' ``sparse_decode`` is ``on``."""
+    model = copy.deepcopy(model)
+    for m in members_of(model):
+        m.sparse_decode = on
+    return model
+
+
 def to_tensors(arrays: dict) -> dict:
     """numpy network inputs (``PairInputs.arrays()`` or ``collate``) -> torch tensors."""
     return {name: torch.from_numpy(arrays[name]) for name in INPUT_NAMES}
@@ -393,7 +417,7 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(model_or_cfg, inputs: dict) -> dict:
+def count_macs(model_or_cfg, inputs: dict, *, sparse: bool = False) -> dict:
     """Multiply-accumulates of one forward pass on ``inputs`` (batch size 1).
 
     ``model_or_cfg``: a FastFlow3D, a StudentEnsemble (the sum over its
@@ -402,16 +426,20 @@ def count_macs(model_or_cfg, inputs: dict) -> dict:
     "meta" device, so nothing is computed and even the paper config takes a
     moment. Element-wise ops (norms, activations, the pillar average,
     gathers) are not counted; they are small next to the convolutions.
+    ``sparse``: the pass of a sparse export (:mod:`flowkit.train.sparse_decode`), whose finest level's
+    work depends on where the pillars are; it runs on the CPU with untrained weights, and its
+    matrix products there count as "linear".
     """
     from torch.utils.flop_counter import FlopCounterMode
 
     if isinstance(model_or_cfg, StudentEnsemble):
-        one = count_macs(model_or_cfg.cfg, inputs)
+        one = count_macs(model_or_cfg.cfg, inputs, sparse=sparse)
         return {k: v * len(model_or_cfg.members) for k, v in one.items()}
     cfg = model_or_cfg.cfg if isinstance(model_or_cfg, FastFlow3D) else model_or_cfg
-    with torch.device("meta"):
+    with torch.device("cpu" if sparse else "meta"):
         model = FastFlow3D(cfg).eval()
-    meta_inputs = {k: torch.as_tensor(v).to("meta") for k, v in inputs.items()}
+    model.sparse_decode = sparse
+    meta_inputs = {k: torch.as_tensor(v).to("cpu" if sparse else "meta") for k, v in inputs.items()}
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         model(**meta_inputs)
     by_op = counter.get_flop_counts().get("Global", {})

@@ -17,7 +17,6 @@ random-weight students for benchmarks by :mod:`flowkit.train.export.random`.
 """
 from __future__ import annotations
 
-import copy
 import os
 import warnings
 from pathlib import Path
@@ -28,7 +27,8 @@ import torch
 from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
-from flowkit.train.student import FastFlow3D, members_of, to_tensors
+from flowkit.train.sparse_decode import pays_off
+from flowkit.train.student import FastFlow3D, members_of, to_tensors, with_sparse_decode
 
 OPSET = 17
 DEFAULT_TOLERANCE = 1e-4  # metres
@@ -97,7 +97,8 @@ def parity(model: FastFlow3D, onnx_path, pair: pp.PairInputs, num_threads: int =
 
 def export(model: FastFlow3D, path, *, name: str | None = None, training_summary: dict | None = None,
            verify_with=None, tolerance: float = DEFAULT_TOLERANCE,
-           ego_compensated: bool = True, ground_removed: bool = True) -> model_meta.ModelMeta:
+           ego_compensated: bool = True, ground_removed: bool = True,
+           sparse_decode: bool | None = None) -> model_meta.ModelMeta:
     """Write ``model`` (a FastFlow3D or a StudentEnsemble) to ``path`` as ONNX with flowkit metadata; return the metadata.
 
     ``verify_with``: an .npz path holding ``pc0``/``pc1`` (e.g. the real AV2
@@ -106,11 +107,14 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
     within ``tolerance`` metres, else RuntimeError and no file is written.
     ``training_summary`` is stored as-is (data, epochs, losses, ...).
     ``ego_compensated`` / ``ground_removed`` state what the model expects as
-    input; the runtime applies exactly that preprocessing.
+    input; the runtime applies exactly that preprocessing. ``sparse_decode``: True runs the finest
+    decoder level at the cells the head reads only (:mod:`flowkit.train.sparse_decode`; the same
+    flow, fewer operations), False densely; None (default) chooses by the config
+    (:func:`flowkit.train.sparse_decode.pays_off`).
     """
     path = Path(path)
     cfg = model.cfg
-    model = copy.deepcopy(model).eval()
+    model = with_sparse_decode(model, pays_off(cfg) if sparse_decode is None else sparse_decode).eval()
     # Trace on a small synthetic pair: the graph does not depend on the sizes.
     trace_pair = pp.prepare_pair(*_synthetic_pair(cfg.grid), cfg.grid, remove_ground=False)
     args = tuple(to_tensors(trace_pair.arrays())[n] for n in pp.INPUT_NAMES)

@@ -50,8 +50,14 @@ from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime.stream import STREAM_KEY, stream_paths
 from flowkit.train.export.onnx import OPSET
-from flowkit.train.export.weights import reference_export
-from flowkit.train.student import FastFlow3D, StudentEnsemble, members_of
+from flowkit.train.export.weights import decodes_sparsely, reference_export
+from flowkit.train.sparse_decode import pays_off
+from flowkit.train.student import (
+    FastFlow3D,
+    StudentEnsemble,
+    members_of,
+    with_sparse_decode,
+)
 
 STREAM_FORMAT = 1
 
@@ -155,7 +161,7 @@ def _export(module: nn.Module, args: tuple, path: Path, input_names, output_name
 
 
 def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None,
-                  verify: bool = True) -> tuple[Path, Path]:
+                  verify: bool = True, sparse_decode: bool | None = None) -> tuple[Path, Path]:
     """Write the encoder and decoder graphs of ``model`` next to ``model_path``.
 
     ``model_path`` names the one-graph model; the files written are
@@ -165,9 +171,10 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     ``verify`` runs both graphs in onnxruntime against the torch wrappers on a
     small random pair and raises if they differ by more than 1e-4 (then
     nothing is written). Each file is written atomically
-    (:func:`flowkit.fileutil.atomic_write`).
+    (:func:`flowkit.fileutil.atomic_write`). ``sparse_decode`` as for
+    :func:`flowkit.train.export.onnx.export` (the decoder graph holds the finest level).
     """
-    model = model.eval()
+    model = with_sparse_decode(model, pays_off(model.cfg) if sparse_decode is None else sparse_decode).eval()
     model_path = Path(model_path)
     enc_path, dec_path = stream_paths(model_path)
     fingerprint = weights_fingerprint(model)
@@ -251,15 +258,16 @@ def export_from_onnx(model_path, *, verify_pair=None, tolerance: float = 1e-5) -
     members = meta.members
     shipped = onnx.load(str(model_path))
     shipped_init = {i.name: i for i in shipped.graph.initializer}
+    sparse = decodes_sparsely(shipped)
     enc_path, dec_path = stream_paths(model_path)
     with tempfile.TemporaryDirectory() as tmp:
-        ref, ref_proto = reference_export(cfg, members)  # the real check is below
+        ref, ref_proto = reference_export(cfg, members, sparse_decode=sparse)  # the real check is below
         ref_shapes = {i.name: tuple(i.dims) for i in ref_proto.graph.initializer}
         if ref_shapes != {n: tuple(i.dims) for n, i in shipped_init.items()}:
             raise ValueError(f"{model_path} was exported by other export code than this flowkit's "
                              "(its initializers differ); export the stream pair from the training checkpoint instead")
         ref_values = _by_value(ref_proto)
-        export_stream(ref, Path(tmp) / "ref_stream.onnx", verify=False)
+        export_stream(ref, Path(tmp) / "ref_stream.onnx", verify=False, sparse_decode=sparse)
         written = []
         for role, dst in (("encoder", enc_path), ("decoder", dec_path)):
             proto = onnx.load(str(Path(tmp) / f"ref_stream.{role}.onnx"))

@@ -41,9 +41,9 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
     path = Path(path)
     meta = model_meta.read(path)
     cfg = FastFlow3DConfig.from_dict(meta.config)
-    ref, ref_proto = reference_export(cfg, meta.members)
-    ref_init = {i.name: numpy_helper.to_array(i) for i in ref_proto.graph.initializer}
     proto = onnx.load(str(path))
+    ref, ref_proto = reference_export(cfg, meta.members, sparse_decode=decodes_sparsely(proto))
+    ref_init = {i.name: numpy_helper.to_array(i) for i in ref_proto.graph.initializer}
     file_init = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
     in_file = _same_slots(ref_proto, proto, ref_init, file_init, path)
 
@@ -54,17 +54,17 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
         return [n for n, a in ref_init.items() if a.shape == v.shape and np.allclose(a, v, rtol=1e-5, atol=1e-6)]
 
     def take(value: torch.Tensor) -> torch.Tensor:
-        """The file's tensor in the place that holds ``value`` in the reference (stored as is or transposed)."""
+        """The file's tensor in the place that holds ``value`` in the reference (in any layout of :func:`_layouts`)."""
         v = value.detach().numpy()
-        found, flip = hits(v), False
-        if not found and v.ndim == 2:
-            found, flip = hits(v.T), True  # a Linear weight used as x @ W.T is stored transposed
+        for stored, back in _layouts(v):
+            found = hits(stored)
+            if found:
+                break
         if len(found) != 1:
             raise ValueError(f"{path}: {len(found)} initializers match a {tuple(v.shape)} tensor of the reference "
                              "student (expected one); the file does not come from this flowkit's export")
         used.add(found[0])
-        a = np.array(in_file[found[0]])
-        return torch.from_numpy(a.T.copy() if flip else a)
+        return torch.from_numpy(np.ascontiguousarray(back(np.array(in_file[found[0]]))))
 
     with torch.no_grad():
         for src, dst in zip(members_of(ref), members_of(out)):
@@ -80,6 +80,28 @@ def student_from_onnx(path, *, tolerance: float = 1e-4):
         raise RuntimeError(f"{path}: the rebuilt torch student differs from onnxruntime by {diff:.3g} m "
                            f"(tolerance {tolerance:g})")
     return out
+
+
+def _layouts(v: np.ndarray):
+    """``(stored, back)`` pairs: the forms in which an export may hold the weight ``v``, each with the map
+    from that form back to ``v``'s. A Linear weight used as ``x @ W.T`` is stored transposed; the sparse
+    finest level (:mod:`flowkit.train.sparse_decode`) holds a 3x3 kernel as (9 * Cin, Cout) and a 1x1
+    one as (Cin, Cout)."""
+    yield v, lambda a: a
+    if v.ndim == 2:
+        yield v.T, lambda a: a.T
+    if v.ndim == 4:
+        co, ci, kh, kw = v.shape
+        yield (v.transpose(2, 3, 1, 0).reshape(kh * kw * ci, co),
+               lambda a: a.reshape(kh, kw, ci, co).transpose(3, 2, 0, 1))
+        if kh == kw == 1:
+            yield v.reshape(co, ci).T, lambda a: a.T.reshape(co, ci, 1, 1)
+
+
+def decodes_sparsely(proto) -> bool:
+    """Whether an exported graph runs its finest decoder level sparsely (:mod:`flowkit.train.sparse_decode`):
+    it then finds the needed cells with a NonZero, which the dense graphs of earlier exports have none of."""
+    return any(n.op_type == "NonZero" for n in proto.graph.node)
 
 
 def _student(cfg, members: int):
@@ -103,14 +125,15 @@ def _randomize(model: FastFlow3D, seed: int = 0) -> FastFlow3D:
     return model.eval()
 
 
-def reference_export(cfg: FastFlow3DConfig, members: int = 1):
+def reference_export(cfg: FastFlow3DConfig, members: int = 1, *, sparse_decode: bool = True):
     """``(student, onnx.ModelProto)``: a student of ``cfg`` (an ensemble of ``members``) with distinct
     random values in every tensor, and its one-graph export by this flowkit.
 
     Every weight-derived tensor of the export (a folded BatchNorm, a split or transposed matrix)
     then has a value no other has, so matching values tell which initializer of another file of
     the same export code holds what: :func:`student_from_onnx` and
-    :func:`flowkit.train.export.stream.export_from_onnx` work that way.
+    :func:`flowkit.train.export.stream.export_from_onnx` work that way. ``sparse_decode`` must be
+    that of the file to match (:func:`decodes_sparsely`).
     """
     import onnx
 
@@ -119,7 +142,7 @@ def reference_export(cfg: FastFlow3DConfig, members: int = 1):
     # One randomization over all members: every member's values differ from every other's.
     ref = _randomize(_student(cfg, members))
     with tempfile.TemporaryDirectory() as tmp:
-        export(ref, Path(tmp) / "ref.onnx", tolerance=1e-2)  # only its values matter
+        export(ref, Path(tmp) / "ref.onnx", tolerance=1e-2, sparse_decode=sparse_decode)  # only its values matter
         return ref, onnx.load(str(Path(tmp) / "ref.onnx"))
 
 
@@ -172,7 +195,11 @@ def _copy_member(src: FastFlow3D, dst: FastFlow3D, take) -> None:
         elif isinstance(m, UpStep):
             w = m.fuse[0].weight
             k = m.coarse.out_channels  # the upsampled coarse map's channels come first (UpStep.forward)
-            targets[name].fuse[0].weight.copy_(torch.cat([take(w[:, :k]), take(w[:, k:])], dim=1))
+            try:
+                whole = torch.cat([take(w[:, :k]), take(w[:, k:])], dim=1)
+            except ValueError:  # the sparse finest step holds the whole kernel (flowkit.train.sparse_decode)
+                whole = take(w)
+            targets[name].fuse[0].weight.copy_(whole)
             done.add(f"{name}.fuse.0.weight")
     first = src.head[0]
     n_map = first.in_features - 3
