@@ -262,7 +262,8 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
                                 dict(search_min_cost_spacing=-1), dict(search_rotation=0), dict(search_runs=0),
                                 dict(search_runs=10), dict(search_runs=2.0), dict(search_below_m=0),
                                 dict(search_below_m=float("nan")), dict(search_below_m=np.inf),
-                                dict(search_below_m=0.7)])
+                                dict(search_below_m=0.7), dict(search_offset_ratio=0),
+                                dict(search_offset_ratio=float("nan")), dict(search_offset_ratio="1")])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
@@ -579,3 +580,84 @@ def test_a_shared_tree_over_the_whole_next_cloud_gives_the_same_refinement():
     got, n_got = refine(xyz_t, xyz_t1, net, cand, tree=PointTree(xyz_t1))
     assert n_got == n_want == 2
     np.testing.assert_array_equal(got, want)
+
+
+def test_unique_keys_are_numpys_unique_and_inverse():
+    from flowkit.runtime.refine import unique_keys
+
+    rng = np.random.default_rng(21)
+    for keys in (rng.integers(0, 1000, 5000), rng.integers(0, 1 << 40, 3000), np.array([7]), np.zeros(0, np.int64),
+                 np.array([5, 5, 5]), rng.integers(1 << 55, 1 << 60, 100)):  # the last: no room for row bits
+        want, inverse = np.unique(keys, return_inverse=True)
+        got, got_inverse = unique_keys(keys)
+        assert np.array_equal(got, want) and np.array_equal(got_inverse, inverse.reshape(-1))
+        assert got.dtype == np.int64 and got_inverse.dtype == np.int64
+
+
+def test_the_search_runs_from_an_offset_only_where_it_matches_better_than_rest():
+    """With search_offset_ratio=inf every cluster also runs from its best offset (the rule before);
+    the default leaves the run out for clusters that match best at rest, and finds the walker all the same."""
+    import flowkit.runtime.refine as R
+
+    rng = np.random.default_rng(6)
+    walk = np.array([0.25, 0.1, 0.0])  # far enough that the offset towards it matches better than rest
+    ped_t = person(rng, centre=(3.0, 4.0))
+    ped_t1 = person(rng, centre=(3.0, 4.0)) + walk
+    posts_t = [person(rng, centre=(-4.0 - 3 * i, 2.0)) for i in range(3)]
+    posts_t1 = [person(rng, centre=(-4.0 - 3 * i, 2.0)) for i in range(3)]
+    xyz_t, xyz_t1 = np.vstack([ped_t, *posts_t]), np.vstack([ped_t1, *posts_t1])
+    net = np.zeros_like(xyz_t, dtype=np.float32)
+    seen = []
+    real = R._best_run
+
+    def spy(src, group, k, clusters_of_run, starts, tree, cfg):
+        seen.append([len(c) for c in clusters_of_run])
+        return real(src, group, k, clusters_of_run, starts, tree, cfg)
+
+    R._best_run = spy
+    try:
+        always, n_always = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search_offset_ratio=np.inf))
+        default, n_default = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool))
+    finally:
+        R._best_run = real
+    (k_always, runs_always), (k_default, runs_default) = seen
+    assert k_always == k_default == 4 and runs_always == 4
+    assert 1 <= runs_default < 4  # the walker's offset run is kept, some static post's is left out
+    assert n_always == n_default == 1
+    ped = np.arange(len(ped_t))
+    for out in (always, default):
+        assert np.median(np.linalg.norm(out[ped] - walk, axis=1)) < 0.03
+        np.testing.assert_array_equal(out[len(ped_t):], 0.0)
+
+
+def test_best_run_takes_each_clusters_best_end_among_the_runs_it_is_in():
+    from flowkit.runtime.neighbours import PointTree
+    from flowkit.runtime.refine import SEARCH_MATCH_M, _best_run, _icp
+
+    rng = np.random.default_rng(22)
+    a, b = person(rng, centre=(0.0, 0.0)), person(rng, centre=(5.0, 0.0))
+    shift = np.array([0.2, 0.0, 0.0])
+    tree = PointTree(np.vstack([person(rng, centre=(0.0, 0.0)) + shift, person(rng, centre=(5.0, 0.0)) + shift]))
+    src, group = np.vstack([a, b]), np.r_[np.zeros(len(a), int), np.ones(len(b), int)]
+    cfg = RefineConfig(match_radius_m=SEARCH_MATCH_M)
+    starts = np.array([[0.0, 0, 0], [0.0, 0, 0], [0.15, 0, 0]])  # run 0: both at rest; run 1: cluster 1 only
+    _, t, cost = _best_run(src, group, 2, [np.arange(2), np.array([1])], starts, tree, cfg)
+    # Each result is the ICP of that cluster from the start that ended best, run on its own.
+    for g, tried in ((0, [starts[0]]), (1, [starts[1], starts[2]])):
+        ends = [_icp(src[group == g], np.zeros((group == g).sum(), int), s[None], tree, cfg,
+                     rotate=cfg.search_rotation, vertical=cfg.search_vertical) for s in tried]
+        pick = int(np.argmin([e[3][0] for e in ends]))
+        np.testing.assert_allclose(t[g], ends[pick][1][0], atol=1e-12)
+        np.testing.assert_allclose(cost[g], ends[pick][3][0], atol=1e-12)
+
+
+def test_teachers_labels_run_every_offset_and_keep_the_keys_of_the_stores_made_before():
+    from dataclasses import asdict
+
+    from flowkit.runtime.refine import LABEL_REFINE, label_settings
+
+    differ = {k for k, v in asdict(LABEL_REFINE).items() if asdict(RefineConfig())[k] != v}
+    assert differ == {"search_offset_ratio"} and LABEL_REFINE.search_offset_ratio == np.inf
+    # At inf the field is left out of the label key: the rule (and the key) before it existed.
+    assert "search_offset_ratio" not in label_settings()
+    assert set(label_settings()) == set(asdict(RefineConfig())) - {"search_offset_ratio"} | {"fixed"}

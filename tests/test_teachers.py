@@ -351,7 +351,7 @@ def test_model_teacher_config_is_checked(tmp_path):
 
 
 def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
-    """``refine: true`` labels with Estimator(..., refine=True); it is part of the label config."""
+    """``refine: true`` labels with the teachers' refinement (``LABEL_REFINE``); it is part of the label config."""
     pytest.importorskip("scipy")
     pytest.importorskip("onnx")
     from random_models import cpu_model
@@ -363,7 +363,10 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     frames, _ = ego_frames()
     src, dst = frames[0].points[:, :3], frames[1].points[:, :3]
     teacher = ModelTeacher(path=str(model), refine=True)
-    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=True, static_gate=False).predict(src, dst)
+    from flowkit.runtime.refine import LABEL_REFINE
+
+    want = flowkit.Estimator(model, num_threads=1, remove_ground=False, refine=LABEL_REFINE,
+                             static_gate=False).predict(src, dst)
     np.testing.assert_allclose(teacher.fit(src, dst), want, atol=1e-6)
     assert teacher.config_dict()["refine"] is True
     assert ModelTeacher(path=str(model)).config_dict()["refine"] is False
@@ -373,7 +376,8 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
     from flowkit.runtime.refine import SEARCH_SCAN_POINTS
 
     settings = teacher.config_dict()["refine_settings"]
-    assert {k: v for k, v in settings.items() if k != "fixed"} == asdict(flowkit.RefineConfig())
+    assert {k: v for k, v in settings.items() if k != "fixed"} == {
+        k: v for k, v in asdict(LABEL_REFINE).items() if k != "search_offset_ratio"}  # left out at inf
     assert settings["fixed"]["search_scan_points"] == SEARCH_SCAN_POINTS  # fixed settings count too
     assert "refine_settings" not in ModelTeacher(path=str(model)).config_dict()
     assert "gate_settings" not in teacher.config_dict()

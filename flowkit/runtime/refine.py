@@ -114,6 +114,9 @@ class RefineConfig:
     # ICP runs from rest and from the search_runs - 1 offsets that match best; a third run costs time
     # and gained nothing measurable (docs/runtime.md, "After the network").
     search_runs: int = 2
+    # A run from an offset is made only where that offset matches below this multiple of the cost at
+    # rest, on the scanned rows (inf: always). Static clusters match best at rest.
+    search_offset_ratio: float = 1.25
     search_ratio: float = 0.8        # a fit is taken when it matches below this fraction of the cost at rest
     search_min_gain_m: float = 0.01  # and at least this much better
     search_max_motion_m: float = 0.6  # per frame; faster fits are refused (a small mover is slow)
@@ -137,6 +140,9 @@ class RefineConfig:
             # Rows faster than any fit the search may take would only be slowed down by it.
             raise ValueError(f"RefineConfig.search_below_m ({self.search_below_m!r}) must be at most "
                              f"search_max_motion_m ({self.search_max_motion_m!r})")
+        if not (isinstance(self.search_offset_ratio, (int, float)) and self.search_offset_ratio > 0):
+            raise ValueError(f"RefineConfig.search_offset_ratio must be a number > 0 (inf: always), "
+                             f"got {self.search_offset_ratio!r}")
         if not (isinstance(self.search_runs, (int, np.integer)) and 1 <= self.search_runs <= 9):
             raise ValueError(f"RefineConfig.search_runs must be an integer from 1 to 9 (rest and 8 offsets), "
                              f"got {self.search_runs!r}")
@@ -170,11 +176,22 @@ class RefineConfig:
         return asdict(self)
 
 
+# The refinement that teachers' labels go through: the defaults, with a run from the best offset for
+# every searched cluster. Labels are made once, offline, so the time the runtime's rule saves is not
+# worth the few walkers it loses there (docs/runtime.md, "After the network").
+LABEL_REFINE = RefineConfig(search_offset_ratio=np.inf)
+
+
 def label_settings() -> dict:
-    """Every setting that shapes the default refinement's output: the :class:`RefineConfig` fields
-    and the module's fixed search settings. Label stores of teachers that run the refinement key
-    their labels on it, so a label made by another version of these steps is made again."""
-    return {**asdict(RefineConfig()), "fixed": {
+    """Every setting that shapes the output of the teachers' refinement (:data:`LABEL_REFINE`): its
+    :class:`RefineConfig` fields and the module's fixed search settings. Label stores of teachers that
+    run the refinement key their labels on it, so a label made by another version of these steps is
+    made again. ``search_offset_ratio`` is left out at inf, the rule before the field existed, so the
+    stores made then keep their keys."""
+    settings = asdict(LABEL_REFINE)
+    if settings["search_offset_ratio"] == np.inf:
+        del settings["search_offset_ratio"]
+    return {**settings, "fixed": {
         "static_m": STATIC_M, "search_match_m": SEARCH_MATCH_M, "search_fit_points": SEARCH_FIT_POINTS,
         "search_scan_points": SEARCH_SCAN_POINTS, "line_ratio": LINE_RATIO, "line_cos": LINE_COS}}
 
@@ -209,6 +226,30 @@ def _pack(ijk: np.ndarray, span: np.ndarray) -> np.ndarray:
 def _unpack(keys: np.ndarray, span: np.ndarray) -> np.ndarray:
     """The cell indices of :func:`_pack`'s keys."""
     return np.stack([keys // (span[1] * span[2]), (keys // span[2]) % span[1], keys % span[2]], axis=1)
+
+
+def unique_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_inverse=True)`` of non-negative int64 ``keys``, the same arrays.
+
+    numpy sorts plain int64 values with its SIMD sort, but ``np.unique``'s inverse needs an argsort,
+    which has no such path; so each key carries its row in its low bits, one sort of those values
+    gives both the order and the sorted keys. Falls back to ``np.unique`` where a key has no room
+    for the row bits.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    n = len(keys)
+    bits = max(int(n - 1).bit_length(), 1)
+    if n == 0 or keys.min() < 0 or int(keys.max()) >= 1 << (62 - bits):
+        out, inverse = np.unique(keys, return_inverse=True)
+        return out, inverse.reshape(-1)
+    packed = np.sort((keys << bits) | np.arange(n, dtype=np.int64))
+    ordered = packed >> bits
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[packed & ((1 << bits) - 1)] = np.cumsum(first) - 1
+    return ordered[first], inverse
 
 
 def even_stride(group: np.ndarray, k: int, limit: int) -> np.ndarray:
@@ -293,10 +334,9 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     for col in ijk:
         col -= col.min() - 2
     span = np.array([col.max() + 3 for col in ijk])
-    # One integer key per cell (as _pack makes it): np.unique on it is much faster than on rows, and its
-    # sorted keys let each stencil offset find its neighbours by one search of sorted values.
-    keys, point_cell = np.unique((ijk[0] * span[1] + ijk[1]) * span[2] + ijk[2], return_inverse=True)
-    point_cell = point_cell.reshape(-1)
+    # One integer key per cell (as _pack makes it): unique keys are much faster to find than unique rows,
+    # and their sorted order lets each stencil offset find its neighbours by one search of sorted values.
+    keys, point_cell = unique_keys((ijk[0] * span[1] + ijk[1]) * span[2] + ijk[2])
     pairs = []
     for shift in _pack(_STENCIL, span):  # inside the box a shift of the key is a shift of the cell
         pos = np.searchsorted(keys, keys + shift)
@@ -520,6 +560,31 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
 
 
 
+def _best_run(src, group, k, clusters_of_run, starts, tree, cfg):
+    """The search's ICP runs, all at once: run j fits the clusters ``clusters_of_run[j]`` (rows ``src`` of
+    ``group``, k clusters), from ``starts`` (one row per fitted cluster, run after run). Per cluster, the run
+    that ends with the lowest cost: ``(R (k, 3, 3), t (k, 3), cost (k,))``; run 0 must fit every cluster."""
+    rows, groups, base = [], [], 0
+    for which in clusters_of_run:
+        position = np.full(k, -1)
+        position[which] = base + np.arange(len(which))
+        inside = np.flatnonzero(position[group] >= 0)
+        rows.append(inside)
+        groups.append(position[group[inside]])
+        base += len(which)
+    r, t, _, end = _icp(src[np.concatenate(rows)], np.concatenate(groups), starts, tree, cfg,
+                        rotate=cfg.search_rotation, vertical=cfg.search_vertical)
+    cost = np.full((len(clusters_of_run), k), np.inf)
+    run_index = np.zeros((len(clusters_of_run), k), dtype=np.int64)
+    base = 0
+    for j, which in enumerate(clusters_of_run):
+        cost[j, which] = end[base:base + len(which)]
+        run_index[j, which] = base + np.arange(len(which))
+        base += len(which)
+    best = run_index[cost.argmin(axis=0), np.arange(k)]  # the first of equal ends, as before
+    return r[best], t[best], end[best]
+
+
 def _along_a_line(xy: np.ndarray, group: np.ndarray, k: int, motion_xy: np.ndarray) -> np.ndarray:
     """Per group: True when its points ``xy`` lie along a horizontal line (``LINE_RATIO``) and its
     ``motion_xy`` runs along that line (``LINE_COS``). Such a cluster (a rail, a kerb edge, a ring on
@@ -543,7 +608,7 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     where it stands (trimmed mean distance) is registered by ICP (translations only unless
     ``search_rotation``, horizontal only unless ``search_vertical``) from rest and from the ``search_runs`` - 1 best-matching (on
     ``SEARCH_SCAN_POINTS`` of its rows) of the offsets ``search_step_m`` out in 8 horizontal
-    directions. The best end is taken when it matches
+    directions, each where it matches below ``search_offset_ratio`` times rest on those rows. The best end is taken when it matches
     below ``search_ratio`` of the cost at rest and ``search_min_gain_m`` better, and its
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
     does not run along a line-shaped cluster (:func:`_along_a_line`). Arguments as for :func:`refine`.
@@ -588,15 +653,23 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     src, gf = p[rows[fit]], g[fit]
     angle = np.arange(8) * (np.pi / 4)
     offsets = cfg.search_step_m * np.stack([np.cos(angle), np.sin(angle), np.zeros(8)], axis=1)
-    # ICP runs from rest and from the best-matching search_runs - 1 of the offsets, all clusters at once.
+    # The scan: the 8 offsets and rest on at most SEARCH_SCAN_POINTS rows of each cluster, in one query
+    # (copy i of cluster g is group i * k + g; copy 8 is at rest).
     scan = even_stride(gf, k, SEARCH_SCAN_POINTS)
-    ranked = np.argsort(np.stack([_trimmed_cost(tree, src[scan] + o, gf[scan], k, cfg)[0] for o in offsets]), axis=0)
-    m = cfg.search_runs
-    starts = np.concatenate([np.zeros((k, 3))] + [offsets[ranked[i]] for i in range(m - 1)])
-    r, t, _, cost = _icp(np.tile(src, (m, 1)), np.concatenate([gf + i * k for i in range(m)]), starts, tree, cfg,
-                         rotate=cfg.search_rotation, vertical=cfg.search_vertical)
-    best, pick = cost.reshape(m, k).argmin(axis=0), np.arange(k)
-    r, t, cost = r.reshape(m, k, 3, 3)[best, pick], t.reshape(m, k, 3)[best, pick], cost.reshape(m, k)[best, pick]
+    tried = np.concatenate([offsets, np.zeros((1, 3))])
+    pts, grp = src[scan], gf[scan]
+    scanned = _trimmed_cost(tree, (pts[None] + tried[:, None]).reshape(-1, 3),
+                            (grp[None] + k * np.arange(9)[:, None]).reshape(-1), 9 * k, cfg)[0].reshape(9, k)
+    ranked = np.argsort(scanned[:8], axis=0)
+    # ICP runs from rest for every cluster, and from each of the search_runs - 1 best offsets where that
+    # offset matches better than search_offset_ratio times rest on the scanned rows. A static cluster
+    # matches best where it stands, and runs from afar for all of those were most of the search's time.
+    clusters_of_run, starts = [np.arange(k)], [np.zeros((k, 3))]
+    for i in range(cfg.search_runs - 1):
+        which = np.flatnonzero(scanned[ranked[i], np.arange(k)] < cfg.search_offset_ratio * scanned[8])
+        clusters_of_run.append(which)
+        starts.append(offsets[ranked[i][which]])
+    r, t, cost = _best_run(src, gf, k, clusters_of_run, np.concatenate(starts), tree, cfg)
     moved = np.einsum("pij,pj->pi", r[g], p[rows]) + t[g] - p[rows]
     median = group_median(moved, g, k)
     take = (~_along_a_line(p[rows, :2], g, k, median[:, :2])

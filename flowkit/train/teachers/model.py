@@ -78,11 +78,13 @@ class ModelTeacher:
 
     def fit(self, pc_t, pc_t1) -> np.ndarray:
         import flowkit
+        from flowkit.runtime.refine import LABEL_REFINE
 
         if self._est is None:
             # The clouds arrive with the ground already removed, as the model's own input would be.
             self._est = flowkit.Estimator(self.config.path, num_threads=self.config.num_threads, remove_ground=False,
-                                          refine=self.config.refine, static_gate=self.config.static_gate)
+                                          refine=LABEL_REFINE if self.config.refine else False,
+                                          static_gate=self.config.static_gate)
         src = as_points(pc_t, "pc_t")[:, :3].astype(np.float32)
         dst_all = as_points(pc_t1, "pc_t1")[:, :3].astype(np.float32)
         dst = dst_all[finite_rows(dst_all)]

@@ -56,16 +56,17 @@ def steps_config_dict(config) -> dict:
 def runtime_steps(xyz_t: np.ndarray, xyz_t1: np.ndarray, motion: np.ndarray) -> np.ndarray:
     """A teacher's motion of one pair after the runtime's steps after the network: motion slower
     than :data:`STEPS_MIN_MOTION_M` set to zero, then the static gate, the rigid refinement and the
-    search for small movers (:func:`flowkit.runtime.steps.after_network`, default settings). Both clouds
+    search for small movers (:func:`flowkit.runtime.steps.after_network`, default settings but
+    :data:`flowkit.runtime.refine.LABEL_REFINE` for the refinement). Both clouds
     finite, ground removed, in one frame with z up."""
     from flowkit.runtime.gate import GateConfig
-    from flowkit.runtime.refine import RefineConfig
+    from flowkit.runtime.refine import LABEL_REFINE
     from flowkit.runtime.steps import after_network
 
     motion = np.array(motion, np.float32)
     motion[np.linalg.norm(motion, axis=1) < STEPS_MIN_MOTION_M] = 0.0
     out, _, _ = after_network(xyz_t, xyz_t1, motion, np.ones(len(xyz_t), bool),
-                              GateConfig(), RefineConfig(), {})
+                              GateConfig(), LABEL_REFINE, {})
     return out
 
 
