@@ -263,7 +263,9 @@ def test_search_refuses_a_small_cluster_with_nothing_to_register_onto():
                                 dict(search_runs=10), dict(search_runs=2.0), dict(search_below_m=0),
                                 dict(search_below_m=float("nan")), dict(search_below_m=np.inf),
                                 dict(search_below_m=0.7), dict(search_offset_ratio=0),
-                                dict(search_offset_ratio=float("nan")), dict(search_offset_ratio="1")])
+                                dict(search_offset_ratio=float("nan")), dict(search_offset_ratio="1"),
+                                dict(start_cost_ratio=0.5), dict(start_cost_ratio=float("nan")),
+                                dict(start_cost_ratio="2")])
 def test_bad_config_values_are_refused_by_name(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         RefineConfig(**kw)
@@ -656,8 +658,60 @@ def test_teachers_labels_run_every_offset_and_keep_the_keys_of_the_stores_made_b
 
     from flowkit.runtime.refine import LABEL_REFINE, label_settings
 
+    later = {"search_offset_ratio", "start_cost_ratio"}
     differ = {k for k, v in asdict(LABEL_REFINE).items() if asdict(RefineConfig())[k] != v}
-    assert differ == {"search_offset_ratio"} and LABEL_REFINE.search_offset_ratio == np.inf
-    # At inf the field is left out of the label key: the rule (and the key) before it existed.
-    assert "search_offset_ratio" not in label_settings()
-    assert set(label_settings()) == set(asdict(RefineConfig())) - {"search_offset_ratio"} | {"fixed"}
+    assert differ == later and all(getattr(LABEL_REFINE, k) == np.inf for k in later)
+    # At inf the fields are left out of the label key: the rules (and the key) before they existed.
+    assert set(label_settings()) == set(asdict(RefineConfig())) - later | {"fixed"}
+
+
+def test_the_movers_fit_runs_from_the_starts_that_match_near_the_best_and_finds_the_same_motion():
+    """A vehicle the network moves at half its speed: with start_cost_ratio=inf ICP runs from every
+    start (the rule before); the default leaves out the starts that match far worse than the best."""
+    import flowkit.runtime.refine as R
+
+    rng = np.random.default_rng(3)
+    truth = np.array([1.2, 0.3, 0.0])
+    xyz_t, xyz_t1, true = scene(rng, truth)
+    net = (0.5 * true).astype(np.float32)
+    groups_run = []
+    real = R._icp
+
+    def spy(src, group, start, *a, **k):
+        groups_run.append(len(start))
+        return real(src, group, start, *a, **k)
+
+    R._icp = spy
+    try:
+        every, _ = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool),
+                          RefineConfig(start_cost_ratio=np.inf, search=False))
+        some, _ = refine(xyz_t, xyz_t1, net, np.ones(len(xyz_t), bool), RefineConfig(search=False))
+    finally:
+        R._icp = real
+    assert groups_run[1] < groups_run[0]  # fewer runs
+    car = np.abs(true).sum(axis=1) > 0
+    for out in (every, some):
+        assert np.median(np.linalg.norm(out[car] - truth, axis=1)) < 0.05
+    np.testing.assert_allclose(some, every, atol=1e-6)
+
+
+def test_some_runs_are_the_runs_of_all_for_the_groups_that_run():
+    from flowkit.runtime.neighbours import PointTree
+    from flowkit.runtime.refine import _icp, _some_runs, _trimmed_cost
+
+    rng = np.random.default_rng(23)
+    src = np.vstack([person(rng, centre=(0.0, 0.0)), person(rng, centre=(6.0, 0.0))])
+    tree = PointTree(np.vstack([person(rng, centre=(0.3, 0.0)), person(rng, centre=(6.3, 0.1))]))
+    cfg = RefineConfig()
+    n = len(src) // 2
+    rows, group = np.vstack([src, src]), np.r_[np.zeros(n, int), np.ones(n, int), np.full(n, 2), np.full(n, 3)]
+    starts = np.array([[0.0, 0, 0], [0.0, 0, 0], [0.3, 0, 0], [0.3, 0.1, 0]])
+    first = _trimmed_cost(tree, rows + starts[group], group, 4, cfg)
+    r_all, t_all, c0_all, c_all = _icp(rows, group, starts, tree, cfg)
+    np.testing.assert_array_equal(first[0], c0_all)
+    run = np.array([True, False, True, False])
+    r, t, c = _some_runs(rows, group, starts, run, first, tree, cfg)
+    np.testing.assert_array_equal(r[run], r_all[run])
+    np.testing.assert_array_equal(t[run], t_all[run])
+    np.testing.assert_array_equal(c[run], c_all[run])
+    assert np.isinf(c[~run]).all() and np.array_equal(t[~run], starts[~run])

@@ -377,7 +377,7 @@ def test_model_teacher_with_refine_labels_as_the_refining_runtime(tmp_path):
 
     settings = teacher.config_dict()["refine_settings"]
     assert {k: v for k, v in settings.items() if k != "fixed"} == {
-        k: v for k, v in asdict(LABEL_REFINE).items() if k != "search_offset_ratio"}  # left out at inf
+        k: v for k, v in asdict(LABEL_REFINE).items() if k not in ("search_offset_ratio", "start_cost_ratio")}  # at inf
     assert settings["fixed"]["search_scan_points"] == SEARCH_SCAN_POINTS  # fixed settings count too
     assert "refine_settings" not in ModelTeacher(path=str(model)).config_dict()
     assert "gate_settings" not in teacher.config_dict()

@@ -92,6 +92,10 @@ class RefineConfig:
     # network moves a little, above 1 for movers it under-predicts (real cars at about half speed).
     start_scales: tuple = (0.0, 1.0, 1.3, 1.6, 2.0)
     start_margin: float = 0.1        # a start (or an end) must match this fraction better to beat the network's
+    # ICP runs only from the starts that match within this multiple of a cluster's best start (and
+    # always from the network's motion; inf: from every start). A run from a start that matches far
+    # worse was measured to end best nowhere that mattered (docs/runtime.md).
+    start_cost_ratio: float = 2.0
     accept_margin: float = 0.05      # the fit must match this fraction better than the network's motion
     match_radius_m: float = 1.0      # matches farther than this are not used
     trim: float = 0.8                # fit on this fraction of the closest matches
@@ -140,6 +144,9 @@ class RefineConfig:
             # Rows faster than any fit the search may take would only be slowed down by it.
             raise ValueError(f"RefineConfig.search_below_m ({self.search_below_m!r}) must be at most "
                              f"search_max_motion_m ({self.search_max_motion_m!r})")
+        if not (isinstance(self.start_cost_ratio, (int, float)) and self.start_cost_ratio >= 1):
+            raise ValueError(f"RefineConfig.start_cost_ratio must be a number >= 1 (inf: every start), "
+                             f"got {self.start_cost_ratio!r}")
         if not (isinstance(self.search_offset_ratio, (int, float)) and self.search_offset_ratio > 0):
             raise ValueError(f"RefineConfig.search_offset_ratio must be a number > 0 (inf: always), "
                              f"got {self.search_offset_ratio!r}")
@@ -176,21 +183,23 @@ class RefineConfig:
         return asdict(self)
 
 
-# The refinement that teachers' labels go through: the defaults, with a run from the best offset for
-# every searched cluster. Labels are made once, offline, so the time the runtime's rule saves is not
-# worth the few walkers it loses there (docs/runtime.md, "After the network").
-LABEL_REFINE = RefineConfig(search_offset_ratio=np.inf)
+# The refinement that teachers' labels go through: the defaults, with every ICP run the two ratios
+# below would leave out (the movers' fit from every start, the search from the best offset for every
+# cluster). Labels are made once, offline, so the time those rules save is not worth the few walkers
+# they lose there (docs/runtime.md, "After the network").
+LABEL_REFINE = RefineConfig(search_offset_ratio=np.inf, start_cost_ratio=np.inf)
 
 
 def label_settings() -> dict:
     """Every setting that shapes the output of the teachers' refinement (:data:`LABEL_REFINE`): its
     :class:`RefineConfig` fields and the module's fixed search settings. Label stores of teachers that
     run the refinement key their labels on it, so a label made by another version of these steps is
-    made again. ``search_offset_ratio`` is left out at inf, the rule before the field existed, so the
-    stores made then keep their keys."""
+    made again. ``start_cost_ratio`` and ``search_offset_ratio`` are left out at inf, the rules before
+    the fields existed, so the stores made then keep their keys."""
     settings = asdict(LABEL_REFINE)
-    if settings["search_offset_ratio"] == np.inf:
-        del settings["search_offset_ratio"]
+    for later in ("start_cost_ratio", "search_offset_ratio"):
+        if settings[later] == np.inf:
+            del settings[later]
     return {**settings, "fixed": {
         "static_m": STATIC_M, "search_match_m": SEARCH_MATCH_M, "search_fit_points": SEARCH_FIT_POINTS,
         "search_scan_points": SEARCH_SCAN_POINTS, "line_ratio": LINE_RATIO, "line_cos": LINE_COS}}
@@ -396,17 +405,18 @@ def _trimmed_cost(tree, pts, group, k, cfg):
     return cost, keep, np.minimum(j, tree.n - 1)
 
 
-def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True, vertical: bool = True):
+def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True, vertical: bool = True, first=None):
     """Trimmed point-to-point ICP of every group of ``src`` onto ``tree``'s points at once.
 
     ``start`` (k, 3): each group's initial translation. Returns ``(R, t, cost_start, cost_end)``
     per group. The groups still moving share one nearest-neighbour query per iteration; a
-    group stops once its translation changes by less than a millimetre.
+    group stops once its translation changes by less than a millimetre. ``first``: the
+    :func:`_trimmed_cost` of ``src`` at the starts, when the caller has it.
     """
     k = len(start)
     r = np.repeat(np.eye(3)[None], k, axis=0)
     t = np.asarray(start, dtype=np.float64).copy()
-    cost0, keep, j = _trimmed_cost(tree, src + t[group], group, k, cfg)
+    cost0, keep, j = _trimmed_cost(tree, src + t[group], group, k, cfg) if first is None else first
     cost = cost0.copy()
     active = np.ones(k, dtype=bool)
     for _ in range(cfg.iterations):
@@ -444,8 +454,12 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     starts = np.concatenate([s * start for s in scales])
     rows = np.tile(src, (m, 1))
     groups = np.concatenate([group + i * k for i in range(m)])
-    r, t, c0, c = _icp(rows, groups, starts, tree, cfg)
-    r, t, c0, c = (v.reshape(m, k, *v.shape[1:]) for v in (r, t, c0, c))
+    first = _trimmed_cost(tree, rows + starts[groups], groups, m * k, cfg)
+    c0 = first[0].reshape(m, k)
+    run = c0 <= cfg.start_cost_ratio * c0.min(axis=0)
+    run[0] = True  # the network's own motion: every comparison below is against it
+    r, t, c = _some_runs(rows, groups, starts, run.reshape(-1), first, tree, cfg)
+    r, t, c = (v.reshape(m, k, *v.shape[1:]) for v in (r, t, c))
     pick = np.arange(k)
     # The run to keep is the one from the best-matching start, and another only when its end is clearly
     # better: a long flat side matches itself almost as well at any speed along it (the aperture
@@ -457,6 +471,23 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     for i in range(m):
         best[c[i] < np.minimum(c[best, pick], (1.0 - cfg.start_margin) * c[base, pick])] = i
     return r[best, pick], t[best, pick], c0[0], c[best, pick]
+
+
+def _some_runs(src, group, starts, run, first, tree, cfg):
+    """:func:`_icp` of the groups with ``run`` True only (``first``: the trimmed cost of every group at its
+    start): ``(R, t, cost_end)`` of every group, the identity, the start and inf for the others."""
+    ids = np.flatnonzero(run)
+    position = np.full(len(run), -1)
+    position[ids] = np.arange(len(ids))
+    rows = np.flatnonzero(position[group] >= 0)
+    cost0, keep, j = first
+    r_run, t_run, _, end = _icp(src[rows], position[group[rows]], starts[ids], tree, cfg,
+                                first=(cost0[ids], keep[rows], j[rows]))
+    r = np.repeat(np.eye(3)[None], len(run), axis=0)
+    t = np.array(starts, dtype=np.float64)
+    cost = np.full(len(run), np.inf)
+    r[ids], t[ids], cost[ids] = r_run, t_run, end
+    return r, t, cost
 
 
 def _near_any(q: np.ndarray, anchors: np.ndarray, size: float) -> np.ndarray:
