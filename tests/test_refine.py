@@ -715,3 +715,16 @@ def test_some_runs_are_the_runs_of_all_for_the_groups_that_run():
     np.testing.assert_array_equal(t[run], t_all[run])
     np.testing.assert_array_equal(c[run], c_all[run])
     assert np.isinf(c[~run]).all() and np.array_equal(t[~run], starts[~run])
+
+
+@pytest.mark.parametrize("offset", [(0, 0, 1), (0, 0, 2), (0, 1, -1), (0, 2, 0), (1, -1, 1), (2, 0, 0), (1, 1, 1)])
+def test_two_voxels_one_stencil_offset_apart_are_one_cluster_and_three_apart_are_not(offset):
+    """Every offset of the stencil links two voxels, the last of the sorted keys included; 3 voxels apart
+    (beyond the radius) they stay apart."""
+    radius = 0.5
+    voxel = 0.5 * radius
+    a = np.array([[0.1, 0.1, 0.1]]) * voxel
+    for step, same in ((np.array(offset), True), (3 * np.eye(3)[int(np.argmax(np.abs(offset)))], False)):
+        pts = np.vstack([a, a + step * voxel])
+        for label in (clusters(pts, radius), clusters(pts[::-1], radius)):  # either voxel's key the last
+            assert bool(label[0] == label[1]) == same

@@ -324,6 +324,9 @@ def finite_points(xyz_t, idx: np.ndarray, flow: np.ndarray | None = None) -> tup
 # a squared length of at most 4. One half of that stencil (the other half is the same pairs reversed).
 _STENCIL = np.array([o for o in np.ndindex(5, 5, 5) if sum((v - 2) ** 2 for v in o) <= 4
                      and tuple(v - 2 for v in o) > (0, 0, 0)], dtype=np.int64) - 2
+# The same stencil by column: ((di, dj), its dk values, ascending and consecutive).
+_STENCIL_COLUMNS = [((int(di), int(dj)), sorted(int(o[2]) for o in _STENCIL if (o[0], o[1]) == (di, dj)))
+                    for di, dj in sorted({(o[0], o[1]) for o in _STENCIL})]
 
 
 def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, max_flow_diff: float = np.inf) -> np.ndarray:
@@ -346,11 +349,21 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     # One integer key per cell (as _pack makes it): unique keys are much faster to find than unique rows,
     # and their sorted order lets each stencil offset find its neighbours by one search of sorted values.
     keys, point_cell = unique_keys((ijk[0] * span[1] + ijk[1]) * span[2] + ijk[2])
-    pairs = []
-    for shift in _pack(_STENCIL, span):  # inside the box a shift of the key is a shift of the cell
-        pos = np.searchsorted(keys, keys + shift)
-        hit = np.flatnonzero(keys[np.minimum(pos, len(keys) - 1)] == keys + shift)
-        pairs.append(np.stack([hit, pos[hit]], axis=1))
+    pairs, last = [], len(keys) - 1
+    for (di, dj), dks in _STENCIL_COLUMNS:
+        # Inside the box a shift of the key is a shift of the cell. The stencil's offsets with one (di, dj)
+        # are consecutive in dk, hence in key: with ``pos`` the first key at or above the lowest of them,
+        # the cell dk - dks[0] higher is one of the keys dk - dks[0] or fewer places after it (the keys
+        # are unique integers), so one search serves the whole column.
+        low = int(_pack(np.array([[di, dj, dks[0]]]), span)[0])
+        pos = np.arange(1, len(keys) + 1) if low == 1 else np.searchsorted(keys, keys + low)
+        at = [np.minimum(pos + t, last) for t in range(len(dks))]
+        after = [keys[a] for a in at]
+        for m in range(len(dks)):
+            want = keys + (low + m)
+            for t in range(m + 1):  # a key equal to the target is the target cell (found once per t at most)
+                hit = np.flatnonzero(after[t] == want)
+                pairs.append(np.stack([hit, at[t][hit]], axis=1))
     edges = np.concatenate(pairs)
     if flow is not None and len(edges):
         count = np.bincount(point_cell, minlength=len(keys))[:, None]
