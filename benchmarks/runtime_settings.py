@@ -1,13 +1,14 @@
 """Compare runtime settings (static gate, rigid refinement) on sim VAL, the real raw pairs and pair a.
 
     python benchmarks/runtime_settings.py [--model M.onnx] [--val 6] [--frames 6] [--style boxes|mesh]
-                                          [--configs JSON ...]
+                                          [--split val|test] [--configs JSON ...]
 
 Each JSON object names :class:`flowkit.Estimator` options: ``static_gate`` and ``refine``, each
 ``false``, ``true`` or an object of :class:`flowkit.GateConfig` / :class:`flowkit.RefineConfig`
 fields; a missing option keeps the default. ``{}`` is the default ``predict``. ``--style mesh``
 takes the VAL sequences from the mesh world (:mod:`flowkit.sim.meshes`). Sim VAL is the split
-to choose settings on (the TEST split is for reporting). Columns: mean Dynamic Normalized EPE and the
+to choose settings on; ``--split test`` reports the chosen ones on as many TEST sequences instead
+(``--val 24 --frames 10`` are the model card's 216 TEST pairs), never to choose. Columns: mean Dynamic Normalized EPE and the
 per-class figures on VAL, its mean Static EPE, the phantom-motion share on each real raw pair
 (:mod:`flowkit.eval.real_checks`) and the mean Dynamic Normalized EPE on pair a (``remove_ground=False``,
 its ground is already removed) with its per-class figures.
@@ -40,7 +41,8 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model()))
-    ap.add_argument("--val", type=int, default=6, help="sim VAL sequences")
+    ap.add_argument("--val", type=int, default=6, help="sim sequences (of --split)")
+    ap.add_argument("--split", choices=("val", "test"), default="val", help="test: for reporting, never to choose")
     ap.add_argument("--frames", type=int, default=6, help="frames per sequence")
     ap.add_argument("--configs", nargs="*", default=DEFAULT_CONFIGS, help="Estimator options as JSON objects")
     ap.add_argument("--threads", type=int, default=2)
@@ -48,10 +50,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     settings = [(c, options(c)) for c in args.configs]
-    sim = list(pairs_from_sim("val", args.val, frames=args.frames, style=args.style))
+    sim = list(pairs_from_sim(args.split, args.val, frames=args.frames, style=args.style))
     raw = [rc.with_ego_motion(p) for p in rc.raw_pairs()]
     real = list(pairs_from_real()) if Path(DEFAULT_REAL_PAIR).exists() else []
-    print("| settings | VAL | per class | VAL static EPE | " + " | ".join(p.name for p in raw) + " | pair a | per class |")
+    split = args.split.upper()
+    print(f"| settings | {split} | per class | {split} static EPE | " + " | ".join(p.name for p in raw) + " | pair a | per class |")
     print("| --- | ---: | --- | ---: |" + " ---: |" * len(raw) + " ---: | --- |")
     for name, kw in settings:
         def build(ground_removed, kw=kw):
