@@ -40,7 +40,7 @@ def load_revision(rev: str) -> types.ModuleType:
         module = types.ModuleType(f"rev_{name}")
         module.__file__ = path
         sys.modules[module.__name__] = module
-        exec(compile(src, f"{rev}:{path}", "exec"), module.__dict__)
+        exec(compile(src, f"{rev}:{path}", "exec"), module.__dict__)  # noqa: S102 (a revision of our own code)
         loaded[name] = module
     return loaded
 

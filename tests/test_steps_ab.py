@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _git(*args):
-    return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=False)
 
 
 @pytest.fixture()
@@ -26,7 +26,7 @@ def in_a_checkout(monkeypatch):
 def test_head_against_the_working_tree_prints_every_pair(in_a_checkout, capsys, monkeypatch):
     pytest.importorskip("scipy")
     bench = load_script("benchmarks/steps_ab.py")
-    monkeypatch.setattr(bench, "real_pairs", lambda: [])  # sim pairs only: quick, and the same everywhere
+    monkeypatch.setattr(bench, "real_pairs", list)  # sim pairs only: quick, and the same everywhere
     assert bench.main(["HEAD", "--repeats", "1", "--sim", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| sim")]
     assert len(rows) == 3
