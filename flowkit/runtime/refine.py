@@ -443,8 +443,9 @@ def _icp(src, group, start, tree, cfg: RefineConfig, rotate: bool = True, vertic
         rows = moved[group]
         if not rows.any():
             break
-        c, kp, jj = _trimmed_cost(tree, np.einsum("pij,pj->pi", r[group[rows]], src[rows]) + t[group[rows]],
-                                  group[rows], k, cfg)
+        # Without rotations R is the identity, and R p is p exactly: the per-row matrix product is skipped.
+        turned = np.einsum("pij,pj->pi", r[group[rows]], src[rows]) if rotate else src[rows]
+        c, kp, jj = _trimmed_cost(tree, turned + t[group[rows]], group[rows], k, cfg)
         cost[moved], keep[rows], j[rows] = c[moved], kp, jj
         if not active.any():
             break
