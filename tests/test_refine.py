@@ -728,3 +728,27 @@ def test_two_voxels_one_stencil_offset_apart_are_one_cluster_and_three_apart_are
         pts = np.vstack([a, a + step * voxel])
         for label in (clusters(pts, radius), clusters(pts[::-1], radius)):  # either voxel's key the last
             assert bool(label[0] == label[1]) == same
+
+
+def test_components_number_as_scipy_and_predict_imports_no_scipy():
+    """The numpy components are scipy's, label for label; a default predict then imports no scipy."""
+    import subprocess
+    import sys
+
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from flowkit.runtime.refine import components
+
+    rng = np.random.default_rng(24)
+    for n, m in ((1, 0), (5, 0), (200, 150), (3000, 4000), (3000, 200)):
+        a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+        if m:  # and a long chain in shuffled order: the slowest case for label propagation
+            order, path = rng.permutation(n), np.arange(n - 1)
+            a, b = np.r_[a, order[path]], np.r_[b, order[path + 1]]
+        want = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)[1]
+        assert np.array_equal(components(n, a, b), want)
+    code = ("import sys, numpy as np, flowkit; from flowkit.sim.pairs import street_pair; a, b, _ = street_pair(20000); "
+            "flowkit.Estimator(num_threads=1).predict(a, b); print(sorted(m for m in sys.modules if m.startswith('scipy')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"

@@ -1,7 +1,8 @@
 """The runtime: everything ``flowkit.Estimator().predict`` runs, and nothing else.
 
-It imports numpy, onnxruntime and scipy (the core dependencies) and no other part of flowkit, so
-an embedder can read it in one sitting and vendor it alone. The order a pair goes through:
+It imports numpy, onnxruntime and pykdtree (scipy only where a step asks for it: ego-motion
+estimation) and no other part of flowkit, so an embedder can read it in one sitting and vendor
+it alone. The order a pair goes through:
 
 - ``estimator``: checks the inputs, then runs the steps below and returns a ``Prediction``;
 - ``egomotion``: estimates the sensor's motion when the caller has no poses;

@@ -21,10 +21,10 @@ What ``predict`` does, in order (every stage is a plain function in
 5. run the network on the kept points (with two threads, the next steps' nearest-neighbour tree
    over ``pc_t1`` is built meanwhile);
 6. zero the motion of every cluster of movers that the next cloud does not
-   support (``static_gate``, on by default: :mod:`flowkit.runtime.gate`; needs scipy and pykdtree);
+   support (``static_gate``, on by default: :mod:`flowkit.runtime.gate`; needs pykdtree);
 7. fit each cluster of moving points rigidly onto ``pc_t1`` by ICP, and search
    the small clusters the network left static or slow for motion (``refine``, on by
-   default: :mod:`flowkit.runtime.refine`; needs scipy and pykdtree);
+   default: :mod:`flowkit.runtime.refine`; needs pykdtree);
 8. assemble one row per input row: kept points get ``ego + network``; ground and
    out-of-range points get the ego part only (zero object motion); rows with
    NaN or inf in x, y or z are ignored by the network and come back as NaN rows

@@ -20,7 +20,8 @@ Steps, in the common frame:
    better: ``c1 < (1 - margin) * c0`` and ``c0 - c1 >= min_gain_m``. Other
    clusters get zero object motion.
 
-Needs scipy and pykdtree (the clustering and the nearest-neighbour search).
+Needs pykdtree (the nearest-neighbour search); the clustering is numpy
+(:func:`flowkit.runtime.refine.components`).
 """
 from __future__ import annotations
 

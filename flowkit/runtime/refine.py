@@ -32,7 +32,8 @@ Steps, all in the common frame (``pc_t`` compensated into ``pc_t1``'s frame):
    clearly better, moves horizontally, not too fast and not along the length of
    a line-shaped cluster is taken. This is where pedestrians get their motion.
 
-Other points keep the network's flow. Needs scipy and pykdtree (dependencies of the runtime).
+Other points keep the network's flow. Needs pykdtree (a dependency of the runtime); scipy only
+for ``search_min_cost_spacing``.
 """
 from __future__ import annotations
 
@@ -208,17 +209,16 @@ def label_settings() -> dict:
 def runtime_option(value, cls, arg: str):
     """None (off) or the config to use, from a runtime argument such as ``refine`` or
     ``static_gate``: False/None, True (``cls()``, the defaults) or an instance of ``cls``.
-    Both steps match points against the next cloud, so a missing scipy is named here."""
+    Both steps match points against the next cloud, so a missing pykdtree is named here."""
     if value is False or value is None:
         return None
     if not (value is True or isinstance(value, cls)):
         raise TypeError(f"{arg} must be False, True or a flowkit.{cls.__name__}, got {value!r}")
     try:
         import pykdtree.kdtree  # noqa: F401  (the nearest-neighbour search)
-        import scipy.spatial  # noqa: F401  (the clustering)
     except ModuleNotFoundError as exc:
-        raise RuntimeError(f"{arg} needs scipy and pykdtree; {exc.name} is missing: "
-                           f"pip install scipy pykdtree, or use {arg}=False") from None
+        raise RuntimeError(f"{arg} needs pykdtree; {exc.name} is missing: "
+                           f"pip install pykdtree, or use {arg}=False") from None
     return cls() if value is True else value
 
 
@@ -335,9 +335,6 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
     With ``flow``, two voxels link only when their mean flows differ by at most
     ``max_flow_diff``, so a cyclist beside a faster car is a cluster of its own.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
     # Cell indices per column (reductions over the rows of an (N, 3) array are slow), two cells in
@@ -369,9 +366,31 @@ def clusters(points: np.ndarray, radius: float, flow: np.ndarray | None = None, 
         count = np.bincount(point_cell, minlength=len(keys))[:, None]
         per_cell = np.stack([np.bincount(point_cell, weights=flow[:, k], minlength=len(keys)) for k in range(3)], axis=1) / count
         edges = edges[row_norm(per_cell[edges[:, 0]] - per_cell[edges[:, 1]]) <= max_flow_diff]
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(keys), len(keys)))
-    _, cell_label = connected_components(graph, directed=False)
-    return cell_label[point_cell]
+    return components(len(keys), edges[:, 0], edges[:, 1])[point_cell]
+
+
+def components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected-component label (0..k-1) of each of ``n`` nodes joined by the edges ``a[i] - b[i]``,
+    numbered in the order of each component's smallest node, as ``scipy.sparse.csgraph``'s
+    ``connected_components`` numbers them.
+
+    Min-label hooking with pointer jumping, in numpy: the voxel graphs here converge in a few rounds,
+    and the runtime then needs no scipy import (about 35 MB of peak memory: scipy maps its own BLAS).
+    """
+    label = np.arange(n)
+    while True:
+        la, lb = label[a], label[b]
+        if np.array_equal(la, lb):  # every edge joins equal labels: each is its component's smallest node
+            break
+        low = np.minimum(la, lb)
+        np.minimum.at(label, la, low)  # hook each edge's roots onto the smaller one
+        np.minimum.at(label, lb, low)
+        while True:  # point every node at its root
+            up = label[label]
+            if np.array_equal(up, label):
+                break
+            label = up
+    return (np.cumsum(label == np.arange(n)) - 1)[label]
 
 
 def _batched_kabsch(src, dst, group, weight, k, rotate: bool = True, vertical: bool = True):
@@ -658,8 +677,6 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     median motion is horizontal, at least ``STATIC_M`` and at most ``search_max_motion_m``, and
     does not run along a line-shaped cluster (:func:`_along_a_line`). Arguments as for :func:`refine`.
     """
-    from scipy.spatial import cKDTree
-
     cfg = replace(cfg, match_radius_m=SEARCH_MATCH_M)
     out = np.array(object_flow, dtype=np.float32, copy=True)
     with np.errstate(invalid="ignore"):
@@ -687,6 +704,8 @@ def search_static(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
     bad = cost0 >= cfg.search_min_cost_m
     if cfg.search_min_cost_spacing > 0:
         # Sparse clutter matches no better than its own point spacing even when static.
+        from scipy.spatial import cKDTree
+
         own = cKDTree(p[rows[fit]]).query(p[rows[fit]], k=2)[0][:, 1]
         spacing = np.bincount(g[fit], weights=own, minlength=k) / np.maximum(np.bincount(g[fit], minlength=k), 1)
         bad &= cost0 >= cfg.search_min_cost_spacing * spacing
