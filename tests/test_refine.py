@@ -710,7 +710,7 @@ def test_some_runs_are_the_runs_of_all_for_the_groups_that_run():
     r_all, t_all, c0_all, c_all = _icp(rows, group, starts, tree, cfg)
     np.testing.assert_array_equal(first[0], c0_all)
     run = np.array([True, False, True, False])
-    r, t, c = _some_runs(rows, group, starts, run, first, tree, cfg)
+    r, t, c = _some_runs(rows, group, starts, run, tree, cfg, first)
     np.testing.assert_array_equal(r[run], r_all[run])
     np.testing.assert_array_equal(t[run], t_all[run])
     np.testing.assert_array_equal(c[run], c_all[run])

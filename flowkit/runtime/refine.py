@@ -491,7 +491,7 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     c0 = first[0].reshape(m, k)
     run = c0 <= cfg.start_cost_ratio * c0.min(axis=0)
     run[0] = True  # the network's own motion: every comparison below is against it
-    r, t, c = _some_runs(rows, groups, starts, run.reshape(-1), first, tree, cfg)
+    r, t, c = _some_runs(rows, groups, starts, run.reshape(-1), tree, cfg, first)
     r, t, c = (v.reshape(m, k, *v.shape[1:]) for v in (r, t, c))
     pick = np.arange(k)
     # The run to keep is the one from the best-matching start, and another only when its end is clearly
@@ -506,16 +506,18 @@ def fit_clusters(src, group, start, tree, cfg: RefineConfig):
     return r[best, pick], t[best, pick], c0[0], c[best, pick]
 
 
-def _some_runs(src, group, starts, run, first, tree, cfg):
-    """:func:`_icp` of the groups with ``run`` True only (``first``: the trimmed cost of every group at its
-    start): ``(R, t, cost_end)`` of every group, the identity, the start and inf for the others."""
+def _some_runs(src, group, starts, run, tree, cfg, first=None, rotate: bool = True, vertical: bool = True):
+    """:func:`_icp` of the groups with ``run`` True only: ``(R, t, cost_end)`` of every group, the
+    identity, the start and inf for the others. ``first``: the trimmed cost of every group at its start,
+    when the caller has it."""
     ids = np.flatnonzero(run)
     position = np.full(len(run), -1)
     position[ids] = np.arange(len(ids))
     rows = np.flatnonzero(position[group] >= 0)
-    cost0, keep, j = first
-    r_run, t_run, _, end = _icp(src[rows], position[group[rows]], starts[ids], tree, cfg,
-                                first=(cost0[ids], keep[rows], j[rows]))
+    if first is not None:
+        cost0, keep, j = first
+        first = (cost0[ids], keep[rows], j[rows])
+    r_run, t_run, _, end = _icp(src[rows], position[group[rows]], starts[ids], tree, cfg, rotate, vertical, first)
     r = np.repeat(np.eye(3)[None], len(run), axis=0)
     t = np.array(starts, dtype=np.float64)
     cost = np.full(len(run), np.inf)
@@ -625,28 +627,21 @@ def refine_movers(xyz_t, xyz_t1, object_flow, candidates, cfg: RefineConfig = Re
 
 
 def _best_run(src, group, k, clusters_of_run, starts, tree, cfg):
-    """The search's ICP runs, all at once: run j fits the clusters ``clusters_of_run[j]`` (rows ``src`` of
-    ``group``, k clusters), from ``starts`` (one row per fitted cluster, run after run). Per cluster, the run
-    that ends with the lowest cost: ``(R (k, 3, 3), t (k, 3), cost (k,))``; run 0 must fit every cluster."""
-    rows, groups, base = [], [], 0
-    for which in clusters_of_run:
-        position = np.full(k, -1)
-        position[which] = base + np.arange(len(which))
-        inside = np.flatnonzero(position[group] >= 0)
-        rows.append(inside)
-        groups.append(position[group[inside]])
-        base += len(which)
-    r, t, _, end = _icp(src[np.concatenate(rows)], np.concatenate(groups), starts, tree, cfg,
-                        rotate=cfg.search_rotation, vertical=cfg.search_vertical)
-    cost = np.full((len(clusters_of_run), k), np.inf)
-    run_index = np.zeros((len(clusters_of_run), k), dtype=np.int64)
-    base = 0
+    """The search's ICP runs, all at once: run j fits the clusters ``clusters_of_run[j]`` (ascending; rows
+    ``src`` of ``group``, k clusters), from ``starts`` (one row per fitted cluster, run after run). Per
+    cluster, the run that ends with the lowest cost: ``(R (k, 3, 3), t (k, 3), cost (k,))``; run 0 must
+    fit every cluster."""
+    m = len(clusters_of_run)
+    run = np.zeros((m, k), dtype=bool)
     for j, which in enumerate(clusters_of_run):
-        cost[j, which] = end[base:base + len(which)]
-        run_index[j, which] = base + np.arange(len(which))
-        base += len(which)
-    best = run_index[cost.argmin(axis=0), np.arange(k)]  # the first of equal ends, as before
-    return r[best], t[best], end[best]
+        run[j, which] = True
+    every = np.zeros((m, k, 3))
+    every[run] = starts  # run-major, clusters ascending: the order of ``starts``
+    r, t, cost = _some_runs(np.tile(src, (m, 1)), np.concatenate([group + j * k for j in range(m)]),
+                            every.reshape(-1, 3), run.reshape(-1), tree, cfg,
+                            rotate=cfg.search_rotation, vertical=cfg.search_vertical)
+    best = cost.reshape(m, k).argmin(axis=0) * k + np.arange(k)  # the first of equal ends
+    return r[best], t[best], cost[best]
 
 
 def _along_a_line(xy: np.ndarray, group: np.ndarray, k: int, motion_xy: np.ndarray) -> np.ndarray:

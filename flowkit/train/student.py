@@ -47,7 +47,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from flowkit.runtime.preprocess import INPUT_NAMES, NUM_FEATURES, Grid
-from flowkit.train.sparse_decode import decode_at
+from flowkit.train.sparse_decode import decode_at, pays_off
 
 _ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
 
@@ -400,8 +400,10 @@ def members_of(model: nn.Module) -> list:
     return list(model.members) if isinstance(model, StudentEnsemble) else [model]
 
 
-def with_sparse_decode(model: nn.Module, on: bool = True) -> nn.Module:
-    """A copy of ``model`` (a student or an ensemble) whose members' ``sparse_decode`` is ``on``."""
+def with_sparse_decode(model: nn.Module, on: bool | None = True) -> nn.Module:
+    """A copy of ``model`` (a student or an ensemble) whose members' ``sparse_decode`` is ``on``; None
+    chooses by the config (:func:`flowkit.train.sparse_decode.pays_off`)."""
+    on = pays_off(model.cfg) if on is None else on
     model = copy.deepcopy(model)
     for m in members_of(model):
         m.sparse_decode = on

@@ -27,7 +27,6 @@ import torch
 from flowkit.fileutil import atomic_write
 from flowkit.runtime import model_meta
 from flowkit.runtime import preprocess as pp
-from flowkit.train.sparse_decode import pays_off
 from flowkit.train.student import FastFlow3D, members_of, to_tensors, with_sparse_decode
 
 OPSET = 17
@@ -114,7 +113,7 @@ def export(model: FastFlow3D, path, *, name: str | None = None, training_summary
     """
     path = Path(path)
     cfg = model.cfg
-    model = with_sparse_decode(model, pays_off(cfg) if sparse_decode is None else sparse_decode).eval()
+    model = with_sparse_decode(model, sparse_decode).eval()
     # Trace on a small synthetic pair: the graph does not depend on the sizes.
     trace_pair = pp.prepare_pair(*_synthetic_pair(cfg.grid), cfg.grid, remove_ground=False)
     args = tuple(to_tensors(trace_pair.arrays())[n] for n in pp.INPUT_NAMES)

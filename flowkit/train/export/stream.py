@@ -51,7 +51,6 @@ from flowkit.runtime import model_meta
 from flowkit.runtime.stream import STREAM_KEY, stream_paths
 from flowkit.train.export.onnx import OPSET
 from flowkit.train.export.weights import decodes_sparsely, reference_export
-from flowkit.train.sparse_decode import pays_off
 from flowkit.train.student import (
     FastFlow3D,
     StudentEnsemble,
@@ -174,7 +173,7 @@ def export_stream(model: FastFlow3D, model_path, *, training: dict | None = None
     (:func:`flowkit.fileutil.atomic_write`). ``sparse_decode`` as for
     :func:`flowkit.train.export.onnx.export` (the decoder graph holds the finest level).
     """
-    model = with_sparse_decode(model, pays_off(model.cfg) if sparse_decode is None else sparse_decode).eval()
+    model = with_sparse_decode(model, sparse_decode).eval()
     model_path = Path(model_path)
     enc_path, dec_path = stream_paths(model_path)
     fingerprint = weights_fingerprint(model)
