@@ -25,8 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 
 def build(spec: str, threads: int, ground_removed: bool):
     """``predict`` of one method spec (see the module docstring)."""

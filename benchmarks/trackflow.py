@@ -96,6 +96,7 @@ def quality(args) -> dict:
         "nearest neighbour": baselines.nearest_neighbor_flow,
         "rigid ICP": baselines.icp_flow,
         "TrackFlow geometric, pairwise": TrackFlow().predict,
+        "TrackFlow geometric, pairwise, cluster_members=False": TrackFlow(cluster_members=False).predict,
         "TrackFlow geometric, stream": StreamFlows(_geometric, sequences),
         "TrackFlow GT boxes, pairwise": TrackFlow(oracle_boxes).predict,
         "TrackFlow GT boxes, stream": StreamFlows(_oracle, sequences),
@@ -129,13 +130,14 @@ def quality(args) -> dict:
 
 
 def _learned_rows(path) -> dict:
-    """TrackFlow with a learned detector's ONNX file, with the ICP refinement of box motions (its
-    default for the learned detector) and without."""
+    """TrackFlow with a learned detector's ONNX file: its defaults for the learned detector (ICP
+    refinement of box motions, cluster membership), and each of the two switched off."""
     from flowkit.trackflow.learned import LearnedDetector
 
     det = LearnedDetector(path, num_threads=2)
     name = Path(path).name
     return {f"TrackFlow {name}, pairwise": TrackFlow(det).predict,
+            f"TrackFlow {name}, pairwise, cluster_members=False": TrackFlow(det, cluster_members=False).predict,
             f"TrackFlow {name}, pairwise, refine=False": TrackFlow(det, refine=False).predict}
 
 
@@ -152,6 +154,8 @@ def _real_quality(args) -> dict:
                 a, b, ego_motion=ego_motion, remove_ground=False),
             "rigid ICP": lambda a, b, ego_motion=None: baselines.icp_flow(a, b, ego_motion=ego_motion, remove_ground=False),
             "TrackFlow geometric (remove_ground=False)": TrackFlow(GeometricDetector(remove_ground=False)).predict,
+            "TrackFlow geometric (remove_ground=False, cluster_members=False)": TrackFlow(
+                GeometricDetector(remove_ground=False), cluster_members=False).predict,
             "TrackFlow geometric (remove_ground=False, far_gap=0)": TrackFlow(
                 GeometricDetector(remove_ground=False, far_gap=0)).predict,
             "TrackFlow geometric (default)": TrackFlow().predict,
@@ -185,12 +189,16 @@ def latency(args) -> dict:
     _, frames = next(make_split("test", 1, frames=2))
     a, b = frames
     cases.append((f"sim test frame ({len(a.points)} pts, with ground)", a.points, b.points, a.ego_motion_to(b), {}))
+    from flowkit.trackflow.learned import LearnedDetector
+
+    detectors = [("geometric", lambda opts: GeometricDetector(**opts))]
+    detectors += [(Path(p).name, lambda opts, p=p: LearnedDetector(p, num_threads=2)) for p in args.detector]
     out = []
     print(f"median of {args.runs} runs after a warm-up, ms per frame\n")
-    print("| cloud | detector | tracker | flow | TrackFlow total | nearest neighbour | ratio |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for name, p0, p1, E, det_opts in cases:
-        tf = TrackFlow(GeometricDetector(**det_opts))
+    print("| cloud | detector | detect | tracker | flow | TrackFlow total | nearest neighbour | ratio |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for (name, p0, p1, E, det_opts), (det_name, make) in ((c, d) for c in cases for d in detectors):
+        tf = TrackFlow(make(det_opts))
         stages = {"detect": [], "track": [], "flow": []}
 
         def run_tf():
@@ -204,9 +212,9 @@ def latency(args) -> dict:
         # frame, so the per-frame cost is one detect + one track + one flow.
         med = {k: float(np.median(v[1:])) for k, v in stages.items()}
         per_frame = sum(med.values())
-        print(f"| {name} | {med['detect']:.0f} | {med['track']:.0f} | {med['flow']:.0f} | {per_frame:.0f} "
+        print(f"| {name} | {det_name} | {med['detect']:.0f} | {med['track']:.0f} | {med['flow']:.0f} | {per_frame:.0f} "
               f"(pair predict {total:.0f}) | {nn:.0f} | {per_frame / nn:.1f}x |")
-        out.append({"case": name, "stage_ms": med, "per_frame_ms": per_frame, "predict_pair_ms": total,
+        out.append({"case": name, "detector": det_name, "stage_ms": med, "per_frame_ms": per_frame, "predict_pair_ms": total,
                     "nearest_neighbour_ms": nn, "ratio_vs_nn": per_frame / nn, "runs": args.runs})
     return {"latency": out}
 
@@ -225,7 +233,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="write the numbers as JSON here (atomically)")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--detector", action="append", default=[],
-                    help="quality: add TrackFlow rows with this learned detector's ONNX file (repeatable)")
+                    help="quality and latency: add TrackFlow rows with this learned detector's ONNX file (repeatable)")
     ap.add_argument("--real-only", action="store_true", help="quality: only the real pair")
     args = ap.parse_args(argv)
     if args.out and Path(args.out).is_dir():

@@ -673,7 +673,7 @@ def test_quality_benchmark_runs_on_the_val_split(tmp_path, capsys):
                        "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert "sim_test" not in doc and "real_pair_a" not in doc
-    assert doc["sim_val"]["seeds"] == [1_000_000] and len(doc["sim_val"]["reports"]) == 7
+    assert doc["sim_val"]["seeds"] == [1_000_000] and len(doc["sim_val"]["reports"]) == 8
     assert "## sim val split" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         bench.main(["quality", "--out", str(tmp_path)])  # a directory: refused before any work
@@ -696,3 +696,67 @@ def test_box_refinement_without_vertical_motion_keeps_dz_at_zero():
     assert ok[0] and ok_flat[0]
     assert free[0, 2, 3] < -0.03  # a free fit follows the rings down
     assert flat[0, 2, 3] == 0.0 and abs(flat[0, 0, 3] - 0.12) < 0.03
+
+
+def test_cluster_members_join_the_rest_of_a_box_s_object_but_not_a_long_wall():
+    from flowkit.trackflow.pipeline import cloud_clusters, join_clusters
+
+    rng = np.random.default_rng(12)
+    car = [8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0]
+    pts, ids = scene(rng, [car])
+    # A 20 m wall touching a second car's box: one cluster far larger than that box.
+    wall = np.column_stack([rng.uniform(-20, 0, 3000), np.full(3000, -6.0), rng.uniform(0.0, 2.5, 3000)])
+    xyz = np.concatenate([pts, wall]).astype(np.float64)
+    # Boxes shorter than their objects and off their centres, as the learned detector gives them.
+    short = Boxes.from_params([[7.0, 3.0, 0.8, 3.2, 1.9, 1.6, 0.0], [-1.0, -6.0, 1.2, 2.0, 1.0, 2.4, 0.0]])
+    which = short.point_box_index(xyz, margin=0.2, margin_z=0.1)
+    # The car's rows clear of the road (the lowest ones are ground to the ground filter).
+    car_rows, wall_rows = np.flatnonzero((ids == 0) & (pts[:, 2] > 0.25)), len(pts) + np.arange(len(wall))
+    assert 0.3 < (which[car_rows] == 0).mean() < 0.8  # the short box misses much of the car
+    labels = cloud_clusters(xyz)
+    joined = join_clusters(labels, xyz, which, short, 0.2)
+    assert (joined[car_rows] == 0).all()
+    assert (joined[wall_rows] == which[wall_rows]).all()  # the wall is no object of that size
+    road = np.flatnonzero(ids == -1)
+    assert (joined[road] == which[road]).all()  # the road joins no box
+    kept = which >= 0
+    np.testing.assert_array_equal(joined[kept], which[kept])  # points in a box stay in it
+    # NaN rows are in no cluster; no boxes, or no point in any box, change nothing.
+    xyz[:5] = np.nan
+    labels = cloud_clusters(xyz)
+    assert (labels[:5] == -1).all() and (labels[np.flatnonzero(ids == -1)] == -1).all()
+    assert (join_clusters(labels, xyz, np.full(len(xyz), -1), short) == -1).all()
+    assert (join_clusters(labels, xyz, which, Boxes.empty()) == which).all()
+
+    # Through TrackFlow: with the short boxes the whole car moves only with cluster membership.
+    move = yaw_transform(0.0, 1.0, 0.0)
+    pts1, _ = scene(rng, [[9.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
+    box1 = Boxes.from_params([[8.0, 3.0, 0.8, 3.2, 1.9, 1.6, 0.0]])
+    truth = np.zeros((len(pts), 3))
+    truth[ids == 0] = rigid_flow(move, pts[ids == 0])
+    for on in (False, True):
+        tf = TrackFlow(PrecomputedDetector([short[np.array([0])], box1]), cluster_members=on, refine=True)
+        err = np.linalg.norm(tf.predict(pts, pts1) - truth, axis=1)[car_rows]
+        if on:
+            assert np.median(err) < 0.05 and np.percentile(err, 95) < 0.1
+        else:
+            assert np.percentile(err, 95) > 0.5  # the car's front keeps zero flow
+    assert TrackFlow().cluster_members is True
+    assert TrackFlow(PrecomputedDetector([short, box1]), refine=True).cluster_members is False
+
+
+def test_box_refinement_starts_from_the_shift_of_the_box_s_cluster():
+    # The box at t+1 sits 1.2 m to the side of the car and is shorter (a partial view), so the box
+    # motion is off by more than ICP reaches (and so are "static" and the nearest corner); the mean
+    # of the car's cluster moves right.
+    rng = np.random.default_rng(13)
+    pts, ids = scene(rng, [[8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
+    pts1, _ = scene(rng, [[9.4, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0]])
+    boxes = [det([8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0]), det([9.4, 4.2, 0.8, 3.5, 1.9, 1.6, 0.0])]
+    car = np.flatnonzero((ids == 0) & (pts[:, 2] > 0.25))
+    truth = np.array([1.4, 0.0, 0.0])
+    errs = {}
+    for on in (False, True):
+        tf = TrackFlow(PrecomputedDetector(list(boxes)), refine=True, cluster_members=on)
+        errs[on] = np.median(np.linalg.norm(tf.predict(pts, pts1)[car] - truth, axis=1))
+    assert errs[True] < 0.05 and errs[False] > 0.5, errs

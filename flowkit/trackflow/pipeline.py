@@ -16,7 +16,9 @@ filter carries velocity from earlier frames, which is what bridges missed
 detections and rejects one-frame false positives (``min_hits``).
 With the geometric detector the box motion is then refined by ICP of the
 box's points onto the next cloud (``refine``), because a box fitted to a
-partial view jumps when more of the object comes into view.
+partial view jumps when more of the object comes into view. A box's points
+are the rest of its 3D cluster too (``cluster_members``), in both sweeps, and
+the shift of their mean is one more start of that ICP.
 """
 from __future__ import annotations
 
@@ -26,7 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowkit.runtime.geometry import as_points, as_rigid, finite_rows, invert_rigid, xyz32
+from flowkit.runtime.ground import ground_mask
 from flowkit.runtime.neighbours import PointTree
+from flowkit.runtime.refine import clusters
 
 from .boxes import CAR, CYCLIST, LARGE_VEHICLE, PEDESTRIAN, UNKNOWN, Boxes, wrap_angle
 from .detection import GeometricDetector, as_boxes
@@ -41,6 +45,11 @@ MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOW
 # The learned detector's boxes are smaller than the objects they find (its centres are off, and a
 # large vehicle's box holds about a third of its points), so its points are gathered from farther out.
 LEARNED_BOX_MARGIN = 1.0
+# Cluster membership (``cluster_members``): non-ground points link within CLUSTER_RADIUS_M, and a
+# cluster joins its box only when its horizontal extent is at most the box's diagonal (grown by the
+# margin) plus CLUSTER_SLACK_M, so a car parked against a hedge does not take the hedge along.
+CLUSTER_RADIUS_M = 0.5
+CLUSTER_SLACK_M = 1.5
 
 
 @dataclass
@@ -48,6 +57,13 @@ class _Frame:
     xyz: np.ndarray          # (N, 3) float64, ego frame, NaN rows kept
     pose: np.ndarray         # world <- ego
     tracks: Boxes            # reported tracks, world frame
+    _clusters: np.ndarray | None = None
+
+    def clusters(self) -> np.ndarray:
+        """:func:`cloud_clusters` of the frame, computed once (a stream's frame is in two pairs)."""
+        if self._clusters is None:
+            self._clusters = cloud_clusters(self.xyz)
+        return self._clusters
 
 
 class TrackFlow:
@@ -69,6 +85,12 @@ class TrackFlow:
         (with exact boxes ICP only adds the sampling noise of two sweeps).
     static_margin : float
         Metres of mean alignment gain a motion needs to beat "static" in the refinement.
+    cluster_members : bool, optional
+        A box's points are also the rest of the 3D cluster its points belong to (non-ground points
+        linked within 0.5 m), when that cluster is not much larger than the box, in both sweeps;
+        and with ``refine`` the ICP also starts from the shift of those points' mean between the
+        sweeps. None: on for the geometric and the learned detector, whose boxes follow what the
+        sensor sees of an object or sit off it; off for other detectors (docs/trackflow.md).
     static_speed : float
         Motions below this translation (m/frame) and below 1 degree of rotation are set to zero,
         which keeps detector jitter off static objects (0 disables).
@@ -97,7 +119,8 @@ class TrackFlow:
     _translate_only = frozenset({PEDESTRIAN})  # a 0.5 m object: the ICP yaw of its few points is noise
 
     def __init__(self, detector=None, *, box_margin: float | None = None, refine: bool | None = None,
-                 static_speed: float = 0.0, static_margin: float = 0.01, max_speed: dict | None = None,
+                 cluster_members: bool | None = None, static_speed: float = 0.0, static_margin: float = 0.01,
+                 max_speed: dict | None = None,
                  max_yaw_rate: float = 0.2, max_climb: float = 0.1, **tracker_options):
         if detector is None:
             detector = GeometricDetector()
@@ -105,6 +128,8 @@ class TrackFlow:
             refine = isinstance(detector, (GeometricDetector, LearnedDetector))
         if box_margin is None:
             box_margin = LEARNED_BOX_MARGIN if isinstance(detector, LearnedDetector) else 0.2
+        if cluster_members is None:
+            cluster_members = isinstance(detector, (GeometricDetector, LearnedDetector))
         if not callable(detector):
             raise TypeError(f"detector must be callable as detector(points) -> Boxes, got {type(detector).__name__}")
         if box_margin < 0 or static_speed < 0:
@@ -112,6 +137,7 @@ class TrackFlow:
         self.detector = detector
         self.box_margin = float(box_margin)
         self.refine = bool(refine)
+        self.cluster_members = bool(cluster_members)
         self.static_margin = float(static_margin)
         self.max_speed = {**MAX_SPEED, **(max_speed or {})}
         self.max_yaw_rate = float(max_yaw_rate)
@@ -253,8 +279,10 @@ class TrackFlow:
         boxes_t, boxes_t1 = b0.transformed(to_ego0), b1.transformed(to_ego0)
         M = self._plausible(boxes_t, boxes_t1, box_motion(boxes_t, boxes_t1)) if len(b0) else np.zeros((0, 4, 4))
         which = boxes_t.point_box_index(prev.xyz, margin=self.box_margin, margin_z=0.1)
+        if self.cluster_members and len(b0):
+            which = join_clusters(prev.clusters(), prev.xyz, which, boxes_t, self.box_margin)
         if self.refine and len(b0):
-            M = self._refine(prev.xyz, which, cur.xyz, boxes_t, boxes_t1, M, E)
+            M = self._refine(prev.xyz, which, cur, boxes_t, boxes_t1, M, E)
         if self.static_speed > 0 and len(M):
             ang = np.abs(np.arctan2(M[:, 1, 0], M[:, 0, 0]))
             shift = np.linalg.norm(M[:, :3, 3] - _rot_about_centres(M, boxes_t.center), axis=1)
@@ -283,17 +311,18 @@ class TrackFlow:
         M[np.linalg.norm(b1.center[:, :2] - b0.center[:, :2], axis=1) > limit] = np.eye(4)
         return M
 
-    def _refine(self, xyz0, which0, xyz1, boxes_t, boxes_t1, M, E):
+    def _refine(self, xyz0, which0, frame1, boxes_t, boxes_t1, M, E):
         """ICP-refine each motion (all in the ego frame of t).
 
         Candidates per box: "static", the box motion, and ICP started from
-        "static", from the box motion and from the motion of the box corner
-        nearest to the sensor. "Static" wins unless a moving candidate aligns
+        "static", from the box motion, from the motion of the box corner
+        nearest to the sensor and (with ``cluster_members``) from the shift of
+        the box's points between the sweeps. "Static" wins unless a moving candidate aligns
         the points clearly better: a jittering box on a parked car or a wall
         must not make it move.
         """
-        finite1 = np.isfinite(xyz1).all(axis=1)
-        p1 = xyz1[finite1]
+        finite1 = np.isfinite(frame1.xyz).all(axis=1)
+        p1 = frame1.xyz[finite1]
         p1 = (p1 - E[:3, 3]) @ E[:3, :3]  # into the ego frame of t: E^-1 p
         grow = 2 * self.box_margin + 1.0
         dst = p1[Boxes.concatenate([boxes_t1, boxes_t]).enlarged(grow, grow, 0.2).inside_any(p1)]
@@ -356,11 +385,20 @@ class TrackFlow:
 
         cands = [(M, ~small)]
         centre = boxes_t.center
-        for start, use in ((eye, np.ones(n, bool)), (M, ~small), (anchor, ~small)):
+        # Each start, the boxes it runs for, and the motion its result may not stray far from.
+        runs = [(eye, np.ones(n, bool), M), (M, ~small, M), (anchor, ~small, M)]
+        if self.cluster_members:
+            # From the shift of the box's cluster: with boxes whose centres are off by a different
+            # amount in each sweep, the box motion can be wrong by more than ICP's reach.
+            mean_shift, have = _cluster_shift(xyz0, which0, p1, frame1.clusters()[finite1], boxes_t1,
+                                              self.box_margin, n)
+            mean_shift[:, 2, 3] = M[:, 2, 3]
+            runs.append((mean_shift, have, mean_shift))
+        for start, use, ref in runs:
             R, ok = icp(start, use)
             # A result that moves the box centre far from where the box
-            # motion takes it wandered onto another object.
-            gap = np.einsum("nij,nj->ni", R[:, :3, :3] - M[:, :3, :3], centre) + R[:, :3, 3] - M[:, :3, 3]
+            # motion (or its own start) takes it wandered onto another object.
+            gap = np.einsum("nij,nj->ni", R[:, :3, :3] - ref[:, :3, :3], centre) + R[:, :3, 3] - ref[:, :3, 3]
             cands.append((R, use & ok & (np.linalg.norm(gap, axis=1) < 1.5)))
         best, best_cost = eye.copy(), static.copy()
         cand_costs = [costs(R, use) for R, use in cands]
@@ -376,20 +414,92 @@ class TrackFlow:
         # A box that keeps its size while it moves is a reliable fit. Along a
         # long flat side (a bus) ICP cannot see motion (the points slide on
         # the plane and match "static" as well), so there the box motion and
-        # ICP started from it are kept unless they align clearly worse.
+        # ICP started from it (or from the cluster's shift) are kept unless they align clearly worse.
         d0, d1 = boxes_t.size[:, :2], boxes_t1.size[:, :2]
         shift = np.linalg.norm(boxes_t1.center[:, :2] - boxes_t.center[:, :2], axis=1)
         steady = (np.abs(d1 - d0) <= self._steady_tol[0] * d0 + self._steady_tol[1]).all(axis=1)
         steady &= shift > self._steady_shift
         if steady.any():
             own, own_cost = M.copy(), cand_costs[0].copy()
-            R, cost = cands[2][0], cand_costs[2]  # ICP started from the box motion
-            better = cost < own_cost
-            own[better], own_cost[better] = R[better], cost[better]
+            # ICP started from the box motion (cands[2]), and from the cluster's shift (cands[4]).
+            for k in [2] + ([4] if len(cands) > 4 else []):
+                R, cost = cands[k][0], cand_costs[k]
+                better = cost < own_cost
+                own[better], own_cost[better] = R[better], cost[better]
             keep = steady & (own_cost <= static + self.static_margin)
             out[keep] = own[keep]
         out[few] = M[few]  # too few points to judge: keep the box motion
         return out
+
+
+def cloud_clusters(xyz: np.ndarray) -> np.ndarray:
+    """Cluster label per row of ``xyz`` (-1 for non-finite and ground rows): the non-ground points
+    (:func:`flowkit.runtime.ground.ground_mask`) clustered as the runtime's refinement clusters them
+    (:func:`flowkit.runtime.refine.clusters` at :data:`CLUSTER_RADIUS_M`)."""
+    out = np.full(len(xyz), -1, np.int64)
+    keep = finite_rows(xyz)
+    keep[keep] = ~ground_mask(xyz[keep])
+    if keep.any():
+        out[keep] = clusters(np.asarray(xyz, np.float64)[keep], CLUSTER_RADIUS_M)
+    return out
+
+
+def join_clusters(labels: np.ndarray, xyz: np.ndarray, which: np.ndarray, boxes: Boxes,
+                  margin: float = 0.0) -> np.ndarray:
+    """``which`` (the box index of each row of ``xyz``, -1 for none) with whole clusters joined to
+    their boxes; ``labels`` is :func:`cloud_clusters` of ``xyz``.
+
+    A cluster that holds points of some box joins the box that holds most of them, every one of its
+    points outside a box included, unless its horizontal extent (the diagonal of its x, y bounds)
+    exceeds that box's diagonal (plus ``margin``) by more than :data:`CLUSTER_SLACK_M`. Why: a
+    learned box sits off its object by tens of centimetres and is often shorter than it, and a
+    geometric box follows the part of an object it was fitted to; the points a box misses would keep
+    the ego motion alone while the rest of the object moves.
+    """
+    out = np.asarray(which, np.int64).copy()
+    if len(boxes) == 0:
+        return out
+    # The clusters that hold a box's points, and for each the box holding most of them.
+    voter = (labels >= 0) & (out >= 0)
+    if not voter.any():
+        return out
+    nb = len(boxes)
+    pair, count = np.unique(labels[voter] * nb + out[voter], return_counts=True)
+    lab, box = np.divmod(pair, nb)
+    best = np.lexsort((-count, lab))  # per cluster, the most points first (the lowest box on ties)
+    first = np.r_[True, lab[best][1:] != lab[best][:-1]]
+    voted, major = lab[best][first], box[best][first]
+    # Their horizontal extents.
+    rows = np.flatnonzero(np.isin(labels, voted))
+    order = np.argsort(labels[rows], kind="stable")
+    rows = rows[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(labels[rows]) != 0])
+    p = np.asarray(xyz, np.float64)[rows, :2]
+    span = np.maximum.reduceat(p, starts, axis=0) - np.minimum.reduceat(p, starts, axis=0)
+    limit = np.hypot(boxes.size[:, 0], boxes.size[:, 1]) + margin + CLUSTER_SLACK_M
+    joins = np.hypot(span[:, 0], span[:, 1]) <= limit[major]  # voted is sorted as labels[rows] are
+    target = np.repeat(np.where(joins, major, -1), np.diff(np.r_[starts, len(rows)]))
+    take = (out[rows] < 0) & (target >= 0)
+    out[rows[take]] = target[take]
+    return out
+
+
+def _cluster_shift(xyz0, which0, p1, labels1, boxes_t1, margin, n):
+    """``(M, have)``: per box, the translation from the mean of its points at t to the mean of its
+    points at t+1 (``p1`` in the frame of t, joined to ``boxes_t1`` by :func:`join_clusters` with
+    their cluster labels ``labels1``), and whether both hold at least 8 points."""
+    which1 = boxes_t1.point_box_index(p1, margin=margin, margin_z=0.1)
+    which1 = join_clusters(labels1, p1, which1, boxes_t1, margin)
+    means, counts = [], []
+    for xyz, which in ((xyz0, which0), (p1, which1)):
+        on = which >= 0
+        c = np.bincount(which[on], minlength=n)
+        means.append(np.stack([np.bincount(which[on], xyz[on, k], minlength=n) for k in range(3)], axis=1)
+                     / np.maximum(c, 1)[:, None])
+        counts.append(c)
+    M = np.tile(np.eye(4), (n, 1, 1))
+    M[:, :3, 3] = means[1] - means[0]
+    return M, (counts[0] >= 8) & (counts[1] >= 8)
 
 
 def _nearest_corner(boxes: Boxes, origin: np.ndarray) -> np.ndarray:
