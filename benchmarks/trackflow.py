@@ -19,7 +19,8 @@ ground-truth boxes): the ablations the TrackFlow docs quote on the val split.
 
 latency: median per-frame time of TrackFlow's stages (detector, tracker,
 flow) and of the nearest-neighbour baseline, measured in the same run, on the
-real pair a and on a sim frame. Thread pools are capped at 2 (the target CPU).
+real pair a and on a sim frame, then of a stream (``predict_sequence``) over a
+6-frame sim sequence. Thread pools are capped at 2 (the target CPU).
 """
 from __future__ import annotations
 
@@ -216,7 +217,29 @@ def latency(args) -> dict:
               f"(pair predict {total:.0f}) | {nn:.0f} | {per_frame / nn:.1f}x |")
         out.append({"case": name, "detector": det_name, "stage_ms": med, "per_frame_ms": per_frame, "predict_pair_ms": total,
                     "nearest_neighbour_ms": nn, "ratio_vs_nn": per_frame / nn, "runs": args.runs})
-    return {"latency": out}
+    return {"latency": out, "stream": _stream_latency(args, detectors)}
+
+
+def _stream_latency(args, detectors, frames: int = 6) -> list:
+    """Per-frame time of ``predict_sequence`` over one sim TEST sequence: what a stream pays, each
+    sweep detected and clustered once (the table above times a pair's flow, which clusters both)."""
+    _, seq = next(make_split("test", 1, frames=frames))
+    clouds, poses = [f.points for f in seq], [f.pose for f in seq]
+    pairs = list(zip(seq[:-1], seq[1:]))
+    print(f"\nstream of {frames} sim TEST frames: median of {args.runs} runs after a warm-up, ms per frame\n")
+    print("| detector | TrackFlow stream, per frame | nearest neighbour, per pair | ratio |")
+    print("| --- | ---: | ---: | ---: |")
+    nn = _median_ms(lambda: [baselines.nearest_neighbor_flow(a.points, b.points, ego_motion=a.ego_motion_to(b))
+                             for a, b in pairs], args.runs) / len(pairs)
+    rows = []
+    for (det_name, make), members in ((d, m) for d in detectors for m in (True, False)):
+        tf = TrackFlow(make({}), cluster_members=members)
+        per_frame = _median_ms(lambda: tf.predict_sequence(clouds, poses=poses), args.runs) / len(pairs)
+        label = det_name if members else f"{det_name}, cluster_members=False"
+        print(f"| {label} | {per_frame:.0f} | {nn:.0f} | {per_frame / nn:.1f}x |")
+        rows.append({"detector": det_name, "cluster_members": members, "frames": frames, "per_frame_ms": per_frame,
+                     "nearest_neighbour_ms": nn, "ratio_vs_nn": per_frame / nn, "runs": args.runs})
+    return rows
 
 
 def main(argv=None) -> int:

@@ -679,6 +679,21 @@ def test_quality_benchmark_runs_on_the_val_split(tmp_path, capsys):
         bench.main(["quality", "--out", str(tmp_path)])  # a directory: refused before any work
 
 
+def test_latency_benchmark_times_pairs_and_a_stream_with_and_without_cluster_members(tmp_path):
+    import json
+
+    from scripts import load_script
+
+    bench = load_script("benchmarks/trackflow.py")
+    out = tmp_path / "latency.json"
+    assert bench.main(["latency", "--runs", "1", "--real", str(tmp_path / "absent.npz"), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["detector"] for r in doc["latency"]] == ["geometric"]  # the sim frame only: no real pair here
+    rows = doc["stream"]
+    assert [(r["detector"], r["cluster_members"]) for r in rows] == [("geometric", True), ("geometric", False)]
+    assert all(r["per_frame_ms"] > 0 and r["nearest_neighbour_ms"] > 0 and r["frames"] == 6 for r in rows)
+
+
 def test_box_refinement_without_vertical_motion_keeps_dz_at_zero():
     from flowkit.runtime.neighbours import PointTree
     from flowkit.trackflow.rigid import refine_motions
