@@ -775,3 +775,35 @@ def test_box_refinement_starts_from_the_shift_of_the_box_s_cluster():
         tf = TrackFlow(PrecomputedDetector(list(boxes)), refine=True, cluster_members=on)
         errs[on] = np.median(np.linalg.norm(tf.predict(pts, pts1)[car] - truth, axis=1))
     assert errs[True] < 0.05 and errs[False] > 0.5, errs
+    # The label's speed limit holds for the run from the shift too: a car may not move 1.4 m here.
+    tf = TrackFlow(PrecomputedDetector(list(boxes)), refine=True, cluster_members=True, max_speed={CAR: 0.5})
+    assert np.abs(tf.predict(pts, pts1)[car]).max() < 1e-6
+
+
+def test_cluster_members_do_not_depend_on_the_heading_nor_take_a_car_parked_alongside():
+    from flowkit.trackflow.pipeline import cloud_clusters, join_clusters
+
+    rng = np.random.default_rng(14)
+    # A short box on a car turned by 40 degrees: the cluster's x, y bounds are far wider than the
+    # box, its extent along the box's own axes is not.
+    yaw = np.radians(40.0)
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    pts, ids = scene(rng, [[8.0, 3.0, 0.8, 4.5, 1.9, 1.6, yaw]])
+    short = Boxes.from_params([[8.0 - 0.65 * c, 3.0 - 0.65 * s_, 0.8, 3.2, 1.9, 1.6, yaw]])
+    xyz = pts.astype(np.float64)
+    which = short.point_box_index(xyz, margin=0.2, margin_z=0.1)
+    car = np.flatnonzero((ids == 0) & (pts[:, 2] > 0.25))
+    assert (which[car] == 0).mean() < 0.8
+    assert (join_clusters(cloud_clusters(xyz), xyz, which, short, 0.2)[car] == 0).all()
+
+    # A car parked 0.5 m beside a moving one, their points bridged by a few low returns between them.
+    moving, parked = [8.0, 3.0, 0.8, 4.5, 1.9, 1.6, 0.0], [8.0, 5.4, 0.8, 4.5, 1.9, 1.6, 0.0]
+    pts, ids = scene(rng, [moving, parked])
+    bridge = np.column_stack([rng.uniform(6, 10, 200), rng.uniform(3.9, 4.5, 200), rng.uniform(0.3, 0.5, 200)])
+    xyz = np.concatenate([pts, bridge]).astype(np.float64)
+    labels = cloud_clusters(xyz)
+    assert labels[np.flatnonzero(ids == 0)[0]] == labels[np.flatnonzero(ids == 1)[0]]  # one cluster
+    box = Boxes.from_params([moving])
+    which = box.point_box_index(xyz, margin=0.2, margin_z=0.1)
+    joined = join_clusters(labels, xyz, which, box, 0.2)
+    assert (joined[np.flatnonzero(ids == 1)] == -1).all()  # twice as wide as the box: no join

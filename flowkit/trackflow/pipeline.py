@@ -46,8 +46,9 @@ MAX_SPEED = {PEDESTRIAN: 0.4, CYCLIST: 1.2, CAR: 4.0, LARGE_VEHICLE: 3.0, UNKNOW
 # large vehicle's box holds about a third of its points), so its points are gathered from farther out.
 LEARNED_BOX_MARGIN = 1.0
 # Cluster membership (``cluster_members``): non-ground points link within CLUSTER_RADIUS_M, and a
-# cluster joins its box only when its horizontal extent is at most the box's diagonal (grown by the
-# margin) plus CLUSTER_SLACK_M, so a car parked against a hedge does not take the hedge along.
+# cluster joins its box only when its extent along the box's length and width is at most the box's
+# (grown by the margin) plus CLUSTER_SLACK_M, so a car parked against a hedge, or beside another
+# car, does not take it along.
 CLUSTER_RADIUS_M = 0.5
 CLUSTER_SLACK_M = 1.5
 
@@ -394,12 +395,18 @@ class TrackFlow:
                                               self.box_margin, n)
             mean_shift[:, 2, 3] = M[:, 2, 3]
             runs.append((mean_shift, have, mean_shift))
+        # The labels' speed limits hold for the fits too (the box motions were held to them already).
+        limit = np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in boxes_t.label])
         for start, use, ref in runs:
             R, ok = icp(start, use)
             # A result that moves the box centre far from where the box
             # motion (or its own start) takes it wandered onto another object.
             gap = np.einsum("nij,nj->ni", R[:, :3, :3] - ref[:, :3, :3], centre) + R[:, :3, 3] - ref[:, :3, 3]
-            cands.append((R, use & ok & (np.linalg.norm(gap, axis=1) < 1.5)))
+            keep = use & ok & (np.linalg.norm(gap, axis=1) < 1.5)
+            if ref is not M:
+                moved = np.einsum("nij,nj->ni", R[:, :3, :3], centre) + R[:, :3, 3] - centre
+                keep &= np.linalg.norm(moved[:, :2], axis=1) <= limit
+            cands.append((R, keep))
         best, best_cost = eye.copy(), static.copy()
         cand_costs = [costs(R, use) for R, use in cands]
         for (R, _), cost in zip(cands, cand_costs):
@@ -450,8 +457,8 @@ def join_clusters(labels: np.ndarray, xyz: np.ndarray, which: np.ndarray, boxes:
     their boxes; ``labels`` is :func:`cloud_clusters` of ``xyz``.
 
     A cluster that holds points of some box joins the box that holds most of them, every one of its
-    points outside a box included, unless its horizontal extent (the diagonal of its x, y bounds)
-    exceeds that box's diagonal (plus ``margin``) by more than :data:`CLUSTER_SLACK_M`. Why: a
+    points outside a box included, unless its extent along the box's length or width exceeds the
+    box's (grown by ``margin``) by more than :data:`CLUSTER_SLACK_M`. Why: a
     learned box sits off its object by tens of centimetres and is often shorter than it, and a
     geometric box follows the part of an object it was fitted to; the points a box misses would keep
     the ego motion alone while the rest of the object moves.
@@ -469,16 +476,23 @@ def join_clusters(labels: np.ndarray, xyz: np.ndarray, which: np.ndarray, boxes:
     best = np.lexsort((-count, lab))  # per cluster, the most points first (the lowest box on ties)
     first = np.r_[True, lab[best][1:] != lab[best][:-1]]
     voted, major = lab[best][first], box[best][first]
-    # Their horizontal extents.
+    # Their extents along the axes of the box each would join (a turned object's x, y bounds grow).
     rows = np.flatnonzero(np.isin(labels, voted))
     order = np.argsort(labels[rows], kind="stable")
     rows = rows[order]
     starts = np.flatnonzero(np.r_[True, np.diff(labels[rows]) != 0])
+    sizes = np.diff(np.r_[starts, len(rows)])
+    yaw = np.repeat(boxes.yaw[major], sizes)  # voted is sorted as labels[rows] are
     p = np.asarray(xyz, np.float64)[rows, :2]
-    span = np.maximum.reduceat(p, starts, axis=0) - np.minimum.reduceat(p, starts, axis=0)
-    limit = np.hypot(boxes.size[:, 0], boxes.size[:, 1]) + margin + CLUSTER_SLACK_M
-    joins = np.hypot(span[:, 0], span[:, 1]) <= limit[major]  # voted is sorted as labels[rows] are
-    target = np.repeat(np.where(joins, major, -1), np.diff(np.r_[starts, len(rows)]))
+    u = p[:, 0] * np.cos(yaw) + p[:, 1] * np.sin(yaw)
+    v = p[:, 1] * np.cos(yaw) - p[:, 0] * np.sin(yaw)
+    length = np.maximum.reduceat(u, starts) - np.minimum.reduceat(u, starts)
+    width = np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)
+    # Each side at most CLUSTER_SLACK_M longer than the box grown by the margin: two cars side by
+    # side, bridged by a few road points, are twice as wide as either box.
+    joins = ((length <= boxes.size[major, 0] + margin + CLUSTER_SLACK_M)
+             & (width <= boxes.size[major, 1] + margin + CLUSTER_SLACK_M))
+    target = np.repeat(np.where(joins, major, -1), sizes)
     take = (out[rows] < 0) & (target >= 0)
     out[rows[take]] = target[take]
     return out
