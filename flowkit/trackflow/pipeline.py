@@ -308,9 +308,12 @@ class TrackFlow:
         # climb a few cm per frame at most, so a larger dz is fit noise.
         climb = np.abs(b1.center[:, 2] - b0.center[:, 2]) > self.max_climb
         M[climb, 2, 3] = 0.0
-        limit = np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in b0.label])
-        M[np.linalg.norm(b1.center[:, :2] - b0.center[:, :2], axis=1) > limit] = np.eye(4)
+        M[np.linalg.norm(b1.center[:, :2] - b0.center[:, :2], axis=1) > self._speed_limit(b0.label)] = np.eye(4)
         return M
+
+    def _speed_limit(self, labels) -> np.ndarray:
+        """Each label's ``max_speed`` (m/frame); labels without one get UNKNOWN's."""
+        return np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in labels], dtype=np.float64)
 
     def _refine(self, xyz0, which0, frame1, boxes_t, boxes_t1, M, E):
         """ICP-refine each motion (all in the ego frame of t).
@@ -386,26 +389,26 @@ class TrackFlow:
 
         cands = [(M, ~small)]
         centre = boxes_t.center
-        # Each start, the boxes it runs for, and the motion its result may not stray far from.
-        runs = [(eye, np.ones(n, bool), M), (M, ~small, M), (anchor, ~small, M)]
+        # Each start, the boxes it runs for, the motion its result may not stray far from, and whether
+        # its result must keep to the label's speed limit.
+        runs = [(eye, np.ones(n, bool), M, False), (M, ~small, M, False), (anchor, ~small, M, False)]
         if self.cluster_members:
             # From the shift of the box's cluster: with boxes whose centres are off by a different
             # amount in each sweep, the box motion can be wrong by more than ICP's reach.
             mean_shift, have = _cluster_shift(xyz0, which0, p1, frame1.clusters()[finite1], boxes_t1,
                                               self.box_margin, n)
             mean_shift[:, 2, 3] = M[:, 2, 3]
-            runs.append((mean_shift, have, mean_shift))
-        # The labels' speed limits hold for the fits too (the box motions were held to them already).
-        limit = np.array([self.max_speed.get(int(lbl), self.max_speed[UNKNOWN]) for lbl in boxes_t.label])
-        for start, use, ref in runs:
+            # Unlike the box motion (held to the speed limits by _plausible), the shift was not.
+            runs.append((mean_shift, have, mean_shift, True))
+        for start, use, ref, capped in runs:
             R, ok = icp(start, use)
             # A result that moves the box centre far from where the box
             # motion (or its own start) takes it wandered onto another object.
             gap = np.einsum("nij,nj->ni", R[:, :3, :3] - ref[:, :3, :3], centre) + R[:, :3, 3] - ref[:, :3, 3]
             keep = use & ok & (np.linalg.norm(gap, axis=1) < 1.5)
-            if ref is not M:
+            if capped:
                 moved = np.einsum("nij,nj->ni", R[:, :3, :3], centre) + R[:, :3, 3] - centre
-                keep &= np.linalg.norm(moved[:, :2], axis=1) <= limit
+                keep &= np.linalg.norm(moved[:, :2], axis=1) <= self._speed_limit(boxes_t.label)
             cands.append((R, keep))
         best, best_cost = eye.copy(), static.copy()
         cand_costs = [costs(R, use) for R, use in cands]
