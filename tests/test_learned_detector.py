@@ -139,6 +139,21 @@ def test_train_detector_command_trains_exports_and_resumes(tmp_path, capsys):
     assert "--batch 3" in capsys.readouterr().err
     assert main(["train-detector", "--out", str(out), "--frames", "2", "--batch", "1", "--steps", "3"]) == 2
     assert "--steps 2" in capsys.readouterr().err
+    # A checkpoint of the two-level network does not load into the three-level one: refused by name.
+    assert main([*argv, "--levels", "3"]) == 2
+    assert "--levels 2" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("levels", [2, 3])
+def test_both_detector_networks_give_one_output_cell_per_two_raster_cells(levels):
+    torch = pytest.importorskip("torch")
+    from flowkit.train.detector import BevDetector
+
+    net = BevDetector(width=8, levels=levels).eval()
+    heat, reg = net(torch.zeros(1, NUM_FEATURES, CFG.size, CFG.size))
+    assert heat.shape[-2:] == reg.shape[-2:] == (CFG.out_size, CFG.out_size)
+    with pytest.raises(ValueError, match="levels"):
+        BevDetector(levels=4)
 
 
 @pytest.mark.parametrize("bad, message", [(["--steps", "0"], "--steps"), (["--batch", "5", "--frames", "4"], "--batch"),

@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default: %(default)s)")
     p.add_argument("--save-every", type=int, default=100, help="steps between checkpoints (default: %(default)s)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: %(default)s)")
+    p.add_argument("--levels", type=int, choices=(2, 3), default=2,
+                   help="scales of the network; 3 adds a coarser context level (default: %(default)s, as shipped)")
     p.add_argument("--export", type=Path, help="write the trained detector to this ONNX file")
 
 

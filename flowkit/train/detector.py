@@ -38,14 +38,26 @@ def block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class BevDetector(nn.Module):
-    """A small two-scale network: input raster -> output cells ``stride`` (2) times larger ->
-    a 2x coarser context level, upsampled and joined -> heat maps and box regressions."""
+    """A small multi-scale network: input raster -> output cells ``stride`` (2) times larger ->
+    ``levels - 1`` coarser context levels, each 2x coarser, upsampled and joined back -> heat maps
+    and box regressions.
 
-    def __init__(self, width: int = 32):
+    ``levels=2`` is the shipped detector. ``levels=3`` adds a level of 3.2 m cells, which widens
+    what a cell sees from about 16 m of the raster to about 30 m (a bus is up to 12 m long); it was
+    trained once and not shipped (models/detector.md, "Tried").
+    """
+
+    def __init__(self, width: int = 32, levels: int = 2):
         super().__init__()
+        if levels not in (2, 3):
+            raise ValueError(f"levels must be 2 or 3, got {levels!r}")
+        self.levels = levels
         # Full resolution only for the first, narrow layer: most of the cost is at the finest raster.
         self.stem = nn.Sequential(block(NUM_FEATURES, width // 2), block(width // 2, width, 2), block(width, width))
         self.down = nn.Sequential(block(width, 2 * width, 2), block(2 * width, 2 * width), block(2 * width, 2 * width))
+        if levels == 3:  # the coarse level costs little: its raster is 1/64 of the input's
+            self.down2 = nn.Sequential(block(2 * width, 2 * width, 2), block(2 * width, 2 * width))
+            self.up2 = nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), block(2 * width, 2 * width))
         self.up = nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), block(2 * width, width))
         self.join = nn.Sequential(block(2 * width, width), block(width, width))
         self.heat = nn.Conv2d(width, len(CLASSES), 1)
@@ -54,8 +66,10 @@ class BevDetector(nn.Module):
 
     def forward(self, x):
         a = self.stem(x)
-        b = self.up(self.down(a))
-        f = self.join(torch.cat([a, b], 1))
+        d = self.down(a)
+        if self.levels == 3:
+            d = d + self.up2(self.down2(d))
+        f = self.join(torch.cat([a, self.up(d)], 1))
         return self.heat(f), self.reg(f)
 
 
@@ -152,7 +166,8 @@ def focal_loss(logits, target):
     return (pos_loss + neg_loss) / pos.sum().clamp(min=1)
 
 
-def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_every: int, threads: int, log=print):
+def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_every: int, threads: int,
+          levels: int = 2, log=print):
     torch.set_num_threads(threads)
     cfg = BevConfig()
     work.mkdir(parents=True, exist_ok=True)
@@ -164,7 +179,7 @@ def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_ev
         atomic_write_fileobj(data_path, lambda f: np.savez(f, **data))
     if len(data["x"]) < batch:  # a resumed folder keeps the frames it was started with
         raise ValueError(f"--batch {batch} is more than the {len(data['x'])} frames rendered in {work}")
-    net = BevDetector()
+    net = BevDetector(levels=levels)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     step = 0
@@ -174,6 +189,9 @@ def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_ev
         # The learning-rate schedule spans the run's steps; a checkpoint resumes only the same schedule.
         if state["sched"].get("total_steps") != steps:
             raise ValueError(f"{work} holds a run of --steps {state['sched'].get('total_steps')}, not {steps}: "
+                             "resume it with that value, or start a new work folder")
+        if state.get("levels", 2) != levels:  # checkpoints before the option are the two-level network
+            raise ValueError(f"{work} holds a run of --levels {state.get('levels', 2)}, not {levels}: "
                              "resume it with that value, or start a new work folder")
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
@@ -203,7 +221,8 @@ def train(work: Path, *, frames: int, steps: int, batch: int, lr: float, save_ev
                 f"{(time.time() - t0) / 25:.2f} s/step")
             t0 = time.time()
         if step % save_every == 0 or step == steps:
-            state = {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step}
+            state = {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+                     "levels": levels}
             atomic_write_fileobj(ckpt, lambda f: torch.save(state, f))
     return net, cfg
 
@@ -242,9 +261,9 @@ def train_from_args(args) -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     net, cfg = train(args.out, frames=args.frames, steps=args.steps, batch=args.batch, lr=args.lr,
-                     save_every=args.save_every, threads=args.threads, log=log)
+                     save_every=args.save_every, threads=args.threads, levels=args.levels, log=log)
     if args.export:
         export(net, cfg, args.export, training={"frames": args.frames, "steps": args.steps, "batch": args.batch,
-                                                "lr": args.lr, "sensors": list(SENSORS), "styles": ["boxes", "mesh"],
+                                                "lr": args.lr, "levels": args.levels, "sensors": list(SENSORS), "styles": ["boxes", "mesh"],
                                                 "min_points": MIN_POINTS, "split": "train"})
         log(f"wrote {args.export}")
