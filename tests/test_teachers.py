@@ -11,7 +11,7 @@ pytest.importorskip("scipy")
 
 from flowkit.runtime.geometry import invert_rigid, rigid_flow, transform, yaw_transform  # noqa: E402
 from flowkit.train.teachers import NSFP, EulerFlow, label_frames  # noqa: E402
-from flowkit.train.teachers.chamfer import Target, truncated_chamfer  # noqa: E402
+from flowkit.train.teachers.chamfer import Target, focus_probabilities, truncated_chamfer  # noqa: E402
 from flowkit.train.teachers.prior import BestKeeper, mlp  # noqa: E402
 
 torch.set_num_threads(1)
@@ -105,13 +105,43 @@ def test_nsfp_paper_settings_use_every_point():
         NSFP(**{**cfg, "sample": 0})
 
 
+def test_focus_probabilities_lean_towards_points_far_from_the_other_cloud():
+    rng = np.random.default_rng(0)
+    other = rng.uniform(-5, 5, (500, 3)).astype(np.float32)
+    near = other[:300]  # on the other cloud
+    far = other[:10] + [0.0, 0.0, 20.0]  # beyond the truncation from it
+    xyz = np.r_[near, far].astype(np.float32)
+    tgt = Target(other)
+    uniform = focus_probabilities(xyz, tgt, 0.0)
+    assert np.allclose(uniform, 1 / len(xyz)) and uniform.sum() == pytest.approx(1.0)
+    p = focus_probabilities(xyz, tgt, 0.5)
+    assert p.sum() == pytest.approx(1.0) and (p > 0).all()  # the uniform half keeps every point drawable
+    assert p[300:].sum() == pytest.approx(0.5 + 0.5 * 10 / len(xyz))  # all of the focused half, and their uniform share
+    assert np.allclose(focus_probabilities(other, tgt, 0.5), 1 / len(other))  # identical clouds: uniform
+    draws = tgt.sample(4000, np.random.default_rng(1), p=focus_probabilities(other, Target(xyz), 1.0))
+    assert draws.shape == (4000, 3)
+
+
+def test_nsfp_focus_is_checked_and_kept_out_of_the_label_config_while_off():
+    assert "focus" not in NSFP().config_dict()  # earlier NSFP label stores keep their keys
+    assert NSFP(focus=0.5).config_dict()["focus"] == 0.5
+    for bad in (-0.1, 1.5, True, "x"):
+        with pytest.raises(ValueError, match=r"\.focus must be"):
+            NSFP(focus=bad)
+    with pytest.raises(ValueError, match="focus needs a loss sample"):
+        NSFP(focus=0.5, sample=None)
+    clouds, gts = box_scene(2)
+    flow = NSFP(**SMALL, max_iters=250, sample=1024, lr=8e-3, focus=0.5).fit(clouds[0], clouds[1])
+    assert dynamic_epe(flow, gts[0]) < 0.15  # the box moves 0.54 m
+
+
 @pytest.mark.parametrize("teacher", [NSFP, EulerFlow])
 def test_steps_off_keep_the_label_config_and_on_add_their_settings(teacher):
     from dataclasses import asdict
 
     off = teacher().config_dict()
     assert "steps" not in off and "refine_settings" not in off  # earlier label stores keep their keys
-    assert off == {k: v for k, v in asdict(teacher().config).items() if k not in ("steps", "min_steps")}
+    assert off == {k: v for k, v in asdict(teacher().config).items() if k not in ("steps", "min_steps", "focus")}
     on = teacher(steps=True).config_dict()
     assert on["steps"] is True and "refine_settings" in on and "gate_settings" in on
     assert teacher(**on).config_dict() == on  # a stored config builds the same teacher
@@ -305,8 +335,8 @@ def test_valid_configs_are_kept_as_given():
 
     from flowkit.train.teachers import EulerFlowConfig, NSFPConfig
 
-    def stored(config):  # "steps" and the later "min_steps" are left out while off (see the test above)
-        return {k: v for k, v in asdict(config).items() if k not in ("steps", "min_steps")}
+    def stored(config):  # "steps" and the later "min_steps" and "focus" are left out while off (see the test above)
+        return {k: v for k, v in asdict(config).items() if k not in ("steps", "min_steps", "focus")}
 
     assert NSFP(lr=1, num_threads=None).config_dict() == {**stored(NSFPConfig()), "lr": 1, "num_threads": None}
     assert EulerFlow(cycle_weight=0, ema=0).config_dict() == {**stored(EulerFlowConfig()), "cycle_weight": 0, "ema": 0}

@@ -31,11 +31,30 @@ class Target:
     def __len__(self) -> int:
         return len(self.xyz)
 
-    def sample(self, n: int, rng: np.random.Generator) -> torch.Tensor:
-        """Random subset of at most ``n`` points (all of them when smaller)."""
+    def sample(self, n: int, rng: np.random.Generator, p: np.ndarray | None = None) -> torch.Tensor:
+        """Random subset of at most ``n`` points (all of them when smaller); with ``p``, ``n``
+        points drawn with replacement with the probabilities ``p`` (one per point, summing to 1)."""
+        if p is not None:
+            return self.tensor[torch.from_numpy(rng.choice(len(self.xyz), n, replace=True, p=p))]
         if len(self.xyz) <= n:
             return self.tensor
         return self.tensor[torch.from_numpy(rng.choice(len(self.xyz), n, replace=False))]
+
+
+def focus_probabilities(xyz: np.ndarray, other: Target, focus: float, truncate: float = TRUNCATE) -> np.ndarray:
+    """Sampling probabilities for the points ``xyz``: a share ``1 - focus`` uniform, a share
+    ``focus`` in proportion to each point's distance to its nearest neighbour in ``other`` (capped
+    at ``truncate``). Where the clouds coincide (every distance 0) the draw is uniform.
+
+    Why: a moving object's part of a uniform sample is small (a car is a few per cent of a sweep),
+    and so is its part of the loss; its ends, where the motion shows, lie far from the other cloud.
+    """
+    d, _ = other.tree.query(np.asarray(xyz, np.float32), k=1, workers=-1)
+    d = np.minimum(d, truncate)
+    uniform = np.full(len(d), 1.0 / len(d))
+    total = d.sum()
+    p = uniform if total <= 0 else (1.0 - focus) * uniform + focus * d / total
+    return p / p.sum()
 
 
 def _nn_sq(query: torch.Tensor, tree: cKDTree, ref: torch.Tensor, truncate: float) -> torch.Tensor:

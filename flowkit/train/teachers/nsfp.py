@@ -25,7 +25,7 @@ import torch
 
 from flowkit.runtime.geometry import as_points, describe, finite_rows
 
-from .chamfer import TRUNCATE, Target, truncated_chamfer
+from .chamfer import TRUNCATE, Target, focus_probabilities, truncated_chamfer
 from .prior import (
     STEPS_DERIVED,
     BestKeeper,
@@ -54,10 +54,17 @@ class NSFPConfig:
     num_threads: int | None = 1   # torch intra-op threads (None = all CPUs); see docs/teachers.md
     progress: bool = False
     steps: bool = False           # then the runtime's gate, refinement and search (prior.runtime_steps)
+    # Share of each loss sample drawn in proportion to the point's distance to the other cloud
+    # (chamfer.focus_probabilities), the rest uniform; 0 is a uniform sample. Only with a sample.
+    focus: float = 0.0
 
     def __post_init__(self):
         counts = ("width", "depth", "max_iters", "patience") + (() if self.sample is None else ("sample",))
         check_config(self, counts=counts, positive=("lr", "truncate"), non_negative=("min_delta",), fractions=("ema",))
+        if not (isinstance(self.focus, numbers.Real) and not isinstance(self.focus, bool) and 0 <= self.focus <= 1):
+            raise ValueError(f"NSFPConfig.focus must be a number in [0, 1], got {self.focus!r} ({type(self.focus).__name__})")
+        if self.focus and self.sample is None:
+            raise ValueError("NSFPConfig.focus needs a loss sample (sample=None uses every point)")
 
 
 # The published settings for dense clouds (every point, Argoverse): Adam at 3e-3, up to 5000
@@ -156,11 +163,15 @@ class NSFP:
         bar = progress(cfg.max_iters, "NSFP", cfg.progress)
         t_setup = time.perf_counter() - t0
         n = cfg.sample if cfg.sample is not None else max(len(src), len(dst))
+        p_src = p_dst = None
+        if cfg.focus:  # both samples lean towards the points far from the other cloud
+            p_src = focus_probabilities(src, target, cfg.focus, cfg.truncate)
+            p_dst = focus_probabilities(dst, source, cfg.focus, cfg.truncate)
         for _ in range(cfg.max_iters):
-            x = source.sample(n, rng)
+            x = source.sample(n, rng, p_src)
             moved = x + fwd(x)
             back = moved + rev(moved)
-            loss = truncated_chamfer(moved, target, target.sample(n, rng), cfg.truncate) \
+            loss = truncated_chamfer(moved, target, target.sample(n, rng, p_dst), cfg.truncate) \
                 + truncated_chamfer(back, source, x, cfg.truncate)
             opt.zero_grad(set_to_none=True)
             loss.backward()

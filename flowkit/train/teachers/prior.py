@@ -41,7 +41,7 @@ def steps_config_dict(config) -> dict:
 
     out = asdict(config)
     # Fields added later are part of the label config only when set, so earlier stores keep their keys.
-    for later in ("min_steps",):
+    for later in ("min_steps", "focus"):
         if later in out and not out[later]:
             del out[later]
     if not out.pop("steps"):
