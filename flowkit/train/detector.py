@@ -44,7 +44,7 @@ class BevDetector(nn.Module):
 
     ``levels=2`` is the shipped detector. ``levels=3`` adds a level of 3.2 m cells, which widens
     what a cell sees from about 16 m of the raster to about 30 m (a bus is up to 12 m long); it was
-    trained once and not shipped (models/detector.md, "Tried").
+    trained once and not shipped (models/detector.md, "Tried and not shipped").
     """
 
     def __init__(self, width: int = 32, levels: int = 2):
@@ -264,6 +264,7 @@ def train_from_args(args) -> None:
                      save_every=args.save_every, threads=args.threads, levels=args.levels, log=log)
     if args.export:
         export(net, cfg, args.export, training={"frames": args.frames, "steps": args.steps, "batch": args.batch,
-                                                "lr": args.lr, "levels": args.levels, "sensors": list(SENSORS), "styles": ["boxes", "mesh"],
-                                                "min_points": MIN_POINTS, "split": "train"})
+                                                "lr": args.lr, "levels": args.levels, "sensors": list(SENSORS),
+                                                "styles": ["boxes", "mesh"], "min_points": MIN_POINTS,
+                                                "split": "train"})
         log(f"wrote {args.export}")

@@ -62,7 +62,8 @@ class NSFPConfig:
         counts = ("width", "depth", "max_iters", "patience") + (() if self.sample is None else ("sample",))
         check_config(self, counts=counts, positive=("lr", "truncate"), non_negative=("min_delta",), fractions=("ema",))
         if not (isinstance(self.focus, numbers.Real) and not isinstance(self.focus, bool) and 0 <= self.focus <= 1):
-            raise ValueError(f"NSFPConfig.focus must be a number in [0, 1], got {self.focus!r} ({type(self.focus).__name__})")
+            raise ValueError(f"NSFPConfig.focus must be a number in [0, 1], got {self.focus!r} "
+                             f"({type(self.focus).__name__})")
         if self.focus and self.sample is None:
             raise ValueError("NSFPConfig.focus needs a loss sample (sample=None uses every point)")
 
