@@ -152,6 +152,9 @@ def test_both_detector_networks_give_one_output_cell_per_two_raster_cells(levels
     net = BevDetector(width=8, levels=levels).eval()
     heat, reg = net(torch.zeros(1, NUM_FEATURES, CFG.size, CFG.size))
     assert heat.shape[-2:] == reg.shape[-2:] == (CFG.out_size, CFG.out_size)
+    # Two levels is the shipped network: no modules of the third, so its checkpoints load as before.
+    coarse = [k for k in net.state_dict() if k.startswith(("down2.", "up2."))]
+    assert (len(coarse) == 0) == (levels == 2)
     with pytest.raises(ValueError, match="levels"):
         BevDetector(levels=4)
 

@@ -118,8 +118,10 @@ def test_focus_probabilities_lean_towards_points_far_from_the_other_cloud():
     assert p.sum() == pytest.approx(1.0) and (p > 0).all()  # the uniform half keeps every point drawable
     assert p[300:].sum() == pytest.approx(0.5 + 0.5 * 10 / len(xyz))  # all of the focused half, and their uniform share
     assert np.allclose(focus_probabilities(other, tgt, 0.5), 1 / len(other))  # identical clouds: uniform
-    draws = tgt.sample(4000, np.random.default_rng(1), p=focus_probabilities(other, Target(xyz), 1.0))
-    assert draws.shape == (4000, 3)
+    # focus=1: only points away from the other cloud are drawn, with replacement.
+    draws = Target(xyz).sample(200, np.random.default_rng(1), p=focus_probabilities(xyz, tgt, 1.0))
+    assert draws.shape == (200, 3) and (draws[:, 2] > 10).all()
+    assert Target(far).sample(200, np.random.default_rng(1), p=np.full(10, 0.1)).shape == (10, 3)  # small: all of it
 
 
 def test_nsfp_focus_is_checked_and_kept_out_of_the_label_config_while_off():
@@ -132,7 +134,7 @@ def test_nsfp_focus_is_checked_and_kept_out_of_the_label_config_while_off():
         NSFP(focus=0.5, sample=None)
     clouds, gts = box_scene(2)
     flow = NSFP(**SMALL, max_iters=250, sample=1024, lr=8e-3, focus=0.5).fit(clouds[0], clouds[1])
-    assert dynamic_epe(flow, gts[0]) < 0.15  # the box moves 0.54 m
+    assert dynamic_epe(flow, gts[0]) < 0.15  # a fit with the option still finds the box (it moves 0.54 m)
 
 
 @pytest.mark.parametrize("teacher", [NSFP, EulerFlow])

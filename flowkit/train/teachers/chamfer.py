@@ -32,12 +32,12 @@ class Target:
         return len(self.xyz)
 
     def sample(self, n: int, rng: np.random.Generator, p: np.ndarray | None = None) -> torch.Tensor:
-        """Random subset of at most ``n`` points (all of them when smaller); with ``p``, ``n``
-        points drawn with replacement with the probabilities ``p`` (one per point, summing to 1)."""
-        if p is not None:
-            return self.tensor[torch.from_numpy(rng.choice(len(self.xyz), n, replace=True, p=p))]
+        """Random subset of at most ``n`` points (all of them when smaller); with ``p`` (one
+        probability per point, summing to 1), ``n`` points drawn with replacement by ``p``."""
         if len(self.xyz) <= n:
             return self.tensor
+        if p is not None:
+            return self.tensor[torch.from_numpy(rng.choice(len(self.xyz), n, replace=True, p=p))]
         return self.tensor[torch.from_numpy(rng.choice(len(self.xyz), n, replace=False))]
 
 
@@ -48,8 +48,10 @@ def focus_probabilities(xyz: np.ndarray, other: Target, focus: float, truncate: 
 
     Why: a moving object's part of a uniform sample is small (a car is a few per cent of a sweep),
     and so is its part of the loss; its ends, where the motion shows, lie far from the other cloud.
+    Points farther than ``truncate`` get the largest share although the truncated loss ignores
+    them at zero flow; the option was measured this way (docs/teachers.md).
     """
-    d, _ = other.tree.query(np.asarray(xyz, np.float32), k=1, workers=-1)
+    d, _ = other.tree.query(np.asarray(xyz, np.float32), k=1, workers=1)  # the fit's one-thread budget
     d = np.minimum(d, truncate)
     uniform = np.full(len(d), 1.0 / len(d))
     total = d.sum()
