@@ -106,21 +106,24 @@ def test_nsfp_paper_settings_use_every_point():
 
 
 def test_focus_probabilities_lean_towards_points_far_from_the_other_cloud():
-    rng = np.random.default_rng(0)
-    other = rng.uniform(-5, 5, (500, 3)).astype(np.float32)
+    gx, gy = np.meshgrid(np.arange(20) * 0.5, np.arange(20) * 0.5)
+    other = np.c_[gx.ravel(), gy.ravel(), np.zeros(400)].astype(np.float32)  # a 0.5 m grid at z = 0
     near = other[:300]  # on the other cloud
-    far = other[:10] + [0.0, 0.0, 20.0]  # beyond the truncation from it
-    xyz = np.r_[near, far].astype(np.float32)
+    far = other[:10] + [0.0, 0.0, 1.5]  # 1.5 m above it: inside the 2 m truncation
+    beyond = other[:5] + [0.0, 0.0, 5.0]  # no counterpart within the truncation
+    xyz = np.r_[near, far, beyond].astype(np.float32)
     tgt = Target(other)
+    n = len(xyz)
     uniform = focus_probabilities(xyz, tgt, 0.0)
-    assert np.allclose(uniform, 1 / len(xyz)) and uniform.sum() == pytest.approx(1.0)
+    assert np.allclose(uniform, 1 / n) and uniform.sum() == pytest.approx(1.0)
     p = focus_probabilities(xyz, tgt, 0.5)
     assert p.sum() == pytest.approx(1.0) and (p > 0).all()  # the uniform half keeps every point drawable
-    assert p[300:].sum() == pytest.approx(0.5 + 0.5 * 10 / len(xyz))  # all of the focused half, and their uniform share
+    assert p[300:310].sum() == pytest.approx(0.5 + 0.5 * 10 / n)  # all of the focused half, and their uniform share
+    assert np.allclose(p[310:], 0.5 / n)  # beyond the truncation: the uniform share only
     assert np.allclose(focus_probabilities(other, tgt, 0.5), 1 / len(other))  # identical clouds: uniform
-    # focus=1: only points away from the other cloud are drawn, with replacement.
+    # focus=1: only the points away from the other cloud (and within the truncation) are drawn, with replacement.
     draws = Target(xyz).sample(200, np.random.default_rng(1), p=focus_probabilities(xyz, tgt, 1.0))
-    assert draws.shape == (200, 3) and (draws[:, 2] > 10).all()
+    assert draws.shape == (200, 3) and np.allclose(draws[:, 2], 1.5)
     assert Target(far).sample(200, np.random.default_rng(1), p=np.full(10, 0.1)).shape == (10, 3)  # small: all of it
 
 

@@ -43,16 +43,16 @@ class Target:
 
 def focus_probabilities(xyz: np.ndarray, other: Target, focus: float, truncate: float = TRUNCATE) -> np.ndarray:
     """Sampling probabilities for the points ``xyz``: a share ``1 - focus`` uniform, a share
-    ``focus`` in proportion to each point's distance to its nearest neighbour in ``other`` (capped
-    at ``truncate``). Where the clouds coincide (every distance 0) the draw is uniform.
+    ``focus`` in proportion to each point's distance to its nearest neighbour in ``other``, for
+    the points nearer than ``truncate``. Where no point qualifies the draw is uniform.
 
     Why: a moving object's part of a uniform sample is small (a car is a few per cent of a sweep),
     and so is its part of the loss; its ends, where the motion shows, lie far from the other cloud.
-    Points farther than ``truncate`` get the largest share although the truncated loss ignores
-    them at zero flow; the option was measured this way (docs/teachers.md).
+    Points beyond ``truncate`` (no counterpart: occlusions, clutter far away) get no extra share:
+    the truncated loss ignores them, and drawn often they bend the field.
     """
     d, _ = other.tree.query(np.asarray(xyz, np.float32), k=1, workers=1)  # the fit's one-thread budget
-    d = np.minimum(d, truncate)
+    d = np.where(d < truncate, d, 0.0)
     uniform = np.full(len(d), 1.0 / len(d))
     total = d.sum()
     p = uniform if total <= 0 else (1.0 - focus) * uniform + focus * d / total
